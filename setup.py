@@ -1,0 +1,43 @@
+"""ament_python build of insar_metrology (works with `pip install .` and with colcon)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'insar_metrology'
+NODES = ['mast_dynamics', 'camera', 'laser_rangefinder', 'estimator', 'recorder']
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    package_dir={'': 'src'},
+    packages=find_packages('src'),
+    python_requires='>=3.10',
+    data_files=[
+        ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
+        (f'share/{PACKAGE}', ['package.xml']),
+        (f'share/{PACKAGE}/config', sorted(glob('config/*.yaml'))),
+        (f'share/{PACKAGE}/msgs_spec', sorted(glob('msgs_spec/*'))),
+        # `ros2 run insar_metrology <node>` looks in <prefix>/lib/<package>/; pip keeps the
+        # executable bit of these small launchers (see scripts/ros2_entry/README).
+        (f'lib/{PACKAGE}', sorted(p for p in glob('scripts/ros2_entry/*') if '.' not in p[-4:])),
+    ],
+    install_requires=[
+        'numpy>=1.26,<3',
+        'scipy>=1.11,<2',
+        'PyYAML>=6,<7',
+    ],
+    extras_require={
+        'ros': [
+            'ros-jazzy-rclpy[fastrtps]>=7.1,<8',
+            'ros-jazzy-common-interfaces>=5.3,<6',
+        ],
+        'test': ['pytest>=8,<10'],
+    },
+    entry_points={
+        'console_scripts': [
+            'insar-metrology = insar_metrology.cli:main',
+        ] + [f'{n} = insar_metrology.nodes.{n}:main' for n in NODES],
+    },
+    zip_safe=True,
+)

@@ -1,0 +1,209 @@
+"""
+Scenario configuration of the metrology simulation and the estimator (paper A).
+
+Every default lives here, once.  YAML files in ``config/`` mirror these dataclasses and are
+validated against them by :func:`load_scenario`; the ROS nodes declare their parameters from the
+same fields (:func:`insar_metrology.core.configtools.field_specs`).
+
+Units are SI throughout: m, rad, s, Hz; variances in m^2 and rad^2.  Rotation vectors follow
+:mod:`insar_metrology.core.frames` (``dcm_b_from_a = dcm_from_rotvec(rotvec_b_from_a)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from .configtools import ConfigError, load_dataclass, spec
+
+Vec3 = tuple[float, float, float]
+
+__all__ = ['GeometryConfig', 'StructuralConfig', 'MastConfig', 'CameraConfig', 'LaserConfig',
+           'InitialConfig', 'FilterConfig', 'SimulationConfig', 'ScenarioConfig', 'load_scenario',
+           'ConfigError']
+
+_POS = dict(unit='m', length=3)
+_ANG = dict(unit='rad', length=3, range=(-3.15, 3.15))
+
+
+@dataclass(frozen=True)
+class GeometryConfig:
+    """
+    Nominal metrology geometry (paper A, fig. 2): what the estimator believes.
+
+    The nominal baseline ``m``/``M`` is the outboard antenna pose in ICS; the camera view
+    ``l``/``L`` is derived from it by inverting eqs (1)-(2).
+    """
+
+    m_ics_m: Vec3 = spec((0.0, 60.0, 0.0), **_POS,
+                         doc='nominal baseline m: ICS origin -> OCS origin, ICS axes')
+    rotvec_ocs_from_ics_rad: Vec3 = spec((0.0, 0.0, 0.0), **_ANG,
+                                         doc='nominal baseline attitude M (ICS -> OCS)')
+    a_ics_m: Vec3 = spec((0.0, 0.4, 0.3), **_POS,
+                         doc='a: ICS origin -> camera (ATT) origin, ICS axes')
+    rotvec_att_from_ics_rad: Vec3 = spec((0.0, 0.0, 0.0), **_ANG,
+                                         doc='camera mounting A (ICS -> ATT); ATT y is the optical axis')
+    d_ocs_m: Vec3 = spec((0.0, -0.5, 0.3), **_POS,
+                         doc='d: OCS origin -> LED plate origin, OCS axes')
+    rotvec_led_from_ocs_rad: Vec3 = spec((0.0, 0.0, 0.0), **_ANG,
+                                         doc='LED plate mounting D (OCS -> LED)')
+    q_att_m: Vec3 = spec((0.15, 0.0, 0.0), **_POS,
+                         doc='q: camera origin -> laser (EDM) origin, ATT axes')
+    u_led_m: Vec3 = spec((0.3, 0.0, -0.1), **_POS,
+                         doc='u: LED origin -> corner cube (OCC) origin, LED axes')
+    markers_led_m: tuple[Vec3, Vec3, Vec3] = spec(
+        ((-0.5, 0.0, 0.0), (0.5, 0.0, 0.0), (0.0, -0.4, 0.5)), unit='m', length=3, inner_length=3,
+        doc='three T-shaped LED markers in LED axes (the stem marker stands off the plate, '
+            'so the three are not coplanar with the plate origin)')
+
+
+@dataclass(frozen=True)
+class StructuralConfig:
+    """
+    Static structural errors ``[da, alpha, dd, delta]`` of eq. (3): part of the truth, drawn once
+    per run (zero-mean normal, 1 sigma per axis), unknown to the estimator.
+    """
+
+    sigma_a_m: float = spec(0.0, unit='m', range=(0.0, 1.0), doc='camera position error da')
+    sigma_alpha_rad: float = spec(0.0, unit='rad', range=(0.0, 0.1), doc='camera mounting error alpha')
+    sigma_d_m: float = spec(0.0, unit='m', range=(0.0, 1.0), doc='LED plate position error dd')
+    sigma_delta_rad: float = spec(0.0, unit='rad', range=(0.0, 0.1), doc='LED plate mounting error delta')
+
+
+@dataclass(frozen=True)
+class MastConfig:
+    """Mast flexible dynamics (paper A eqs 7-11) and its process noise."""
+
+    length_m: float = spec(60.0, unit='m', range=(0.1, 1000.0),
+                           doc='cantilever length for the mode shapes (root at a_root_ics_m, along ICS +y)')
+    root_ics_m: Vec3 = spec((0.0, 0.0, 0.0), **_POS, doc='mast root in ICS')
+    frequencies_hz: tuple[float, ...] = spec((0.096, 0.127, 0.188, 0.845, 0.851), unit='Hz', length=5,
+                                             range=(0.0, 100.0), lo_open=True,
+                                             doc='natural frequencies f_i of the five modes '
+                                                 '(1st roll, 1st yaw, 2nd roll, 2nd yaw, torsion)')
+    damping: tuple[float, ...] = spec((0.146, 0.176, 0.105, 0.061, 0.010), unit='1', length=5,
+                                      range=(0.0, 0.999), doc='damping ratios xi_i')
+    noise_spec: str = spec('per_step', choices=('per_step', 'continuous'),
+                           doc="'per_step': thermal_var/modal_var are the covariance added in one "
+                               "nominal step dt_s (paper A); 'continuous': they are white-noise "
+                               'spectral densities [unit^2/s], discretised exactly (Van Loan)')
+    thermal_var: tuple[float, ...] = spec((1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4), length=6,
+                                          range=(0.0, 1.0), unit='m^2, rad^2 (per step or per s)',
+                                          doc='Thr: bias random walk of x_p, y_p, z_p, x_a, y_a, z_a')
+    modal_var: tuple[float, ...] = spec((0.0, 1e-4) * 5, length=10, range=(0.0, 1.0),
+                                        unit='m^2 or rad^2, (m/s)^2 or (rad/s)^2 (per step or per s)',
+                                        doc='rho: (amplitude, rate) noise of each mode, in mode order')
+    impulse_period_s: float = spec(0.0, unit='s', range=(0.0, 1e6),
+                                   doc='thruster impulses u_k every this many s (0: none)')
+    impulse_rate: tuple[float, ...] = spec((0.0,) * 5, length=5, range=(-1.0, 1.0),
+                                           unit='m/s or rad/s',
+                                           doc='modal-rate jump of each mode per impulse (Psi u_k)')
+    nonlinear_roll_mode: bool = spec(False, doc='truth only: SRTM-like nonlinear 1st roll mode '
+                                                '(amplitude-dependent frequency, Coulomb-like '
+                                                'near-linear decay envelope)')
+    nonlinear_stiffening: float = spec(0.0, unit='1/m^2', range=(0.0, 1e6),
+                                       doc='cubic stiffening of the nonlinear roll mode: '
+                                           'omega^2 (1 + k a^2)')
+    nonlinear_friction: float = spec(0.0, unit='m/s^2', range=(0.0, 10.0),
+                                     doc='Coulomb friction deceleration of the nonlinear roll mode')
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Target-tracker camera imaging the three LED markers (paper A eq. 12)."""
+
+    rate_hz: float = spec(20.0, unit='Hz', range=(0.0, 10000.0), lo_open=True, doc='frame rate')
+    focal_length_m: float = spec(1.0, unit='m', range=(0.0, 100.0), lo_open=True, doc='focal length f')
+    centroid_sigma_m: float = spec(1e-3, unit='m', range=(0.0, 1.0), lo_open=True,
+                                   doc='centroid noise on the focal plane, 1 sigma per axis')
+    fov_half_angle_rad: float = spec(0.1, unit='rad', range=(0.0, 1.5), lo_open=True,
+                                     doc='half-angle of the (circular) field of view about ATT +y')
+    frame_id: str = spec('att', doc='frame of the published centroids')
+
+
+@dataclass(frozen=True)
+class LaserConfig:
+    """Laser rangefinder (EDM) measuring the corner cube vector v (paper A eq. 6)."""
+
+    rate_hz: float = spec(20.0, unit='Hz', range=(0.0, 10000.0), lo_open=True, doc='sample rate')
+    sigma_m: float = spec(1e-3, unit='m', range=(0.0, 1.0), lo_open=True,
+                          doc='white noise of v, 1 sigma per axis')
+    frame_id: str = spec('att', doc='frame of the published reflector point (ATT axes, eq. 6)')
+
+
+@dataclass(frozen=True)
+class InitialConfig:
+    """Initial state and covariance (paper A section 5.1)."""
+
+    bias_pos_var_m2: float = spec(1e-5, unit='m^2', range=(0.0, 1e4), lo_open=True,
+                                  doc='P0 of x_p, y_p, z_p')
+    bias_att_var_rad2: float = spec(1e-4, unit='rad^2', range=(0.0, 10.0), lo_open=True,
+                                    doc='P0 of x_a, y_a, z_a')
+    modal_var: float = spec(1e-4, unit='m^2, (m/s)^2, rad^2, (rad/s)^2', range=(0.0, 1e4), lo_open=True,
+                            doc='P0 of each modal amplitude and rate')
+    truth_from_prior: bool = spec(True, doc='draw the true initial state from N(0, P0) '
+                                            '(False: the true initial state is 0, as in paper A)')
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Estimator settings."""
+
+    kind: str = spec('kf', choices=('kf', 'ekf'),
+                     doc="'kf': paper A's fixed H at the nominal geometry; 'ekf': relinearise at the "
+                         'current estimate')
+    gate_probability: float = spec(0.9999, unit='1', range=(0.5, 1.0), hi_open=True,
+                                   doc='innovation gate: chi^2 quantile of this probability')
+    gate_enabled: bool = spec(True, doc='reject innovations outside the chi^2 gate')
+    lockout_count: int = spec(10, unit='1', range=(1, 100000),
+                              doc='consecutive rejections of one sensor before the lock-out guard acts')
+    lockout_action: str = spec('widen', choices=('widen', 'reinit'),
+                               doc="'widen': accept the next innovation with the gate widened by "
+                                   "lockout_widen; 'reinit': reset the covariance to P0")
+    lockout_widen: float = spec(10.0, unit='1', range=(1.0, 1e6), doc='gate widening factor on lock-out')
+    process_noise_scale: float = spec(1.0, unit='1', range=(0.0, 1e6), lo_open=True,
+                                      doc='filter-side inflation of Q (model-mismatch studies)')
+    frequency_scale: float = spec(1.0, unit='1', range=(0.1, 10.0),
+                                  doc="filter's modal frequencies = truth * this (mismatch studies)")
+    damping_scale: float = spec(1.0, unit='1', range=(0.0, 10.0),
+                                doc="filter's damping ratios = truth * this (mismatch studies)")
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """Closed-loop simulation settings."""
+
+    duration_s: float = spec(100.0, unit='s', range=(0.0, 1e7), lo_open=True, doc='simulated time')
+    dt_s: float = spec(0.05, unit='s', range=(0.0, 100.0), lo_open=True,
+                       doc='sample period of the truth and the nominal filter step')
+    measurement_model: str = spec('linear', choices=('linear', 'exact'),
+                                  doc="'linear': Z = H X + U (paper A's simulation); 'exact': the "
+                                      'truth runs the nonlinear geometry and sensors')
+    seed: int = spec(0, unit='1', range=(0, 2**63 - 1), doc='seed of every random generator')
+    settle_s: float = spec(20.0, unit='s', range=(0.0, 1e7),
+                           doc='metrics are computed on t >= settle_s')
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """A whole scenario: one YAML file in ``config/``."""
+
+    name: str = spec('default', doc='scenario name, written into every output')
+    geometry: GeometryConfig = spec(GeometryConfig())
+    structural: StructuralConfig = spec(StructuralConfig())
+    mast: MastConfig = spec(MastConfig())
+    camera: CameraConfig = spec(CameraConfig())
+    laser: LaserConfig = spec(LaserConfig())
+    initial: InitialConfig = spec(InitialConfig())
+    filter: FilterConfig = spec(FilterConfig())
+    simulation: SimulationConfig = spec(SimulationConfig())
+
+    def __post_init__(self) -> None:
+        if self.simulation.settle_s >= self.simulation.duration_s:
+            raise ConfigError(f'simulation.settle_s: {self.simulation.settle_s} must be below '
+                              f'simulation.duration_s {self.simulation.duration_s}')
+
+
+def load_scenario(path: str | Path) -> ScenarioConfig:
+    """Load and validate ``config/<scenario>.yaml``; errors name the file and the key."""
+    return load_dataclass(ScenarioConfig, path)

@@ -1,0 +1,1 @@
+"""Thin rclpy glue: one module per node; message <-> array conversion lives in ``convert.py``."""
