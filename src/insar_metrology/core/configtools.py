@@ -188,16 +188,24 @@ def replace_path(obj: Any, dotted: str, value: Any, *, source: str = '<override>
     Return a copy of the config ``obj`` with the field at ``dotted`` (``'simulation.seed'``)
     replaced by ``value``, validated by the same rules as a YAML file.
     """
-    head, _, rest = dotted.partition('.')
-    names = {f.name: f for f in dataclasses.fields(obj)}
-    if head not in names:
-        raise ConfigError(f'{source}: {dotted}: unknown key')
-    if rest:
-        sub = replace_path(getattr(obj, head), rest, value, source=source)
-        return dataclasses.replace(obj, **{head: sub})
-    hints = typing.get_type_hints(type(obj))
-    converted = _convert(value, hints[head], dotted, source, names[head].metadata)
-    return dataclasses.replace(obj, **{head: converted})
+    def rec(node: Any, parts: list[str], done: str) -> Any:
+        head = parts[0]
+        key = f'{done}.{head}' if done else head
+        names = {f.name: f for f in dataclasses.fields(node)}
+        if head not in names:
+            raise ConfigError(f'{source}: {dotted}: unknown key')
+        if len(parts) > 1:
+            return dataclasses.replace(node, **{head: rec(getattr(node, head), parts[1:], key)})
+        hints = typing.get_type_hints(type(node))
+        converted = _convert(value, hints[head], key, source, names[head].metadata)
+        return dataclasses.replace(node, **{head: converted})
+
+    try:
+        return rec(obj, dotted.split('.'), '')
+    except ConfigError:
+        raise
+    except ValueError as err:
+        raise ConfigError(f'{source}: {dotted}: {err}') from None
 
 
 def field_specs(cls: type, prefix: str = '') -> list[tuple[str, Any, Any, Mapping]]:

@@ -54,6 +54,8 @@ __all__ = [
     'dcm_from_quat',
     'quat_from_dcm',
     'is_dcm',
+    'right_jacobian',
+    'rotvec_from_quat',
 ]
 
 
@@ -210,3 +212,27 @@ def is_dcm(m: np.ndarray, tol: float = 1e-9) -> bool:
     eye = np.eye(3)
     return bool(np.all(np.abs(np.swapaxes(m, -1, -2) @ m - eye) <= tol)
                 and np.all(np.abs(np.linalg.det(m) - 1.0) <= tol))
+
+
+def right_jacobian(theta: np.ndarray) -> np.ndarray:
+    """
+    Right Jacobian of SO(3) in this module's passive convention.
+
+    ``dcm_from_rotvec(theta + eps) = (I - [J eps x]) dcm_from_rotvec(theta) + O(eps^2)`` with
+    ``J = right_jacobian(theta) = I - (1 - cos t)/t^2 [theta x] + (t - sin t)/t^3 [theta x]^2``:
+    an additive change ``eps`` of a rotation vector turns the frame by the small angle
+    ``J eps``, expressed in the turned frame's axes.  Equals ``I`` at ``theta = 0``.
+
+    :param theta: rotation vector [rad], shape (..., 3).
+    :return: shape (..., 3, 3).
+    """
+    theta = np.asarray(theta, dtype=float)
+    t2 = np.einsum('...i,...i->...', theta, theta)
+    t = np.sqrt(t2)
+    small = t < 1e-4
+    with np.errstate(invalid='ignore', divide='ignore'):
+        tt = np.where(small, 1.0, t)
+        c1 = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / (tt * tt))
+        c2 = np.where(small, 1.0 / 6.0 - t2 / 120.0, (t - np.sin(t)) / (tt * tt * tt))
+    k = skew(theta)
+    return np.eye(3) - c1[..., None, None] * k + c2[..., None, None] * (k @ k)

@@ -1,0 +1,80 @@
+"""Configuration: typed defaults, YAML validation with messages that name the file and the key."""
+
+from pathlib import Path
+
+import pytest
+
+from insar_metrology.core.config import ScenarioConfig, load_scenario
+from insar_metrology.core.configtools import ConfigError, replace_path, to_mapping, from_mapping
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / 'config'
+
+
+def _write(tmp_path, text):
+    p = tmp_path / 'bad.yaml'
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize('name', ['paper_a', 'srtm'])
+def test_shipped_configs_load(name):
+    cfg = load_scenario(CONFIG_DIR / f'{name}.yaml')
+    assert cfg.name == name
+
+
+def test_paper_a_holds_the_paper_values():
+    cfg = load_scenario(CONFIG_DIR / 'paper_a.yaml')
+    assert cfg.mast.frequencies_hz == (0.096, 0.127, 0.188, 0.845, 0.851)
+    assert cfg.mast.damping == (0.146, 0.176, 0.105, 0.061, 0.010)
+    assert cfg.mast.thermal_var == (1e-6,) * 3 + (1e-4,) * 3
+    assert cfg.mast.modal_var == (0.0, 1e-4) * 5
+    assert (cfg.simulation.duration_s, cfg.simulation.dt_s) == (100.0, 0.05)
+    assert cfg.laser.sigma_m ** 2 == pytest.approx(1e-6)
+    assert (cfg.initial.bias_pos_var_m2, cfg.initial.bias_att_var_rad2, cfg.initial.modal_var) == \
+        (1e-5, 1e-4, 1e-4)
+
+
+def test_round_trip_through_mapping():
+    cfg = load_scenario(CONFIG_DIR / 'srtm.yaml')
+    assert from_mapping(ScenarioConfig, to_mapping(cfg)) == cfg
+
+
+@pytest.mark.parametrize('text, match', [
+    ('laser:\n  sigma_mm: 1.0\n', r'bad\.yaml: laser\.sigma_mm: unknown key'),
+    ('laser:\n  sigma_m: "big"\n', r'bad\.yaml: laser\.sigma_m: expected float, got str'),
+    ('laser:\n  sigma_m: .nan\n', r'bad\.yaml: laser\.sigma_m: value nan is not finite'),
+    ('laser:\n  sigma_m: .inf\n', r'bad\.yaml: laser\.sigma_m: value inf is not finite'),
+    ('laser:\n  sigma_m: -1.0e-3\n', r'bad\.yaml: laser\.sigma_m: value -0\.001 is out of range'),
+    ('camera:\n  rate_hz: 0\n', r'bad\.yaml: camera\.rate_hz: value 0\.0 is out of range \(0\.0'),
+    ('simulation:\n  seed: 1.5\n', r'bad\.yaml: simulation\.seed: expected int, got float'),
+    ('simulation:\n  measurement_model: nonlinear\n',
+     r"bad\.yaml: simulation\.measurement_model: 'nonlinear' is not one of \['linear', 'exact'\]"),
+    ('mast:\n  frequencies_hz: [0.1, 0.2]\n', r'bad\.yaml: mast\.frequencies_hz: expected 5 elements'),
+    ('mast:\n  damping: [0.1, 0.2, 0.3, 0.4, 1.5]\n', r'bad\.yaml: mast\.damping\[4\]: value 1\.5'),
+    ('geometry:\n  markers_led_m: [[0, 0, 0], [1, 0], [0, 1, 0]]\n',
+     r'bad\.yaml: geometry\.markers_led_m\[1\]: expected 3 elements, got 2'),
+    ('filter:\n  gate_enabled: 1\n', r'bad\.yaml: filter\.gate_enabled: expected bool, got int'),
+    ('laser: 3\n', r'bad\.yaml: laser: expected a mapping'),
+    ('- 1\n- 2\n', r'bad\.yaml: top level must be a mapping'),
+    ('laser: {sigma_m: [1\n', r'bad\.yaml: malformed YAML at line'),
+    ('simulation:\n  duration_s: 10\n  settle_s: 20\n',
+     r'bad\.yaml: simulation\.settle_s: 20\.0 must be below simulation\.duration_s 10\.0'),
+    ("laser: !!python/object/apply:os.system ['echo pwned']\n", r'bad\.yaml: refused YAML construct'),
+])
+def test_bad_yaml_is_rejected_with_file_and_key(tmp_path, text, match):
+    with pytest.raises(ConfigError, match=match):
+        load_scenario(_write(tmp_path, text))
+
+
+def test_missing_file_names_it(tmp_path):
+    with pytest.raises(ConfigError, match=r'nope\.yaml: cannot read config file'):
+        load_scenario(tmp_path / 'nope.yaml')
+
+
+def test_override_is_validated_by_the_same_rules():
+    cfg = ScenarioConfig()
+    assert replace_path(cfg, 'simulation.seed', 42).simulation.seed == 42
+    with pytest.raises(ConfigError, match=r'--seed: simulation\.seed: value -3 is out of range'):
+        replace_path(cfg, 'simulation.seed', -3, source='--seed')
+    with pytest.raises(ConfigError, match=r'simulation\.sed: unknown key'):
+        replace_path(cfg, 'simulation.sed', 1)
