@@ -1,21 +1,156 @@
-"""The ``insar-metrology`` command."""
+"""
+The ``insar-metrology`` command.
+
+Sub-commands::
+
+    simulate   closed-loop Monte Carlo of the metrology system and the estimator (core, no ROS)
+    bench      benchmarks (filter, budget)
+    budget     paper B error budget (sensitivity, sweep, montecarlo, covariance, allocate)
+    run        the whole ROS 2 graph in one process
+    bag        rosbag2 helpers (salvage)
+    analyze    metrics and plots of a recorded bag
+    replay     re-run the estimator on a recorded bag
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
+import json
 import sys
+from pathlib import Path
+
+from .core.configtools import ConfigError
+
+
+def _fmt_table(rows: list[tuple[str, str]]) -> str:
+    width = max(len(k) for k, _ in rows)
+    return '\n'.join(f'  {k:<{width}}  {v}' for k, v in rows)
+
+
+def _load_with_overrides(args: argparse.Namespace):
+    from .core.config import load_scenario
+    from .core.configtools import replace_path
+
+    cfg = load_scenario(args.config)
+    if getattr(args, 'seed', None) is not None:
+        cfg = replace_path(cfg, 'simulation.seed', args.seed, source='--seed')
+    if getattr(args, 'duration', None) is not None:
+        cfg = replace_path(cfg, 'simulation.duration_s', args.duration, source='--duration')
+    for item in getattr(args, 'set', None) or []:
+        key, sep, text = item.partition('=')
+        if not sep:
+            raise ConfigError(f'--set {item!r}: expected KEY=VALUE')
+        import yaml
+        cfg = replace_path(cfg, key.strip(), yaml.safe_load(text), source='--set')
+    return cfg
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from .core.simulation import simulate
+
+    cfg = _load_with_overrides(args)
+    if args.runs < 1:
+        raise ConfigError(f'--runs: must be >= 1, got {args.runs}')
+
+    def progress(k: int, K: int) -> None:
+        if not args.json and sys.stderr.isatty() or (not args.json and k == K):
+            print(f'\r[simulate] {cfg.name}: step {k}/{K} ({100 * k / K:5.1f} %), {args.runs} runs',
+                  end='' if k < K else '\n', file=sys.stderr, flush=True)
+
+    result = simulate(cfg, runs=args.runs, progress=progress)
+    m = dict(result.metrics)
+    if args.smooth or args.plots:
+        from .core.simulation import smooth_kept_runs, smoother_metrics
+        m.update(smoother_metrics(result, smooth_kept_runs(result)))
+    if args.dump:
+        from .core.simulation import dump_run0
+        dump_run0(result, args.dump)
+    if args.plots:
+        from .plots import plot_simulation
+        m['plots'] = [str(p) for p in plot_simulation(result, Path(args.plots))]
+    if args.json:
+        print(json.dumps(m, indent=2))
+        return 0
+    rows = [
+        ('scenario', f"{m['scenario']} ({m['measurement_model']} model, {m['filter']})"),
+        ('runs x steps', f"{m['runs']} x {m['steps']}  (settled from t = {m['settled_from_s']} s)"),
+        ('length RMSE', f"{m['length_rmse_mm']:.4f} mm   (1.6 sigma {m['length_1p6sigma_mm']:.4f} mm)"),
+        ('pointing RMSE', f"{m['pointing_rmse_arcsec']:.4f} arcsec   (1.6 sigma "
+                          f"{m['pointing_1p6sigma_arcsec']:.4f} arcsec)"),
+        ('position RMSE x y z', '  '.join(f'{v:.4f}' for v in m['position_rmse_mm_xyz']) + ' mm'),
+        ('attitude RMSE x y z', '  '.join(f'{v:.2f}' for v in m['attitude_rmse_arcsec_xyz']) + ' arcsec'),
+        ('NEES in 95 % band', f"{m['nees_fraction_in_band']:.3f} of steps (mean {m['nees_mean']:.2f}, 16 dof)"),
+        ('NIS in 95 % band', f"{m['nis_fraction_in_band']:.3f} of steps (mean/dof {m['nis_mean_per_dof']:.3f})"),
+        ('CRLB ratio', f"length {m['crlb_ratio_length']:.3f}, pointing {m['crlb_ratio_pointing']:.3f}"),
+        ('gate rejections', ', '.join(f'{k} {v}' for k, v in m['rejected'].items())),
+    ]
+    if 'smoother_length_rmse_mm' in m:
+        rows.append(('RTS smoother', f"length {m['smoother_length_rmse_mm']:.4f} mm, pointing "
+                                     f"{m['smoother_pointing_rmse_arcsec']:.4f} arcsec "
+                                     f"(filter on the same runs: {m['filter_length_rmse_mm_kept']:.4f} mm, "
+                                     f"{m['filter_pointing_rmse_arcsec_kept']:.4f} arcsec)"))
+    rows.append(('wall time', f"{m['wall_s']:.2f} s, seed {m['seed']}"))
+    print(_fmt_table(rows))
+    return 0
+
+
+def _bench_filter(args: argparse.Namespace) -> int:
+    from .bench import bench_filter
+
+    return bench_filter(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog='insar-metrology', description=__doc__)
-    parser.add_subparsers(dest='command', required=True)
+    parser = argparse.ArgumentParser(prog='insar-metrology',
+                                     description='Baseline metrology simulation and estimator for '
+                                                 'dual-antenna InSAR.')
+    sub = parser.add_subparsers(dest='command', required=True)
+
+    p = sub.add_parser('simulate', help='closed-loop Monte Carlo (batched over runs)')
+    p.add_argument('--config', required=True, help='scenario YAML (config/*.yaml)')
+    p.add_argument('--runs', type=int, default=100, help='Monte Carlo runs (default 100)')
+    p.add_argument('--duration', type=float, help='simulated time [s] (default: config)')
+    p.add_argument('--seed', type=int, help='seed (default: config simulation.seed)')
+    p.add_argument('--set', action='append', metavar='KEY=VALUE',
+                   help='override a config value, e.g. --set filter.kind=ekf (repeatable)')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.add_argument('--plots', metavar='DIR', help="write paper A's figures 3-6 and NEES/NIS as PNGs")
+    p.add_argument('--dump', metavar='PATH.npz', help='write run 0 (linear model) as npz')
+    p.add_argument('--smooth', action='store_true', help='also run the RTS smoother (kept runs)')
+    p.set_defaults(func=_simulate)
+
+    bench = sub.add_parser('bench', help='benchmarks that print figures')
+    bsub = bench.add_subparsers(dest='bench', required=True)
+    b = bsub.add_parser('filter', help='filter and batched-simulation throughput')
+    b.add_argument('--runs', type=int, default=1000)
+    b.add_argument('--steps', type=int, default=200)
+    b.add_argument('--loop-runs', type=int, default=20, help='runs of the per-run loop baseline')
+    b.add_argument('--json', action='store_true')
+    b.set_defaults(func=_bench_filter)
+
+    for mod, fn, target in (('budget.cli', 'add_budget_commands', sub),
+                            ('budget.cli', 'add_bench_budget', bsub),
+                            ('bag.cli', 'add_bag_commands', sub),
+                            ('graph_cli', 'add_graph_commands', sub)):
+        if importlib.util.find_spec(f'insar_metrology.{mod}') is None:
+            continue                    # a capability not installed in this build
+        getattr(importlib.import_module(f'insar_metrology.{mod}'), fn)(target)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except ConfigError as err:
+        print(f'insar-metrology: error: {err}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print('insar-metrology: interrupted', file=sys.stderr)
+        return 130
 
 
 if __name__ == '__main__':

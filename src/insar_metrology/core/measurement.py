@@ -32,7 +32,7 @@ from .geometry import Geometry, error_map_S_inv
 
 __all__ = ['N_MEAS', 'CAMERA_ROWS', 'LASER_ROWS', 'project', 'in_field_of_view', 'pose_from_state',
            'view_from_pose', 'marker_points', 'camera_jacobian', 'laser_jacobian', 'MeasurementModel',
-           'Camera', 'Laser']
+           'Camera', 'Laser', 'jacobian_batch']
 
 N_MEAS = 9
 CAMERA_ROWS = slice(0, 6)
@@ -196,3 +196,42 @@ class Laser:
         if rng is not None:
             v = v + self.sigma_m * rng.standard_normal(v.shape)
         return v
+
+
+def jacobian_batch(model: MeasurementModel, X: np.ndarray) -> np.ndarray:
+    """
+    :meth:`MeasurementModel.jacobian` for a batch of states, vectorised.
+
+    :param X: states, shape (N, 16).
+    :return: ``dh/dX``, shape (N, 9, 16).
+    """
+    g = model.geom
+    X = np.asarray(X, dtype=float)
+    e = X @ model.T.T
+    m, M = pose_from_state(X, g, model.T)
+    l, L = view_from_pose(m, M, g)
+    Lt = np.swapaxes(L, -1, -2)
+    N = X.shape[0]
+    # G: camera rows
+    G = np.zeros((N, 9, 6))
+    pts = marker_points(l, L, g.markers)                      # (N, 3, 3)
+    for j, p in enumerate(g.markers):
+        lj = pts[:, j]
+        xs, ys = -lj[:, 0] / lj[:, 1], -lj[:, 2] / lj[:, 1]
+        proj = np.zeros((N, 2, 3))
+        proj[:, 0, 0] = 1.0
+        proj[:, 0, 1] = xs
+        proj[:, 1, 1] = ys
+        proj[:, 1, 2] = 1.0
+        move = np.concatenate([np.broadcast_to(np.eye(3), (N, 3, 3)), -Lt @ skew(p)], axis=-1)
+        G[:, 2 * j:2 * j + 2] = -(model.f / lj[:, 1])[:, None, None] * (proj @ move)
+    G[:, 6:, :3] = np.eye(3)
+    G[:, 6:, 3:] = -Lt @ skew(g.u)
+    # S^-1 at the current L
+    Si = np.zeros((N, 6, 6))
+    Si[:, :3, :3] = g.A
+    Si[:, :3, 3:] = -Lt @ skew(g.D @ g.d) @ g.D
+    Si[:, 3:, 3:] = g.D
+    Te = np.broadcast_to(model.T, (N,) + model.T.shape).copy()
+    Te[:, 3:] = right_jacobian(e[:, 3:]) @ model.T[3:]
+    return G @ Si @ Te
