@@ -14,8 +14,9 @@ if [ ! -x "$VENV/bin/python" ]; then
     "$PY" -m venv "$VENV"
 fi
 STAMP="$VENV/.insar_metrology_installed"
-HASH="$(cd "$ROOT" && find setup.py package.xml resource src config msgs_spec scripts/ros2_entry \
-        -type f ! -name '*.pyc' -print0 2>/dev/null | sort -z | xargs -0 sha256sum | sha256sum | cut -c1-16)"
+HASH="$(cd "$ROOT" && for p in setup.py package.xml resource src config msgs_spec scripts/ros2_entry; do
+            [ -e "$p" ] && find "$p" -type f ! -name '*.pyc' ! -path '*/__pycache__/*'; done \
+        | LC_ALL=C sort | xargs sha256sum | sha256sum | cut -c1-16)"
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$HASH" ]; then
     echo "[setup] installing insar_metrology and its dependencies into $VENV" >&2
     "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check "$ROOT[ros,test]" 2>&1 \
