@@ -15,7 +15,7 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 STAMP="$VENV/.insar_metrology_installed"
 HASH="$(cd "$ROOT" && for p in setup.py package.xml resource src config msgs_spec scripts/ros2_entry; do
-            [ -e "$p" ] && find "$p" -type f ! -name '*.pyc' ! -path '*/__pycache__/*'; done \
+            if [ -e "$p" ]; then find "$p" -type f ! -name '*.pyc' ! -path '*/__pycache__/*'; fi; done \
         | LC_ALL=C sort | xargs sha256sum | sha256sum | cut -c1-16)"
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$HASH" ]; then
     echo "[setup] installing insar_metrology and its dependencies into $VENV" >&2
