@@ -26,6 +26,7 @@ setup(
         'numpy>=1.26,<3',
         'scipy>=1.11,<2',
         'PyYAML>=6,<7',
+        'matplotlib>=3.8,<4',  # plots (simulate --plots, budget, analyze); imported lazily, Agg
     ],
     extras_require={
         'ros': [

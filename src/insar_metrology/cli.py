@@ -131,11 +131,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_bench_filter)
 
     for mod, fn, target in (('budget.cli', 'add_budget_commands', sub),
-                            ('budget.cli', 'add_bench_budget', bsub),
+                            ('budget.cli', 'add_bench_budget', sub),
                             ('bag.cli', 'add_bag_commands', sub),
                             ('graph_cli', 'add_graph_commands', sub)):
-        if importlib.util.find_spec(f'insar_metrology.{mod}') is None:
-            continue                    # a capability not installed in this build
+        try:
+            found = importlib.util.find_spec(f'insar_metrology.{mod}') is not None
+        except ModuleNotFoundError:
+            found = False
+        if not found:
+            continue                    # a capability not in this build
         getattr(importlib.import_module(f'insar_metrology.{mod}'), fn)(target)
     return parser
 

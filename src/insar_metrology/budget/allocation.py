@@ -1,0 +1,174 @@
+"""
+Error allocation files (paper B Table 5): per link, per source, the 3-sigma error of each DOF.
+
+YAML layout (``config/budget_*.yaml``), units in the key names, values 3-sigma as the paper gives
+them::
+
+    description: paper B Table 5 on both B-T links
+    links:
+      b1_t1:
+        calibration: {x_um: 50, y_um: 50, z_um: 50, ax_arcsec: 5, ay_arcsec: 5, az_arcsec: 5}
+        measurement: {x_um: 300, ...}
+        thermal: {...}
+        drift: {...}
+      a1p_a1:                     # translation-only links take x_um, y_um, z_um only
+        thermal: {x_um: 100, y_um: 100, z_um: 100}
+
+Link keys: ``s_b1, b1_t1, t1_a1p, a1p_a1, s_b2, b2_t2, t2_a2p, a2p_a2`` (the paper's links (1), (2),
+(3), (3+), (4), (5), (6), (6+)).  Translations are in the link's parent axes, angles are rotations of
+the link's child frame in its own axes (:mod:`.geometry`).  Every source is an independent,
+zero-mean normal error: ``calibration`` (ground calibration residual, systematic: one draw per Monte
+Carlo sample, fixed over an epoch) and ``measurement``, ``thermal`` (force/thermal deformation),
+``drift`` (long-term drift), random.  A missing link or source is zero.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core.configtools import ConfigError, load_dataclass, spec, to_mapping
+from .geometry import DOFS, LINKS, N_DOF
+from .sensitivity import ARCSEC, UM
+
+__all__ = ['SOURCES', 'LINK_KEYS', 'Sigma3', 'Sigma3Position', 'SourcesFull', 'SourcesPosition',
+           'LinksAllocation', 'Allocation', 'load_allocation', 'sigma_by_source', 'sigma_total',
+           'allocation_from_sigma', 'dump_allocation', 'paper_b_allocation', 'ConfigError']
+
+SOURCES = ('calibration', 'measurement', 'thermal', 'drift')
+#: YAML key of each link, in geometry.LINKS order
+LINK_KEYS = ('s_b1', 'b1_t1', 't1_a1p', 'a1p_a1', 's_b2', 'b2_t2', 't2_a2p', 'a2p_a2')
+_LINK_OF_KEY = dict(zip(LINK_KEYS, LINKS))
+_NONNEG = dict(range=(0.0, 1.0e7))
+
+
+@dataclass(frozen=True)
+class Sigma3:
+    """3-sigma errors of a 6-DOF link: translations [um] (parent axes), rotations [arcsec] (child axes)."""
+
+    x_um: float = spec(0.0, unit='um', doc='translation X, 3 sigma', **_NONNEG)
+    y_um: float = spec(0.0, unit='um', doc='translation Y, 3 sigma', **_NONNEG)
+    z_um: float = spec(0.0, unit='um', doc='translation Z, 3 sigma', **_NONNEG)
+    ax_arcsec: float = spec(0.0, unit='arcsec', doc='rotation about x (Jx), 3 sigma', **_NONNEG)
+    ay_arcsec: float = spec(0.0, unit='arcsec', doc='rotation about y (Jy), 3 sigma', **_NONNEG)
+    az_arcsec: float = spec(0.0, unit='arcsec', doc='rotation about z (Jz), 3 sigma', **_NONNEG)
+
+    def sigma_si(self) -> np.ndarray:
+        """1-sigma values in SI, shape (6,): [m, m, m, rad, rad, rad]."""
+        return np.array([self.x_um * UM, self.y_um * UM, self.z_um * UM, self.ax_arcsec * ARCSEC,
+                         self.ay_arcsec * ARCSEC, self.az_arcsec * ARCSEC]) / 3.0
+
+
+@dataclass(frozen=True)
+class Sigma3Position:
+    """3-sigma errors of a translation-only link (A' -> A) [um], A' axes."""
+
+    x_um: float = spec(0.0, unit='um', doc='translation X, 3 sigma', **_NONNEG)
+    y_um: float = spec(0.0, unit='um', doc='translation Y, 3 sigma', **_NONNEG)
+    z_um: float = spec(0.0, unit='um', doc='translation Z, 3 sigma', **_NONNEG)
+
+    def sigma_si(self) -> np.ndarray:
+        """1-sigma values [m], shape (3,)."""
+        return np.array([self.x_um, self.y_um, self.z_um]) * UM / 3.0
+
+
+def _sources(kind: type) -> type:
+    fields = [(s, kind, spec(kind(), doc=f'{s} error, 3 sigma')) for s in SOURCES]
+    return dataclasses.make_dataclass(f'Sources{"Full" if kind is Sigma3 else "Position"}', fields,
+                                      frozen=True)
+
+
+SourcesFull = _sources(Sigma3)
+SourcesFull.__doc__ = 'The four error sources of a 6-DOF link.'
+SourcesPosition = _sources(Sigma3Position)
+SourcesPosition.__doc__ = 'The four error sources of a translation-only link.'
+
+LinksAllocation = dataclasses.make_dataclass(
+    'LinksAllocation',
+    [(k, SourcesPosition if k.endswith('a1') or k.endswith('a2') else SourcesFull,
+      spec((SourcesPosition if k.endswith('a1') or k.endswith('a2') else SourcesFull)(),
+           doc=f'link {_LINK_OF_KEY[k]}')) for k in LINK_KEYS],
+    frozen=True)
+LinksAllocation.__doc__ = 'Per-link allocations; a link left out has zero error.'
+
+
+@dataclass(frozen=True)
+class Allocation:
+    """An error allocation: 3-sigma values per link, source and DOF (paper B Table 5 layout)."""
+
+    description: str = spec('', doc='free text')
+    links: LinksAllocation = spec(LinksAllocation(), doc='per-link allocations')
+
+
+def load_allocation(path: str | Path) -> Allocation:
+    """Load and validate an allocation YAML file (raises :class:`ConfigError` naming file and key)."""
+    return load_dataclass(Allocation, path)
+
+
+def sigma_by_source(alloc: Allocation) -> dict[str, np.ndarray]:
+    """1-sigma of every DOF per source, SI (m, rad): ``{source: shape (42,)}`` in geometry.DOFS order."""
+    out = {}
+    for src in SOURCES:
+        parts = [getattr(getattr(alloc.links, k), src).sigma_si() for k in LINK_KEYS]
+        out[src] = np.concatenate(parts)
+        assert out[src].shape == (N_DOF,)
+    return out
+
+
+def sigma_total(alloc: Allocation) -> np.ndarray:
+    """
+    1-sigma of every DOF, all sources combined, SI, shape (42,).  The sources of one DOF are
+    independent zero-mean normals, so their sum is one normal with the summed variance.
+    """
+    by = sigma_by_source(alloc)
+    return np.sqrt(sum(v * v for v in by.values()))
+
+
+def allocation_from_sigma(sigma3_by_source: dict[str, np.ndarray], description: str = '') -> Allocation:
+    """
+    Build an :class:`Allocation` from 3-sigma values in display units per source
+    (``{source: shape (42,)}``, um for positions and arcsec for angles, geometry.DOFS order).
+    """
+    links = {}
+    for li, key in enumerate(LINK_KEYS):
+        link = LINKS[li]
+        idx = [d.index for d in DOFS if d.link == link]
+        per_src = {}
+        for src in SOURCES:
+            v = np.asarray(sigma3_by_source.get(src, np.zeros(N_DOF)), dtype=float)[idx]
+            names = ('x_um', 'y_um', 'z_um', 'ax_arcsec', 'ay_arcsec', 'az_arcsec')[:len(idx)]
+            cls = Sigma3 if len(idx) == 6 else Sigma3Position
+            per_src[src] = cls(**{n: float(x) for n, x in zip(names, v)})
+        cls = SourcesFull if len(idx) == 6 else SourcesPosition
+        links[key] = cls(**per_src)
+    return Allocation(description=description, links=LinksAllocation(**links))
+
+
+def dump_allocation(alloc: Allocation, path: str | Path, header: str = '') -> None:
+    """Write ``alloc`` as YAML that :func:`load_allocation` reads back (zero links/sources omitted)."""
+    import yaml
+
+    data = to_mapping(alloc)
+    links = {}
+    for key, srcs in data['links'].items():
+        kept = {s: {k: v for k, v in vals.items()} for s, vals in srcs.items() if any(vals.values())}
+        if kept:
+            links[key] = kept
+    text = yaml.safe_dump({'description': data['description'], 'links': links}, sort_keys=False,
+                          default_flow_style=None, width=120)
+    if header:
+        text = ''.join(f'# {line}\n' if line else '#\n' for line in header.splitlines()) + text
+    Path(path).write_text(text, encoding='utf-8')
+
+
+def paper_b_allocation() -> Allocation:
+    """Paper B Table 5 (B1-T1, 3-sigma) applied to both B-T links, every other link zero."""
+    from .paper import TABLE5_B1_T1
+
+    names = ('x_um', 'y_um', 'z_um', 'ax_arcsec', 'ay_arcsec', 'az_arcsec')
+    bt = SourcesFull(**{s: Sigma3(**dict(zip(names, v))) for s, v in TABLE5_B1_T1.items()})
+    return Allocation(description='paper B Table 5 on both B-T links (3-sigma), other links zero',
+                      links=LinksAllocation(b1_t1=bt, b2_t2=bt))

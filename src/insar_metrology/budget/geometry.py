@@ -1,0 +1,170 @@
+"""
+Dual-side geometry of paper B (eqs 1-4) and its 42 degrees of freedom.
+
+Frames, per side ``i`` (1 = +Y arm, 2 = -Y arm), from the orbit frame outwards::
+
+    O --(T_OS, R_OS)--> S --(T_SB, R_SB)--> B_i --(T_BT, R_BT)--> T_i --(T_TA', R_TA')--> A'_i --(T_A'A)--> A_i
+
+- ``O`` orbit frame; ``S`` star-sensor mounting reference (satellite body); ``B_i`` baseline
+  measurement device mounting reference; ``T_i`` target phase centre; ``A'_i`` antenna geometric
+  centre as installed; ``A_i`` actual antenna centre after deformation.
+- Every link is a *parent* -> *child* pose: ``translation_m`` is the child origin in **parent axes**
+  [m] (the paper's ``T_{parent child}``, "expressed in the parent"), and the child orientation is
+  given by three install angles ``angles_xyz_deg`` [deg at the YAML edge, rad inside].
+- Rotation convention: :mod:`insar_metrology.core.frames`.  The angles are an intrinsic x-y-z
+  sequence, ``dcm_child_from_parent = C(az e_z) C(ay e_y) C(ax e_x)`` with
+  ``C = dcm_from_rotvec``; its transpose is the paper's ``R_{parent child} = R_x R_y R_z``
+  (active elementary rotations), section 3.
+
+The 42 degrees of freedom (paper section 4) are, per side, the translation errors (parent axes,
+[m]) and the rotation errors (child axes, [rad]) of S-B, B-T and T-A', and the translation error of
+A'-A (no rotation: the orientation of A does not move its origin).  A rotation error ``theta`` turns
+the child frame: ``dcm_child_from_parent -> dcm_from_rotvec(theta) @ dcm_child_from_parent``, i.e.
+``(I - theta x) dcm_child_from_parent`` to first order, the project's convention.  For S-B this is
+exactly the paper's ``mu`` (eq. 10); see ``docs/budget.md`` for ``lambda`` and ``delta``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core.configtools import ConfigError, load_dataclass, spec
+from ..core.frames import dcm_from_rotvec
+
+__all__ = ['LinkPose', 'Offset', 'SideConfig', 'DualSideConfig', 'load_dual_side', 'dcm_from_angles_xyz',
+           'LINKS', 'LINK_LABELS', 'DOFS', 'N_DOF', 'Dof', 'dof_index', 'ConfigError']
+
+Vec3 = tuple[float, float, float]
+_ANG = dict(unit='deg', length=3, range=(-180.0, 180.0))
+_POS = dict(unit='m', length=3, range=(-1.0e4, 1.0e4))
+
+
+def dcm_from_angles_xyz(angles_rad: np.ndarray) -> np.ndarray:
+    """
+    ``dcm_child_from_parent`` of the intrinsic x-y-z install angles ``(ax, ay, az)`` [rad].
+
+    The child frame is the parent turned by ``ax`` about x, then by ``ay`` about the new y, then by
+    ``az`` about the newest z; the transpose is the paper's ``R_x R_y R_z``.
+
+    :param angles_rad: shape (3,) [rad].
+    :return: DCM, shape (3, 3).
+    """
+    ax, ay, az = (float(a) for a in angles_rad)
+    return (dcm_from_rotvec(np.array([0.0, 0.0, az])) @ dcm_from_rotvec(np.array([0.0, ay, 0.0]))
+            @ dcm_from_rotvec(np.array([ax, 0.0, 0.0])))
+
+
+@dataclass(frozen=True)
+class LinkPose:
+    """A parent -> child pose: child origin in parent axes, and the child's install angles."""
+
+    translation_m: Vec3 = spec((0.0, 0.0, 0.0), **_POS,
+                               doc='child origin in parent axes (paper T_{parent child})')
+    angles_xyz_deg: Vec3 = spec((0.0, 0.0, 0.0), **_ANG,
+                                doc='child install angles, intrinsic x-y-z, applied after the '
+                                    'reference yaw (dcm_child_from_parent = C(az) C(ay) C(ax) C(yaw))')
+    reference_yaw_deg: float = spec(0.0, unit='deg', range=(-180.0, 180.0),
+                                    doc='yaw of the mounting reference about the parent z axis, before '
+                                        'the install angles (180 for a device mirrored onto the -Y side)')
+
+    def dcm_child_from_parent(self) -> np.ndarray:
+        """``dcm_child_from_parent``, shape (3, 3), from the reference yaw and the install angles."""
+        yaw = dcm_from_rotvec(np.array([0.0, 0.0, math.radians(self.reference_yaw_deg)]))
+        return dcm_from_angles_xyz(np.radians(self.angles_xyz_deg)) @ yaw
+
+
+@dataclass(frozen=True)
+class Offset:
+    """A translation-only link (A' -> A): child origin in parent axes."""
+
+    translation_m: Vec3 = spec((0.0, 0.0, 0.0), **_POS,
+                               doc="A origin in A' axes (paper T_{A'A}), the deformation offset")
+
+
+@dataclass(frozen=True)
+class SideConfig:
+    """One side of the dual-side system: the chain S -> B -> T -> A' -> A."""
+
+    s_b: LinkPose = spec(LinkPose(), doc='S -> B: measurement device on the satellite body')
+    b_t: LinkPose = spec(LinkPose(), doc='B -> T: what the laser/vision system measures')
+    t_ap: LinkPose = spec(LinkPose(), doc="T -> A': ground-calibrated target to antenna centre")
+    ap_a: Offset = spec(Offset(), doc="A' -> A: on-orbit deformation of the antenna centre")
+
+
+# Default geometry: the paper-B reconstruction (docs/budget.md, "Geometry"). config/dual_side.yaml
+# repeats it with comments.
+_SIDE1 = SideConfig(
+    s_b=LinkPose((1.03, 0.485, 0.0), (1.0, 1.0, 1.0)),
+    b_t=LinkPose((-1.222, 60.55, -4.236), (0.0, 0.0, 0.0)),
+    t_ap=LinkPose((0.5, 0.5126, 0.4872), (34.45, 0.0, 0.0)),
+    ap_a=Offset((0.0, -0.039, -0.176)),
+)
+_SIDE2 = SideConfig(
+    s_b=LinkPose((0.0, -0.485, 0.0), (1.0, 1.0, 1.0)),
+    b_t=LinkPose((-3.43, -62.33, -2.504), (0.0, 0.0, 0.0)),
+    t_ap=LinkPose((0.5, -0.3582, 0.8393), (-32.54, 0.0, 0.0)),
+    ap_a=Offset((0.0, 0.039, -0.176)),
+)
+
+
+@dataclass(frozen=True)
+class DualSideConfig:
+    """Paper B dual-side geometry (nominal values, "truth" of the sensitivity analysis)."""
+
+    s_in_o: LinkPose = spec(LinkPose((0.0, 0.0, 0.0), (0.0, 0.98, 0.0)), doc='O -> S: star-sensor reference in the orbit frame '
+                                            '(cancels from the baseline vector, not from its angle)')
+    side1: SideConfig = spec(_SIDE1, doc='the +Y side (antenna 1)')
+    side2: SideConfig = spec(_SIDE2, doc='the -Y side (antenna 2)')
+
+
+def load_dual_side(path: str | Path) -> DualSideConfig:
+    """Load and validate ``config/dual_side.yaml``-style geometry (raises :class:`ConfigError`)."""
+    return load_dataclass(DualSideConfig, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# The 42 degrees of freedom, in the paper's link numbering (1), (2), (3), (3+), (4), (5), (6), (6+).
+LINKS = ('S-B1', 'B1-T1', "T1-A1'", "A1'-A1", 'S-B2', 'B2-T2', "T2-A2'", "A2'-A2")
+LINK_LABELS = dict(zip(LINKS, ('(1)', '(2)', '(3)', '(3+)', '(4)', '(5)', '(6)', '(6+)')))
+
+
+@dataclass(frozen=True)
+class Dof:
+    """One degree of freedom: ``kind`` is 'position' ([m], parent axes) or 'angle' ([rad], child axes)."""
+
+    index: int
+    link: str
+    parameter: str      # X, Y, Z (translation) or Jx, Jy, Jz (rotation), as in the paper's tables
+    kind: str
+    side: int           # 1 or 2
+    level: int          # 0 S-B, 1 B-T, 2 T-A', 3 A'-A
+    axis: int           # 0, 1, 2
+
+
+def _build_dofs() -> tuple[Dof, ...]:
+    out = []
+    for li, link in enumerate(LINKS):
+        side, level = 1 + li // 4, li % 4
+        params = ('X', 'Y', 'Z') if level == 3 else ('X', 'Y', 'Z', 'Jx', 'Jy', 'Jz')
+        for p in params:
+            kind = 'angle' if p.startswith('J') else 'position'
+            axis = 'XYZ'.index(p[-1].upper())
+            out.append(Dof(len(out), link, p, kind, side, level, axis))
+    return tuple(out)
+
+
+DOFS = _build_dofs()
+N_DOF = len(DOFS)
+assert N_DOF == 42
+
+
+def dof_index(link: str, parameter: str) -> int:
+    """Index of the DOF ``(link, parameter)`` in the 42-vector, e.g. ``dof_index('B1-T1', 'Y')``."""
+    for d in DOFS:
+        if d.link == link and d.parameter == parameter:
+            return d.index
+    raise KeyError(f'no degree of freedom {link} {parameter}')
