@@ -27,6 +27,9 @@ setup(
         'scipy>=1.11,<2',
         'PyYAML>=6,<7',
         'matplotlib>=3.8,<4',  # plots (simulate --plots, budget, analyze); imported lazily, Agg
+        # rosbag2 recording and reading; the recorder's flush uses rosbags internals: keep it tight
+        'rosbags>=0.11.9,<0.12',
+        'mcap>=1.6,<2',        # stream reader for salvaging an unclosed MCAP segment
     ],
     extras_require={
         'ros': [

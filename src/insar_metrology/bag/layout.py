@@ -1,0 +1,159 @@
+"""
+On-disk layout of a segmented recording, and its rosbag2 ``metadata.yaml``.
+
+A recording is one rosbag2 *split bag*, laid out the way ``ros2 bag record --max-bag-size`` lays
+it out, plus a staging folder for the segment being written::
+
+    <bag>/                           the bag directory (``output`` parameter)
+      metadata.yaml                  rosbag2 metadata, version 9: lists the *closed* segments
+      <name>_0.mcap                  closed segments; <name> is the basename of <bag>
+      <name>_1.mcap                  (``.db3`` with the sqlite3 storage)
+      _open/                         only while recording, or after a crash
+        LOCK                         pid of the recording process
+        <name>_2/<name>_2.mcap       the open segment, as rosbags' Writer creates it
+
+rosbags' ``Writer`` writes one storage file and writes ``metadata.yaml`` only on ``close()``;
+so each segment is written by its own ``Writer`` inside ``_open/<name>_<i>/``, and when it is
+closed its file is moved up into ``<bag>/`` and the bag's ``metadata.yaml`` is rewritten
+(atomically) with every closed segment.  At any instant, ``<bag>`` is therefore a valid rosbag2
+bag of the closed segments; a SIGKILL loses at most the open segment, whose readable prefix
+``insar-metrology bag salvage <bag>`` recovers.
+
+``custom_data`` carries ``insar_metrology.state``: ``recording`` (segments still being added),
+``closed`` (the recorder closed the bag), or ``salvaged``; and, once closed, the per-topic drop
+counts as JSON in ``insar_metrology.dropped``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import yaml
+from rosbags.interfaces import Qos
+from rosbags.rosbag2.metadata import dump_qos_v9
+
+from .errors import BagError
+
+__all__ = ['METADATA_VERSION', 'STORAGE_EXTENSIONS', 'OPEN_DIR', 'LOCK_FILE', 'STATE_KEY',
+           'DROPPED_KEY', 'TopicSpec', 'SegmentInfo', 'segment_name', 'segment_index',
+           'metadata_dict', 'write_metadata', 'read_metadata']
+
+METADATA_VERSION = 9          # rosbag2 metadata version written by Jazzy (QoS as a YAML list)
+STORAGE_EXTENSIONS = {'mcap': '.mcap', 'sqlite3': '.db3'}
+OPEN_DIR = '_open'
+LOCK_FILE = 'LOCK'
+STATE_KEY = 'insar_metrology.state'
+DROPPED_KEY = 'insar_metrology.dropped'
+_SEGMENT_RE = re.compile(r'^(?P<name>.+)_(?P<index>\d+)$')
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    """A recorded topic: what a rosbags connection and a metadata entry need."""
+
+    name: str                          # fully qualified topic name
+    msgtype: str                       # 'geometry_msgs/msg/PoseStamped'
+    msgdef: str                        # concatenated ros2msg definition (rosbags/rosbag2 style)
+    rihs01: str                        # type description hash 'RIHS01_<hex>'
+    offered_qos: tuple[Qos, ...] = ()  # QoS profiles offered by the publishers when subscribed
+    serialization_format: str = 'cdr'
+
+
+@dataclass(frozen=True)
+class SegmentInfo:
+    """A closed segment file of the bag."""
+
+    path: str                          # file name relative to the bag directory
+    start_ns: int                      # first receive timestamp (0 if no message) [ns]
+    end_ns: int                        # last receive timestamp (0 if no message) [ns]
+    message_count: int
+    topic_counts: Mapping[str, int] = field(default_factory=dict)
+
+    @property
+    def duration_ns(self) -> int:
+        return max(0, self.end_ns - self.start_ns)
+
+
+def segment_name(bag_dir: Path, index: int) -> str:
+    """Stem of segment ``index`` of the bag at ``bag_dir``: ``<basename>_<index>``."""
+    return f'{Path(bag_dir).name}_{index}'
+
+
+def segment_index(stem: str) -> int:
+    """The index of a segment from its stem (``'run_3'`` -> 3); :class:`BagError` otherwise."""
+    match = _SEGMENT_RE.match(stem)
+    if match is None:
+        raise BagError(f'{stem!r} is not a segment name of the form <name>_<index>')
+    return int(match['index'])
+
+
+def metadata_dict(storage: str, topics: Sequence[TopicSpec], segments: Sequence[SegmentInfo],
+                  custom_data: Mapping[str, str] | None = None) -> dict:
+    """The ``metadata.yaml`` content (rosbag2 version 9) of a bag of ``segments``."""
+    if storage not in STORAGE_EXTENSIONS:
+        raise BagError(f'storage {storage!r} is not one of {sorted(STORAGE_EXTENSIONS)}')
+    nonempty = [s for s in segments if s.message_count > 0]
+    start = min((s.start_ns for s in nonempty), default=0)
+    end = max((s.end_ns for s in nonempty), default=0)
+    count = sum(s.message_count for s in segments)
+    topic_entries = []
+    for topic in topics:
+        topic_entries.append({
+            'topic_metadata': {
+                'name': topic.name,
+                'type': topic.msgtype,
+                'serialization_format': topic.serialization_format,
+                'offered_qos_profiles': dump_qos_v9(list(topic.offered_qos)),
+                'type_description_hash': topic.rihs01,
+            },
+            'message_count': sum(int(s.topic_counts.get(topic.name, 0)) for s in segments),
+        })
+    return {'rosbag2_bagfile_information': {
+        'version': METADATA_VERSION,
+        'storage_identifier': storage,
+        'relative_file_paths': [s.path for s in segments],
+        'duration': {'nanoseconds': max(0, end - start)},
+        'starting_time': {'nanoseconds_since_epoch': start},
+        'message_count': count,
+        'topics_with_message_count': topic_entries,
+        'compression_format': '',
+        'compression_mode': '',
+        'files': [{'path': s.path,
+                   'starting_time': {'nanoseconds_since_epoch': s.start_ns},
+                   'duration': {'nanoseconds': s.duration_ns},
+                   'message_count': s.message_count} for s in segments],
+        'custom_data': dict(custom_data) if custom_data else None,
+        'ros_distro': 'jazzy',
+    }}
+
+
+def write_metadata(bag_dir: Path, metadata: dict) -> Path:
+    """Write ``<bag_dir>/metadata.yaml`` atomically (temporary file, fsync, rename)."""
+    path = Path(bag_dir) / 'metadata.yaml'
+    tmp = path.with_name('metadata.yaml.tmp')
+    text = yaml.safe_dump(metadata, default_flow_style=False, sort_keys=False)
+    with open(tmp, 'w', encoding='utf-8') as out:
+        out.write(text)
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def read_metadata(bag_dir: Path) -> dict | None:
+    """The ``rosbag2_bagfile_information`` mapping of ``<bag_dir>/metadata.yaml``, or None."""
+    path = Path(bag_dir) / 'metadata.yaml'
+    if not path.exists():
+        return None
+    try:
+        data = yaml.safe_load(path.read_text(encoding='utf-8'))
+        info = data['rosbag2_bagfile_information']
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as err:
+        raise BagError(f'{path}: unreadable rosbag2 metadata: {err}') from None
+    if not isinstance(info, dict):
+        raise BagError(f'{path}: rosbag2_bagfile_information is not a mapping')
+    return info

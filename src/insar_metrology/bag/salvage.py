@@ -1,0 +1,303 @@
+"""
+Salvage a recording whose process died without closing it (SIGKILL, power loss, OOM killer).
+
+After such a death the bag directory holds the closed segments (intact, listed in a possibly
+stale ``metadata.yaml``) and, under ``_open/<name>_<i>/``, the open segment: an MCAP file with no
+summary and no footer (its last chunk possibly cut short), or an sqlite3 database with a hot
+rollback journal.  :func:`salvage`
+
+1. recovers each open segment: for MCAP, reads records with the ``mcap`` library's
+   :class:`~mcap.stream_reader.StreamReader` until the first incomplete or invalid record, and
+   rewrites that readable prefix as a closed MCAP file through rosbags' Writer; for sqlite3, lets
+   SQLite roll the journal back to the last committed flush; a segment that its writer had
+   already closed is just moved;
+2. rebuilds ``metadata.yaml`` from the segment files themselves (topics, types, QoS, message
+   counts, start and end times), keeping the old ``custom_data`` and setting
+   ``insar_metrology.state: salvaged``.
+
+It refuses to touch a bag whose ``_open/LOCK`` names a live process, unless forced.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sqlite3
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import BinaryIO
+
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2.metadata import parse_qos
+from rosbags.rosbag2.storage_mcap import McapReader
+from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
+
+from .errors import BagError
+from .layout import (
+    LOCK_FILE,
+    METADATA_VERSION,
+    OPEN_DIR,
+    STATE_KEY,
+    STORAGE_EXTENSIONS,
+    SegmentInfo,
+    TopicSpec,
+    metadata_dict,
+    read_metadata,
+    segment_index,
+    write_metadata,
+)
+from .typeinfo import definition_from_msgdef
+
+__all__ = ['salvage', 'SalvageReport', 'RecoveredSegment']
+
+_SALVAGE_DIR = '_salvage'
+
+
+@dataclass
+class RecoveredSegment:
+    path: str                 # file name in the bag directory
+    how: str                  # 'moved' (writer had closed it) | 'mcap-prefix' | 'sqlite3-rollback'
+    message_count: int
+    topic_counts: dict[str, int] = field(default_factory=dict)
+    stopped_at: str = ''      # why reading stopped (MCAP): the first unreadable record
+
+
+@dataclass
+class SalvageReport:
+    path: Path
+    storage: str
+    segments: list[SegmentInfo]
+    recovered: list[RecoveredSegment]
+
+    @property
+    def message_count(self) -> int:
+        return sum(s.message_count for s in self.segments)
+
+    def table(self) -> str:
+        lines = [f'bag {self.path} ({self.storage}): {len(self.segments)} segment(s), '
+                 f'{self.message_count} message(s)']
+        for seg in self.segments:
+            rec = next((r for r in self.recovered if r.path == seg.path), None)
+            note = f'  recovered ({rec.how})' if rec else ''
+            if rec and rec.stopped_at:
+                note += f'; stopped at: {rec.stopped_at}'
+            lines.append(f'  {seg.path:<28} {seg.message_count:>9} msgs{note}')
+        if not self.recovered:
+            lines.append('  no open segment found: nothing to recover, metadata rebuilt')
+        return '\n'.join(lines)
+
+
+class _StrictStream:
+    """A read-only stream whose short read raises: the mcap reader then stops at a cut record."""
+
+    def __init__(self, raw: BinaryIO) -> None:
+        self._raw = raw
+
+    def read(self, size: int = -1) -> bytes:
+        data = self._raw.read(size)
+        if size is not None and size >= 0 and len(data) != size:
+            raise EOFError(f'file ends inside a record ({len(data)} of {size} bytes)')
+        return data
+
+
+def _lock_owner(bag_dir: Path) -> int | None:
+    lock = bag_dir / OPEN_DIR / LOCK_FILE
+    try:
+        pid = int(lock.read_text(encoding='utf-8').split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    if pid == os.getpid():
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        return pid
+    return pid
+
+
+def _recover_mcap(src: Path, bag_dir: Path, stem: str,
+                  known_hashes: dict[tuple[str, str], str]) -> RecoveredSegment:
+    """Rewrite the readable prefix of the unclosed MCAP ``src`` as ``<bag_dir>/<stem>.mcap``."""
+    from mcap.records import Channel, Footer, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    work = bag_dir / _SALVAGE_DIR / stem
+    writer = Writer(work, version=METADATA_VERSION, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    conns: dict[int, object] = {}
+    counts: dict[str, int] = {}
+    stopped = 'end of data'
+    with open(src, 'rb') as raw:
+        stream = _StrictStream(raw)
+        reader = StreamReader(stream, record_size_limit=1 << 31)  # type: ignore[arg-type]
+        try:
+            for record in reader.records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    if record.channel_id not in conns:
+                        channel = channels[record.channel_id]
+                        schema = schemas[channel.schema_id]
+                        msgdef = schema.data.decode('utf-8')
+                        rihs01 = known_hashes.get((channel.topic, schema.name)) or \
+                            definition_from_msgdef(schema.name, msgdef, str(src)).rihs01
+                        conns[record.channel_id] = writer.add_connection(
+                            channel.topic, schema.name, msgdef=msgdef, rihs01=rihs01,
+                            serialization_format=channel.message_encoding,
+                            offered_qos_profiles=parse_qos(
+                                channel.metadata.get('offered_qos_profiles', '')))
+                    writer.write(conns[record.channel_id], record.log_time, record.data)
+                    topic = channels[record.channel_id].topic
+                    counts[topic] = counts.get(topic, 0) + 1
+                elif isinstance(record, Footer):
+                    break
+        except (BagError, KeyError) as err:
+            writer.abort()
+            shutil.rmtree(work, ignore_errors=True)
+            raise BagError(f'{src}: inconsistent MCAP records: {err}') from None
+        except Exception as err:  # noqa: BLE001 - any unreadable record ends the prefix
+            stopped = f'{type(err).__name__}: {err}' if str(err) else type(err).__name__
+    writer.close()
+    fname = stem + '.mcap'
+    os.replace(work / fname, bag_dir / fname)
+    shutil.rmtree(work, ignore_errors=True)
+    return RecoveredSegment(fname, 'mcap-prefix', sum(counts.values()), counts, stopped)
+
+
+def _recover_sqlite3(src: Path, bag_dir: Path, stem: str) -> RecoveredSegment:
+    """Roll ``src`` back to its last commit (SQLite does it on open) and move it into the bag."""
+    try:
+        conn = sqlite3.connect(src)
+        try:
+            (check,) = conn.execute('PRAGMA integrity_check').fetchone()
+            rows = conn.execute('SELECT topics.name, count(messages.id) FROM topics LEFT JOIN '
+                                'messages ON topics.id == messages.topic_id '
+                                'GROUP BY topics.id').fetchall()
+        finally:
+            conn.close()
+    except sqlite3.Error as err:
+        raise BagError(f'{src}: cannot recover sqlite3 segment: {err}') from None
+    if check != 'ok':
+        raise BagError(f'{src}: sqlite3 integrity check failed: {check}')
+    fname = stem + '.db3'
+    os.replace(src, bag_dir / fname)
+    counts = {name: int(n) for name, n in rows}
+    return RecoveredSegment(fname, 'sqlite3-rollback', sum(counts.values()), counts)
+
+
+def _detect_storage(bag_dir: Path, old: dict | None) -> str:
+    if old and old.get('storage_identifier') in STORAGE_EXTENSIONS:
+        return str(old['storage_identifier'])
+    for storage, ext in STORAGE_EXTENSIONS.items():
+        if any(bag_dir.glob(f'*{ext}')) or any((bag_dir / OPEN_DIR).glob(f'*/*{ext}')):
+            return storage
+    raise BagError(f'{bag_dir}: no .mcap or .db3 segment found; not a recording?')
+
+
+def _segment_files(bag_dir: Path, ext: str) -> list[Path]:
+    prefix = bag_dir.name + '_'
+    files = [p for p in bag_dir.glob(f'{prefix}*{ext}') if p.stem[len(prefix):].isdigit()]
+    return sorted(files, key=lambda p: segment_index(p.stem))
+
+
+def _describe(fpath: Path, storage: str, topics: dict[str, TopicSpec],
+              known_hashes: dict[tuple[str, str], str]) -> SegmentInfo:
+    """SegmentInfo of a closed segment file; adds its topics to ``topics``."""
+    reader = McapReader(fpath) if storage == 'mcap' else Sqlite3Reader(fpath)
+    try:
+        reader.open()
+    except Exception as err:  # noqa: BLE001 - rosbags raises ReaderError and others
+        raise BagError(f'{fpath}: unreadable segment: {err}') from None
+    try:
+        counts: dict[str, int] = {}
+        for conn in reader.connections:
+            counts[conn.topic] = counts.get(conn.topic, 0) + conn.msgcount
+            if conn.topic in topics:
+                continue
+            rihs01 = known_hashes.get((conn.topic, conn.msgtype)) or conn.digest
+            if not rihs01 and conn.msgdef.data:
+                rihs01 = definition_from_msgdef(conn.msgtype, conn.msgdef.data, str(fpath)).rihs01
+            topics[conn.topic] = TopicSpec(conn.topic, conn.msgtype, conn.msgdef.data, rihs01,
+                                           tuple(conn.ext.offered_qos_profiles),
+                                           conn.ext.serialization_format)
+        meta = reader.metadata
+        count = int(meta.message_count)
+        return SegmentInfo(fpath.name, int(meta.start_time) if count else 0,
+                           int(meta.end_time) - 1 if count else 0, count, counts)
+    finally:
+        reader.close()
+
+
+def salvage(bag_dir: str | Path, *, force: bool = False) -> SalvageReport:
+    """
+    Recover the open segment(s) of an unclosed recording and rewrite ``metadata.yaml``.
+
+    Safe to run on a bag that was closed properly (it only rebuilds the metadata) and to run
+    again after an interrupted salvage.
+
+    :param force: salvage even if ``_open/LOCK`` names a live process.
+    :raises BagError: not a bag directory, still being recorded, or a segment is unreadable.
+    """
+    path = Path(bag_dir)
+    if not path.is_dir():
+        raise BagError(f'{path}: not a directory')
+    owner = _lock_owner(path)
+    if owner is not None and not force:
+        raise BagError(f'{path}: still being recorded by process {owner} '
+                       f'(stop it first, or force if that pid is stale)')
+    old = read_metadata(path)
+    storage = _detect_storage(path, old)
+    ext = STORAGE_EXTENSIONS[storage]
+    known_hashes: dict[tuple[str, str], str] = {}
+    for entry in (old or {}).get('topics_with_message_count', []) or []:
+        meta = entry.get('topic_metadata', {})
+        if meta.get('type_description_hash'):
+            known_hashes[(meta['name'], meta['type'])] = meta['type_description_hash']
+
+    shutil.rmtree(path / _SALVAGE_DIR, ignore_errors=True)   # an interrupted earlier salvage
+    recovered: list[RecoveredSegment] = []
+    open_dir = path / OPEN_DIR
+    stagings = sorted((d for d in open_dir.iterdir() if d.is_dir()),
+                      key=lambda d: segment_index(d.name)) if open_dir.is_dir() else []
+    for staging in stagings:
+        stem = staging.name
+        src = staging / (stem + ext)
+        if not src.exists():
+            shutil.rmtree(staging)              # opened, nothing written yet
+            continue
+        if (path / src.name).exists():
+            raise BagError(f'{src}: a closed segment {path / src.name} exists too; '
+                           'resolve by hand')
+        if (staging / 'metadata.yaml').exists():  # the writer closed it, the move was cut
+            os.replace(src, path / src.name)
+            recovered.append(RecoveredSegment(src.name, 'moved', -1))
+        elif storage == 'mcap':
+            recovered.append(_recover_mcap(src, path, stem, known_hashes))
+        else:
+            recovered.append(_recover_sqlite3(src, path, stem))
+        shutil.rmtree(staging)
+    if open_dir.is_dir():
+        (open_dir / LOCK_FILE).unlink(missing_ok=True)
+        try:
+            open_dir.rmdir()
+        except OSError:
+            pass
+    shutil.rmtree(path / _SALVAGE_DIR, ignore_errors=True)
+
+    topics: dict[str, TopicSpec] = {}
+    segments = [_describe(f, storage, topics, known_hashes) for f in _segment_files(path, ext)]
+    for rec in recovered:
+        if rec.how == 'moved':
+            seg = next(s for s in segments if s.path == rec.path)
+            rec.message_count, rec.topic_counts = seg.message_count, dict(seg.topic_counts)
+    custom = dict((old or {}).get('custom_data') or {})
+    if recovered or custom.get(STATE_KEY) != 'closed':
+        custom[STATE_KEY] = 'salvaged'
+    write_metadata(path, metadata_dict(storage, list(topics.values()), segments, custom))
+    return SalvageReport(path, storage, segments, recovered)
