@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from .configtools import ConfigError, load_dataclass, spec
+from .configtools import ConfigError, from_mapping, load_yaml_mapping, spec
 
 Vec3 = tuple[float, float, float]
 
@@ -51,10 +51,10 @@ class GeometryConfig:
                          doc='q: camera origin -> laser (EDM) origin, ATT axes')
     u_led_m: Vec3 = spec((0.3, 0.0, -0.1), **_POS,
                          doc='u: LED origin -> corner cube (OCC) origin, LED axes')
-    markers_led_m: tuple[Vec3, Vec3, Vec3] = spec(
-        ((-0.5, 0.0, 0.0), (0.5, 0.0, 0.0), (0.0, -0.4, 0.5)), unit='m', length=3, inner_length=3,
-        doc='three T-shaped LED markers in LED axes (the stem marker stands off the plate, '
-            'so the three are not coplanar with the plate origin)')
+    markers_led_m: tuple[float, ...] = spec(
+        (-0.5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, -0.4, 0.5), unit='m', length=9,
+        doc='three T-shaped LED markers in LED axes, flat [x1, y1, z1, x2, y2, z2, x3, y3, z3] '
+            '(ROS parameters have no nested arrays); the stem marker stands off the plate')
 
 
 @dataclass(frozen=True)
@@ -205,5 +205,47 @@ class ScenarioConfig:
 
 
 def load_scenario(path: str | Path) -> ScenarioConfig:
-    """Load and validate ``config/<scenario>.yaml``; errors name the file and the key."""
-    return load_dataclass(ScenarioConfig, path)
+    """
+    Load and validate ``config/<scenario>.yaml``; errors name the file and the key.
+
+    Two layouts are accepted: a plain mapping of the :class:`ScenarioConfig` keys, or a ROS 2
+    parameters file (``--ros-args --params-file``) whose ``/**:`` block and per-node blocks each
+    hold ``ros__parameters`` with those keys.  The blocks are merged (``/**`` first); a key given
+    two different values by two blocks is an error.
+    """
+    data = load_yaml_mapping(path)
+    return from_mapping(ScenarioConfig, ros_params_to_mapping(data, str(path)), source=str(path))
+
+
+def ros_params_to_mapping(data: dict, source: str) -> dict:
+    """Merge the ``ros__parameters`` blocks of a ROS 2 parameters file into one nested mapping."""
+    blocks = [(k, v) for k, v in data.items() if isinstance(v, dict) and 'ros__parameters' in v]
+    if not blocks:
+        return data
+    if len(blocks) != len(data):
+        extra = [k for k in data if k not in dict(blocks)]
+        raise ConfigError(f'{source}: {extra[0]}: expected a node block with ros__parameters')
+    blocks.sort(key=lambda kv: kv[0] != '/**')
+    merged: dict = {}
+
+    def merge(dst: dict, src: dict, prefix: str, node: str) -> None:
+        if not isinstance(src, dict):
+            raise ConfigError(f'{source}: {node}.ros__parameters{prefix}: expected a mapping')
+        for key, value in src.items():
+            dotted = f'{prefix}.{key}' if prefix else str(key)
+            if isinstance(value, dict):
+                if key in dst and not isinstance(dst[key], dict):
+                    raise ConfigError(f'{source}: {dotted}: given as a value and as a mapping')
+                merge(dst.setdefault(key, {}), value, dotted, node)
+            elif key in dst and dst[key] != value:
+                raise ConfigError(f'{source}: {dotted}: {node} sets {value!r}, an earlier block '
+                                  f'{dst[key]!r}')
+            else:
+                dst[key] = value
+
+    for node, block in blocks:
+        extra = [k for k in block if k != 'ros__parameters']
+        if extra:
+            raise ConfigError(f'{source}: {node}.{extra[0]}: unknown key (allowed: ros__parameters)')
+        merge(merged, block['ros__parameters'] or {}, '', node)
+    return merged

@@ -157,7 +157,7 @@ class Geometry:
         l, L = camera_view(m, M, a, A, d, D)
         return cls(a=a, A=A, d=d, D=D, q=np.array(cfg.q_att_m, dtype=float),
                    u=np.array(cfg.u_led_m, dtype=float),
-                   markers=np.array(cfg.markers_led_m, dtype=float), m=m, M=M, l=l, L=L)
+                   markers=np.array(cfg.markers_led_m, dtype=float).reshape(3, 3), m=m, M=M, l=l, L=L)
 
     def perturbed(self, da, alpha, dd, delta) -> 'Geometry':
         """

@@ -40,10 +40,9 @@ from .config import ScenarioConfig
 from .configtools import ConfigError
 from .estimator import FilterModel, length_angle, SENSORS
 from .frames import dcm_from_rotvec
-from .geometry import error_map_full
 from .mast import MastModel, noise_factor
-from .measurement import (CAMERA_ROWS, LASER_ROWS, Camera, Laser, jacobian_batch, marker_points,
-                          project, in_field_of_view)
+from .measurement import CAMERA_ROWS, LASER_ROWS, Camera, Laser, jacobian_batch
+from .truth import SensorTruth, draw_structural, stream
 
 __all__ = ['SimResult', 'simulate', 'TruthModel']
 
@@ -88,20 +87,12 @@ class SimResult:
     kept_P: np.ndarray             # (K+1, n_keep, 16, 16) full P of the first runs
     kept_x_pred: np.ndarray        # (K+1, n_keep, 16)
     kept_P_pred: np.ndarray        # (K+1, n_keep, 16, 16)
-    structural: np.ndarray         # (N, 6) s6 per run
+    structural: np.ndarray         # (N, 6) s6 per run (structural offset of [dm; mu])
     accepted: dict                 # sensor -> (K+1, N) bool (True where no measurement)
     raw_run0: dict                 # sensor -> (z (K+1, m), mask (K+1, m), fired (K+1,))
     wall_s: float
     fm: FilterModel = field(repr=False, default=None)
     metrics: dict = field(default_factory=dict)
-
-
-def _per_run_view(m, M, a, A, d, D):
-    """Camera view per run: ``L = D M A^T``, ``l = A (m - a) + L^T D d`` with per-run a, A, d, D."""
-    L = D @ M @ np.swapaxes(A, -1, -2)
-    Dd = np.einsum('nij,nj->ni', D, d)
-    l = np.einsum('nij,nj->ni', A, m - a) + np.einsum('nji,nj->ni', L, Dd)
-    return l, L
 
 
 def _nonlinear_roll(x, v, w, xi, dt, k_stiff, c_fric, substeps=8):
@@ -164,7 +155,8 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
     K = int(round(duration / dt))
     N = int(runs)
     n_keep = min(keep_runs, N)
-    rng = np.random.default_rng(seed)
+    rng = stream(seed, 'truth')
+    rng_sensor = {'camera': stream(seed, 'camera'), 'laser': stream(seed, 'laser')}
 
     fm = FilterModel.from_config(cfg)
     truth = TruthModel.from_config(cfg, fm)
@@ -180,20 +172,11 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
     du = truth.mast.impulse()
 
     # --- per-run structural errors and the apparent-state offset s6 (eqs 3-4, first order)
-    st = cfg.structural
-    s_da = st.sigma_a_m * rng.standard_normal((N, 3))
-    s_alpha = st.sigma_alpha_rad * rng.standard_normal((N, 3))
-    s_dd = st.sigma_d_m * rng.standard_normal((N, 3))
-    s_delta = st.sigma_delta_rad * rng.standard_normal((N, 3))
-    blocks = error_map_full(geom.a, geom.A, geom.l, geom.L, geom.D, geom.d)
-    s6 = (s_da @ blocks['da'].T + s_alpha @ blocks['alpha'].T + s_dd @ blocks['dd'].T
-          + s_delta @ blocks['delta'].T)
+    structural = draw_structural(cfg, geom, stream(seed, 'structural'), N)
+    s6 = structural.s6
     offset = np.zeros((N, n))
     offset[:, :6] = s6
-    a_t = geom.a + s_da
-    A_t = dcm_from_rotvec(s_alpha) @ geom.A
-    d_t = geom.d + s_dd
-    D_t = dcm_from_rotvec(s_delta) @ geom.D
+    sensors = SensorTruth(cfg, structural)
 
     # --- initial truth and filter
     P0 = fm.P0
@@ -258,29 +241,15 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
         X = Xn
         X_app = X - offset
 
-        # 2. sensors
+        # 2. sensors (from the true outboard pose, as the ROS sensor nodes do)
         meas = {}
+        e_pose = X @ fm.mast.T.T                               # [dm; mu] = T X (eq. 8)
+        view = None
         if exact:
-            m_t = geom.m + X @ fm.mast.T[:3].T
-            M_t = dcm_from_rotvec(X @ fm.mast.T[3:].T) @ geom.M
-            l_t, L_t = _per_run_view(m_t, M_t, a_t, A_t, d_t, D_t)
+            view = sensors.view(geom.m + e_pose[:, :3], dcm_from_rotvec(e_pose[:, 3:]) @ geom.M)
         for s in SENSORS:
-            if k % every[s]:
-                continue
-            if not exact:
-                rows = _ROWS[s]
-                z = fm.meas.z0[rows] + X_app @ fm.meas.H0[rows].T
-                z = z + rng.standard_normal(z.shape) * np.sqrt(np.diag(fm.R)[rows])
-                mask = np.ones(z.shape, dtype=bool)
-            elif s == 'camera':
-                xy, vis = truth.camera.measure(l_t, L_t, geom.markers, rng)
-                z = xy.reshape(N, 6)
-                mask = np.repeat(vis, 2, axis=1)
-            else:
-                ucs = np.einsum('nji,j->ni', L_t, geom.u)
-                z = -geom.q + l_t + ucs + truth.laser.sigma_m * rng.standard_normal((N, 3))
-                mask = np.ones((N, 3), dtype=bool)
-            meas[s] = (z, mask)
+            if k % every[s] == 0:
+                meas[s] = sensors.measure(s, e_pose, view, rng_sensor[s])
 
         # 3. filter: predict, then sequential updates
         Xf, P = kalman.predict_batch(Xf, P, Phi_f, Q_f)
