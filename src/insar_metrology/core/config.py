@@ -19,7 +19,7 @@ from .configtools import ConfigError, from_mapping, load_yaml_mapping, spec
 Vec3 = tuple[float, float, float]
 
 __all__ = ['GeometryConfig', 'StructuralConfig', 'MastConfig', 'CameraConfig', 'LaserConfig',
-           'InitialConfig', 'FilterConfig', 'SimulationConfig', 'ScenarioConfig', 'load_scenario',
+           'InitialConfig', 'FilterConfig', 'SimulationConfig', 'GraphConfig', 'ScenarioConfig', 'load_scenario',
            'ConfigError']
 
 _POS = dict(unit='m', length=3)
@@ -137,6 +137,9 @@ class InitialConfig:
 
     bias_pos_var_m2: float = spec(1e-5, unit='m^2', range=(0.0, 1e4), lo_open=True,
                                   doc='P0 of x_p, y_p, z_p')
+    bias_pos_axis_weights: Vec3 = spec((1.0, 1.0, 1.0), unit='1', length=3, range=(0.0, 1e6),
+                                       doc='per-axis factors on bias_pos_var_m2 (x, y, z), e.g. a '
+                                           'static bending prior that is small along the mast')
     bias_att_var_rad2: float = spec(1e-4, unit='rad^2', range=(0.0, 10.0), lo_open=True,
                                     doc='P0 of x_a, y_a, z_a')
     modal_var: float = spec(1e-4, unit='m^2, (m/s)^2, rad^2, (rad/s)^2', range=(0.0, 1e4), lo_open=True,
@@ -185,6 +188,28 @@ class SimulationConfig:
 
 
 @dataclass(frozen=True)
+class GraphConfig:
+    """How the ROS 2 node graph runs (nodes only; the core simulation ignores it)."""
+
+    clock: str = spec('accelerated', choices=('accelerated', 'realtime'),
+                      doc="'accelerated': mast_dynamics drives /clock as fast as the graph follows "
+                          "(nodes use sim time); 'realtime': wall timers at the configured rates")
+    max_inflight_steps: int = spec(0, unit='1', range=(0, 100000),
+                                   doc='accelerated flow control: mast_dynamics waits until the '
+                                       'estimator is at most this many steps behind (0: off)')
+    accel_max_factor: float = spec(0.0, unit='1', range=(0.0, 1e6),
+                                   doc='accelerated: cap on the real-time factor (0: unlimited)')
+    qos_depth: int = spec(1000, unit='1', range=(1, 1000000), doc='reliable keep-last depth of every topic')
+    max_wait_s: float = spec(0.1, unit='s', range=(0.0, 100.0),
+                             doc='estimator: longest wait (ROS clock) for the rest of a measurement '
+                                 'set before it is fused as it is')
+    future_skew_s: float = spec(1.0, unit='s', range=(0.0, 1e6),
+                                doc='estimator: a stamp further than this ahead of its clock is rejected')
+    sensor_timeout_s: float = spec(0.25, unit='s', range=(0.0, 1e6), lo_open=True,
+                                   doc='estimator: a sensor silent for longer is reported stale (DEGRADED)')
+
+
+@dataclass(frozen=True)
 class ScenarioConfig:
     """A whole scenario: one YAML file in ``config/``."""
 
@@ -197,6 +222,7 @@ class ScenarioConfig:
     initial: InitialConfig = spec(InitialConfig())
     filter: FilterConfig = spec(FilterConfig())
     simulation: SimulationConfig = spec(SimulationConfig())
+    graph: GraphConfig = spec(GraphConfig())
 
     def __post_init__(self) -> None:
         if self.simulation.settle_s >= self.simulation.duration_s:

@@ -118,9 +118,13 @@ class FilterModel:
 
 
 def initial_covariance(cfg: ScenarioConfig) -> np.ndarray:
-    """``P0 = diag(p_pos I3, p_att I3, p_modal I10)`` (paper A section 5.1)."""
+    """
+    ``P0 = diag(p_pos w, p_att I3, p_modal I10)`` (paper A section 5.1; ``w`` the per-axis
+    weights ``initial.bias_pos_axis_weights``, 1 in paper A).
+    """
     i = cfg.initial
-    return np.diag([i.bias_pos_var_m2] * 3 + [i.bias_att_var_rad2] * 3 + [i.modal_var] * 10)
+    pos = [i.bias_pos_var_m2 * w for w in i.bias_pos_axis_weights]
+    return np.diag(pos + [i.bias_att_var_rad2] * 3 + [i.modal_var] * 10)
 
 
 @dataclass(frozen=True)

@@ -43,6 +43,8 @@ All functions accept a single vector / matrix or a leading batch dimension.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -132,7 +134,10 @@ def rotvec_from_dcm(dcm: np.ndarray) -> np.ndarray:
     :param dcm: DCM(s), shape (..., 3, 3).
     :return: rotation vector(s), shape (..., 3).
     """
-    return rotvec_from_quat(quat_from_dcm(np.swapaxes(np.asarray(dcm, dtype=float), -1, -2)))
+    dcm = np.asarray(dcm, dtype=float)
+    if dcm.shape == (1, 3, 3):                       # the ROS nodes' hot path
+        return rotvec_from_quat(_quat_from_dcm_one(dcm[0].T))[None]
+    return rotvec_from_quat(quat_from_dcm(np.swapaxes(dcm, -1, -2)))
 
 
 def rotvec_from_quat(q: np.ndarray) -> np.ndarray:
@@ -180,6 +185,8 @@ def quat_from_dcm(m: np.ndarray) -> np.ndarray:
     :return: quaternion(s) (x, y, z, w), shape (..., 4).
     """
     m = np.asarray(m, dtype=float)
+    if m.shape == (3, 3):
+        return _quat_from_dcm_one(m)
     batch = m.shape[:-2]
     m = m.reshape(-1, 3, 3)
     q = np.empty((m.shape[0], 4))
@@ -204,6 +211,28 @@ def quat_from_dcm(m: np.ndarray) -> np.ndarray:
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 3] < 0] *= -1.0
     return q.reshape(batch + (4,))
+
+
+def _quat_from_dcm_one(r: np.ndarray) -> np.ndarray:
+    """Shepperd's method for one matrix, in plain floats (the hot path of the ROS nodes)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r.tolist()
+    tr = r00 + r11 + r22
+    c = max(range(4), key=(r00, r11, r22, tr).__getitem__)
+    if c == 3:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        q = [(r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s, 0.25 * s]
+    elif c == 0:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        q = [0.25 * s, (r01 + r10) / s, (r02 + r20) / s, (r21 - r12) / s]
+    elif c == 1:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        q = [(r01 + r10) / s, 0.25 * s, (r12 + r21) / s, (r02 - r20) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        q = [(r02 + r20) / s, (r12 + r21) / s, 0.25 * s, (r10 - r01) / s]
+    n = math.sqrt(sum(v * v for v in q))
+    sign = -1.0 if q[3] < 0 else 1.0
+    return np.array([sign * v / n for v in q])
 
 
 def is_dcm(m: np.ndarray, tol: float = 1e-9) -> bool:

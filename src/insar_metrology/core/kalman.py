@@ -446,16 +446,21 @@ def _select_rows(z, H, R, mask):
 
 
 def _gain_and_nis(P, nu, H, R):
-    """(21): S = H P H^T + R, K = P H^T S^-1 by Cholesky solves; NIS via the same factor."""
-    S = symmetrise(H @ P @ H.T + R)
+    """
+    (21): S = H P H^T + R; K = P H^T S^-1 and the NIS nu^T S^-1 nu from one solve of
+    S [W, w] = [H P, nu] (never an explicit inverse).  The Cholesky factorisation checks that S is
+    positive definite (it costs less than the solve).
+    """
+    HP = H @ P
+    S = symmetrise(HP @ H.T + R)
     try:
-        factor = scipy.linalg.cho_factor(S, lower=True)
+        np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         raise np.linalg.LinAlgError('innovation covariance S = H P H^T + R is not positive '
                                     'definite') from None
-    K = scipy.linalg.cho_solve(factor, H @ P).T          # K^T = S^-1 H P (P, S symmetric)
-    w = scipy.linalg.solve_triangular(factor[0], nu, lower=True)   # S = L L^T, w = L^-1 nu
-    return S, K, float(w @ w)
+    W = np.linalg.solve(S, np.column_stack([HP, nu]))
+    K = W[:, :-1].T                                      # K^T = S^-1 H P (P, S symmetric)
+    return S, K, float(nu @ W[:, -1])
 
 
 def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.ndarray, *,

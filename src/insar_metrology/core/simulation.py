@@ -40,9 +40,10 @@ from .config import ScenarioConfig
 from .configtools import ConfigError
 from .estimator import FilterModel, length_angle, SENSORS
 from .frames import dcm_from_rotvec
-from .mast import MastModel, noise_factor
+from .mast import MastModel
 from .measurement import CAMERA_ROWS, LASER_ROWS, Camera, Laser, jacobian_batch
-from .truth import SensorTruth, draw_structural, stream
+from .truth import MastTruth, SensorTruth, draw_structural, stream
+from .truth import _nonlinear_roll  # noqa: F401  (re-exported for the studies)
 
 __all__ = ['SimResult', 'simulate', 'TruthModel']
 
@@ -95,27 +96,6 @@ class SimResult:
     metrics: dict = field(default_factory=dict)
 
 
-def _nonlinear_roll(x, v, w, xi, dt, k_stiff, c_fric, substeps=8):
-    """
-    RK4 of the SRTM-like nonlinear first roll mode over ``dt``:
-    ``a'' = -2 xi w a' - w^2 (1 + k a^2) a - c tanh(a' / 1e-4)`` (amplitude-dependent frequency,
-    Coulomb-like friction giving a near-linear decay envelope).
-    """
-    h = dt / substeps
-
-    def acc(x, v):
-        return -2.0 * xi * w * v - w * w * (1.0 + k_stiff * x * x) * x - c_fric * np.tanh(v / 1e-4)
-
-    for _ in range(substeps):
-        k1x, k1v = v, acc(x, v)
-        k2x, k2v = v + 0.5 * h * k1v, acc(x + 0.5 * h * k1x, v + 0.5 * h * k1v)
-        k3x, k3v = v + 0.5 * h * k2v, acc(x + 0.5 * h * k2x, v + 0.5 * h * k2v)
-        k4x, k4v = v + h * k3v, acc(x + h * k3x, v + h * k3v)
-        x = x + h / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
-        v = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-    return x, v
-
-
 def _information_update(P_prior: np.ndarray, info: np.ndarray) -> np.ndarray:
     """
     ``(P_prior^-1 + info)^-1`` without inverting ``P_prior``: factor ``info = U^T U`` (eigen-
@@ -163,13 +143,10 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
     geom = fm.geom
     n = 16
     Phi_t, Q_t = truth.mast.discretise(dt)
-    G_t = noise_factor(Q_t)
     Phi_f, Q_f = fm.discretise(dt)
     exact = sim.measurement_model == 'exact'
     every = {'camera': max(1, int(round(1.0 / (cfg.camera.rate_hz * dt)))),
              'laser': max(1, int(round(1.0 / (cfg.laser.rate_hz * dt))))}
-    impulse_every = int(round(cfg.mast.impulse_period_s / dt)) if cfg.mast.impulse_period_s > 0 else 0
-    du = truth.mast.impulse()
 
     # --- per-run structural errors and the apparent-state offset s6 (eqs 3-4, first order)
     structural = draw_structural(cfg, geom, stream(seed, 'structural'), N)
@@ -180,10 +157,8 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
 
     # --- initial truth and filter
     P0 = fm.P0
-    if cfg.initial.truth_from_prior:
-        X = rng.standard_normal((N, n)) @ np.linalg.cholesky(P0).T
-    else:
-        X = np.zeros((N, n))
+    mast_truth = MastTruth(cfg, truth.mast)
+    X = mast_truth.initial(rng, N, P0)
     Xf = np.zeros((N, n))
     # Covariances: per run (N, n, n), or -- with a fixed H (KF on the linear model) -- shared by
     # the runs of a covariance group (gid -> Pg), which is exact and much cheaper (update_grouped).
@@ -195,9 +170,6 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
         gid = np.arange(N)
         P = np.broadcast_to(P0, (N, n, n)).copy()
     reject_count = {s: np.zeros(N, dtype=int) for s in SENSORS}
-    nl = cfg.mast.nonlinear_roll_mode
-    w1 = 2.0 * np.pi * cfg.mast.frequencies_hz[0]
-    xi1 = cfg.mast.damping[0]
 
     # --- storage
     x_true = np.zeros((K + 1, N, n))
@@ -229,16 +201,7 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
 
     for k in range(1, K + 1):
         # 1. truth
-        W = rng.standard_normal((N, n)) @ G_t.T
-        Xn = X @ Phi_t.T + W  # (N, 16)
-        if nl:
-            a_nl, v_nl = _nonlinear_roll(X[:, 6], X[:, 7], w1, xi1, dt, cfg.mast.nonlinear_stiffening,
-                                         cfg.mast.nonlinear_friction)
-            Xn[:, 6] = a_nl + W[:, 6]
-            Xn[:, 7] = v_nl + W[:, 7]
-        if impulse_every and k % impulse_every == 0:
-            Xn = Xn + du
-        X = Xn
+        X = mast_truth.step(X, k, rng)
         X_app = X - offset
 
         # 2. sensors (from the true outboard pose, as the ROS sensor nodes do)

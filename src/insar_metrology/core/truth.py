@@ -26,9 +26,11 @@ import numpy as np
 from .config import ScenarioConfig
 from .frames import dcm_from_rotvec, rotvec_from_dcm
 from .geometry import Geometry, error_map_full
+from .mast import MastModel, noise_factor
 from .measurement import CAMERA_ROWS, LASER_ROWS, Camera, Laser, MeasurementModel
 
-__all__ = ['STREAMS', 'stream', 'StructuralErrors', 'draw_structural', 'pose_error', 'SensorTruth']
+__all__ = ['STREAMS', 'stream', 'StructuralErrors', 'draw_structural', 'pose_error', 'SensorTruth',
+           'MastTruth']
 
 STREAMS = {'truth': 0, 'structural': 1, 'camera': 2, 'laser': 3}
 
@@ -129,3 +131,66 @@ class SensorTruth:
             return xy.reshape(N, 6), np.repeat(vis, 2, axis=1)
         v = self.laser.measure(l, L, self.geom, rng)
         return v, np.ones((N, 3), dtype=bool)
+
+
+def _nonlinear_roll(x, v, w, xi, dt, k_stiff, c_fric, substeps=8):
+    """
+    RK4 of the SRTM-like nonlinear first roll mode over ``dt``:
+    ``a'' = -2 xi w a' - w^2 (1 + k a^2) a - c tanh(a' / 1e-4)`` (amplitude-dependent frequency,
+    Coulomb-like friction giving a near-linear decay envelope).
+    """
+    h = dt / substeps
+
+    def acc(x, v):
+        return -2.0 * xi * w * v - w * w * (1.0 + k_stiff * x * x) * x - c_fric * np.tanh(v / 1e-4)
+
+    for _ in range(substeps):
+        k1x, k1v = v, acc(x, v)
+        k2x, k2v = v + 0.5 * h * k1v, acc(x + 0.5 * h * k1x, v + 0.5 * h * k1v)
+        k3x, k3v = v + 0.5 * h * k2v, acc(x + 0.5 * h * k2x, v + 0.5 * h * k2v)
+        k4x, k4v = v + h * k3v, acc(x + h * k3x, v + h * k3v)
+        x = x + h / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
+        v = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
+    return x, v
+
+
+class MastTruth:
+    """
+    The true mast state, batched over runs: ``X_k = Phi X_{k-1} + w_k`` (exact discretisation of
+    the truth's own mast model), a thruster impulse every ``impulse_period_s``, and optionally
+    the SRTM-like nonlinear first roll mode in place of the linear one.
+
+    :param cfg: the scenario.  :param mast: the truth's :class:`MastModel` (unscaled).
+    """
+
+    def __init__(self, cfg: ScenarioConfig, mast: MastModel) -> None:
+        self.cfg = cfg
+        self.mast = mast
+        self.dt = cfg.simulation.dt_s
+        self.Phi, self.Q = mast.discretise(self.dt)
+        self.G = noise_factor(self.Q)
+        self.PhiT = np.ascontiguousarray(self.Phi.T)
+        self.GT = np.ascontiguousarray(self.G.T)
+        p = cfg.mast.impulse_period_s
+        self.impulse_every = int(round(p / self.dt)) if p > 0 else 0
+        self.du = mast.impulse()
+
+    def initial(self, rng: np.random.Generator, runs: int, P0: np.ndarray) -> np.ndarray:
+        """Initial states (runs, 16): drawn from N(0, P0), or zero (``truth_from_prior: false``)."""
+        if self.cfg.initial.truth_from_prior:
+            return rng.standard_normal((runs, P0.shape[0])) @ np.linalg.cholesky(P0).T
+        return np.zeros((runs, P0.shape[0]))
+
+    def step(self, X: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+        """The state at step ``k`` from the state at ``k - 1``; X (runs, 16)."""
+        W = rng.standard_normal(X.shape) @ self.GT
+        Xn = X @ self.PhiT + W
+        m = self.cfg.mast
+        if m.nonlinear_roll_mode:
+            a, v = _nonlinear_roll(X[:, 6], X[:, 7], 2.0 * np.pi * m.frequencies_hz[0], m.damping[0],
+                                   self.dt, m.nonlinear_stiffening, m.nonlinear_friction)
+            Xn[:, 6] = a + W[:, 6]
+            Xn[:, 7] = v + W[:, 7]
+        if self.impulse_every and k % self.impulse_every == 0:
+            Xn = Xn + self.du
+        return Xn

@@ -1,0 +1,211 @@
+"""
+Figures of a closed-loop simulation (``simulate --plots DIR``): paper A's figures 3-6 for one run,
+the baseline length and angle errors (paper B's ``L`` and ``J``), and the NEES/NIS consistency
+plot over all runs.
+
+matplotlib is imported lazily (Agg backend), so the rest of the package does not need it.
+:func:`simulation_plot_data` returns every plotted array, so a test can check the numbers without
+reading pixels.
+
+Conventions: errors are ``estimate - truth`` with the apparent truth ``X_app`` of
+:mod:`insar_metrology.core.simulation`; the baseline error of eq. (8) is ``[dm; mu] = T X``
+(``dm`` in ICS axes [m], ``mu`` in OCS axes [rad]); the 3-sigma bands come from the filter's full
+covariance of the plotted run, ``T P T^T`` (``SimResult.kept_P``); displayed in mm and arcsec.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+__all__ = ['simulation_plot_data', 'plot_simulation', 'consistency_bands']
+
+ARCSEC = np.pi / 180.0 / 3600.0
+_AXES = ('x', 'y', 'z')
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def consistency_bands(values: np.ndarray, dof: np.ndarray, p: float = 0.95) -> dict:
+    """
+    Run-averaged statistic and its two-sided ``p`` chi^2 band, per step.
+
+    :param values: NEES or NIS per step and run, shape (K, N).
+    :param dof: degrees of freedom per step and run, shape (K, N) or a scalar.
+    :return: ``avg`` (K,) = mean over runs; ``lo``, ``hi`` (K,) =
+        ``chi2.ppf((1 -/+ p)/2, sum of dof) / N`` (NaN where a step has no dof).
+    """
+    values = np.asarray(values, dtype=float)
+    N = values.shape[1]
+    dof_sum = np.broadcast_to(np.asarray(dof, dtype=float), values.shape).sum(axis=1)
+    ok = dof_sum > 0
+    lo = np.full(dof_sum.shape, np.nan)
+    hi = np.full(dof_sum.shape, np.nan)
+    lo[ok] = stats.chi2.ppf((1 - p) / 2, dof_sum[ok]) / N
+    hi[ok] = stats.chi2.ppf((1 + p) / 2, dof_sum[ok]) / N
+    avg = np.where(ok, values.sum(axis=1) / N, np.nan)
+    return {'avg': avg, 'lo': lo, 'hi': hi}
+
+
+def simulation_plot_data(result, run: int = 0) -> dict:
+    """
+    Every array that :func:`plot_simulation` draws.
+
+    :param result: a :class:`insar_metrology.core.simulation.SimResult`.
+    :param run: the run to show (must be one of the kept runs, ``< kept_P.shape[1]``).
+    :return: dict with ``t`` (K+1,) [s] and, per step,
+
+        - ``before_mm`` (K+1, 3): true baseline error ``T X_app`` (ICS, before estimation) [mm];
+        - ``after_mm`` (K+1, 3): ``T (x_filt - x_true)`` position rows [mm];
+        - ``after_3sigma_mm`` (K+1, 3): 3 sqrt(diag(T P T^T)) of the same rows [mm];
+        - ``pointing_arcsec`` (K+1, 3) and ``pointing_3sigma_arcsec`` (K+1, 3): the attitude rows
+          (``mu``, OCS axes) [arcsec];
+        - ``length_mm``, ``length_3sigma_mm`` (K+1,): baseline length error ``|m_hat| - |m|`` and
+          3 sqrt(C_L T_p P T_p^T C_L^T) (paper B eq. 6) [mm];
+        - ``angle_arcsec``, ``angle_3sigma_arcsec`` (K+1,): baseline angle error ``J(m_hat) - J(m)``
+          and its 3-sigma by ``C_J`` (paper B eqs 4, 9) [arcsec];
+        - ``nees`` / ``nis``: :func:`consistency_bands` of NEES (16 dof) and NIS (summed dof of the
+          step's camera and laser updates), steps 1..K (``t_stat`` their times).
+    """
+    from .core.estimator import length_angle, length_angle_gradients
+
+    n_keep = result.kept_P.shape[1]
+    if not 0 <= run < n_keep:
+        raise ValueError(f'run {run} has no kept covariance (kept runs: 0..{n_keep - 1})')
+    fm = result.fm
+    T = fm.mast.T                                   # (6, 16), eq. (8)
+    xt = result.x_true[:, run]                      # (K+1, 16)
+    xf = result.x_filt[:, run]
+    P = result.kept_P[:, run]                       # (K+1, 16, 16)
+    e6 = (xf - xt) @ T.T                            # [dm; mu] error
+    E6 = np.einsum('ij,kjl,ml->kim', T, P, T)       # T P T^T
+    sig6 = 3.0 * np.sqrt(np.clip(np.diagonal(E6, axis1=1, axis2=2), 0.0, None))
+    m0 = fm.geom.m
+    L_f, J_f = length_angle(m0 + xf @ T[:3].T)
+    L_t, J_t = length_angle(m0 + xt @ T[:3].T)
+    C_L, C_J = length_angle_gradients(m0)
+    Epos = E6[:, :3, :3]
+    sig_L = 3.0 * np.sqrt(np.einsum('i,kij,j->k', C_L, Epos, C_L))
+    sig_J = 3.0 * np.sqrt(np.einsum('i,kij,j->k', C_J, Epos, C_J))
+    return {
+        't': result.t,
+        'before_mm': (xt @ T[:3].T) * 1e3,
+        'after_mm': e6[:, :3] * 1e3,
+        'after_3sigma_mm': sig6[:, :3] * 1e3,
+        'pointing_arcsec': e6[:, 3:] / ARCSEC,
+        'pointing_3sigma_arcsec': sig6[:, 3:] / ARCSEC,
+        'length_mm': (L_f - L_t) * 1e3,
+        'length_3sigma_mm': sig_L * 1e3,
+        'angle_arcsec': (J_f - J_t) / ARCSEC,
+        'angle_3sigma_arcsec': sig_J / ARCSEC,
+        't_stat': result.t[1:],
+        'nees': consistency_bands(result.nees[1:], 16),
+        'nis': consistency_bands(result.nis[1:], result.nis_dof[1:]),
+        'runs': result.runs,
+    }
+
+
+def _title(result, what: str, run: int | None = 0) -> str:
+    who = f', run {run}' if run is not None else f', {result.runs} runs'
+    return (f'{what}\n{result.cfg.name} ({result.cfg.simulation.measurement_model} model, '
+            f'{result.fm.kind}), seed {result.seed}{who}')
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path
+
+
+def _band_axis(ax, t, err, sig, label, unit, color):
+    ax.plot(t, err, color=color, lw=0.8, label=f'{label} error')
+    ax.plot(t, sig, 'k--', lw=0.7, label='±3σ (filter)')
+    ax.plot(t, -sig, 'k--', lw=0.7)
+    lim = np.nanpercentile(np.abs(np.concatenate([err[1:], sig[len(sig) // 10:]])), 99.5) * 1.3
+    if np.isfinite(lim) and lim > 0:
+        ax.set_ylim(-lim, lim)
+    ax.set_ylabel(f'{label} [{unit}]')
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc='upper right', fontsize=7)
+
+
+def plot_simulation(result, outdir: Path, run: int = 0) -> list[Path]:
+    """
+    Write the figures of ``result`` as PNGs into ``outdir`` (created if needed).
+
+    ``fig3_x_error_before.png``, ``fig4_x_error_after.png``, ``fig5_length_error.png``,
+    ``fig6_pointing_error.png`` (paper A's figures 3-6, run ``run``), ``length_angle_error.png``
+    (paper B's L and J with 3-sigma) and ``nees_nis.png`` (run-averaged NEES and NIS against their
+    95 % chi^2 bands).
+
+    :return: the paths written, in that order.
+    """
+    plt = _plt()
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    d = simulation_plot_data(result, run)
+    t = d['t']
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    ax.plot(t, d['before_mm'][:, 0], lw=0.8)
+    ax.set_xlabel('time [s]')
+    ax.set_ylabel('x length error before estimation [mm]')
+    ax.set_title(_title(result, 'Fig. 3: baseline x error before estimation (true T X)', run), fontsize=9)
+    ax.grid(True, alpha=0.3)
+    paths.append(_save(fig, outdir / 'fig3_x_error_before.png'))
+
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    _band_axis(ax, t, d['after_mm'][:, 0], d['after_3sigma_mm'][:, 0], 'x length', 'mm', 'C0')
+    ax.set_xlabel('time [s]')
+    ax.set_title(_title(result, 'Fig. 4: baseline x error after estimation', run), fontsize=9)
+    paths.append(_save(fig, outdir / 'fig4_x_error_after.png'))
+
+    for fname, key, unit, what in (('fig5_length_error.png', 'after', 'mm',
+                                    'Fig. 5: baseline position error dm after estimation (ICS)'),
+                                   ('fig6_pointing_error.png', 'pointing', 'arcsec',
+                                    'Fig. 6: pointing error mu after estimation (OCS)')):
+        err = d[f'{key}_mm'] if unit == 'mm' else d[f'{key}_arcsec']
+        sig = d[f'{key}_3sigma_mm'] if unit == 'mm' else d[f'{key}_3sigma_arcsec']
+        fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+        for i, ax in enumerate(axes):
+            _band_axis(ax, t, err[:, i], sig[:, i], f'{_AXES[i]}', unit, f'C{i}')
+        axes[-1].set_xlabel('time [s]')
+        axes[0].set_title(_title(result, what, run), fontsize=9)
+        paths.append(_save(fig, outdir / fname))
+
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    _band_axis(axes[0], t, d['length_mm'], d['length_3sigma_mm'], 'length L', 'mm', 'C0')
+    _band_axis(axes[1], t, d['angle_arcsec'], d['angle_3sigma_arcsec'], 'angle J', 'arcsec', 'C1')
+    axes[1].set_xlabel('time [s]')
+    axes[0].set_title(_title(result, 'Baseline length and angle error (paper B eqs 3-4)', run), fontsize=9)
+    paths.append(_save(fig, outdir / 'length_angle_error.png'))
+
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    ts = d['t_stat']
+    for ax, key, label in ((axes[0], 'nees', 'NEES (16 dof)'), (axes[1], 'nis', 'NIS (camera + laser)')):
+        b = d[key]
+        ax.plot(ts, b['avg'], lw=0.8, label=f'run-averaged {label}')
+        ax.plot(ts, b['lo'], 'k--', lw=0.7, label='95 % χ² band')
+        ax.plot(ts, b['hi'], 'k--', lw=0.7)
+        inside = np.mean((b['avg'] >= b['lo']) & (b['avg'] <= b['hi']))
+        ax.set_ylabel(f'{key.upper()} [1]')
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc='upper right', fontsize=7, title=f'{100 * inside:.1f} % of steps in band',
+                  title_fontsize=7)
+    axes[1].set_xlabel('time [s]')
+    axes[0].set_title(_title(result, 'Filter consistency: run-averaged NEES and NIS', None), fontsize=9)
+    paths.append(_save(fig, outdir / 'nees_nis.png'))
+    return paths
