@@ -1,0 +1,94 @@
+# The topic contract of insar_metrology: every topic of the node graph.
+# Machine-readable; tests/nodes/test_graph.py checks the live graph against it, both ways.
+# Names are relative (a second mast runs under another namespace, e.g. /left, /right); /clock is
+# global. Units are SI. QoS: reliable, volatile, keep-last `graph.qos_depth` (default 1000).
+version: 1
+topics:
+  - name: truth/outboard_pose
+    type: geometry_msgs/msg/PoseStamped
+    publisher: mast_dynamics
+    subscribers: [camera, laser_rangefinder]
+    frame_id: ics
+    units: {position: m, orientation: unit quaternion (x, y, z, w)}
+    rate: simulation.dt_s (20 Hz)
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    description: >-
+      Truth: the outboard antenna pose in ICS. position = baseline vector m (ICS origin -> OCS
+      origin, ICS axes); orientation = orientation of OCS in ICS (quaternion of M^T). The
+      estimator never subscribes to it.
+  - name: camera/led1
+    type: geometry_msgs/msg/PointStamped
+    publisher: camera
+    subscribers: [estimator]
+    frame_id: att
+    units: {point: m}
+    rate: camera.rate_hz (20 Hz)
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    description: >-
+      Image of LED marker 1 on the focal plane, in ATT axes: (x_1, -f, y_1) with
+      [x, y] = -f [l_x / l_y, l_z / l_y] (paper A eq. 12). Not published when the marker is
+      outside the field of view.
+  - name: camera/led2
+    type: geometry_msgs/msg/PointStamped
+    publisher: camera
+    subscribers: [estimator]
+    frame_id: att
+    units: {point: m}
+    rate: camera.rate_hz (20 Hz)
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    description: Image of LED marker 2 (as camera/led1).
+  - name: camera/led3
+    type: geometry_msgs/msg/PointStamped
+    publisher: camera
+    subscribers: [estimator]
+    frame_id: att
+    units: {point: m}
+    rate: camera.rate_hz (20 Hz)
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    description: Image of LED marker 3, the stem of the T (as camera/led1).
+  - name: laser/reflector
+    type: geometry_msgs/msg/PointStamped
+    publisher: laser_rangefinder
+    subscribers: [estimator]
+    frame_id: edm
+    units: {point: m}
+    rate: laser.rate_hz (20 Hz)
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    description: >-
+      Corner-cube vector v from the EDM emitter to the OCC origin (paper A eq. 6); frame edm has
+      its origin at the emitter and axes parallel to ATT.
+  - name: baseline
+    type: geometry_msgs/msg/PoseWithCovarianceStamped
+    publisher: estimator
+    subscribers: [mast_dynamics]
+    frame_id: ics
+    units: {position: m, orientation: unit quaternion, covariance: m^2, m rad, rad^2}
+    rate: one per fused measurement set (20 Hz)
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    description: >-
+      The estimated baseline: position = m_hat, orientation = orientation of OCS in ICS (M_hat),
+      covariance = 6 x 6 row-major in REP-103 order (x, y, z, rot x, rot y, rot z), the rotation
+      being a small turn of OCS in ICS axes. Stamp = acquisition time of the fused measurements.
+      mast_dynamics subscribes only for accelerated-clock flow control.
+  - name: diagnostics
+    type: diagnostic_msgs/msg/DiagnosticArray
+    publisher: estimator
+    subscribers: []
+    frame_id: ''
+    units: {}
+    rate: with every estimate
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    description: >-
+      Estimator health: state (INITIALISING, OK, DEGRADED, SAFE), update / gate-rejection /
+      invalid-message counts per sensor, last NIS and its dof per sensor, sensor ages [s],
+      re-initialisations, safe-state entries, callback errors.
+  - name: /clock
+    type: rosgraph_msgs/msg/Clock
+    publisher: mast_dynamics
+    subscribers: [camera, laser_rangefinder, estimator]
+    frame_id: ''
+    units: {clock: s}
+    rate: simulation.dt_s, accelerated clock only
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: 10}
+    clock: accelerated
+    description: Simulated time, driven by mast_dynamics when graph.clock is accelerated.

@@ -1,0 +1,140 @@
+"""
+Measurement sets: the camera's three markers and the laser of one stamp arrive as separate
+messages, in any order.  :class:`MeasurementAssembler` groups them by stamp and releases each
+stamp, in increasing order, when it is complete.  The ROS ``estimator`` node and ``replay`` both
+use it, so a replay of a recording fuses exactly what the live estimator fused.
+
+A stamp is complete once every sensor expected at that stamp (from the configured rates) has
+delivered its part (the camera: the markers it delivered in its previous frame), or has
+delivered a later stamp (messages of one topic arrive in order), or ``max_wait_ns`` has passed
+since the stamp's first part arrived.  A part older than the last released stamp, a duplicate,
+or a stamp more than ``future_skew_ns`` ahead of the clock is refused with a
+:class:`PartRejected` that says why, so a negative time step never reaches the filter.
+
+Times are integer nanoseconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ['PartRejected', 'MeasurementSet', 'MeasurementAssembler']
+
+
+class PartRejected(ValueError):
+    """A measurement part was refused; the message says which and why."""
+
+
+@dataclass
+class MeasurementSet:
+    """
+    Everything measured at one stamp.
+
+    :ivar t_ns: acquisition time [ns].
+    :ivar markers: marker index (0..2) -> focal-plane coordinates ``(x, y)`` [m].
+    :ivar laser: laser vector ``v`` (3,) [m] in ATT axes, or None.
+    """
+
+    t_ns: int
+    markers: dict = field(default_factory=dict)
+    laser: np.ndarray | None = None
+    arrival_ns: int = 0
+
+    def camera_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(xy (3, 2), visible (3,))`` with NaN for the markers not measured."""
+        xy = np.full((3, 2), np.nan)
+        visible = np.zeros(3, dtype=bool)
+        for j, p in self.markers.items():
+            xy[j] = p
+            visible[j] = True
+        return xy, visible
+
+
+class MeasurementAssembler:
+    """
+    :param dt_ns: the sample period [ns].
+    :param every: sensor -> decimation of its rate (``{'camera': 1, 'laser': 1}`` at 20 Hz each).
+    :param max_wait_ns: longest wait for the rest of a set [ns].
+    :param future_skew_ns: largest accepted lead of a stamp over the clock [ns].
+    """
+
+    def __init__(self, dt_ns: int, every: dict, max_wait_ns: int, future_skew_ns: int) -> None:
+        self.dt_ns = int(dt_ns)
+        self.every = dict(every)
+        self.max_wait_ns = int(max_wait_ns)
+        self.future_skew_ns = int(future_skew_ns)
+        self.pending: dict[int, MeasurementSet] = {}
+        self.last_released_ns = -1
+        self.first_ns = {'camera': None, 'laser': None}
+        self.watermark = {'camera': -1, 'laser': -1}
+        self.expected_markers = {0, 1, 2}
+
+    def _check(self, t_ns: int, now_ns: int, what: str) -> None:
+        if t_ns <= self.last_released_ns:
+            raise PartRejected(f'{what}: stamp {t_ns} ns is not after the last fused stamp '
+                               f'{self.last_released_ns} ns (out of order or duplicate)')
+        if now_ns > 0 and t_ns - now_ns > self.future_skew_ns:
+            raise PartRejected(f'{what}: stamp {t_ns} ns is {(t_ns - now_ns) * 1e-9:.3f} s in the '
+                               f'future (more than {self.future_skew_ns * 1e-9} s)')
+
+    def _slot(self, t_ns: int, now_ns: int) -> MeasurementSet:
+        s = self.pending.get(t_ns)
+        if s is None:
+            s = self.pending[t_ns] = MeasurementSet(t_ns=t_ns, arrival_ns=now_ns)
+        return s
+
+    def _seen(self, sensor: str, t_ns: int) -> None:
+        if self.first_ns[sensor] is None:
+            self.first_ns[sensor] = t_ns
+        self.watermark[sensor] = max(self.watermark[sensor], t_ns)
+
+    def add_marker(self, j: int, t_ns: int, xy, now_ns: int) -> None:
+        """Add marker ``j``'s image ``(x, y)`` [m] at ``t_ns``; raises :class:`PartRejected`."""
+        what = f'camera/led{j + 1}'
+        self._check(t_ns, now_ns, what)
+        slot = self._slot(t_ns, now_ns)
+        if j in slot.markers:
+            raise PartRejected(f'{what}: duplicate stamp {t_ns} ns')
+        slot.markers[j] = (float(xy[0]), float(xy[1]))
+        self._seen('camera', t_ns)
+
+    def add_laser(self, t_ns: int, v, now_ns: int) -> None:
+        """Add the laser vector ``v`` [m] at ``t_ns``; raises :class:`PartRejected`."""
+        self._check(t_ns, now_ns, 'laser/reflector')
+        slot = self._slot(t_ns, now_ns)
+        if slot.laser is not None:
+            raise PartRejected(f'laser/reflector: duplicate stamp {t_ns} ns')
+        slot.laser = np.asarray(v, dtype=float)
+        self._seen('laser', t_ns)
+
+    def _expected(self, sensor: str, t_ns: int) -> bool:
+        first = self.first_ns[sensor]
+        if first is None:
+            return True
+        return ((t_ns - first) // self.dt_ns) % self.every[sensor] == 0
+
+    def _complete(self, s: MeasurementSet, now_ns: int) -> bool:
+        if now_ns - s.arrival_ns > self.max_wait_ns:
+            return True
+        t = s.t_ns
+        cam = (not self._expected('camera', t) or self.watermark['camera'] > t
+               or self.expected_markers <= set(s.markers))
+        las = not self._expected('laser', t) or self.watermark['laser'] > t or s.laser is not None
+        return cam and las
+
+    def release(self, now_ns: int, flush: bool = False) -> list[MeasurementSet]:
+        """The complete sets, oldest first (``flush``: every pending set)."""
+        out = []
+        while self.pending:
+            t = min(self.pending)
+            s = self.pending[t]
+            if not (flush or self._complete(s, now_ns)):
+                break
+            del self.pending[t]
+            self.last_released_ns = t
+            if s.markers:
+                self.expected_markers = set(s.markers)
+            out.append(s)
+        return out

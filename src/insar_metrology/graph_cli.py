@@ -1,0 +1,315 @@
+"""
+``insar-metrology run``: the whole node graph in one process, one executor.
+
+    insar-metrology run --config FILE --duration S [--realtime] [--bag DIR] [--seed K] [--json]
+
+The four nodes (and the recorder with ``--bag``) spin in one ``SingleThreadedExecutor`` with a
+monitor node that collects the truth, the estimates and the diagnostics.  At the end it prints
+the metrics of ``simulate`` (estimate against truth, one run), message counts, drops, wall time
+and the real-time factor.  SIGINT/SIGTERM stop it cleanly (exit 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .core.configtools import ConfigError
+
+
+@dataclass
+class GraphRun:
+    """What a graph run produced (for the summary and the tests)."""
+
+    cfg: object
+    stamps_ns: list = field(default_factory=list)
+    truth: dict = field(default_factory=dict)          # stamp -> (m, M)
+    estimates: dict = field(default_factory=dict)      # stamp -> (m, M, cov6)
+    nis: dict = field(default_factory=dict)            # stamp -> (nis sum, dof sum)
+    counts: dict = field(default_factory=dict)
+    drops: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+    interrupted: bool = False
+    diagnostics: dict = field(default_factory=dict)
+    latencies_ns: list = field(default_factory=list)
+    bag: str | None = None
+    recording: object = None
+
+
+def graph_args(config: str, seed: int | None, duration: float | None, realtime: bool,
+               extra: list[str] | None = None) -> list[str]:
+    """The ``--ros-args`` of every node of a run (parameters file plus overrides)."""
+    args = ['--ros-args', '--params-file', str(config)]
+    if seed is not None:
+        args += ['-p', f'simulation.seed:={int(seed)}']
+    if duration is not None:
+        args += ['-p', f'simulation.duration_s:={float(duration)}']
+    if realtime:
+        args += ['-p', 'graph.clock:=realtime']
+    else:
+        args += ['-p', 'graph.clock:=accelerated', '-p', 'use_sim_time:=true']
+    return args + list(extra or [])
+
+
+def run_graph(config: str, *, seed: int | None = None, duration: float | None = None,
+              realtime: bool = False, bag: str | None = None, progress=None,
+              stop: threading.Event | None = None, extra_args: list[str] | None = None,
+              max_inflight_steps: int = 4, timeout_s: float | None = None,
+              executor_kind: str = 'single') -> GraphRun:
+    """
+    Run the graph until the estimator has fused the last step (or ``stop`` is set).
+
+    :param max_inflight_steps: accelerated flow control (``graph.max_inflight_steps``).
+    """
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from .core.config import load_scenario
+    from .nodes.camera import CameraNode
+    from .nodes.common import TOPICS, check_security, reliable_qos
+    from .nodes.convert import msg_to_baseline, msg_to_pose, stamp_ns
+    from .nodes.estimator import EstimatorNode
+    from .nodes.laser_rangefinder import LaserRangefinderNode
+    from .nodes.mast_dynamics import MastDynamicsNode
+
+    check_security()
+    cfg = load_scenario(config)                      # validate the file with file/key messages
+    extra = list(extra_args or [])
+    if not realtime and max_inflight_steps:
+        extra += ['-p', f'graph.max_inflight_steps:={int(max_inflight_steps)}']
+    args = graph_args(config, seed, duration, realtime, extra)
+    context = rclpy.Context()
+    rclpy.init(args=args, context=context, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    nodes = []
+    run = GraphRun(cfg=None)
+    if executor_kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        executor = EventsExecutor(context=context)
+    else:
+        executor = SingleThreadedExecutor(context=context)
+    try:
+        mast = MastDynamicsNode(context=context)
+        run.cfg = mast.cfg
+        nodes = [mast, CameraNode(context=context), LaserRangefinderNode(context=context),
+                 EstimatorNode(context=context)]
+        estimator = nodes[3]
+        monitor = Node('run_monitor', context=context, parameter_overrides=[])
+        qos = reliable_qos(run.cfg.graph.qos_depth)
+
+        def on_truth(msg):
+            t, m, M = msg_to_pose(msg)
+            run.truth[t] = (m, M)
+
+        def on_estimate(msg):
+            t, m, M, C = msg_to_baseline(msg)
+            run.estimates[t] = (m, M, C)
+
+        def on_diag(msg):
+            for st in msg.status:
+                run.diagnostics = {kv.key: kv.value for kv in st.values}
+
+        monitor.create_subscription(PoseStamped, TOPICS['truth_pose'], on_truth, qos)
+        monitor.create_subscription(PoseWithCovarianceStamped, TOPICS['baseline'], on_estimate, qos)
+        monitor.create_subscription(DiagnosticArray, TOPICS['diagnostics'], on_diag, qos)
+        nodes.append(monitor)
+        recorder = None
+        if bag:
+            from .bag import RecorderConfig
+            from .nodes.recorder import RecorderNode
+            from .nodes.topics import contract_topics
+            recorder = RecorderNode(RecorderConfig(output=str(bag), topics=tuple(contract_topics())),
+                                    context=context, node_name='recorder')
+            nodes.append(recorder)
+            run.bag = str(bag)
+        for n in nodes:
+            executor.add_node(n)
+        last_ns = mast.t0_ns + mast.steps * mast.dt_ns
+        t_wall = time.perf_counter()
+        next_progress = t_wall
+        deadline = None if timeout_s is None else t_wall + timeout_s
+        while context.ok():
+            executor.spin_once(timeout_sec=0.05)
+            if stop is not None and stop.is_set():
+                run.interrupted = True
+                break
+            if mast.done and estimator.last_fused_ns >= last_ns:
+                break
+            now = time.perf_counter()
+            if progress is not None and now >= next_progress:
+                progress(mast.k, mast.steps, now - t_wall)
+                next_progress = now + 0.5
+            if deadline is not None and now > deadline:
+                raise TimeoutError(f'graph run did not finish within {timeout_s} s '
+                                   f'(step {mast.k}/{mast.steps}, fused {estimator.last_fused_ns})')
+        # let the last estimate and diagnostics reach the monitor
+        t_end = time.perf_counter() + 0.3
+        while time.perf_counter() < t_end and context.ok() and len(run.estimates) < estimator.published:
+            executor.spin_once(timeout_sec=0.02)
+        run.wall_s = time.perf_counter() - t_wall
+        run.sim_s = mast.k * mast.dt_ns * 1e-9
+        if progress is not None:
+            progress(mast.k, mast.steps, run.wall_s)
+        cam, las = nodes[1], nodes[2]
+        run.counts = {'truth/outboard_pose': mast.published, 'camera/led*': cam.published,
+                      'laser/reflector': las.published, 'baseline': estimator.published,
+                      'received_truth': len(run.truth), 'received_baseline': len(run.estimates)}
+        run.drops = {'truth/outboard_pose': mast.published - len(run.truth) if not run.interrupted else 0,
+                     'baseline': estimator.published - len(run.estimates) if not run.interrupted else 0,
+                     'estimator_invalid_camera': estimator.invalid['camera'],
+                     'estimator_invalid_laser': estimator.invalid['laser'],
+                     'estimator_late': estimator.late}
+        run.latencies_ns = list(estimator.latencies_ns)
+        run.nis = {t: (v, d) for t, v, d in estimator.nis_history}
+        if recorder is not None:
+            recorder.drain(executor)
+            run.recording = recorder.close()
+            run.drops['recorder'] = getattr(run.recording, 'dropped', 0)
+    finally:
+        for n in nodes:
+            try:
+                n.destroy_node()
+            except Exception:  # noqa: BLE001
+                pass
+        executor.shutdown(timeout_sec=1.0)
+        rclpy.try_shutdown(context=context)
+    return run
+
+
+def graph_metrics(run: GraphRun) -> dict:
+    """The ``simulate`` metrics of one graph run (estimate against truth, settled part)."""
+    from scipy import stats
+
+    from .core.estimator import FilterModel, length_angle, length_angle_gradients
+    from .core.simulation import ARCSEC
+    from .core.frames import rotvec_from_dcm
+
+    cfg = run.cfg
+    fm = FilterModel.from_config(cfg)
+    stamps = sorted(t for t in run.estimates if t in run.truth)
+    if not stamps:
+        return {'error': 'no estimate could be aligned with the truth'}
+    t0 = min(run.truth) - int(round(cfg.simulation.dt_s * 1e9))
+    ts = np.array([(t - t0) * 1e-9 for t in stamps])
+    settled = ts >= cfg.simulation.settle_s
+    if not settled.any():
+        settled = np.ones_like(ts, dtype=bool)
+    m_est = np.array([run.estimates[t][0] for t in stamps])
+    m_true = np.array([run.truth[t][0] for t in stamps])
+    L_e, J_e = length_angle(m_est)
+    L_t, J_t = length_angle(m_true)
+    dL, dJ = (L_e - L_t)[settled], (J_e - J_t)[settled]
+    # NEES of the published 6-dof pose error with the published covariance (ICS axes)
+    nees = []
+    for t in stamps:
+        m, M, C = run.estimates[t]
+        mt, Mt = run.truth[t]
+        rot = rotvec_from_dcm(M.T @ Mt)            # OCS turn estimate -> truth, in ICS axes
+        e = np.concatenate([m - mt, -rot])
+        nees.append(kalman_nees(e, C))
+    nees = np.array(nees)
+    lo, hi = stats.chi2.ppf(0.025, 6), stats.chi2.ppf(0.975, 6)
+    nis_pairs = [run.nis[t] for t in stamps if t in run.nis and run.nis[t][1] > 0]
+    nis_in = [stats.chi2.ppf(0.025, d) <= v <= stats.chi2.ppf(0.975, d) for v, d in nis_pairs]
+    C_L, C_J = length_angle_gradients(fm.geom.m)
+    var_L = np.mean([C_L @ run.estimates[t][2][:3, :3] @ C_L for t in np.array(stamps)[settled]])
+    var_J = np.mean([C_J @ run.estimates[t][2][:3, :3] @ C_J for t in np.array(stamps)[settled]])
+    rms = lambda a: float(np.sqrt(np.mean(a ** 2)))  # noqa: E731
+    return {
+        'scenario': cfg.name, 'measurement_model': cfg.simulation.measurement_model,
+        'filter': cfg.filter.kind,
+        'length_rmse_mm': rms(dL) * 1e3, 'pointing_rmse_arcsec': rms(dJ) / ARCSEC,
+        'nees_fraction_in_band': float(np.mean((nees >= lo) & (nees <= hi))),
+        'nis_fraction_in_band': float(np.mean(nis_in)) if nis_in else float('nan'),
+        'nees_mean_6dof': float(nees.mean()),
+        # one run: the bound is the filter's own covariance (the Riccati covariance for the
+        # linear model); see simulate for the Monte Carlo PCRLB
+        'crlb_ratio_length': rms(dL) / float(np.sqrt(var_L)),
+        'crlb_ratio_pointing': rms(dJ) / float(np.sqrt(var_J)),
+        'runs': 1, 'steps': len(stamps), 'settled_from_s': cfg.simulation.settle_s,
+        'seed': cfg.simulation.seed,
+    }
+
+
+def kalman_nees(e, C):
+    from .core.kalman import nees
+    return nees(e, C)
+
+
+def _run(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    tty = sys.stderr.isatty()
+
+    def progress(k, K, wall):
+        if args.json and not tty:
+            return
+        sim = k * run_dt
+        rtf = sim / wall if wall > 0 else 0.0
+        print(f'\r[run] step {k}/{K}  sim {sim:7.2f} s  wall {wall:6.2f} s  x{rtf:7.1f}', end='',
+              file=sys.stderr, flush=True)
+
+    from .core.config import load_scenario
+    run_dt = load_scenario(args.config).simulation.dt_s
+    try:
+        run = run_graph(args.config, seed=args.seed, duration=args.duration, realtime=args.realtime,
+                        bag=args.bag, progress=progress, stop=stop)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    print('', file=sys.stderr)
+    m = graph_metrics(run)
+    m.update({'messages': run.counts, 'drops': run.drops, 'wall_s': run.wall_s, 'sim_s': run.sim_s,
+              'real_time_factor': run.sim_s / run.wall_s if run.wall_s > 0 else 0.0,
+              'interrupted': run.interrupted, 'clock': 'realtime' if args.realtime else 'accelerated',
+              'final_state': run.diagnostics.get('state')})
+    if run.latencies_ns:
+        lat = np.array(run.latencies_ns) * 1e-6
+        m['latency_ms_p50'] = float(np.percentile(lat, 50))
+        m['latency_ms_p99'] = float(np.percentile(lat, 99))
+    if run.bag:
+        m['bag'] = run.bag
+    if args.json:
+        print(json.dumps(m, indent=2))
+        return 0
+    print(f"run {m['scenario']} ({m['measurement_model']} model, {m['filter']}), seed {m['seed']}, "
+          f"{m['clock']} clock{' (interrupted)' if run.interrupted else ''}")
+    if 'error' in m:
+        print(f"  {m['error']}")
+    else:
+        print(f"  length RMSE        {m['length_rmse_mm']:.4f} mm")
+        print(f"  pointing RMSE      {m['pointing_rmse_arcsec']:.4f} arcsec")
+        print(f"  NEES (6 dof) in band {m['nees_fraction_in_band']:.3f} of {m['steps']} estimates; "
+              f"NIS in band {m['nis_fraction_in_band']:.3f}")
+    print(f"  messages           {', '.join(f'{k} {v}' for k, v in run.counts.items())}")
+    print(f"  drops              {', '.join(f'{k} {v}' for k, v in run.drops.items())}")
+    print(f"  wall {run.wall_s:.2f} s for {run.sim_s:.2f} s simulated: real-time factor "
+          f"{m['real_time_factor']:.1f}")
+    if 'latency_ms_p50' in m:
+        print(f"  latency stamp -> estimate: p50 {m['latency_ms_p50']:.3f} ms, p99 {m['latency_ms_p99']:.3f} ms")
+    return 0
+
+
+def add_graph_commands(subparsers) -> None:
+    p = subparsers.add_parser('run', help='the whole ROS 2 graph in one process')
+    p.add_argument('--config', required=True, help='scenario / parameters file (config/*.yaml)')
+    p.add_argument('--duration', type=float, help='simulated time [s]')
+    p.add_argument('--realtime', action='store_true', help='wall-clock timers instead of sim time')
+    p.add_argument('--bag', metavar='DIR', help='record the contract topics to this rosbag2 directory')
+    p.add_argument('--seed', type=int)
+    p.add_argument('--json', action='store_true')
+    p.set_defaults(func=_run)

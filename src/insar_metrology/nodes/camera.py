@@ -1,0 +1,42 @@
+"""
+``camera``: the target tracker imaging the three LED markers (paper A eq. 12).
+
+Publishes ``camera/led1``, ``camera/led2``, ``camera/led3`` (``PointStamped``, frame ``att``):
+the image point of each marker on the focal plane in ATT axes, ``(x_j, -f, y_j)`` [m], stamped
+with the acquisition time.  A marker outside the field of view is not published (a missing
+measurement).  Randomness: the ``camera`` stream of ``simulation.seed``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from geometry_msgs.msg import PointStamped
+
+from .common import LED_TOPICS, run_node
+from .convert import FRAME_ATT, point_msg
+from .sensor_base import SensorNode
+
+__all__ = ['CameraNode', 'main']
+
+
+class CameraNode(SensorNode):
+    sensor = 'camera'
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('camera', **kwargs)
+        self.pubs = [self.create_publisher(PointStamped, t, self.qos) for t in LED_TOPICS]
+        self.f = self.cfg.camera.focal_length_m
+
+    def publish_measurement(self, t_ns: int, z: np.ndarray, mask: np.ndarray) -> None:
+        for j, pub in enumerate(self.pubs):
+            if mask[2 * j]:
+                pub.publish(point_msg((z[2 * j], -self.f, z[2 * j + 1]), t_ns, FRAME_ATT))
+                self.published += 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(CameraNode, 'camera', argv)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

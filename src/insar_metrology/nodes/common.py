@@ -1,0 +1,100 @@
+"""
+What every node shares: QoS, topic names, the security check and ``main()``.
+
+``main()`` follows the Jazzy demos (try spin / except (KeyboardInterrupt,
+ExternalShutdownException) / finally destroy_node(); rclpy.try_shutdown()), with one change:
+SIGINT and SIGTERM both set a stop flag that the spin loop checks every 0.1 s, so either signal
+ends the node cleanly with exit code 0 (rclpy's own SIGTERM handling makes ``spin`` raise
+``RCLError`` in Jazzy).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+from typing import Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..core.configtools import ConfigError
+
+__all__ = ['TOPICS', 'LED_TOPICS', 'reliable_qos', 'check_security', 'SecurityError', 'run_node']
+
+# Relative topic names (a second mast runs under another namespace: /left, /right).
+TOPICS = {
+    'truth_pose': 'truth/outboard_pose',
+    'led': 'camera/led{}',
+    'laser': 'laser/reflector',
+    'baseline': 'baseline',
+    'diagnostics': 'diagnostics',
+}
+LED_TOPICS = tuple(TOPICS['led'].format(j) for j in (1, 2, 3))
+
+
+def reliable_qos(depth: int) -> QoSProfile:
+    """Reliable, volatile, keep-last ``depth``: every stream of the graph."""
+    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
+                      history=HistoryPolicy.KEEP_LAST, depth=depth)
+
+
+class SecurityError(RuntimeError):
+    """Security was requested but cannot be enforced here."""
+
+
+def check_security(environ=os.environ) -> None:
+    """
+    Refuse to run unsecured when security is asked for: the pip Fast DDS here is built without
+    DDS-Security, so ``ROS_SECURITY_ENABLE=true`` cannot be honoured.
+    """
+    if environ.get('ROS_SECURITY_ENABLE', '').strip().lower() == 'true':
+        raise SecurityError(
+            'ROS_SECURITY_ENABLE=true, but this ROS 2 installation (Fast DDS from the PyPI wheels) '
+            'is built without DDS-Security: SROS2 cannot be enforced. Refusing to start '
+            'unsecured. Use a ROS 2 build with DDS-Security (see README, "Security"), or unset '
+            'ROS_SECURITY_ENABLE to run without security.')
+
+
+def run_node(make_node: Callable[[], Node], name: str, argv: list[str] | None = None) -> int:
+    """
+    Run one node until SIGINT/SIGTERM; exit 0, or 2 if its parameters are invalid (the message
+    names the parameter), or 3 if security is requested.
+    """
+    try:
+        check_security()
+    except SecurityError as err:
+        print(f'{name}: error: {err}', file=sys.stderr)
+        return 3
+    args = sys.argv if argv is None else argv
+    rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    stop = threading.Event()
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    node = None
+    try:
+        try:
+            node = make_node()
+        except ConfigError as err:
+            print(f'{name}: error: {err}', file=sys.stderr)
+            return 2
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            while not stop.is_set() and rclpy.ok():
+                executor.spin_once(timeout_sec=0.1)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)

@@ -1,0 +1,38 @@
+"""
+``laser_rangefinder``: the EDM ranging to the corner cube (paper A eq. 6).
+
+Publishes ``laser/reflector`` (``PointStamped``, frame ``edm``: EDM origin, axes parallel to ATT):
+the vector ``v`` from the emitter to the corner cube [m], stamped with the acquisition time.
+Randomness: the ``laser`` stream of ``simulation.seed``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from geometry_msgs.msg import PointStamped
+
+from .common import TOPICS, run_node
+from .convert import FRAME_EDM, point_msg
+from .sensor_base import SensorNode
+
+__all__ = ['LaserRangefinderNode', 'main']
+
+
+class LaserRangefinderNode(SensorNode):
+    sensor = 'laser'
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('laser_rangefinder', **kwargs)
+        self.pub = self.create_publisher(PointStamped, TOPICS['laser'], self.qos)
+
+    def publish_measurement(self, t_ns: int, z: np.ndarray, mask: np.ndarray) -> None:
+        self.pub.publish(point_msg(z, t_ns, FRAME_EDM))
+        self.published += 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(LaserRangefinderNode, 'laser_rangefinder', argv)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,100 @@
+"""
+``mast_dynamics``: the true mast (paper A eqs 7-11) and the outboard antenna pose.
+
+Publishes ``truth/outboard_pose`` (``PoseStamped``, frame ``ics``) every ``simulation.dt_s`` of
+simulated time.  With ``graph.clock: accelerated`` it also drives ``/clock`` (every node then
+runs on sim time, ``use_sim_time: true``) and steps as fast as the graph follows
+(``graph.max_inflight_steps`` > 0: it waits until the estimator's output is at most that many
+steps behind); with ``realtime`` it steps on a wall timer.  It stops publishing after
+``simulation.duration_s``.  Randomness: the ``truth`` stream of ``simulation.seed``.
+"""
+
+from __future__ import annotations
+
+from geometry_msgs.msg import PoseWithCovarianceStamped, PoseStamped
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from ..core.estimator import initial_covariance
+from ..core.frames import dcm_from_rotvec
+from ..core.geometry import Geometry
+from ..core.mast import MastModel
+from ..core.truth import MastTruth, stream
+from .common import TOPICS, reliable_qos, run_node
+from .convert import pose_to_msg, stamp_ns, time_msg
+from .params import declare_scenario
+
+__all__ = ['MastDynamicsNode', 'main']
+
+
+class MastDynamicsNode(Node):
+    """The truth of one mast; see the module docstring."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('mast_dynamics', **kwargs)
+        cfg = self.cfg = declare_scenario(self)
+        self.geom = Geometry.from_config(cfg.geometry)
+        mast = MastModel.from_config(cfg.mast, cfg.simulation.dt_s, self.geom.m, self.geom.M)
+        self.truth = MastTruth(cfg, mast)
+        self.T = mast.T
+        self.rng = stream(cfg.simulation.seed, 'truth')
+        self.X = self.truth.initial(self.rng, 1, initial_covariance(cfg))
+        self.k = 0
+        self.steps = int(round(cfg.simulation.duration_s / cfg.simulation.dt_s))
+        self.dt_ns = int(round(cfg.simulation.dt_s * 1e9))
+        self.accelerated = cfg.graph.clock == 'accelerated'
+        self.published = 0
+        self.done = False
+        qos = reliable_qos(cfg.graph.qos_depth)
+        self.pub = self.create_publisher(PoseStamped, TOPICS['truth_pose'], qos)
+        self.estimate_stamp_ns = -1
+        if self.accelerated:
+            self.t0_ns = 0
+            self.clock_pub = self.create_publisher(ClockMsg, '/clock', 10)
+            self.clock_pub.publish(ClockMsg(clock=time_msg(0)))
+            if cfg.graph.max_inflight_steps > 0:
+                self.create_subscription(PoseWithCovarianceStamped, TOPICS['baseline'],
+                                         self._on_estimate, qos)
+            period = (cfg.simulation.dt_s / cfg.graph.accel_max_factor
+                      if cfg.graph.accel_max_factor > 0 else 1e-4)
+            # a steady (wall) clock: this node is the one that advances sim time
+            self.timer = self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        else:
+            self.t0_ns = self.get_clock().now().nanoseconds
+            self.timer = self.create_timer(cfg.simulation.dt_s, self._tick)
+        self.get_logger().info(
+            f'scenario {cfg.name}: {self.steps} steps of {cfg.simulation.dt_s} s, clock '
+            f'{cfg.graph.clock}, seed {cfg.simulation.seed}')
+
+    def _on_estimate(self, msg: PoseWithCovarianceStamped) -> None:
+        self.estimate_stamp_ns = max(self.estimate_stamp_ns, stamp_ns(msg.header.stamp))
+
+    def _tick(self) -> None:
+        if self.k >= self.steps:
+            if not self.done:
+                self.done = True
+                self.get_logger().info(f'finished: {self.published} poses published')
+            return
+        if self.accelerated and self.cfg.graph.max_inflight_steps > 0 and self.k > 0:
+            behind = (self.t0_ns + self.k * self.dt_ns - self.estimate_stamp_ns) // self.dt_ns
+            if behind > self.cfg.graph.max_inflight_steps:
+                return
+        self.k += 1
+        self.X = self.truth.step(self.X, self.k, self.rng)
+        e = self.X[0] @ self.T.T                            # [dm; mu] = T X (eq. 8)
+        m = self.geom.m + e[:3]
+        M = dcm_from_rotvec(e[3:]) @ self.geom.M
+        t_ns = self.t0_ns + self.k * self.dt_ns
+        if self.accelerated:
+            self.clock_pub.publish(ClockMsg(clock=time_msg(t_ns)))
+        self.pub.publish(pose_to_msg(m, M, t_ns))
+        self.published += 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(MastDynamicsNode, 'mast_dynamics', argv)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

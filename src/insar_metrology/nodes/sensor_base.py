@@ -1,0 +1,58 @@
+"""
+Shared glue of the simulated sensors: sample the true outboard pose at the sensor's rate and
+publish what the sensor measures (:class:`insar_metrology.core.truth.SensorTruth`).
+
+A real driver replaces a simulated sensor by publishing the same topic with the same frame and
+units (``msgs_spec/topics.md``); the estimator never sees the truth.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped
+from rclpy.node import Node
+
+from ..core.geometry import Geometry
+from ..core.truth import SensorTruth, draw_structural, pose_error, stream
+from .common import TOPICS, reliable_qos
+from .convert import MeasurementError, msg_to_pose
+from .params import declare_scenario
+
+
+class SensorNode(Node):
+    """Base of ``camera`` and ``laser_rangefinder``: ``sensor`` is 'camera' or 'laser'."""
+
+    sensor = ''
+
+    def __init__(self, name: str, **kwargs) -> None:
+        super().__init__(name, **kwargs)
+        cfg = self.cfg = declare_scenario(self)
+        geom = Geometry.from_config(cfg.geometry)
+        # the structural errors are the same draw in both sensors (their own stream)
+        self.truth = SensorTruth(cfg, draw_structural(cfg, geom, stream(cfg.simulation.seed, 'structural'), 1))
+        self.rng = stream(cfg.simulation.seed, self.sensor)
+        rate = cfg.camera.rate_hz if self.sensor == 'camera' else cfg.laser.rate_hz
+        self.every = max(1, int(round(1.0 / (rate * cfg.simulation.dt_s))))
+        self.received = 0
+        self.published = 0
+        self.rejected = 0
+        self.qos = reliable_qos(cfg.graph.qos_depth)
+        self.create_subscription(PoseStamped, TOPICS['truth_pose'], self._on_pose, self.qos)
+
+    def _on_pose(self, msg: PoseStamped) -> None:
+        try:
+            t_ns, m, M = msg_to_pose(msg, 'truth pose')
+        except MeasurementError as err:
+            self.rejected += 1
+            self.get_logger().warning(f'rejected truth pose: {err}')
+            return
+        self.received += 1
+        if self.received % self.every:
+            return
+        e = pose_error(m[None], M[None], self.truth.geom)
+        view = self.truth.view(m[None], M[None]) if self.truth.exact else None
+        z, mask = self.truth.measure(self.sensor, e, view, self.rng)
+        self.publish_measurement(t_ns, z[0], mask[0])
+
+    def publish_measurement(self, t_ns: int, z: np.ndarray, mask: np.ndarray) -> None:
+        raise NotImplementedError
