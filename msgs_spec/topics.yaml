@@ -85,10 +85,12 @@ topics:
   - name: /clock
     type: rosgraph_msgs/msg/Clock
     publisher: mast_dynamics
-    subscribers: [camera, laser_rangefinder, estimator]
+    subscribers: [estimator]
     frame_id: ''
     units: {clock: s}
     rate: simulation.dt_s, accelerated clock only
     qos: {reliability: reliable, durability: volatile, history: keep_last, depth: 10}
     clock: accelerated
-    description: Simulated time, driven by mast_dynamics when graph.clock is accelerated.
+    description: >-
+      Simulated time, driven by mast_dynamics when graph.clock is accelerated. Only the estimator
+      needs it (use_sim_time: true); the sensors stamp their data with the truth's stamp.

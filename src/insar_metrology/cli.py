@@ -130,7 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument('--json', action='store_true')
     b.set_defaults(func=_bench_filter)
 
-    for mod, fn, target in (('budget.cli', 'add_budget_commands', sub),
+    for mod, fn, target in (('bench_graph', 'add_bench_graph', bsub),
+                            ('budget.cli', 'add_budget_commands', sub),
                             ('budget.cli', 'add_bench_budget', sub),
                             ('bag.cli', 'add_bag_commands', sub),
                             ('graph_cli', 'add_graph_commands', sub),

@@ -46,16 +46,17 @@ class GraphRun:
 
 def graph_args(config: str, seed: int | None, duration: float | None, realtime: bool,
                extra: list[str] | None = None) -> list[str]:
-    """The ``--ros-args`` of every node of a run (parameters file plus overrides)."""
+    """
+    The ``--ros-args`` of every node of a run (parameters file plus overrides).  With the
+    accelerated clock the estimator runs on sim time (``use_sim_time``, set by :func:`run_graph`);
+    the sensors are event-driven (they stamp with the truth's stamp) and need no clock.
+    """
     args = ['--ros-args', '--params-file', str(config)]
     if seed is not None:
         args += ['-p', f'simulation.seed:={int(seed)}']
     if duration is not None:
         args += ['-p', f'simulation.duration_s:={float(duration)}']
-    if realtime:
-        args += ['-p', 'graph.clock:=realtime']
-    else:
-        args += ['-p', 'graph.clock:=accelerated', '-p', 'use_sim_time:=true']
+    args += ['-p', f"graph.clock:={'realtime' if realtime else 'accelerated'}"]
     return args + list(extra or [])
 
 
@@ -71,14 +72,13 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
     """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
+    from rclpy.parameter import Parameter
 
     from .core.config import load_scenario
     from .nodes.camera import CameraNode
     from .nodes.common import TOPICS, check_security, reliable_qos
-    from .nodes.convert import msg_to_baseline, msg_to_pose, stamp_ns
     from .nodes.estimator import EstimatorNode
     from .nodes.laser_rangefinder import LaserRangefinderNode
     from .nodes.mast_dynamics import MastDynamicsNode
@@ -101,26 +101,17 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
     try:
         mast = MastDynamicsNode(context=context)
         run.cfg = mast.cfg
+        sim_time = [] if realtime else [Parameter('use_sim_time', Parameter.Type.BOOL, True)]
         nodes = [mast, CameraNode(context=context), LaserRangefinderNode(context=context),
-                 EstimatorNode(context=context)]
+                 EstimatorNode(context=context, parameter_overrides=sim_time)]
         estimator = nodes[3]
         monitor = Node('run_monitor', context=context, parameter_overrides=[])
         qos = reliable_qos(run.cfg.graph.qos_depth)
-
-        def on_truth(msg):
-            t, m, M = msg_to_pose(msg)
-            run.truth[t] = (m, M)
-
-        def on_estimate(msg):
-            t, m, M, C = msg_to_baseline(msg)
-            run.estimates[t] = (m, M, C)
 
         def on_diag(msg):
             for st in msg.status:
                 run.diagnostics = {kv.key: kv.value for kv in st.values}
 
-        monitor.create_subscription(PoseStamped, TOPICS['truth_pose'], on_truth, qos)
-        monitor.create_subscription(PoseWithCovarianceStamped, TOPICS['baseline'], on_estimate, qos)
         monitor.create_subscription(DiagnosticArray, TOPICS['diagnostics'], on_diag, qos)
         nodes.append(monitor)
         recorder = None
@@ -129,12 +120,13 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
             from .nodes.recorder import RecorderNode
             from .nodes.topics import contract_topics
             recorder = RecorderNode(RecorderConfig(output=str(bag), topics=tuple(contract_topics())),
-                                    context=context, node_name='recorder')
+                                    context=context, node_name='recorder',
+                                    custom_data=scenario_custom_data(estimator.cfg))
             nodes.append(recorder)
             run.bag = str(bag)
         for n in nodes:
             executor.add_node(n)
-        last_ns = mast.t0_ns + mast.steps * mast.dt_ns
+        last_ns = None
         t_wall = time.perf_counter()
         next_progress = t_wall
         deadline = None if timeout_s is None else t_wall + timeout_s
@@ -143,7 +135,9 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
             if stop is not None and stop.is_set():
                 run.interrupted = True
                 break
-            if mast.done and estimator.last_fused_ns >= last_ns:
+            if last_ns is None and mast.t0_ns is not None:
+                last_ns = mast.t0_ns + mast.steps * mast.dt_ns
+            if mast.done and last_ns is not None and estimator.last_fused_ns >= last_ns:
                 break
             now = time.perf_counter()
             if progress is not None and now >= next_progress:
@@ -154,21 +148,27 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
                                    f'(step {mast.k}/{mast.steps}, fused {estimator.last_fused_ns})')
         # let the last estimate and diagnostics reach the monitor
         t_end = time.perf_counter() + 0.3
-        while time.perf_counter() < t_end and context.ok() and len(run.estimates) < estimator.published:
+        while time.perf_counter() < t_end and context.ok() and mast.received_estimates < estimator.published:
             executor.spin_once(timeout_sec=0.02)
         run.wall_s = time.perf_counter() - t_wall
         run.sim_s = mast.k * mast.dt_ns * 1e-9
         if progress is not None:
             progress(mast.k, mast.steps, run.wall_s)
         cam, las = nodes[1], nodes[2]
+        run.truth = {t: (m, M) for t, m, M in mast.history}
+        run.estimates = {t: (m, M, C) for t, m, M, C in estimator.output_history}
         run.counts = {'truth/outboard_pose': mast.published, 'camera/led*': cam.published,
-                      'laser/reflector': las.published, 'baseline': estimator.published,
-                      'received_truth': len(run.truth), 'received_baseline': len(run.estimates)}
-        run.drops = {'truth/outboard_pose': mast.published - len(run.truth) if not run.interrupted else 0,
-                     'baseline': estimator.published - len(run.estimates) if not run.interrupted else 0,
-                     'estimator_invalid_camera': estimator.invalid['camera'],
-                     'estimator_invalid_laser': estimator.invalid['laser'],
-                     'estimator_late': estimator.late}
+                      'laser/reflector': las.published, 'baseline': estimator.published}
+        # drops: published minus received, per topic and subscriber (0 when interrupted early)
+        run.drops = {} if run.interrupted else {
+            'truth/outboard_pose->camera': mast.published - cam.received - cam.rejected,
+            'truth/outboard_pose->laser_rangefinder': mast.published - las.received - las.rejected,
+            'camera/led*->estimator': cam.published - estimator.received['camera'],
+            'laser/reflector->estimator': las.published - estimator.received['laser'],
+            'baseline->mast_dynamics': (estimator.published - mast.received_estimates
+                                        if run.cfg.graph.max_inflight_steps else 0),
+        }
+        run.drops['estimator_invalid'] = estimator.invalid['camera'] + estimator.invalid['laser']
         run.latencies_ns = list(estimator.latencies_ns)
         run.nis = {t: (v, d) for t, v, d in estimator.nis_history}
         if recorder is not None:
@@ -184,6 +184,21 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
         executor.shutdown(timeout_sec=1.0)
         rclpy.try_shutdown(context=context)
     return run
+
+
+def scenario_custom_data(cfg) -> dict[str, str]:
+    """
+    The bag ``custom_data`` that makes a recording reproducible: ``insar_metrology.config`` (the
+    estimator's validated scenario, YAML of ``to_mapping(cfg)``), ``insar_metrology.seed`` and
+    ``insar_metrology.scenario``.  ``analyze`` and ``replay`` read them back.
+    """
+    import yaml
+
+    from .core.configtools import to_mapping
+
+    return {'insar_metrology.config': yaml.safe_dump(to_mapping(cfg), sort_keys=False),
+            'insar_metrology.seed': str(cfg.simulation.seed),
+            'insar_metrology.scenario': cfg.name}
 
 
 def graph_metrics(run: GraphRun) -> dict:

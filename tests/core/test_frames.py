@@ -84,3 +84,18 @@ def test_right_jacobian_by_finite_differences(rng):
         dC = (frames.dcm_from_rotvec(theta + e) - frames.dcm_from_rotvec(theta - e)) / (2 * h)
         # dC = -[J e_i x] C  =>  -dC C^T is skew with vector J e_i
         np.testing.assert_allclose(frames.unskew(-dC @ C.T), J[:, i], atol=1e-9)
+
+
+def test_single_rotation_fast_paths_match_scipy(rng):
+    for scale in (3.0, 1.0, 1e-3, 1e-5, 1e-9, 0.0):
+        theta = rng.normal(size=3) * scale
+        ref = Rotation.from_rotvec(theta).as_matrix()
+        np.testing.assert_allclose(frames.dcm_from_rotvec(theta), ref.T, atol=2e-16 * 4)
+        np.testing.assert_allclose(frames.dcm_from_rotvec(theta[None])[0], ref.T, atol=2e-16 * 4)
+        q = Rotation.from_rotvec(theta).as_quat()
+        np.testing.assert_allclose(frames.dcm_from_quat(q), ref, atol=1e-15)
+        back = frames.rotvec_from_dcm(ref.T[None])[0]            # angle in [0, pi]
+        assert np.linalg.norm(back) <= np.pi + 1e-12
+        np.testing.assert_allclose(frames.dcm_from_rotvec(back), ref.T, atol=1e-12)
+        if np.linalg.norm(theta) < np.pi:
+            np.testing.assert_allclose(back, theta, atol=1e-12)

@@ -115,6 +115,8 @@ def dcm_from_rotvec(theta: np.ndarray) -> np.ndarray:
     :return: DCM(s), shape (..., 3, 3).
     """
     theta = np.asarray(theta, dtype=float)
+    if theta.shape in ((3,), (1, 3)):                  # one rotation: plain floats (hot path)
+        return _dcm_from_rotvec_one(theta.reshape(3)).reshape(theta.shape[:-1] + (3, 3))
     t2 = np.einsum('...i,...i->...', theta, theta)
     t = np.sqrt(t2)
     small = t < 1e-4
@@ -125,6 +127,23 @@ def dcm_from_rotvec(theta: np.ndarray) -> np.ndarray:
                      (1.0 - np.cos(t)) / np.where(small, 1.0, t2))
     k = skew(theta)
     return np.eye(3) - s[..., None, None] * k + c[..., None, None] * (k @ k)
+
+
+def _dcm_from_rotvec_one(theta: np.ndarray) -> np.ndarray:
+    """:func:`dcm_from_rotvec` of one vector, same formulas in plain floats."""
+    a, b, c = theta.tolist()
+    t2 = a * a + b * b + c * c
+    if t2 < 1e-8:
+        s = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+        k = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+    else:
+        t = math.sqrt(t2)
+        s = math.sin(t) / t
+        k = (1.0 - math.cos(t)) / t2
+    # C = I - s [theta x] + k [theta x]^2, [theta x]^2 = theta theta^T - t2 I
+    return np.array([[1.0 + k * (a * a - t2), s * c + k * a * b, -s * b + k * a * c],
+                     [-s * c + k * a * b, 1.0 + k * (b * b - t2), s * a + k * b * c],
+                     [s * b + k * a * c, -s * a + k * b * c, 1.0 + k * (c * c - t2)]])
 
 
 def rotvec_from_dcm(dcm: np.ndarray) -> np.ndarray:
@@ -143,6 +162,16 @@ def rotvec_from_dcm(dcm: np.ndarray) -> np.ndarray:
 def rotvec_from_quat(q: np.ndarray) -> np.ndarray:
     """Rotation vector [rad] of the active rotation of quaternion ``q`` (x, y, z, w)."""
     q = np.asarray(q, dtype=float)
+    if q.shape == (4,):                                # one quaternion: plain floats (hot path)
+        x, y, z, w = q.tolist()
+        if w < 0.0:
+            x, y, z, w = -x, -y, -z, -w
+        sin_half = math.sqrt(x * x + y * y + z * z)
+        if sin_half < 1e-12:
+            scale = 2.0 / max(w, 1e-300)
+        else:
+            scale = 2.0 * math.atan2(sin_half, w) / sin_half
+        return np.array([x * scale, y * scale, z * scale])
     q = np.where(q[..., 3:4] < 0.0, -q, q)
     vec = q[..., :3]
     sin_half = np.linalg.norm(vec, axis=-1)
@@ -162,6 +191,13 @@ def dcm_from_quat(q: np.ndarray) -> np.ndarray:
     :return: matrix(es), shape (..., 3, 3).
     """
     q = np.asarray(q, dtype=float)
+    if q.shape == (4,):                                # one quaternion: plain floats (hot path)
+        x, y, z, w = q.tolist()
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        x, y, z, w = x / n, y / n, z / n, w / n
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     out = np.empty(q.shape[:-1] + (3, 3))

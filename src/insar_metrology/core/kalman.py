@@ -486,6 +486,8 @@ def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.nda
     :return: :class:`UpdateResult`.
     """
     x, P = np.asarray(x, dtype=float), np.asarray(P, dtype=float)
+    if mask is not None and np.all(mask):
+        mask = None
     z, H, R = _select_rows(z, H, R, mask)
     n, m = x.size, z.size
     if m == 0:                               # nothing measured: the prior stands

@@ -25,12 +25,13 @@ class CameraNode(SensorNode):
     def __init__(self, **kwargs) -> None:
         super().__init__('camera', **kwargs)
         self.pubs = [self.create_publisher(PointStamped, t, self.qos) for t in LED_TOPICS]
+        self._msg = PointStamped()
         self.f = self.cfg.camera.focal_length_m
 
     def publish_measurement(self, t_ns: int, z: np.ndarray, mask: np.ndarray) -> None:
         for j, pub in enumerate(self.pubs):
             if mask[2 * j]:
-                pub.publish(point_msg((z[2 * j], -self.f, z[2 * j + 1]), t_ns, FRAME_ATT))
+                pub.publish(point_msg((z[2 * j], -self.f, z[2 * j + 1]), t_ns, FRAME_ATT, out=self._msg))
                 self.published += 1
 
 

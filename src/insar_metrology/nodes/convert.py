@@ -48,10 +48,20 @@ def time_msg(t_ns: int) -> Time:
     return Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
 
 
-def pose_to_msg(m: np.ndarray, M: np.ndarray, t_ns: int, frame_id: str = FRAME_ICS) -> PoseStamped:
-    """Outboard pose ``(m, M)`` -> ``PoseStamped`` (see the module docstring)."""
-    msg = PoseStamped()
-    msg.header.stamp = time_msg(t_ns)
+def _set_stamp(header, t_ns: int) -> None:
+    t_ns = int(t_ns)
+    header.stamp.sec = t_ns // 1_000_000_000
+    header.stamp.nanosec = t_ns % 1_000_000_000
+
+
+def pose_to_msg(m: np.ndarray, M: np.ndarray, t_ns: int, frame_id: str = FRAME_ICS,
+                out: PoseStamped | None = None) -> PoseStamped:
+    """
+    Outboard pose ``(m, M)`` -> ``PoseStamped`` (see the module docstring).  ``out``: a message
+    to fill in place (publishers reuse one; ``publish`` serialises it at once).
+    """
+    msg = PoseStamped() if out is None else out
+    _set_stamp(msg.header, t_ns)
     msg.header.frame_id = frame_id
     msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in m)
     q = quat_from_dcm(np.asarray(M).T)
@@ -99,22 +109,24 @@ def point_to_array(msg: PointStamped, frame: str, what: str) -> tuple[int, np.nd
     return t, np.array([p.x, p.y, p.z])
 
 
-def point_msg(xyz, t_ns: int, frame_id: str) -> PointStamped:
-    msg = PointStamped()
-    msg.header.stamp = time_msg(t_ns)
+def point_msg(xyz, t_ns: int, frame_id: str, out: PointStamped | None = None) -> PointStamped:
+    """``PointStamped`` of ``xyz`` [m] in ``frame_id`` (``out``: fill this message in place)."""
+    msg = PointStamped() if out is None else out
+    _set_stamp(msg.header, t_ns)
     msg.header.frame_id = frame_id
     msg.point.x, msg.point.y, msg.point.z = (float(v) for v in xyz)
     return msg
 
 
-def baseline_to_msg(out, t_ns: int) -> PoseWithCovarianceStamped:
+def baseline_to_msg(out, t_ns: int, msg: PoseWithCovarianceStamped | None = None
+                    ) -> PoseWithCovarianceStamped:
     """
     :class:`insar_metrology.core.estimator.BaselineOutput` -> ``PoseWithCovarianceStamped``:
     position ``m_hat``, orientation of OCS in ICS, and the 6 x 6 covariance of
     ``[dm; M^T mu]`` (ICS axes), row-major.
     """
-    msg = PoseWithCovarianceStamped()
-    msg.header.stamp = time_msg(t_ns)
+    msg = PoseWithCovarianceStamped() if msg is None else msg
+    _set_stamp(msg.header, t_ns)
     msg.header.frame_id = FRAME_ICS
     pose = msg.pose.pose
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in out.m)
@@ -123,7 +135,7 @@ def baseline_to_msg(out, t_ns: int) -> PoseWithCovarianceStamped:
     J = np.eye(6)
     J[3:, 3:] = out.M.T
     C = J @ out.error_cov @ J.T
-    msg.pose.covariance = [float(v) for v in (0.5 * (C + C.T)).ravel()]
+    msg.pose.covariance = (0.5 * (C + C.T)).ravel()
     return msg
 
 

@@ -67,6 +67,12 @@ class EstimatorNode(Node):
         cfg = self.cfg
         self.model = FilterModel.from_config(cfg)
         self.est = BaselineEstimator(self.model)
+        # warm up what is computed lazily (Phi(dt), Q(dt), chi^2 quantiles), so that the first
+        # measurements are not late
+        self.model.discretise(cfg.simulation.dt_s)
+        if self.model.gate is not None:
+            for dim in range(1, 10):
+                self.model.gate.threshold(dim)
         self.dt_ns = int(round(cfg.simulation.dt_s * 1e9))
         self.every = {'camera': max(1, int(round(1.0 / (cfg.camera.rate_hz * cfg.simulation.dt_s)))),
                       'laser': max(1, int(round(1.0 / (cfg.laser.rate_hz * cfg.simulation.dt_s))))}
@@ -85,6 +91,10 @@ class EstimatorNode(Node):
         self.latencies_ns = collections.deque(maxlen=100_000)
         # per fused stamp: (stamp_ns, NIS camera + laser, their dof), for in-process monitors
         self.nis_history = collections.deque(maxlen=1_000_000)
+        # (stamp_ns, m, M, covariance as published) of every estimate, for in-process runners
+        self.output_history = collections.deque(maxlen=1_000_000)
+        self.received = collections.Counter()
+        self._out_msg = PoseWithCovarianceStamped()
         self.last_nis = {'camera': float('nan'), 'laser': float('nan')}
         self.last_dof = {'camera': 0, 'laser': 0}
 
@@ -117,6 +127,7 @@ class EstimatorNode(Node):
 
     def _on_led(self, msg: PointStamped, j: int) -> None:
         what = f'camera/led{j + 1}'
+        self.received['camera'] += 1
         try:
             t_ns, p = point_to_array(msg, FRAME_ATT, what)
             if abs(p[1] + self.f) > 1e-9 * max(1.0, self.f):
@@ -130,6 +141,7 @@ class EstimatorNode(Node):
         self._process()
 
     def _on_laser(self, msg: PointStamped) -> None:
+        self.received['laser'] += 1
         try:
             t_ns, v = point_to_array(msg, FRAME_EDM, 'laser/reflector')
             self.assembler.add_laser(t_ns, v, self._now_ns())
@@ -179,8 +191,10 @@ class EstimatorNode(Node):
         if not ok:
             self._enter_safe_state('estimate or covariance not finite / not positive definite')
             return
-        self.pub.publish(baseline_to_msg(out, t_ns))
+        msg = baseline_to_msg(out, t_ns, self._out_msg)
+        self.pub.publish(msg)
         self.published += 1
+        self.output_history.append((t_ns, out.m, out.M, np.asarray(msg.pose.covariance).reshape(6, 6)))
         if self.cfg.graph.clock == 'realtime':
             self.latencies_ns.append(time.time_ns() - t_ns)
         before = self.state

@@ -24,9 +24,10 @@ class LaserRangefinderNode(SensorNode):
     def __init__(self, **kwargs) -> None:
         super().__init__('laser_rangefinder', **kwargs)
         self.pub = self.create_publisher(PointStamped, TOPICS['laser'], self.qos)
+        self._msg = PointStamped()
 
     def publish_measurement(self, t_ns: int, z: np.ndarray, mask: np.ndarray) -> None:
-        self.pub.publish(point_msg(z, t_ns, FRAME_EDM))
+        self.pub.publish(point_msg(z, t_ns, FRAME_EDM, out=self._msg))
         self.published += 1
 
 

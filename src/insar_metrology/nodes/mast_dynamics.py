@@ -11,6 +11,9 @@ steps behind); with ``realtime`` it steps on a wall timer.  It stops publishing 
 
 from __future__ import annotations
 
+import collections
+import struct
+
 from geometry_msgs.msg import PoseWithCovarianceStamped, PoseStamped
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -22,7 +25,7 @@ from ..core.geometry import Geometry
 from ..core.mast import MastModel
 from ..core.truth import MastTruth, stream
 from .common import TOPICS, reliable_qos, run_node
-from .convert import pose_to_msg, stamp_ns, time_msg
+from .convert import pose_to_msg, time_msg
 from .params import declare_scenario
 
 __all__ = ['MastDynamicsNode', 'main']
@@ -45,30 +48,42 @@ class MastDynamicsNode(Node):
         self.dt_ns = int(round(cfg.simulation.dt_s * 1e9))
         self.accelerated = cfg.graph.clock == 'accelerated'
         self.published = 0
+        self.received_estimates = 0
         self.done = False
+        # (stamp_ns, m, M) of every published pose, for in-process runners (bounded)
+        self.history = collections.deque(maxlen=2_000_000)
+        self._msg = PoseStamped()
         qos = reliable_qos(cfg.graph.qos_depth)
         self.pub = self.create_publisher(PoseStamped, TOPICS['truth_pose'], qos)
         self.estimate_stamp_ns = -1
+        self.blocked = False
         if self.accelerated:
             self.t0_ns = 0
             self.clock_pub = self.create_publisher(ClockMsg, '/clock', 10)
             self.clock_pub.publish(ClockMsg(clock=time_msg(0)))
             if cfg.graph.max_inflight_steps > 0:
+                # raw: only the stamp is needed (CDR: 4-byte encapsulation, then int32 sec and
+                # uint32 nanosec of header.stamp), so the message is not deserialised
                 self.create_subscription(PoseWithCovarianceStamped, TOPICS['baseline'],
-                                         self._on_estimate, qos)
+                                         self._on_estimate, qos, raw=True)
             period = (cfg.simulation.dt_s / cfg.graph.accel_max_factor
-                      if cfg.graph.accel_max_factor > 0 else 1e-4)
+                      if cfg.graph.accel_max_factor > 0 else 2e-4)
             # a steady (wall) clock: this node is the one that advances sim time
             self.timer = self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         else:
-            self.t0_ns = self.get_clock().now().nanoseconds
+            self.t0_ns = None           # set at the first tick: stamps follow the wall timer
             self.timer = self.create_timer(cfg.simulation.dt_s, self._tick)
         self.get_logger().info(
             f'scenario {cfg.name}: {self.steps} steps of {cfg.simulation.dt_s} s, clock '
             f'{cfg.graph.clock}, seed {cfg.simulation.seed}')
 
-    def _on_estimate(self, msg: PoseWithCovarianceStamped) -> None:
-        self.estimate_stamp_ns = max(self.estimate_stamp_ns, stamp_ns(msg.header.stamp))
+    def _on_estimate(self, data: bytes) -> None:
+        self.received_estimates += 1
+        order = '<' if data[1] == 1 else '>'            # CDR_LE / CDR_BE encapsulation
+        sec, nanosec = struct.unpack_from(order + 'iI', data, 4)
+        self.estimate_stamp_ns = max(self.estimate_stamp_ns, sec * 1_000_000_000 + nanosec)
+        if self.blocked:                 # flow control: step now rather than at the next tick
+            self._tick()
 
     def _tick(self) -> None:
         if self.k >= self.steps:
@@ -78,8 +93,11 @@ class MastDynamicsNode(Node):
             return
         if self.accelerated and self.cfg.graph.max_inflight_steps > 0 and self.k > 0:
             behind = (self.t0_ns + self.k * self.dt_ns - self.estimate_stamp_ns) // self.dt_ns
-            if behind > self.cfg.graph.max_inflight_steps:
+            self.blocked = behind > self.cfg.graph.max_inflight_steps
+            if self.blocked:
                 return
+        if self.t0_ns is None:
+            self.t0_ns = self.get_clock().now().nanoseconds - self.dt_ns
         self.k += 1
         self.X = self.truth.step(self.X, self.k, self.rng)
         e = self.X[0] @ self.T.T                            # [dm; mu] = T X (eq. 8)
@@ -88,8 +106,9 @@ class MastDynamicsNode(Node):
         t_ns = self.t0_ns + self.k * self.dt_ns
         if self.accelerated:
             self.clock_pub.publish(ClockMsg(clock=time_msg(t_ns)))
-        self.pub.publish(pose_to_msg(m, M, t_ns))
+        self.pub.publish(pose_to_msg(m, M, t_ns, out=self._msg))
         self.published += 1
+        self.history.append((t_ns, m, M))
 
 
 def main(argv: list[str] | None = None) -> int:

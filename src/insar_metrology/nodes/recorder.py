@@ -108,10 +108,12 @@ class RecorderNode(Node):
 
     :param config: defaults of the ROS parameters (``--ros-args -p`` overrides still apply).
     :param node_name: node name.
+    :param custom_data: extra ``custom_data`` for the bag's ``metadata.yaml`` (str -> str), e.g.
+        the scenario of the run that is recorded.
     """
 
     def __init__(self, config: RecorderConfig = RecorderConfig(), *, node_name: str = 'recorder',
-                 **node_kwargs: Any) -> None:
+                 custom_data: dict[str, str] | None = None, **node_kwargs: Any) -> None:
         super().__init__(node_name, **node_kwargs)
         self.config = self._declare_parameters(config)
         cfg = self.config
@@ -124,7 +126,8 @@ class RecorderNode(Node):
         self._reported_drops = 0
         self._recorder = BagRecorder(
             output, cfg, log=self._log,
-            custom_data={'insar_metrology.recorder': self.get_fully_qualified_name()})
+            custom_data={**(custom_data or {}),
+                         'insar_metrology.recorder': self.get_fully_qualified_name()})
         self.get_logger().info(
             f'recording {"all topics" if not self._wanted else ", ".join(self._wanted)} '
             f'to {output} ({cfg.storage}; segments: '

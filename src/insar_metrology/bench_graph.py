@@ -1,0 +1,187 @@
+"""
+``insar-metrology bench graph``: figures of the ROS 2 node graph, measured in one run.
+
+1. Accelerated real-time factor: ``paper_a``, 100 s of simulated time, the whole graph in one
+   process (EventsExecutor and SingleThreadedExecutor).
+2. Real-time latency: the graph on wall-clock timers; for every estimate, the time from the
+   measurements' stamp (their acquisition time, set by mast_dynamics) to the estimate's
+   publication, p50 and p99.
+3. Highest sensor rate held with zero drops: the estimator node in this process, a sensor load
+   generator (3 LED markers + laser per stamp, realistic values) in a second process publishing
+   at rate R on wall time; a rate is held when every message is received and fused and the
+   estimator keeps up (no backlog at the end).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .resources import config_path
+
+_LOADGEN = textwrap.dedent('''
+    import sys, time
+    import numpy as np
+    import rclpy
+    from geometry_msgs.msg import PointStamped
+    from insar_metrology.core.config import load_scenario
+    from insar_metrology.core.estimator import FilterModel
+    from insar_metrology.nodes.common import LED_TOPICS, TOPICS, reliable_qos
+    from insar_metrology.nodes.convert import point_msg, FRAME_ATT, FRAME_EDM
+    cfg_path, rate, duration = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
+    cfg = load_scenario(cfg_path)
+    fm = FilterModel.from_config(cfg)
+    rng = np.random.default_rng(1)
+    rclpy.init()
+    node = rclpy.create_node('loadgen')
+    qos = reliable_qos(cfg.graph.qos_depth)
+    pubs = [node.create_publisher(PointStamped, t, qos) for t in LED_TOPICS]
+    las = node.create_publisher(PointStamped, TOPICS['laser'], qos)
+    t_end = time.time() + 30
+    while time.time() < t_end and sum(p.get_subscription_count() for p in pubs + [las]) < 4:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    period = 1.0 / rate
+    n = int(duration * rate)
+    f = cfg.camera.focal_length_m
+    sig = np.sqrt(np.diag(fm.R))
+    msg = PointStamped()
+    t0 = time.perf_counter()
+    sent = 0
+    for k in range(n):
+        target = t0 + k * period
+        while time.perf_counter() < target:
+            pass
+        stamp = time.time_ns()
+        z = fm.meas.z0 + sig * rng.standard_normal(9)
+        for j, p in enumerate(pubs):
+            p.publish(point_msg((z[2 * j], -f, z[2 * j + 1]), stamp, FRAME_ATT, out=msg))
+        las.publish(point_msg(z[6:], stamp, FRAME_EDM, out=msg))
+        sent += 1
+    print(sent, flush=True)
+    time.sleep(1.0)
+    node.destroy_node()
+    rclpy.shutdown()
+''')
+
+
+def _rtf(executor: str, duration: float) -> dict:
+    from .graph_cli import run_graph
+    run = run_graph(str(config_path('paper_a.yaml')), duration=duration, executor_kind=executor)
+    return {'executor': executor, 'sim_s': run.sim_s, 'wall_s': run.wall_s,
+            'real_time_factor': run.sim_s / run.wall_s, 'drops': sum(run.drops.values())}
+
+
+def _latency(duration: float) -> dict:
+    from .graph_cli import run_graph
+    run = run_graph(str(config_path('paper_a.yaml')), duration=duration, realtime=True,
+                    extra_args=['-p', 'simulation.settle_s:=1.0'], executor_kind='events')
+    lat = np.array(run.latencies_ns) * 1e-6
+    return {'estimates': int(lat.size), 'p50_ms': float(np.percentile(lat, 50)),
+            'p99_ms': float(np.percentile(lat, 99)), 'max_ms': float(lat.max()),
+            'drops': sum(run.drops.values())}
+
+
+def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
+    """Estimator in this process, load generator in a child process, at ``rate_hz``."""
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from rclpy.parameter import Parameter
+
+    from .nodes.estimator import EstimatorNode
+
+    dt = 1.0 / rate_hz
+    params = workdir / f'rate_{int(rate_hz)}.yaml'
+    params.write_text(textwrap.dedent(f'''
+        /**:
+          ros__parameters:
+            name: bench_rate
+            simulation: {{dt_s: {dt!r}, duration_s: {duration + 5.0!r}, settle_s: 0.0}}
+            camera: {{rate_hz: {rate_hz!r}, focal_length_m: 0.5, centroid_sigma_m: 1.0e-6}}
+            laser: {{rate_hz: {rate_hz!r}, sigma_m: 1.0e-3}}
+            graph: {{clock: realtime, qos_depth: 1000, max_wait_s: 0.05}}
+    '''))
+    context = rclpy.Context()
+    rclpy.init(args=['--ros-args', '--params-file', str(params)], context=context)
+    est = EstimatorNode(context=context)
+    ex = EventsExecutor(context=context)
+    ex.add_node(est)
+    child = subprocess.Popen([sys.executable, '-c', _LOADGEN, str(params), str(rate_hz), str(duration)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t_end = time.time() + duration + 60
+        while child.poll() is None and time.time() < t_end:
+            ex.spin_once(timeout_sec=0.01)
+        quiet = time.time() + 1.0
+        while time.time() < quiet:
+            ex.spin_once(timeout_sec=0.01)
+        out, err = child.communicate(timeout=10)
+        sent = int(out.split()[0]) if out.split() else 0
+        expected = {'camera': 3 * sent, 'laser': sent}
+        lat = np.array(est.latencies_ns) * 1e-6
+        res = {
+            'rate_hz': rate_hz, 'sets_sent': sent,
+            'received_camera': est.received['camera'], 'received_laser': est.received['laser'],
+            'fused': len(est.nis_history), 'invalid': sum(est.invalid.values()),
+            'drops': (expected['camera'] - est.received['camera']) + (expected['laser'] - est.received['laser']),
+            'backlog': len(est.assembler.pending),
+            'latency_p50_ms': float(np.percentile(lat, 50)) if lat.size else float('nan'),
+            'latency_p99_ms': float(np.percentile(lat, 99)) if lat.size else float('nan'),
+            'latency_first_last_ms': (float(lat[:50].mean()), float(lat[-50:].mean())) if lat.size else None,
+        }
+        res['held'] = res['drops'] == 0 and res['fused'] == sent and res['invalid'] == 0 and sent > 0
+        return res
+    finally:
+        if child.poll() is None:
+            child.kill()
+        est.destroy_node()
+        ex.shutdown(timeout_sec=1.0)
+        rclpy.try_shutdown(context=context)
+
+
+def bench_graph(args) -> int:
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    res = {'rtf': [], 'latency': None, 'rates': []}
+    for ex in ('events', 'single'):
+        res['rtf'].append(_rtf(ex, args.duration))
+    res['latency'] = _latency(args.latency_duration)
+    with tempfile.TemporaryDirectory() as tmp:
+        for rate in [float(r) for r in args.rates.split(',')]:
+            res['rates'].append(_rate(rate, args.rate_duration, Path(tmp)))
+    held = [r['rate_hz'] for r in res['rates'] if r['held']]
+    res['highest_rate_held_hz'] = max(held) if held else 0.0
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    print('bench graph (paper_a)')
+    for r in res['rtf']:
+        print(f"  accelerated, {r['executor']:6s} executor: {r['sim_s']:.0f} s simulated in "
+              f"{r['wall_s']:.2f} s -> real-time factor {r['real_time_factor']:.1f} (drops {r['drops']})")
+    lat = res['latency']
+    print(f"  real time: latency stamp -> estimate over {lat['estimates']} estimates: "
+          f"p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms, max {lat['max_ms']:.3f} ms")
+    print('  sensor rate (estimator alone, load in a second process):')
+    for r in res['rates']:
+        print(f"    {r['rate_hz']:7.0f} Hz: sent {r['sets_sent']} sets, fused {r['fused']}, drops {r['drops']}, "
+              f"backlog {r['backlog']}, latency p99 {r['latency_p99_ms']:.3f} ms -> "
+              f"{'held' if r['held'] else 'NOT held'}")
+    print(f"  highest rate held with zero drops: {res['highest_rate_held_hz']:.0f} Hz")
+    return 0
+
+
+def add_bench_graph(bench_subparsers) -> None:
+    b = bench_subparsers.add_parser('graph', help='ROS graph: real-time factor, latency, max rate')
+    b.add_argument('--duration', type=float, default=100.0, help='accelerated run [s of sim time]')
+    b.add_argument('--latency-duration', type=float, default=10.0, help='real-time run [s]')
+    b.add_argument('--rates', default='100,500,1000,2000', help='sensor rates to try [Hz]')
+    b.add_argument('--rate-duration', type=float, default=3.0, help='seconds per rate')
+    b.add_argument('--json', action='store_true')
+    b.set_defaults(func=bench_graph)
