@@ -135,7 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
                             ('budget.cli', 'add_bench_budget', sub),
                             ('bag.cli', 'add_bag_commands', sub),
                             ('graph_cli', 'add_graph_commands', sub),
-                            ('studies', 'add_study_commands', sub)):
+                            ('studies', 'add_study_commands', sub),
+                            ('analysis', 'add_analysis_commands', sub)):
         try:
             found = importlib.util.find_spec(f'insar_metrology.{mod}') is not None
         except ModuleNotFoundError:

@@ -2,8 +2,10 @@
 ``insar-metrology run``: the whole node graph in one process, one executor.
 
     insar-metrology run --config FILE --duration S [--realtime] [--bag DIR] [--seed K] [--json]
+                        [--executor events|single]
 
-The four nodes (and the recorder with ``--bag``) spin in one ``SingleThreadedExecutor`` with a
+The four nodes (and the recorder with ``--bag``) spin in one executor (rclpy's EventsExecutor by
+default, or the SingleThreadedExecutor) with a
 monitor node that collects the truth, the estimates and the diagnostics.  At the end it prints
 the metrics of ``simulate`` (estimate against truth, one run), message counts, drops, wall time
 and the real-time factor.  SIGINT/SIGTERM stop it cleanly (exit 0).
@@ -64,11 +66,13 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
               realtime: bool = False, bag: str | None = None, progress=None,
               stop: threading.Event | None = None, extra_args: list[str] | None = None,
               max_inflight_steps: int = 4, timeout_s: float | None = None,
-              executor_kind: str = 'single') -> GraphRun:
+              executor_kind: str = 'events') -> GraphRun:
     """
     Run the graph until the estimator has fused the last step (or ``stop`` is set).
 
     :param max_inflight_steps: accelerated flow control (``graph.max_inflight_steps``).
+    :param executor_kind: ``'events'`` (rclpy's EventsExecutor, C++, about twice as fast) or
+        ``'single'`` (the SingleThreadedExecutor).
     """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -282,7 +286,7 @@ def _run(args: argparse.Namespace) -> int:
     run_dt = load_scenario(args.config).simulation.dt_s
     try:
         run = run_graph(args.config, seed=args.seed, duration=args.duration, realtime=args.realtime,
-                        bag=args.bag, progress=progress, stop=stop)
+                        bag=args.bag, progress=progress, stop=stop, executor_kind=args.executor)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -327,4 +331,6 @@ def add_graph_commands(subparsers) -> None:
     p.add_argument('--bag', metavar='DIR', help='record the contract topics to this rosbag2 directory')
     p.add_argument('--seed', type=int)
     p.add_argument('--json', action='store_true')
+    p.add_argument('--executor', choices=('events', 'single'), default='events',
+                   help="rclpy executor: 'events' (EventsExecutor, default) or 'single'")
     p.set_defaults(func=_run)

@@ -30,8 +30,8 @@ from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
 from rclpy.node import Node
 
 from ..core import kalman
-from ..core.assembler import MeasurementAssembler, PartRejected
-from ..core.estimator import BaselineEstimator, FilterModel
+from ..core.assembler import PartRejected
+from ..core.fusion import FusionEngine
 from .common import LED_TOPICS, TOPICS, reliable_qos, run_node
 from .convert import FRAME_ATT, FRAME_EDM, MeasurementError, baseline_to_msg, point_to_array, time_msg
 from .params import add_runtime_validation, declare_scenario
@@ -65,46 +65,39 @@ class EstimatorNode(Node):
     # ------------------------------------------------------------------ setup
     def _build(self) -> None:
         cfg = self.cfg
-        self.model = FilterModel.from_config(cfg)
-        self.est = BaselineEstimator(self.model)
-        # warm up what is computed lazily (Phi(dt), Q(dt), chi^2 quantiles), so that the first
-        # measurements are not late
-        self.model.discretise(cfg.simulation.dt_s)
-        if self.model.gate is not None:
-            for dim in range(1, 10):
-                self.model.gate.threshold(dim)
-        self.dt_ns = int(round(cfg.simulation.dt_s * 1e9))
-        self.every = {'camera': max(1, int(round(1.0 / (cfg.camera.rate_hz * cfg.simulation.dt_s)))),
-                      'laser': max(1, int(round(1.0 / (cfg.laser.rate_hz * cfg.simulation.dt_s))))}
+        self.engine = FusionEngine(cfg)
         self.f = cfg.camera.focal_length_m
-        self.origin_ns = None           # filter time 0 = first fused stamp - dt
-        self.assembler = MeasurementAssembler(
-            self.dt_ns, self.every, int(cfg.graph.max_wait_s * 1e9), int(cfg.graph.future_skew_s * 1e9))
-        self.last_fused_ns = -1
         self.last_seen_ns = {'camera': None, 'laser': None}      # stamp of the last accepted message
         self.state = STATE_INIT
         self.published = 0
         self.invalid = collections.Counter()
-        self.late = 0
+        self.received = collections.Counter()
         self.callback_errors = 0
-        self.safe_entries = 0
         self.latencies_ns = collections.deque(maxlen=100_000)
         # per fused stamp: (stamp_ns, NIS camera + laser, their dof), for in-process monitors
         self.nis_history = collections.deque(maxlen=1_000_000)
         # (stamp_ns, m, M, covariance as published) of every estimate, for in-process runners
         self.output_history = collections.deque(maxlen=1_000_000)
-        self.received = collections.Counter()
+        self.last_event = None
         self._out_msg = PoseWithCovarianceStamped()
-        self.last_nis = {'camera': float('nan'), 'laser': float('nan')}
-        self.last_dof = {'camera': 0, 'laser': 0}
+
+    @property
+    def est(self):
+        """The filter (:class:`BaselineEstimator`) inside the fusion engine."""
+        return self.engine.est
+
+    @property
+    def last_fused_ns(self) -> int:
+        return self.engine.last_fused_ns
 
     def _apply_runtime(self, cfg) -> None:
         """Apply validated run-time changes of the gate settings (the filter state is kept)."""
         self.cfg = cfg
         f = cfg.filter
-        self.model.gate = kalman.ChiSquareGate(f.gate_probability) if f.gate_enabled else None
-        self.model.lockout_count, self.model.lockout_action = f.lockout_count, f.lockout_action
-        self.model.lockout_widen = f.lockout_widen
+        model = self.engine.model
+        model.gate = kalman.ChiSquareGate(f.gate_probability) if f.gate_enabled else None
+        model.lockout_count, model.lockout_action = f.lockout_count, f.lockout_action
+        model.lockout_widen = f.lockout_widen
         self.est.guard = kalman.LockoutGuard(f.lockout_count, f.lockout_action, f.lockout_widen)
 
     def _guard(self, fn, *args) -> None:
@@ -133,7 +126,7 @@ class EstimatorNode(Node):
             if abs(p[1] + self.f) > 1e-9 * max(1.0, self.f):
                 raise MeasurementError(f'{what}: point.y is {p[1]!r}, expected -f = {-self.f!r} '
                                        '(an image point on the focal plane)')
-            self.assembler.add_marker(j, t_ns, (p[0], p[2]), self._now_ns())
+            self.engine.add_marker(j, t_ns, (p[0], p[2]), self._now_ns())
         except (MeasurementError, PartRejected) as err:
             self._reject('camera', err)
             return
@@ -144,7 +137,7 @@ class EstimatorNode(Node):
         self.received['laser'] += 1
         try:
             t_ns, v = point_to_array(msg, FRAME_EDM, 'laser/reflector')
-            self.assembler.add_laser(t_ns, v, self._now_ns())
+            self.engine.add_laser(t_ns, v, self._now_ns())
         except (MeasurementError, PartRejected) as err:
             self._reject('laser', err)
             return
@@ -157,40 +150,18 @@ class EstimatorNode(Node):
 
     # ------------------------------------------------------------------ fusion
     def _process(self) -> None:
-        for mset in self.assembler.release(self._now_ns()):
-            self._fuse(mset)
+        for event in self.engine.release(self._now_ns()):
+            self.last_event = event
+            self.nis_history.append((event.t_ns,) + event.nis_total)
+            if event.safe_reason:
+                self.state = STATE_SAFE
+                self.get_logger().error(f'output integrity check failed ({event.safe_reason}): not '
+                                        'published; re-initialising from the next valid measurements')
+                self._publish_diagnostics(event.t_ns)
+            elif event.output is not None:
+                self._publish(event.t_ns, event.output)
 
-    def _fuse(self, mset) -> None:
-        t_ns = mset.t_ns
-        if self.origin_ns is None:
-            self.origin_ns = t_ns - self.dt_ns
-            self.est.reset(0.0)
-        t = (t_ns - self.origin_ns) * 1e-9
-        self.last_fused_ns = t_ns
-        self.last_dof = {'camera': 0, 'laser': 0}
-        accepted = False
-        if mset.markers:
-            xy, visible = mset.camera_arrays()
-            res = self.est.update_camera(t, xy, visible)
-            self.last_nis['camera'], self.last_dof['camera'] = res.nis, res.dim
-            accepted |= res.accepted
-        if mset.laser is not None:
-            res = self.est.update_laser(t, mset.laser)
-            self.last_nis['laser'], self.last_dof['laser'] = res.nis, res.dim
-            accepted |= res.accepted
-        self.nis_history.append((t_ns, sum(self.last_nis[s] for s in self.last_nis if self.last_dof[s]),
-                                 sum(self.last_dof.values())))
-        if self.state == STATE_INIT and not accepted:
-            return                      # publish nothing until the first valid update
-        self._publish(t_ns)
-
-    def _publish(self, t_ns: int) -> None:
-        out = self.est.output()
-        ok = bool(np.all(np.isfinite(self.est.x)) and np.all(np.isfinite(self.est.P))
-                  and _positive_definite(out.error_cov))
-        if not ok:
-            self._enter_safe_state('estimate or covariance not finite / not positive definite')
-            return
+    def _publish(self, t_ns: int, out) -> None:
         msg = baseline_to_msg(out, t_ns, self._out_msg)
         self.pub.publish(msg)
         self.published += 1
@@ -203,15 +174,6 @@ class EstimatorNode(Node):
         self._update_state()
         if self.state != before:
             self._publish_diagnostics(t_ns)
-
-    def _enter_safe_state(self, reason: str) -> None:
-        self.safe_entries += 1
-        self.state = STATE_SAFE
-        self.get_logger().error(f'output integrity check failed ({reason}): not published; '
-                                're-initialising from the next valid measurements')
-        self.origin_ns = None
-        self.est = BaselineEstimator(self.model)
-        self._publish_diagnostics(self.last_fused_ns)
 
     # ------------------------------------------------------------------ health
     def sensor_ages_s(self) -> dict:
@@ -229,6 +191,9 @@ class EstimatorNode(Node):
 
     def diagnostics_values(self) -> dict:
         e = self.est
+        ev = self.last_event
+        nis = ev.nis if ev is not None else {'camera': float('nan'), 'laser': float('nan')}
+        dof = ev.dof if ev is not None else {'camera': 0, 'laser': 0}
         ages = self.sensor_ages_s()
         return {
             'state': self.state,
@@ -236,12 +201,12 @@ class EstimatorNode(Node):
             'updates_camera': e.updates['camera'], 'updates_laser': e.updates['laser'],
             'gate_rejections_camera': e.rejections['camera'], 'gate_rejections_laser': e.rejections['laser'],
             'invalid_camera': self.invalid['camera'], 'invalid_laser': self.invalid['laser'],
-            'nis_camera': self.last_nis['camera'], 'nis_laser': self.last_nis['laser'],
-            'dof_camera': self.last_dof['camera'], 'dof_laser': self.last_dof['laser'],
+            'nis_camera': nis['camera'], 'nis_laser': nis['laser'],
+            'dof_camera': dof['camera'], 'dof_laser': dof['laser'],
             'age_camera_s': ages['camera'], 'age_laser_s': ages['laser'],
-            'reinits': e.reinits, 'safe_entries': self.safe_entries,
+            'reinits': e.reinits, 'safe_entries': self.engine.safe_entries,
             'callback_errors': self.callback_errors, 'published': self.published,
-            'pending_stamps': len(self.assembler.pending),
+            'pending_stamps': len(self.engine.assembler.pending),
         }
 
     def _publish_diagnostics(self, t_ns: int) -> None:
@@ -251,17 +216,6 @@ class EstimatorNode(Node):
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = time_msg(max(t_ns, 0))
         self.diag_pub.publish(msg)
-
-
-def _positive_definite(C: np.ndarray) -> bool:
-    """Symmetric (to 1e-9 relative) and Cholesky-factorable."""
-    if np.abs(C - C.T).max() > 1e-9 * np.abs(C).max():
-        return False
-    try:
-        np.linalg.cholesky(C)
-    except np.linalg.LinAlgError:
-        return False
-    return True
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,465 @@
+"""
+``insar-metrology replay BAG [--config FILE] [--set KEY=VALUE] [--now stamp|receive] [--json]``:
+re-run the estimator core offline on the sensor topics of a recording.
+
+A recording of ``insar-metrology run --bag DIR`` holds the sensor topics (``camera/led1..3``,
+``laser/reflector``), the truth (``truth/outboard_pose``), the live estimates (``baseline``), the
+diagnostics, and in its ``custom_data`` the estimator's scenario (``insar_metrology.config``,
+YAML), seed and name.
+
+Replay feeds the sensor messages in bag order (the recorder's receive order) through the same
+:class:`~insar_metrology.core.assembler.MeasurementAssembler` and
+:class:`~insar_metrology.core.estimator.BaselineEstimator` as the live ``estimator`` node, with
+``now_ns`` = the message's own stamp (``--now stamp``, default: the acquisition time, the sim
+time the live estimator's clock follows on the accelerated clock; independent of how fast the
+recording ran) or its receive time (``--now receive``: the recorder's clock, wall time unless the
+recorder ran on sim time), and ``release(flush=True)`` at the end.  The assembler releases a stamp once
+every sensor has delivered, so the order of arrival within a stamp does not matter.  It mirrors
+the node's fusion rules: filter time ``t = (stamp_ns - origin_ns) * 1e-9`` with
+``origin_ns`` = first fused stamp - dt; camera first, then laser; nothing published until the
+first accepted update; a non-finite estimate or a covariance that is not positive definite
+re-initialises the filter.  Everything is deterministic (no clock, no randomness).
+
+With the recording's own config it reproduces the live ``baseline`` (position, orientation and
+published covariance) to round-off; with ``--config`` / ``--set`` it re-runs other filter settings
+on the same data and prints the metrics against the recorded truth.  What the replay cannot see:
+run-time parameter changes made during the recording (they are not in the bag).
+
+Frames and units follow :mod:`insar_metrology.nodes.convert`: ``m`` [m] in ICS, ``M`` =
+dcm_ocs_from_ics, covariance 6 x 6 (x, y, z, rot x, rot y, rot z) in ICS axes [m^2, m rad, rad^2].
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .core.configtools import ConfigError
+
+__all__ = ['RecordingError', 'Recording', 'ReplayResult', 'OfflineEstimator', 'load_recording',
+           'recorded_config', 'replay', 'compare_estimates', 'replay_config', 'CONFIG_KEY',
+           'SEED_KEY', 'SCENARIO_KEY']
+
+CONFIG_KEY = 'insar_metrology.config'
+SEED_KEY = 'insar_metrology.seed'
+SCENARIO_KEY = 'insar_metrology.scenario'
+
+# contract topics, relative to the mast's namespace (msgs_spec/topics.yaml)
+TRUTH, BASELINE, DIAGNOSTICS = 'truth/outboard_pose', 'baseline', 'diagnostics'
+LEDS = ('camera/led1', 'camera/led2', 'camera/led3')
+LASER = 'laser/reflector'
+
+
+class RecordingError(ValueError):
+    """A bag cannot be analysed or replayed; the message names the path or the topic."""
+
+
+@dataclass
+class Recording:
+    """
+    What a recording holds, decoded (see :func:`load_recording`).
+
+    :ivar path: the bag directory.
+    :ivar namespace: the mast's namespace (``''`` for the root).
+    :ivar custom_data: the bag's ``custom_data`` (str -> str).
+    :ivar counts: messages per (absolute) topic.
+    :ivar sensors: sensor messages in bag order: ``(kind, j, receive_ns, msg)`` with kind
+        ``'led'`` (j = marker 0..2) or ``'laser'`` (j = 0); ``msg`` a ``PointStamped``.
+    :ivar truth: stamp [ns] -> ``(m, M)``.
+    :ivar estimates: stamp [ns] -> ``(m, M, cov6)``, the live ``baseline``.
+    :ivar diagnostics: ``(receive_ns, {key: value})`` of every ``DiagnosticStatus``, in order.
+    :ivar rejected: messages that failed the conversion checks: topic -> count.
+    """
+
+    path: Path
+    namespace: str
+    custom_data: dict
+    counts: dict
+    sensors: list = field(default_factory=list)
+    truth: dict = field(default_factory=dict)
+    estimates: dict = field(default_factory=dict)
+    diagnostics: list = field(default_factory=list)
+    rejected: dict = field(default_factory=dict)
+
+    def topic(self, relative: str) -> str:
+        """Absolute name of a contract topic under the recording's namespace."""
+        return f'{self.namespace}/{relative}'
+
+    @property
+    def seed(self) -> int | None:
+        text = self.custom_data.get(SEED_KEY)
+        return int(text) if text not in (None, '') else None
+
+
+@dataclass
+class ReplayResult:
+    """
+    :ivar cfg: the scenario the replay ran.
+    :ivar estimates: stamp [ns] -> ``(m, M, cov6)`` as the node would have published them.
+    :ivar nis: stamp [ns] -> ``(NIS camera + laser, their dof)``, every fused stamp.
+    :ivar fused: stamps fused; ``rejected``: sensor -> messages refused (checks, assembler).
+    """
+
+    cfg: object
+    estimates: dict = field(default_factory=dict)
+    nis: dict = field(default_factory=dict)
+    fused: int = 0
+    rejected: dict = field(default_factory=lambda: {'camera': 0, 'laser': 0})
+    safe_entries: int = 0
+    now: str = 'stamp'
+
+
+# ---------------------------------------------------------------------------- reading
+def _message_class(msgtype: str) -> type:
+    pkg, _, name = msgtype.partition('/msg/')
+    return getattr(importlib.import_module(f'{pkg}.msg'), name)
+
+
+def _find_namespace(path: Path, topics: dict, namespace: str | None) -> str:
+    if namespace is not None:
+        ns = '/' + namespace.strip('/') if namespace.strip('/') else ''
+        if f'{ns}/{BASELINE}' not in topics:
+            raise RecordingError(f'{path}: no {ns}/{BASELINE} topic in the bag (topics: '
+                                 f'{", ".join(sorted(topics)) or "none"})')
+        return ns
+    found = sorted(t[:-len(BASELINE) - 1] for t in topics
+                   if t == f'/{BASELINE}' or t.endswith(f'/{BASELINE}'))
+    if not found:
+        raise RecordingError(f'{path}: no /{BASELINE} topic in the bag (the estimates; topics: '
+                             f'{", ".join(sorted(topics)) or "none"})')
+    if len(found) > 1:
+        raise RecordingError(f'{path}: several masts recorded ({", ".join(f"{n}/{BASELINE}" for n in found)}); '
+                             'choose one with --namespace')
+    return found[0]
+
+
+def load_recording(path: str | Path, namespace: str | None = None) -> Recording:
+    """
+    Read and decode a recording.
+
+    :param namespace: the mast's namespace; by default the one of the only ``.../baseline`` topic.
+    :raises RecordingError: not a bag, unreadable, or no ``baseline`` topic (naming the path or
+        the topic).
+    """
+    from rclpy.serialization import deserialize_message
+
+    from .bag import BagError, read_messages
+    from .bag.layout import read_metadata
+    from .nodes.convert import MeasurementError, msg_to_baseline, msg_to_pose
+
+    path = Path(path)
+    if not path.is_dir():
+        raise RecordingError(f'{path}: not a directory (expected a rosbag2 bag directory)')
+    try:
+        info = read_metadata(path)
+    except BagError as err:
+        raise RecordingError(str(err)) from None
+    if info is None:
+        raise RecordingError(f'{path}: not a rosbag2 bag (no metadata.yaml; an unclosed recording '
+                             f'can be recovered with `insar-metrology bag salvage {path}`)')
+    topics = {e['topic_metadata']['name']: e['topic_metadata']['type']
+              for e in info.get('topics_with_message_count') or []}
+    ns = _find_namespace(path, topics, namespace)
+    kinds = {f'{ns}/{t}': ('led', j) for j, t in enumerate(LEDS)}
+    kinds[f'{ns}/{LASER}'] = ('laser', 0)
+    rec = Recording(path=path, namespace=ns, custom_data=dict(info.get('custom_data') or {}),
+                    counts={})
+    classes: dict[str, type] = {}
+    wanted = set(kinds) | {f'{ns}/{TRUTH}', f'{ns}/{BASELINE}', f'{ns}/{DIAGNOSTICS}'}
+    try:
+        for bm in read_messages(path):
+            rec.counts[bm.topic] = rec.counts.get(bm.topic, 0) + 1
+            if bm.topic not in wanted:
+                continue
+            cls = classes.get(bm.msgtype) or classes.setdefault(bm.msgtype, _message_class(bm.msgtype))
+            msg = deserialize_message(bm.data, cls)
+            rel = bm.topic[len(ns) + 1:]
+            try:
+                if bm.topic in kinds:
+                    rec.sensors.append((*kinds[bm.topic], bm.stamp_ns, msg))
+                elif rel == TRUTH:
+                    t, m, M = msg_to_pose(msg, bm.topic)
+                    rec.truth[t] = (m, M)
+                elif rel == BASELINE:
+                    t, m, M, C = msg_to_baseline(msg)
+                    rec.estimates[t] = (m, M, C)
+                else:
+                    for st in msg.status:
+                        rec.diagnostics.append((bm.stamp_ns, {kv.key: kv.value for kv in st.values}))
+            except MeasurementError:
+                rec.rejected[bm.topic] = rec.rejected.get(bm.topic, 0) + 1
+    except BagError as err:
+        raise RecordingError(str(err)) from None
+    except Exception as err:  # noqa: BLE001  (rosbags / CDR errors: say which bag)
+        raise RecordingError(f'{path}: cannot read the bag: {type(err).__name__}: {err}') from None
+    if not rec.estimates:
+        raise RecordingError(f'{path}: no {rec.topic(BASELINE)} messages (the estimates) in the bag')
+    return rec
+
+
+def recorded_config(rec: Recording, fallback: str | Path | None = None):
+    """
+    The scenario stored in the bag (``custom_data['insar_metrology.config']``), validated; or,
+    if the bag has none, the one of ``fallback`` (a config file).
+
+    :raises RecordingError: neither is available; ConfigError: the stored config is invalid.
+    """
+    import yaml
+
+    from .core.config import ScenarioConfig, load_scenario
+    from .core.configtools import from_mapping
+
+    text = rec.custom_data.get(CONFIG_KEY)
+    if text:
+        source = f'{rec.path}/metadata.yaml custom_data {CONFIG_KEY}'
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise ConfigError(f'{source}: malformed YAML: {err}') from None
+        return from_mapping(ScenarioConfig, data, source=source)
+    if fallback is not None:
+        return load_scenario(fallback)
+    raise RecordingError(f'{rec.path}: the bag has no {CONFIG_KEY} in its custom_data (recorded by '
+                         'an older version?); pass the scenario with --config FILE')
+
+
+def replay_config(rec: Recording, config: str | Path | None = None, overrides=(),
+                  base=None):
+    """
+    The scenario of a replay: the recorded one, or ``config`` (a file) with the recording's
+    ``simulation`` section (dt, seed, settle time describe the recorded data, not the filter),
+    then ``overrides`` (``'filter.process_noise_scale=4'``, validated like a file).
+    """
+    import yaml
+
+    from .core.config import load_scenario
+    from .core.configtools import replace_path
+
+    recorded = base if base is not None else recorded_config(rec, fallback=config)
+    cfg = recorded
+    if config is not None:
+        cfg = dataclasses.replace(load_scenario(config), simulation=recorded.simulation)
+    for item in overrides or ():
+        key, sep, text = item.partition('=')
+        if not sep:
+            raise ConfigError(f'--set {item!r}: expected KEY=VALUE')
+        cfg = replace_path(cfg, key.strip(), yaml.safe_load(text), source='--set')
+    return cfg
+
+
+# ---------------------------------------------------------------------------- the filter
+class OfflineEstimator:
+    """
+    The ``estimator`` node's fusion without ROS: the same
+    :class:`~insar_metrology.core.fusion.FusionEngine`, fed from recorded messages through the
+    node's own conversions and checks.  Feed parts with :meth:`add_marker` / :meth:`add_laser`,
+    then :meth:`release`.
+
+    :param cfg: the scenario (:class:`~insar_metrology.core.config.ScenarioConfig`).
+    """
+
+    def __init__(self, cfg) -> None:
+        from .core.fusion import FusionEngine
+
+        self.cfg = cfg
+        self.engine = FusionEngine(cfg)
+        self.f = cfg.camera.focal_length_m
+        self.result = ReplayResult(cfg=cfg)
+
+    def add_marker(self, j: int, msg, now_ns: int) -> None:
+        """Marker ``j`` (0..2) of a ``PointStamped`` in frame ``att``; bad input is counted."""
+        from .core.assembler import PartRejected
+        from .nodes.convert import FRAME_ATT, MeasurementError, point_to_array
+
+        what = f'camera/led{j + 1}'
+        try:
+            t_ns, p = point_to_array(msg, FRAME_ATT, what)
+            if abs(p[1] + self.f) > 1e-9 * max(1.0, self.f):
+                raise MeasurementError(f'{what}: point.y is {p[1]!r}, expected -f = {-self.f!r}')
+            self.engine.add_marker(j, t_ns, (p[0], p[2]), now_ns)
+        except (MeasurementError, PartRejected):
+            self.result.rejected['camera'] += 1
+
+    def add_laser(self, msg, now_ns: int) -> None:
+        """The laser vector of a ``PointStamped`` in frame ``edm``; bad input is counted."""
+        from .core.assembler import PartRejected
+        from .nodes.convert import FRAME_EDM, MeasurementError, point_to_array
+
+        try:
+            t_ns, v = point_to_array(msg, FRAME_EDM, 'laser/reflector')
+            self.engine.add_laser(t_ns, v, now_ns)
+        except (MeasurementError, PartRejected):
+            self.result.rejected['laser'] += 1
+
+    def release(self, now_ns: int, flush: bool = False) -> None:
+        from .nodes.convert import baseline_to_msg, msg_to_baseline
+
+        for event in self.engine.release(now_ns, flush=flush):
+            self.result.fused += 1
+            self.result.nis[event.t_ns] = event.nis_total
+            if event.output is not None:
+                # through the message conversion, so the numbers are those a subscriber receives
+                _, m, M, C = msg_to_baseline(baseline_to_msg(event.output, event.t_ns))
+                self.result.estimates[event.t_ns] = (m, M, C)
+        self.result.safe_entries = self.engine.safe_entries
+
+
+def replay(rec: Recording, cfg, now: str = 'stamp') -> ReplayResult:
+    """
+    Run :class:`OfflineEstimator` on the sensor messages of ``rec``, in bag order.
+
+    :param now: the assembler's clock: ``'stamp'`` (the message's own stamp) or ``'receive'``
+        (the recorder's receive time).
+    :raises RecordingError: the bag has no sensor messages.
+    """
+    from .nodes.convert import stamp_ns
+
+    if now not in ('receive', 'stamp'):
+        raise ValueError(f"now must be 'receive' or 'stamp', got {now!r}")
+    if not rec.sensors:
+        raise RecordingError(f'{rec.path}: no sensor messages ({", ".join(rec.topic(t) for t in (*LEDS, LASER))}) '
+                             'in the bag: nothing to replay')
+    off = OfflineEstimator(cfg)
+    off.result.now = now
+    for kind, j, receive_ns, msg in rec.sensors:
+        now_ns = receive_ns if now == 'receive' else stamp_ns(msg.header.stamp)
+        if kind == 'led':
+            off.add_marker(j, msg, now_ns)
+        else:
+            off.add_laser(msg, now_ns)
+        off.release(now_ns)
+    off.release(0, flush=True)
+    return off.result
+
+
+def compare_estimates(reference: dict, other: dict) -> dict:
+    """
+    Largest differences between two ``stamp -> (m, M, cov6)`` maps on their common stamps.
+
+    :return: ``common``, ``only_reference``, ``only_other`` (stamp counts), ``max_position_m``,
+        ``max_attitude_rad`` (angle of ``M_a M_b^T``), ``max_covariance`` (absolute, per entry)
+        and ``max_covariance_rel`` (divided by the largest |entry| of the reference).
+    """
+    from .core.frames import rotvec_from_dcm
+
+    common = sorted(set(reference) & set(other))
+    dp = da = dc = dcr = 0.0
+    for t in common:
+        m1, M1, C1 = reference[t]
+        m2, M2, C2 = other[t]
+        dp = max(dp, float(np.abs(m1 - m2).max()))
+        da = max(da, float(np.linalg.norm(rotvec_from_dcm(M1 @ M2.T))))
+        d = float(np.abs(C1 - C2).max())
+        dc = max(dc, d)
+        dcr = max(dcr, d / float(np.abs(C1).max()))
+    return {'common': len(common), 'only_reference': len(set(reference) - set(other)),
+            'only_other': len(set(other) - set(reference)), 'max_position_m': dp,
+            'max_attitude_rad': da, 'max_covariance': dc, 'max_covariance_rel': dcr}
+
+
+def replay_metrics(rec: Recording, result: ReplayResult) -> dict:
+    """``graph_metrics`` of the replayed estimates against the recorded truth."""
+    from .graph_cli import GraphRun, graph_metrics
+
+    return graph_metrics(GraphRun(cfg=result.cfg, truth=rec.truth, estimates=result.estimates,
+                                  nis=result.nis))
+
+
+# ---------------------------------------------------------------------------- command
+REPRODUCE_TOL = 1e-9
+
+
+def run_replay(bag: str | Path, config: str | Path | None = None, overrides=(),
+               now: str = 'stamp', namespace: str | None = None) -> dict:
+    """Everything ``replay`` prints, as a dict (see :func:`add_replay_command`)."""
+    rec = load_recording(bag, namespace)
+    recorded = recorded_config(rec, fallback=config)
+    cfg = replay_config(rec, config if rec.custom_data.get(CONFIG_KEY) else None, overrides,
+                        base=recorded)
+    tuned = cfg != recorded
+    if not rec.truth:
+        raise RecordingError(f'{rec.path}: no {rec.topic(TRUTH)} messages (the truth) in the bag')
+    result = replay(rec, cfg, now)
+    out = replay_metrics(rec, result)
+    cmp = compare_estimates(rec.estimates, result.estimates)
+    out.update({
+        'bag': str(rec.path), 'config': str(config) if config else 'recorded',
+        'overrides': list(overrides or ()), 'tuned': tuned, 'now': now,
+        'recorded_seed': rec.seed, 'fused': result.fused, 'rejected': result.rejected,
+        'safe_entries': result.safe_entries,
+        'vs_recorded': cmp,
+        'reproduces_live': (not tuned and cmp['only_reference'] == 0 and cmp['only_other'] == 0
+                            and cmp['max_position_m'] <= REPRODUCE_TOL
+                            and cmp['max_covariance_rel'] <= REPRODUCE_TOL),
+    })
+    from .graph_cli import GraphRun, graph_metrics
+    live = graph_metrics(GraphRun(cfg=recorded, truth=rec.truth, estimates=rec.estimates))
+    out['recorded_length_rmse_mm'] = live.get('length_rmse_mm')
+    out['recorded_pointing_rmse_arcsec'] = live.get('pointing_rmse_arcsec')
+    return out
+
+
+def format_replay(m: dict) -> str:
+    cmp = m['vs_recorded']
+    what = f"{m['config']} config" + (f" with --set {' '.join(m['overrides'])}" if m['overrides'] else '')
+    lines = [f"replay {m['bag']}: {m.get('scenario')} ({m.get('measurement_model')} model, "
+             f"{m.get('filter')}), {what}, seed {m['recorded_seed']}, assembler clock {m['now']}"]
+    if 'error' in m:
+        lines.append(f"  {m['error']}")
+    else:
+        lines += [
+            f"  length RMSE        {m['length_rmse_mm']:.4f} mm      (recorded {m['recorded_length_rmse_mm']:.4f} mm)",
+            f"  pointing RMSE      {m['pointing_rmse_arcsec']:.4f} arcsec  (recorded "
+            f"{m['recorded_pointing_rmse_arcsec']:.4f} arcsec)",
+            f"  NEES (6 dof) in band {m['nees_fraction_in_band']:.3f} of {m['steps']} estimates; "
+            f"NIS in band {m['nis_fraction_in_band']:.3f}",
+        ]
+    lines.append(f"  fused {m['fused']} stamps; rejected camera {m['rejected']['camera']}, laser "
+                 f"{m['rejected']['laser']}; safe-state entries {m['safe_entries']}")
+    lines.append(f"  vs recorded /baseline: {cmp['common']} common stamps ({cmp['only_reference']} only "
+                 f"recorded, {cmp['only_other']} only replayed); max |dm| {cmp['max_position_m']:.3g} m, "
+                 f"attitude {cmp['max_attitude_rad']:.3g} rad, covariance {cmp['max_covariance_rel']:.3g} "
+                 f"(relative)")
+    if not m['tuned']:
+        lines.append('  reproduces the live estimates to 1e-9: '
+                     f"{'yes' if m['reproduces_live'] else 'NO'}")
+    return '\n'.join(lines)
+
+
+def _replay_cmd(args: argparse.Namespace) -> int:
+    from .bag import BagError
+
+    try:
+        m = run_replay(args.bag, args.config, args.set or (), args.now, args.namespace)
+    except (RecordingError, BagError, ConfigError) as err:
+        print(f'insar-metrology replay: error: {err}', file=sys.stderr)
+        return 2
+    print(json.dumps(m, indent=2) if args.json else format_replay(m))
+    return 0
+
+
+def add_replay_command(subparsers) -> None:
+    p = subparsers.add_parser(
+        'replay', help='re-run the estimator offline on a recorded bag',
+        description='Re-run the estimator core on the recorded sensor topics (bag order, '
+                    'deterministic) and compare with the recorded /baseline; with --config or '
+                    '--set, other filter settings against the recorded truth.')
+    p.add_argument('bag', metavar='BAG', help='the bag directory (insar-metrology run --bag)')
+    p.add_argument('--config', metavar='FILE',
+                   help='scenario for the filter (default: the one stored in the bag); the '
+                        "recording's simulation section (dt, seed, settle_s) is kept")
+    p.add_argument('--set', action='append', metavar='KEY=VALUE',
+                   help='override one key, e.g. filter.process_noise_scale=4 (repeatable)')
+    p.add_argument('--now', choices=('stamp', 'receive'), default='stamp',
+                   help="the assembler's clock: the message's stamp (default) or the recorder's "
+                        'receive time')
+    p.add_argument('--namespace', help="the mast's namespace (default: the only one in the bag)")
+    p.add_argument('--json', action='store_true')
+    p.set_defaults(func=_replay_cmd)
