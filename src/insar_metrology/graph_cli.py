@@ -109,6 +109,7 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
         nodes = [mast, CameraNode(context=context), LaserRangefinderNode(context=context),
                  EstimatorNode(context=context, parameter_overrides=sim_time)]
         estimator = nodes[3]
+        run.cfg = estimator.cfg      # /** plus the estimator: block (filter.kind)
         monitor = Node('run_monitor', context=context, parameter_overrides=[])
         qos = reliable_qos(run.cfg.graph.qos_depth)
 

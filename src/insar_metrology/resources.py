@@ -10,13 +10,15 @@ PACKAGE = 'insar_metrology'
 
 
 def share_dirs() -> list[Path]:
-    """Candidate share directories: the ament index (AMENT_PREFIX_PATH), sys.prefix, the source tree."""
+    """Candidate share directories: a source checkout, the ament index (AMENT_PREFIX_PATH), sys.prefix."""
     out = []
+    src = Path(__file__).resolve().parents[2]
+    if (src / 'setup.py').is_file() and (src / 'msgs_spec').is_dir():   # a source checkout first
+        out.append(src)
     for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
         if prefix:
             out.append(Path(prefix) / 'share' / PACKAGE)
     out.append(Path(sys.prefix) / 'share' / PACKAGE)
-    out.append(Path(__file__).resolve().parents[2])          # a source checkout (src/ layout)
     return out
 
 

@@ -27,6 +27,8 @@ class CameraNode(SensorNode):
         self.pubs = [self.create_publisher(PointStamped, t, self.qos) for t in LED_TOPICS]
         self._msg = PointStamped()
         self.f = self.cfg.camera.focal_length_m
+        self.get_logger().info(f'scenario {self.cfg.name}: 3 markers at {self.cfg.camera.rate_hz} Hz, '
+                               f'f = {self.f} m, seed {self.cfg.simulation.seed}')
 
     def publish_measurement(self, t_ns: int, z: np.ndarray, mask: np.ndarray) -> None:
         for j, pub in enumerate(self.pubs):

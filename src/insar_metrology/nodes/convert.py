@@ -83,7 +83,7 @@ def check_header(header, expected_frame: str, what: str) -> int:
                                f'{expected_frame!r}')
     t = stamp_ns(header.stamp)
     if t <= 0:
-        raise MeasurementError(f'{what}: header.stamp is zero')
+        raise MeasurementError(f'{what}: header.stamp is ' + ('zero' if t == 0 else f'negative ({t} ns)'))
     return t
 
 

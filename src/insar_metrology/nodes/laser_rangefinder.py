@@ -25,6 +25,8 @@ class LaserRangefinderNode(SensorNode):
         super().__init__('laser_rangefinder', **kwargs)
         self.pub = self.create_publisher(PointStamped, TOPICS['laser'], self.qos)
         self._msg = PointStamped()
+        self.get_logger().info(f'scenario {self.cfg.name}: laser at {self.cfg.laser.rate_hz} Hz, '
+                               f'seed {self.cfg.simulation.seed}')
 
     def publish_measurement(self, t_ns: int, z: np.ndarray, mask: np.ndarray) -> None:
         self.pub.publish(point_msg(z, t_ns, FRAME_EDM, out=self._msg))
