@@ -128,3 +128,41 @@ def test_simulate_cli_bad_override_names_the_key(capsys):
     rc = main(['simulate', '--config', str(CONFIG / 'paper_a.yaml'), '--set', 'laser.sigma_m=-1'])
     assert rc == 2
     assert '--set: laser.sigma_m: value -1.0 is out of range' in capsys.readouterr().err
+
+
+def test_thruster_impulses_kick_the_modal_rates():
+    cfg = load_scenario(CONFIG / 'paper_a.yaml')
+    rate = (1e-3, 0.0, 0.0, 0.0, 2e-3)
+    for key, value in (('mast.impulse_period_s', 1.0), ('mast.impulse_rate', rate),
+                       ('mast.thermal_var', (0.0,) * 6), ('mast.modal_var', (0.0,) * 10),
+                       ('initial.truth_from_prior', False), ('simulation.settle_s', 1.0)):
+        cfg = replace_path(cfg, key, value)
+    r = simulate(cfg, runs=1, duration_s=2.0)
+    x = r.x_true[:, 0]
+    # without noise the truth is zero until the first impulse at t = 1 s (step 20), then the
+    # impulse's rate jump propagates by the exact free decay
+    assert np.all(x[:20] == 0.0)
+    np.testing.assert_allclose(x[20, 7::2], rate, atol=0)
+    Phi, _ = r.fm.mast.discretise(0.05)
+    np.testing.assert_allclose(x[21], Phi @ x[20], atol=1e-18)
+    assert abs(x[40, 7] - (Phi @ x[39])[7] - rate[0]) < 1e-15           # second impulse at t = 2 s
+
+
+def test_structural_errors_offset_the_apparent_truth():
+    cfg = load_scenario(CONFIG / 'paper_a.yaml')
+    for key, value in (('structural.sigma_a_m', 1e-3), ('structural.sigma_alpha_rad', 1e-4),
+                       ('structural.sigma_d_m', 1e-3), ('structural.sigma_delta_rad', 1e-4),
+                       ('simulation.settle_s', 1.0)):
+        cfg = replace_path(cfg, key, value)
+    r = simulate(cfg, runs=400, duration_s=2.0, keep_runs=1)
+    s6 = r.structural
+    # drawn once per run: 400 runs with the configured sigmas -> the position offset RMS is
+    # sqrt(sigma_a^2 + sigma_d^2 + levers * sigma_angles^2) > 1.4 mm per axis
+    assert s6.shape == (400, 6) and np.all(np.std(s6[:, :3], axis=0) > 1.3e-3)
+    assert r.metrics['structural_length_rms_mm'] > 1.0
+    # the estimator can only reach the apparent state X - [s6; 0] (the camera view sees no s6)
+    from insar_metrology.core.truth import draw_structural, stream
+    again = draw_structural(cfg, r.fm.geom, stream(cfg.simulation.seed, 'structural'), 400)
+    np.testing.assert_array_equal(again.s6, s6)
+    # ... and is consistent about it: NEES against X_app averages 16 (400 runs x 40 steps)
+    assert 15.0 < r.metrics['nees_mean'] < 17.0

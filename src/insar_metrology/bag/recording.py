@@ -35,7 +35,9 @@ __all__ = ['RecorderConfig', 'BagRecorder', 'TopicStats', 'RecordingSummary']
 class RecorderConfig:
     """Recorder settings; the node declares its ROS parameters from these fields."""
 
-    topics: tuple[str, ...] = spec((), doc='topics to record; empty: every topic discovered')
+    topics: tuple[str, ...] = spec((), doc="topics to record; empty: every topic discovered; "
+                                           "['contract']: the topics of msgs_spec/topics.yaml "
+                                           "(relative to the recorder's namespace)")
     output: str = spec('', doc="bag directory to create; '' -> ./rosbag2_<date>-<time>",
                        read_only=True)
     storage: str = spec('mcap', doc='rosbag2 storage plugin', choices=('mcap', 'sqlite3'),

@@ -121,7 +121,11 @@ class RecorderNode(Node):
         self._resolver = TypeResolver()
         self._recorded: dict[str, _Recorded] = {}
         self._skipped: dict[str, str] = {}     # topic -> why it cannot be recorded (logged once)
-        self._wanted = [self.resolve_topic_name(t) for t in cfg.topics]
+        topics = cfg.topics
+        if tuple(topics) == ('contract',):
+            from .topics import load_contract       # the topic contract, relative names
+            topics = tuple(t['name'] for t in load_contract())
+        self._wanted = [self.resolve_topic_name(t) for t in topics]
         self._closed: RecordingSummary | None = None
         self._reported_drops = 0
         self._recorder = BagRecorder(
