@@ -154,7 +154,7 @@ def test_structural_errors_offset_the_apparent_truth():
                        ('structural.sigma_d_m', 1e-3), ('structural.sigma_delta_rad', 1e-4),
                        ('simulation.settle_s', 1.0)):
         cfg = replace_path(cfg, key, value)
-    r = simulate(cfg, runs=400, duration_s=2.0, keep_runs=1)
+    r = simulate(cfg, runs=400, duration_s=30.0, keep_runs=1)
     s6 = r.structural
     # drawn once per run: 400 runs with the configured sigmas -> the position offset RMS is
     # sqrt(sigma_a^2 + sigma_d^2 + levers * sigma_angles^2) > 1.4 mm per axis
@@ -164,5 +164,8 @@ def test_structural_errors_offset_the_apparent_truth():
     from insar_metrology.core.truth import draw_structural, stream
     again = draw_structural(cfg, r.fm.geom, stream(cfg.simulation.seed, 'structural'), 400)
     np.testing.assert_array_equal(again.s6, s6)
-    # ... and is consistent about it: NEES against X_app averages 16 (400 runs x 40 steps)
-    assert 15.0 < r.metrics['nees_mean'] < 17.0
+    # ... and is consistent about it once the prior (which knows nothing of s6) is forgotten (the
+    # weakly observable combinations decay with the modes, ~10 s): the run-averaged NEES against
+    # X_app over the last 10 steps lies in its 99.9 % chi^2 band
+    lo, hi = _band(16 * 400, 400, 0.999)      # one step's band (the 10 steps are correlated)
+    assert lo <= r.nees[-10:].mean() <= hi
