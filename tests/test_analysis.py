@@ -27,33 +27,18 @@ from insar_metrology.analysis import (  # noqa: E402
 )
 from insar_metrology.bag import SegmentedBagWriter, TypeResolver, read_messages  # noqa: E402
 from insar_metrology.bag.layout import TopicSpec, read_metadata  # noqa: E402
-from insar_metrology.graph_cli import graph_metrics, run_graph  # noqa: E402
+from insar_metrology.graph_cli import graph_metrics  # noqa: E402
 from insar_metrology.replay import RecordingError, load_recording, recorded_config, replay  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'paper_a.yaml'
-DOMAIN_ID = 1 + os.getpid() % 101          # 1..101, distinct for concurrent runs
 PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
 
 
 @pytest.fixture(scope='module')
-def recorded(tmp_path_factory):
-    """One live run with its bag: ``(GraphRun, bag path)``."""
-    keys = ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')
-    old = {k: os.environ.get(k) for k in keys}
-    os.environ['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    bag = tmp_path_factory.mktemp('analysis') / 'bag'
-    try:
-        run = run_graph(str(CONFIG), duration=25.0, bag=str(bag), timeout_s=120.0)
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-    assert run.drops['recorder'] == 0 and not run.interrupted
-    return run, bag
+def recorded(recorded_paper_a):
+    """The session's live recorded run (tests/conftest.py): ``(GraphRun, bag path)``."""
+    return recorded_paper_a
 
 
 @pytest.fixture(scope='module')

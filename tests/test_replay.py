@@ -19,7 +19,6 @@ pytestmark = pytest.mark.ros
 pytest.importorskip('rclpy')
 
 from insar_metrology.core.config import ScenarioConfig  # noqa: E402
-from insar_metrology.graph_cli import run_graph  # noqa: E402
 from insar_metrology.replay import (  # noqa: E402
     RecordingError,
     add_replay_command,
@@ -33,28 +32,13 @@ from insar_metrology.replay import (  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'paper_a.yaml'
-DOMAIN_ID = 1 + os.getpid() % 101          # 1..101, distinct for concurrent runs
 TOL = 1e-9
 
 
 @pytest.fixture(scope='module')
-def recorded(tmp_path_factory):
-    """One live run with its bag: ``(GraphRun, bag path)``."""
-    keys = ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')
-    old = {k: os.environ.get(k) for k in keys}
-    os.environ['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    bag = tmp_path_factory.mktemp('replay') / 'bag'
-    try:
-        run = run_graph(str(CONFIG), duration=25.0, bag=str(bag), timeout_s=120.0)
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-    assert run.drops['recorder'] == 0 and not run.interrupted
-    return run, bag
+def recorded(recorded_paper_a):
+    """The session's live recorded run (tests/conftest.py): ``(GraphRun, bag path)``."""
+    return recorded_paper_a
 
 
 def _parser():
