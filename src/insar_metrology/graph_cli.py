@@ -140,9 +140,9 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
             if stop is not None and stop.is_set():
                 run.interrupted = True
                 break
-            if last_ns is None and mast.t0_ns is not None:
-                last_ns = mast.t0_ns + mast.steps * mast.dt_ns
-            if mast.done and last_ns is not None and estimator.last_fused_ns >= last_ns:
+            if mast.done and last_ns is None and mast.history:
+                last_ns = mast.history[-1][0]             # the stamp of the last pose
+            if last_ns is not None and estimator.last_fused_ns >= last_ns:
                 break
             now = time.perf_counter()
             if progress is not None and now >= next_progress:

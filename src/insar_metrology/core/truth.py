@@ -181,14 +181,24 @@ class MastTruth:
             return rng.standard_normal((runs, P0.shape[0])) @ np.linalg.cholesky(P0).T
         return np.zeros((runs, P0.shape[0]))
 
-    def step(self, X: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
-        """The state at step ``k`` from the state at ``k - 1``; X (runs, 16)."""
-        W = rng.standard_normal(X.shape) @ self.GT
-        Xn = X @ self.PhiT + W
+    def step(self, X: np.ndarray, k: int, rng: np.random.Generator, dt: float | None = None
+             ) -> np.ndarray:
+        """
+        The state at step ``k`` from the state at ``k - 1``; X (runs, 16).  ``dt`` [s]: the
+        length of this step when it is not the nominal one (a real-time run steps by the time
+        that actually elapsed; Phi and Q are then exact for that dt).
+        """
+        if dt is None or dt == self.dt:
+            PhiT, GT, dt = self.PhiT, self.GT, self.dt
+        else:
+            Phi, Q = self.mast.discretise(dt)
+            PhiT, GT = Phi.T, noise_factor(Q).T
+        W = rng.standard_normal(X.shape) @ GT
+        Xn = X @ PhiT + W
         m = self.cfg.mast
         if m.nonlinear_roll_mode:
             a, v = _nonlinear_roll(X[:, 6], X[:, 7], 2.0 * np.pi * m.frequencies_hz[0], m.damping[0],
-                                   self.dt, m.nonlinear_stiffening, m.nonlinear_friction)
+                                   dt, m.nonlinear_stiffening, m.nonlinear_friction)
             Xn[:, 6] = a + W[:, 6]
             Xn[:, 7] = v + W[:, 7]
         if self.impulse_every and k % self.impulse_every == 0:

@@ -71,7 +71,8 @@ class MastDynamicsNode(Node):
             # a steady (wall) clock: this node is the one that advances sim time
             self.timer = self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         else:
-            self.t0_ns = None           # set at the first tick: stamps follow the wall timer
+            self.t0_ns = None           # set at the first tick
+            self.last_ns = None
             self.timer = self.create_timer(cfg.simulation.dt_s, self._tick)
         self.get_logger().info(
             f'scenario {cfg.name}: {self.steps} steps of {cfg.simulation.dt_s} s, clock '
@@ -96,14 +97,23 @@ class MastDynamicsNode(Node):
             self.blocked = behind > self.cfg.graph.max_inflight_steps
             if self.blocked:
                 return
-        if self.t0_ns is None:
-            self.t0_ns = self.get_clock().now().nanoseconds - self.dt_ns
+        if self.accelerated:
+            t_ns = self.t0_ns + (self.k + 1) * self.dt_ns
+            dt = None
+        else:
+            # real time: the pose is sampled now (its acquisition time), and the truth advances
+            # by the time that actually elapsed since the last sample
+            t_ns = self.get_clock().now().nanoseconds
+            if self.t0_ns is None:
+                self.t0_ns = t_ns - self.dt_ns
+                self.last_ns = self.t0_ns
+            dt = (t_ns - self.last_ns) * 1e-9
+            self.last_ns = t_ns
         self.k += 1
-        self.X = self.truth.step(self.X, self.k, self.rng)
+        self.X = self.truth.step(self.X, self.k, self.rng, dt)
         e = self.X[0] @ self.T.T                            # [dm; mu] = T X (eq. 8)
         m = self.geom.m + e[:3]
         M = dcm_from_rotvec(e[3:]) @ self.geom.M
-        t_ns = self.t0_ns + self.k * self.dt_ns
         if self.accelerated:
             self.clock_pub.publish(ClockMsg(clock=time_msg(t_ns)))
         self.pub.publish(pose_to_msg(m, M, t_ns, out=self._msg))
