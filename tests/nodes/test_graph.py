@@ -124,8 +124,9 @@ def test_live_graph_matches_contract_both_ways(ros, contract):
             f'graph not discovered: {result.get("error")!r} {snapshot()}'
         assert 'error' not in result, result['error']
         # late endpoints, if any, show up as extras; meanwhile >= 1 s of estimates arrives
-        assert ros.spin_until(executor, lambda: len(received['baseline']) >= 20, 10.0), \
-            len(received['baseline'])
+        assert ros.spin_until(executor, lambda: min(len(received['baseline']),
+                                                    len(received['truth'])) >= 20, 10.0), \
+            (len(received['baseline']), len(received['truth']))
         live = snapshot()
         for topic, spec in by_name.items():
             pubs, subs = live[topic]

@@ -7,9 +7,19 @@ use it, so a replay of a recording fuses exactly what the live estimator fused.
 A stamp is complete once every sensor expected at that stamp (from the configured rates) has
 delivered its part (the camera: the markers it delivered in its previous frame), or has
 delivered a later stamp (messages of one topic arrive in order), or ``max_wait_ns`` has passed
-since the stamp's first part arrived.  A part older than the last released stamp, a duplicate,
+since the stamp's first part arrived.  A sensor whose latest part is more than ``stale_ns``
+older than the stamp (a silent sensor) is not waited for, so a degraded set is fused at once;
+when it speaks again, its first part may come after its stamp was fused without it (rejected
+as late), and from then on it is waited for again.  A part older than the last released stamp, a duplicate,
 or a stamp more than ``future_skew_ns`` ahead of the clock is refused with a
 :class:`PartRejected` that says why, so a negative time step never reaches the filter.
+
+Load bounds.  A part stamped less than ``min_spacing`` sample periods of its sensor after the
+previous accepted part of the same topic (a sensor babbling faster than its configured rate) is
+refused with an :class:`Overrun`, so the fused rate of a topic is at most ``1 / min_spacing``
+times its nominal rate.  At most ``max_pending`` stamps wait for the rest of their set; beyond
+that the oldest is released as it is (counted in ``overflows``), so memory stays bounded whatever
+arrives.
 
 Times are integer nanoseconds.
 """
@@ -20,11 +30,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ['PartRejected', 'MeasurementSet', 'MeasurementAssembler']
+__all__ = ['PartRejected', 'Overrun', 'MeasurementSet', 'MeasurementAssembler']
 
 
 class PartRejected(ValueError):
     """A measurement part was refused; the message says which and why."""
+
+
+class Overrun(PartRejected):
+    """A part came sooner after the previous one of its topic than the rate guard allows."""
 
 
 @dataclass
@@ -58,26 +72,56 @@ class MeasurementAssembler:
     :param every: sensor -> decimation of its rate (``{'camera': 1, 'laser': 1}`` at 20 Hz each).
     :param max_wait_ns: longest wait for the rest of a set [ns].
     :param future_skew_ns: largest accepted lead of a stamp over the clock [ns].
+    :param min_spacing: rate guard: least spacing of two accepted parts of one topic, in sample
+        periods of its sensor (``every * dt_ns``) [1]; 0 turns the guard off.
+    :param max_pending: most stamps held waiting for their set (None: unbounded).
+    :param stale_ns: a sensor whose latest part is older than the stamp by more than this (and
+        than two of its sample periods) is not waited for [ns] (None: always wait).
     """
 
-    def __init__(self, dt_ns: int, every: dict, max_wait_ns: int, future_skew_ns: int) -> None:
+    def __init__(self, dt_ns: int, every: dict, max_wait_ns: int, future_skew_ns: int,
+                 min_spacing: float = 0.0, max_pending: int | None = None,
+                 stale_ns: int | None = None) -> None:
         self.dt_ns = int(dt_ns)
         self.every = dict(every)
         self.max_wait_ns = int(max_wait_ns)
         self.future_skew_ns = int(future_skew_ns)
+        self.min_spacing_ns = {s: int(round(min_spacing * self.every[s] * self.dt_ns)) for s in self.every}
+        self.max_pending = max_pending
+        self.stale_ns = (None if stale_ns is None else
+                         {s: max(int(stale_ns), 2 * self.every[s] * self.dt_ns) for s in self.every})
+        self.last_part_ns: dict[str, int] = {}        # topic ('led1'.., 'laser') -> last accepted stamp
+        self.overflows = 0                             # sets released early by max_pending
         self.pending: dict[int, MeasurementSet] = {}
         self.last_released_ns = -1
         self.first_ns = {'camera': None, 'laser': None}
         self.watermark = {'camera': -1, 'laser': -1}
         self.expected_markers = {0, 1, 2}
 
-    def _check(self, t_ns: int, now_ns: int, what: str) -> None:
+    def _check(self, t_ns: int, now_ns: int, what: str, sensor: str) -> None:
         if t_ns <= self.last_released_ns:
+            # too late to be fused, but the sensor is alive: its stream is waited for again
+            if t_ns > self.watermark[sensor]:
+                self._seen(sensor, t_ns)
             raise PartRejected(f'{what}: stamp {t_ns} ns is not after the last fused stamp '
                                f'{self.last_released_ns} ns (out of order or duplicate)')
         if now_ns > 0 and t_ns - now_ns > self.future_skew_ns:
             raise PartRejected(f'{what}: stamp {t_ns} ns is {(t_ns - now_ns) * 1e-9:.3f} s in the '
                                f'future (more than {self.future_skew_ns * 1e-9} s)')
+
+    def _rate_guard(self, sensor: str, topic: str, t_ns: int, what: str) -> None:
+        last = self.last_part_ns.get(topic)
+        if last is None:
+            return
+        if t_ns == last:
+            raise PartRejected(f'{what}: duplicate stamp {t_ns} ns')
+        if t_ns < last:
+            raise PartRejected(f'{what}: stamp {t_ns} ns is before the previous part of its topic '
+                               f'{last} ns (out of order)')
+        if t_ns - last < self.min_spacing_ns[sensor]:
+            raise Overrun(f'{what}: stamp {t_ns} ns only {(t_ns - last) * 1e-9:.6f} s after the previous '
+                          f'one (less than {self.min_spacing_ns[sensor] * 1e-9} s: faster than the '
+                          'configured rate allows)')
 
     def _slot(self, t_ns: int, now_ns: int) -> MeasurementSet:
         s = self.pending.get(t_ns)
@@ -93,26 +137,32 @@ class MeasurementAssembler:
     def add_marker(self, j: int, t_ns: int, xy, now_ns: int) -> None:
         """Add marker ``j``'s image ``(x, y)`` [m] at ``t_ns``; raises :class:`PartRejected`."""
         what = f'camera/led{j + 1}'
-        self._check(t_ns, now_ns, what)
+        self._check(t_ns, now_ns, what, 'camera')
+        self._rate_guard('camera', f'led{j + 1}', t_ns, what)
         slot = self._slot(t_ns, now_ns)
         if j in slot.markers:
             raise PartRejected(f'{what}: duplicate stamp {t_ns} ns')
         slot.markers[j] = (float(xy[0]), float(xy[1]))
+        self.last_part_ns[f'led{j + 1}'] = t_ns
         self._seen('camera', t_ns)
 
     def add_laser(self, t_ns: int, v, now_ns: int) -> None:
         """Add the laser vector ``v`` [m] at ``t_ns``; raises :class:`PartRejected`."""
-        self._check(t_ns, now_ns, 'laser/reflector')
+        self._check(t_ns, now_ns, 'laser/reflector', 'laser')
+        self._rate_guard('laser', 'laser', t_ns, 'laser/reflector')
         slot = self._slot(t_ns, now_ns)
         if slot.laser is not None:
             raise PartRejected(f'laser/reflector: duplicate stamp {t_ns} ns')
         slot.laser = np.asarray(v, dtype=float)
+        self.last_part_ns['laser'] = t_ns
         self._seen('laser', t_ns)
 
     def _expected(self, sensor: str, t_ns: int) -> bool:
         first = self.first_ns[sensor]
         if first is None:
             return True
+        if self.stale_ns is not None and t_ns - self.watermark[sensor] > self.stale_ns[sensor]:
+            return False                                   # silent: do not wait for it
         return ((t_ns - first) // self.dt_ns) % self.every[sensor] == 0
 
     def _complete(self, s: MeasurementSet, now_ns: int) -> bool:
@@ -125,13 +175,18 @@ class MeasurementAssembler:
         return cam and las
 
     def release(self, now_ns: int, flush: bool = False) -> list[MeasurementSet]:
-        """The complete sets, oldest first (``flush``: every pending set)."""
+        """
+        The complete sets, oldest first (``flush``: every pending set; beyond ``max_pending``
+        waiting stamps, the oldest too).
+        """
         out = []
         while self.pending:
             t = min(self.pending)
             s = self.pending[t]
             if not (flush or self._complete(s, now_ns)):
-                break
+                if self.max_pending is None or len(self.pending) <= self.max_pending:
+                    break
+                self.overflows += 1
             del self.pending[t]
             self.last_released_ns = t
             if s.markers:

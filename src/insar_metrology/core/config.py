@@ -170,6 +170,18 @@ class FilterConfig:
                                   doc="filter's modal frequencies = truth * this (mismatch studies)")
     damping_scale: float = spec(1.0, unit='1', range=(0.0, 10.0),
                                 doc="filter's damping ratios = truth * this (mismatch studies)")
+    # covariance ceilings, applied after every prediction (BaselineEstimator.predict_to): a state
+    # whose variance exceeds its ceiling has its row and column of P scaled by
+    # sqrt(ceiling / variance), so P stays symmetric positive definite and keeps its correlation
+    # coefficients.  A ceiling below the state's P0 is raised to P0 (the prior is never cut).
+    max_position_var_m2: float = spec(1.0, unit='m^2', range=(0.0, 1e8), lo_open=True,
+                                      doc='covariance ceiling of the position bias x_p, y_p, z_p')
+    max_attitude_var_rad2: float = spec(1.0, unit='rad^2', range=(0.0, 1e4), lo_open=True,
+                                        doc='covariance ceiling of the attitude bias x_a, y_a, z_a '
+                                            '(1 rad^2: beyond it the small-angle model is void)')
+    max_modal_var: float = spec(1.0, unit='m^2, (m/s)^2, rad^2, (rad/s)^2', range=(0.0, 1e8),
+                                lo_open=True,
+                                doc='covariance ceiling of every modal amplitude and rate')
 
 
 @dataclass(frozen=True)
@@ -207,6 +219,24 @@ class GraphConfig:
                                 doc='estimator: a stamp further than this ahead of its clock is rejected')
     sensor_timeout_s: float = spec(0.25, unit='s', range=(0.0, 1e6), lo_open=True,
                                    doc='estimator: a sensor silent for longer is reported stale (DEGRADED)')
+    coast_after_s: float = spec(0.5, unit='s', range=(0.0, 1e6), lo_open=True,
+                                doc='estimator: when no measurement set has been fused for longer (ROS '
+                                    'clock), publish the prediction to now, stamped now, at the '
+                                    'nominal sample rate (state COASTING)')
+    deadline_periods: float = spec(2.5, unit='sample periods', range=(0.0, 1e6),
+                                   doc='QoS deadline of the sensor topics, in sample periods of the '
+                                       'sensor, wall time (0: none); requested by the estimator and '
+                                       'offered by the sensors (nodes.common.sensor_qos)')
+    min_sample_spacing: float = spec(0.5, unit='sample periods', range=(0.0, 1.0),
+                                     doc='estimator: a part stamped closer than this to the previous '
+                                         'accepted part of its topic is dropped as an overrun (caps '
+                                         'the fused rate of a babbling sensor; 0: off)')
+    max_pending_stamps: int = spec(100, unit='1', range=(1, 1000000),
+                                   doc='estimator: most stamps waiting for the rest of their set; '
+                                       'beyond it the oldest is fused as it is (counted)')
+    history_length: int = spec(1000000, unit='1', range=(1, 100000000),
+                               doc='estimator: entries kept in its in-process histories (outputs, '
+                                   'NIS, latencies) that in-process runners read')
 
 
 @dataclass(frozen=True)

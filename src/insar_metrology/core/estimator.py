@@ -6,7 +6,10 @@ is tested equal to this one.
 
 Algorithm, per measurement of one sensor at time ``t`` [s]:
 
-1. predict from the last time to ``t`` (any ``dt >= 0``; ``Phi(dt)``, ``Q(dt)`` exact);
+1. predict from the last time to ``t`` (any ``dt >= 0``; ``Phi(dt)``, ``Q(dt)`` exact; with
+   ``noise_spec: per_step`` a gap of two or more nominal steps is the composition of those steps,
+   as the truth adds its noise once per step, then the remainder), and bound P by the covariance
+   ceilings if any;
 2. form the measurement: KF (paper A) ``Z = z - h(0)`` with the fixed ``H``; EKF
    ``z - h(x) + H(x) x`` with ``H(x)`` the Jacobian at the prediction;
 3. gate the innovation with the chi^2 quantile of its dimension; the lock-out guard widens the
@@ -158,11 +161,20 @@ class BaselineEstimator:
 
     :param model: the :class:`FilterModel`.
     :param t0: time of the initial estimate ``x0 = 0``, ``P0`` [s].
+    :param var_ceiling: optional covariance ceilings, shape (16,), in the squared units of each
+        state: after every prediction a state whose variance exceeds its ceiling has its row and
+        column of P scaled by ``sqrt(ceiling / variance)`` (a congruence ``S P S`` with a
+        positive diagonal ``S``: P stays symmetric positive definite, the variance lands on the
+        ceiling and the correlation coefficients are kept).  None: no ceilings.
     """
 
-    def __init__(self, model: FilterModel, t0: float = 0.0) -> None:
+    def __init__(self, model: FilterModel, t0: float = 0.0,
+                 var_ceiling: np.ndarray | None = None) -> None:
         self.model = model
         self.guard = kalman.LockoutGuard(model.lockout_count, model.lockout_action, model.lockout_widen)
+        self.var_ceiling = None if var_ceiling is None else np.asarray(var_ceiling, dtype=float)
+        self.ceiling_hits = 0            # predictions whose covariance was capped
+        self._multi_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.reset(t0)
 
     def reset(self, t0: float) -> None:
@@ -184,9 +196,76 @@ class BaselineEstimator:
         if not dt >= 0.0:
             raise ValueError(f'cannot predict backwards: t = {t!r} < current time {self.t!r}')
         if dt > 0.0:
-            Phi, Q = self.model.discretise(dt)
+            Phi, Q = self._transition(dt)
             self.x, self.P = kalman.predict(self.x, self.P, Phi, Q)
+            if self.var_ceiling is not None:
+                self.P = self._cap(self.P)
             self.t = float(t)
+
+    def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """
+        ``(Phi, Q)`` over ``dt`` [s].  With ``per_step`` noise, ``Q`` is the covariance the truth
+        adds in one nominal step ``dt0``; over ``n >= 2`` whole steps the filter composes them
+        (``Phi_n = Phi^n``, ``Q_n = sum_i Phi^i Q Phi^iT``, by repeated squaring), then the
+        remainder ``dt - n dt0`` by ``discretise``.  A single ``discretise(dt)`` would add
+        ``Q dt / dt0`` at the end of the gap only: right for the bias random walk, but it leaves
+        the modal amplitudes without the noise their rates carried during the gap (an
+        over-confident P after an outage).  Below two steps, and for ``continuous`` noise (exact
+        for any dt), ``discretise(dt)`` as it is.
+        """
+        mast = self.model.mast
+        dt0 = mast.dt0
+        n = int(dt / dt0 + 1e-9)
+        if mast.noise_spec != 'per_step' or n < 2:
+            return self.model.discretise(dt)
+        Phi, Q = self._steps(n)
+        rest = dt - n * dt0
+        if rest > 1e-9 * dt0:
+            Phi_r, Q_r = self.model.discretise(rest)
+            Phi, Q = Phi_r @ Phi, kalman.symmetrise(Phi_r @ Q @ Phi_r.T + Q_r)
+        return Phi, Q
+
+    def _steps(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi, Q)`` of ``n`` nominal steps (cached, at most 64 gap lengths)."""
+        hit = self._multi_step.get(n)
+        if hit is not None:
+            return hit
+        base = self.model.discretise(self.model.mast.dt0)
+        out = None
+        k = n
+        while k:
+            if k & 1:
+                out = base if out is None else (base[0] @ out[0],
+                                                 kalman.symmetrise(base[0] @ out[1] @ base[0].T + base[1]))
+            k >>= 1
+            if k:
+                base = (base[0] @ base[0], kalman.symmetrise(base[0] @ base[1] @ base[0].T + base[1]))
+        if len(self._multi_step) < 64:
+            self._multi_step[n] = out
+        return out
+
+    def _cap(self, P: np.ndarray) -> np.ndarray:
+        """Apply the covariance ceilings (see the class docstring) to P (16, 16)."""
+        var = np.diag(P)
+        over = var > self.var_ceiling
+        if not over.any():
+            return P
+        self.ceiling_hits += 1
+        s = np.ones(var.size)
+        s[over] = np.sqrt(self.var_ceiling[over] / var[over])
+        return kalman.symmetrise(s[:, None] * P * s[None, :])
+
+    def predicted_output(self, t: float) -> BaselineOutput:
+        """
+        The output predicted to time ``t`` [s] (``t >= self.t``) without changing the filter:
+        its state, covariance and time stay those of the last update (coasting).
+        """
+        saved = (self.x, self.P, self.t, self.ceiling_hits)
+        try:
+            self.predict_to(t)
+            return self.output()
+        finally:
+            self.x, self.P, self.t, self.ceiling_hits = saved
 
     def update(self, sensor: str, t: float, z: np.ndarray, mask: np.ndarray | None = None
                ) -> kalman.UpdateResult:

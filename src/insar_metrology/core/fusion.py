@@ -11,8 +11,13 @@ same order:
    ``t = (stamp - origin) * 1e-9`` with ``origin`` = first fused stamp - dt;
 3. nothing is output before the first accepted update;
 4. output integrity: an estimate that is not finite, or whose covariance is not symmetric
-   positive definite, is never output; the filter re-initialises from the next valid
-   measurements (``safe`` events).
+   positive definite, is never output, and neither is the result of an update that failed
+   numerically (``LinAlgError``); the filter re-initialises from the next valid measurements
+   (``safe`` events);
+5. covariance ceilings (``filter.max_*_var``, see :func:`variance_ceilings`) bound P after every
+   prediction, so a long outage cannot grow it without limit;
+6. coasting: :meth:`FusionEngine.coast` gives the prediction to a later time without changing
+   the filter (the node publishes it while no set has been fused for ``graph.coast_after_s``).
 """
 
 from __future__ import annotations
@@ -22,11 +27,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kalman
 from .assembler import MeasurementAssembler
 from .config import ScenarioConfig
 from .estimator import BaselineEstimator, BaselineOutput, FilterModel
 
-__all__ = ['FusionEvent', 'FusionEngine', 'positive_definite']
+__all__ = ['FusionEvent', 'FusionEngine', 'positive_definite', 'variance_ceilings']
+
+_NUMERICAL_FAILURES = (np.linalg.LinAlgError, FloatingPointError)
+
+
+def variance_ceilings(cfg: ScenarioConfig, P0: np.ndarray) -> np.ndarray:
+    """
+    Per-state covariance ceilings (16,): ``filter.max_position_var_m2`` [m^2] on x_p, y_p, z_p,
+    ``filter.max_attitude_var_rad2`` [rad^2] on x_a, y_a, z_a, ``filter.max_modal_var`` on the ten
+    modal states; each raised to the state's ``P0`` if that is larger (the prior is never cut).
+    """
+    f = cfg.filter
+    c = np.empty(kalman.N_STATE)
+    c[kalman.BIAS_POS] = f.max_position_var_m2
+    c[kalman.BIAS_ATT] = f.max_attitude_var_rad2
+    c[kalman.MODES] = f.max_modal_var
+    return np.maximum(c, np.diag(P0))
 
 
 def positive_definite(C: np.ndarray) -> bool:
@@ -73,17 +95,23 @@ class FusionEngine:
     def __init__(self, cfg: ScenarioConfig) -> None:
         self.cfg = cfg
         self.model = FilterModel.from_config(cfg)
-        self.est = BaselineEstimator(self.model)
+        self.var_ceiling = variance_ceilings(cfg, self.model.P0)
+        self.est = BaselineEstimator(self.model, var_ceiling=self.var_ceiling)
         dt = cfg.simulation.dt_s
         self.dt_ns = int(round(dt * 1e9))
         every = {'camera': max(1, int(round(1.0 / (cfg.camera.rate_hz * dt)))),
                  'laser': max(1, int(round(1.0 / (cfg.laser.rate_hz * dt))))}
-        self.assembler = MeasurementAssembler(self.dt_ns, every, int(cfg.graph.max_wait_s * 1e9),
-                                              int(cfg.graph.future_skew_s * 1e9))
+        g = cfg.graph
+        self.assembler = MeasurementAssembler(self.dt_ns, every, int(g.max_wait_s * 1e9),
+                                              int(g.future_skew_s * 1e9),
+                                              min_spacing=g.min_sample_spacing,
+                                              max_pending=g.max_pending_stamps,
+                                              stale_ns=int(g.sensor_timeout_s * 1e9))
         self.origin_ns: int | None = None
         self.initialised = False
         self.last_fused_ns = -1
         self.safe_entries = 0
+        self.coasted = 0
         # warm up what is computed lazily (Phi(dt), Q(dt), chi^2 quantiles), so that the first
         # measurements of a live run are not late
         self.model.discretise(dt)
@@ -113,31 +141,67 @@ class FusionEngine:
         nis = {'camera': math.nan, 'laser': math.nan}
         dof = {'camera': 0, 'laser': 0}
         accepted = False
-        if mset.markers:
-            xy, visible = mset.camera_arrays()
-            res = self.est.update_camera(t, xy, visible)
-            nis['camera'], dof['camera'] = res.nis, res.dim
-            accepted |= res.accepted
-        if mset.laser is not None:
-            res = self.est.update_laser(t, mset.laser)
-            nis['laser'], dof['laser'] = res.nis, res.dim
-            accepted |= res.accepted
+        try:
+            if mset.markers:
+                xy, visible = mset.camera_arrays()
+                res = self.est.update_camera(t, xy, visible)
+                nis['camera'], dof['camera'] = res.nis, res.dim
+                accepted |= res.accepted
+            if mset.laser is not None:
+                res = self.est.update_laser(t, mset.laser)
+                nis['laser'], dof['laser'] = res.nis, res.dim
+                accepted |= res.accepted
+        except _NUMERICAL_FAILURES as err:
+            self._safe_state()
+            return FusionEvent(t_ns, None, nis, dof, accepted, f'update failed: {err}')
         if not self.initialised and not accepted:
             return FusionEvent(t_ns, None, nis, dof, accepted)   # nothing before the first update
         out = self.est.output()
-        if not (np.all(np.isfinite(self.est.x)) and np.all(np.isfinite(self.est.P))
-                and positive_definite(out.error_cov)):
+        reason = self._integrity(out)
+        if reason:
             self._safe_state()
-            return FusionEvent(t_ns, None, nis, dof, accepted,
-                               'estimate or covariance not finite / not positive definite')
+            return FusionEvent(t_ns, None, nis, dof, accepted, reason)
         self.initialised = True
         return FusionEvent(t_ns, out, nis, dof, accepted)
+
+    def _integrity(self, out: BaselineOutput) -> str:
+        """Why ``out`` (and the filter behind it) must not be published, or ''."""
+        if not (np.all(np.isfinite(self.est.x)) and np.all(np.isfinite(self.est.P))
+                and np.all(np.isfinite(out.m)) and np.all(np.isfinite(out.M))
+                and positive_definite(out.error_cov)):
+            return 'estimate or covariance not finite / not positive definite'
+        return ''
+
+    def coast(self, now_ns: int) -> FusionEvent | None:
+        """
+        The prediction to ``now_ns`` (stamped ``now_ns``) of the last fused estimate, with its
+        grown covariance, the filter itself unchanged; None before the first accepted update or
+        if ``now_ns`` is not after the last fused stamp.  A prediction that fails the integrity
+        check is not output and re-initialises the filter (``safe_reason``), as for a fused set.
+        """
+        if not self.initialised or self.origin_ns is None or now_ns <= self.last_fused_ns:
+            return None
+        t = (now_ns - self.origin_ns) * 1e-9
+        nis = {'camera': math.nan, 'laser': math.nan}
+        dof = {'camera': 0, 'laser': 0}
+        try:
+            out = self.est.predicted_output(t)
+        except _NUMERICAL_FAILURES as err:
+            out, reason = None, f'prediction failed: {err}'
+        else:
+            reason = self._integrity(out)
+        if reason:
+            self._safe_state()
+            return FusionEvent(now_ns, None, nis, dof, False, reason)
+        self.coasted += 1
+        return FusionEvent(now_ns, out, nis, dof, False)
 
     def _safe_state(self) -> None:
         """Re-initialise from the next valid measurements (new filter, new time origin)."""
         self.safe_entries += 1
-        counters = (self.est.updates, self.est.rejections, self.est.reinits)
-        self.est = BaselineEstimator(self.model)
-        self.est.updates, self.est.rejections, self.est.reinits = counters
+        old = self.est
+        self.est = BaselineEstimator(self.model, var_ceiling=self.var_ceiling)
+        self.est.updates, self.est.rejections, self.est.reinits = old.updates, old.rejections, old.reinits
+        self.est.ceiling_hits = old.ceiling_hits
         self.origin_ns = None
         self.initialised = False

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from geometry_msgs.msg import PointStamped
 
-from .common import LED_TOPICS, run_node
+from .common import LED_TOPICS, run_node, sensor_qos
 from .convert import FRAME_ATT, point_msg
 from .sensor_base import SensorNode
 
@@ -24,7 +24,8 @@ class CameraNode(SensorNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__('camera', **kwargs)
-        self.pubs = [self.create_publisher(PointStamped, t, self.qos) for t in LED_TOPICS]
+        qos = sensor_qos(self.cfg, 'camera')                 # offers the estimator's deadline
+        self.pubs = [self.create_publisher(PointStamped, t, qos) for t in LED_TOPICS]
         self._msg = PointStamped()
         self.f = self.cfg.camera.focal_length_m
         self.get_logger().info(f'scenario {self.cfg.name}: 3 markers at {self.cfg.camera.rate_hz} Hz, '

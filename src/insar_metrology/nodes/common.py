@@ -18,12 +18,14 @@ from typing import Callable
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..core.configtools import ConfigError
 
-__all__ = ['TOPICS', 'LED_TOPICS', 'reliable_qos', 'check_security', 'SecurityError', 'run_node']
+__all__ = ['TOPICS', 'LED_TOPICS', 'reliable_qos', 'sensor_deadline_s', 'sensor_qos', 'check_security',
+           'SecurityError', 'run_node']
 
 # Relative topic names (a second mast runs under another namespace: /left, /right).
 TOPICS = {
@@ -40,6 +42,34 @@ def reliable_qos(depth: int) -> QoSProfile:
     """Reliable, volatile, keep-last ``depth``: every stream of the graph."""
     return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
                       history=HistoryPolicy.KEEP_LAST, depth=depth)
+
+
+def sensor_deadline_s(cfg, sensor: str) -> float:
+    """
+    QoS deadline of ``sensor``'s topics ('camera' or 'laser'): ``graph.deadline_periods`` sample
+    periods of the sensor [s, wall time]; 0 means none.
+
+    DDS deadlines run on the wall clock: with ``graph.clock: accelerated`` the sensors publish
+    faster than their nominal rate, so the deadline is only missed when the graph stalls in wall
+    time (the sim-time check ``graph.sensor_timeout_s`` covers silences in simulated time).
+    """
+    rate = cfg.camera.rate_hz if sensor == 'camera' else cfg.laser.rate_hz
+    return cfg.graph.deadline_periods / rate
+
+
+def sensor_qos(cfg, sensor: str) -> QoSProfile:
+    """
+    The QoS of ``sensor``'s measurement topics: :func:`reliable_qos` with the deadline of
+    :func:`sensor_deadline_s` when it is > 0.  The estimator requests it and the sensor nodes must
+    offer it (DDS matches a reader only to writers whose offered deadline is <= the requested
+    one; a writer with no deadline offers an infinite one and does not match), so both sides
+    call this function with the same configuration.
+    """
+    qos = reliable_qos(cfg.graph.qos_depth)
+    deadline = sensor_deadline_s(cfg, sensor)
+    if deadline > 0.0:
+        qos.deadline = Duration(nanoseconds=int(round(deadline * 1e9)))
+    return qos
 
 
 class SecurityError(RuntimeError):

@@ -17,6 +17,21 @@ non-finite field is rejected and counted, so a negative time step never reaches 
 Output integrity.  Before publishing, the estimate must be finite and its covariance positive
 definite; otherwise nothing is published, the filter re-initialises from the next valid
 measurements (state ``SAFE``) and diagnostics say so.
+
+States (diagnostics ``message`` and ``state``): ``INITIALISING`` until the first accepted update
+(nothing is published before it); ``OK``; ``DEGRADED`` while a sensor is stale (its last accepted
+stamp older than ``graph.sensor_timeout_s`` on the node's clock, or a QoS deadline missed on its
+topics, ``graph.deadline_periods``); ``COASTING`` while no set has been fused and no sensor message
+has arrived for ``graph.coast_after_s``: the node then publishes, at the nominal sample rate, the
+prediction of the last estimate to now, stamped now, with its grown covariance (never the old
+estimate as if it were fresh); ``SAFE`` after a failed integrity check, until the next published
+estimate.
+
+Load.  Parts faster than the configured rate (``graph.min_sample_spacing``) are dropped and
+counted (``overruns_*``); at most ``graph.max_pending_stamps`` stamps wait for their set; DDS
+queues are keep-last ``graph.qos_depth``; the in-process histories keep ``graph.history_length``
+entries.  Every callback runs under :meth:`EstimatorNode._guard`: an exception is counted
+(``callback_errors``) and logged, never raised out of ``spin()``.
 """
 
 from __future__ import annotations
@@ -27,38 +42,53 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 
 from ..core import kalman
-from ..core.assembler import PartRejected
+from ..core.assembler import Overrun, PartRejected
 from ..core.fusion import FusionEngine
-from .common import LED_TOPICS, TOPICS, reliable_qos, run_node
+from .common import LED_TOPICS, TOPICS, reliable_qos, run_node, sensor_deadline_s, sensor_qos
 from .convert import FRAME_ATT, FRAME_EDM, MeasurementError, baseline_to_msg, point_to_array, time_msg
 from .params import add_runtime_validation, declare_scenario
 
 __all__ = ['EstimatorNode', 'main']
 
 STATE_INIT, STATE_OK, STATE_DEGRADED, STATE_SAFE = 'INITIALISING', 'OK', 'DEGRADED', 'SAFE'
+STATE_COASTING = 'COASTING'
 _LEVEL = {STATE_INIT: DiagnosticStatus.OK, STATE_OK: DiagnosticStatus.OK,
-          STATE_DEGRADED: DiagnosticStatus.WARN, STATE_SAFE: DiagnosticStatus.ERROR}
+          STATE_DEGRADED: DiagnosticStatus.WARN, STATE_COASTING: DiagnosticStatus.WARN,
+          STATE_SAFE: DiagnosticStatus.ERROR}
 
 
 class EstimatorNode(Node):
-    """The onboard estimator; see the module docstring."""
+    """
+    The onboard estimator; see the module docstring.
 
-    def __init__(self, **kwargs) -> None:
+    :param keep_history: keep the in-process histories (``output_history``, ``nis_history``,
+        ``coast_history``, ``latencies_ns``; ``graph.history_length`` entries each) that
+        in-process runners read; ``main()`` (a node on its own) keeps none.
+    """
+
+    def __init__(self, keep_history: bool = True, **kwargs) -> None:
         super().__init__('estimator', **kwargs)
+        self._keep_history = keep_history
         self.cfg = declare_scenario(self)
         self._build()
         add_runtime_validation(self, lambda: self.cfg, self._apply_runtime)
         qos = reliable_qos(self.cfg.graph.qos_depth)
         for j, topic in enumerate(LED_TOPICS):
-            self.create_subscription(PointStamped, topic, lambda msg, j=j: self._guard(self._on_led, msg, j), qos)
-        self.create_subscription(PointStamped, TOPICS['laser'], lambda msg: self._guard(self._on_laser, msg), qos)
+            self.create_subscription(PointStamped, topic, lambda msg, j=j: self._guard(self._on_led, msg, j),
+                                     sensor_qos(self.cfg, 'camera'),
+                                     event_callbacks=self._events('camera', f'led{j + 1}'))
+        self.create_subscription(PointStamped, TOPICS['laser'], lambda msg: self._guard(self._on_laser, msg),
+                                 sensor_qos(self.cfg, 'laser'), event_callbacks=self._events('laser', 'laser'))
         self.pub = self.create_publisher(PoseWithCovarianceStamped, TOPICS['baseline'], qos)
         self.diag_pub = self.create_publisher(DiagnosticArray, TOPICS['diagnostics'], qos)
         self.create_timer(0.02, lambda: self._guard(self._on_timer))
         self.create_timer(1.0, lambda: self._guard(self._publish_diagnostics, self.last_fused_ns))
+        rate = max(self.cfg.camera.rate_hz, self.cfg.laser.rate_hz)
+        self.create_timer(1.0 / rate, lambda: self._guard(self._on_coast_timer))
         self.get_logger().info(f'scenario {self.cfg.name}: {self.cfg.filter.kind} on the '
                                f'{self.cfg.simulation.measurement_model} measurement model')
 
@@ -68,16 +98,27 @@ class EstimatorNode(Node):
         self.engine = FusionEngine(cfg)
         self.f = cfg.camera.focal_length_m
         self.last_seen_ns = {'camera': None, 'laser': None}      # stamp of the last accepted message
+        self.last_arrival_ns = None                             # clock at the last sensor message
         self.state = STATE_INIT
-        self.published = 0
+        self.published = 0                                      # every baseline message
+        self.coasted = 0                                        # of which predictions (COASTING)
         self.invalid = collections.Counter()
+        self.overruns = collections.Counter()
         self.received = collections.Counter()
+        self.deadline_missed = collections.Counter()
+        self.messages_lost = collections.Counter()
+        self.incompatible_qos = 0
         self.callback_errors = 0
-        self.latencies_ns = collections.deque(maxlen=100_000)
+        # QoS deadline missed on these topics since their last message ('led1'.., 'laser')
+        self._silent_topics: set[str] = set()
+        n = cfg.graph.history_length if self._keep_history else 0
+        self.latencies_ns = collections.deque(maxlen=min(n, 100_000))
         # per fused stamp: (stamp_ns, NIS camera + laser, their dof), for in-process monitors
-        self.nis_history = collections.deque(maxlen=1_000_000)
-        # (stamp_ns, m, M, covariance as published) of every estimate, for in-process runners
-        self.output_history = collections.deque(maxlen=1_000_000)
+        self.nis_history = collections.deque(maxlen=n)
+        # (stamp_ns, m, M, covariance as published) of every fused estimate, for in-process runners
+        self.output_history = collections.deque(maxlen=n)
+        # the same for the coasted predictions (stamped at the time they were made)
+        self.coast_history = collections.deque(maxlen=n)
         self.last_event = None
         self._out_msg = PoseWithCovarianceStamped()
 
@@ -100,6 +141,29 @@ class EstimatorNode(Node):
         model.lockout_widen = f.lockout_widen
         self.est.guard = kalman.LockoutGuard(f.lockout_count, f.lockout_action, f.lockout_widen)
 
+    def _events(self, sensor: str, topic: str) -> SubscriptionEventCallbacks:
+        """QoS event callbacks of one sensor topic: deadline missed, messages lost, incompatible QoS."""
+        def on_deadline(info) -> None:
+            self.deadline_missed[sensor] += info.total_count_change
+            self._silent_topics.add(topic)
+            self._update_state()
+
+        def on_lost(info) -> None:
+            self.messages_lost[sensor] += info.total_count_change
+
+        def on_incompatible(info) -> None:
+            self.incompatible_qos += 1
+            self.get_logger().error(
+                f'{topic}: a publisher offers an incompatible QoS (policy id {info.last_policy_kind}); '
+                f'no messages will arrive from it. With graph.deadline_periods = '
+                f'{self.cfg.graph.deadline_periods} the sensors must offer a deadline of at most '
+                f'{sensor_deadline_s(self.cfg, sensor)} s (nodes.common.sensor_qos)')
+
+        return SubscriptionEventCallbacks(
+            deadline=lambda info: self._guard(on_deadline, info),
+            message_lost=lambda info: self._guard(on_lost, info),
+            incompatible_qos=lambda info: self._guard(on_incompatible, info))
+
     def _guard(self, fn, *args) -> None:
         """Run a callback; an exception is counted and logged, never raised out of spin()."""
         try:
@@ -114,13 +178,20 @@ class EstimatorNode(Node):
         return self.get_clock().now().nanoseconds
 
     def _reject(self, sensor: str, err: Exception) -> None:
-        self.invalid[sensor] += 1
-        if self.invalid[sensor] <= 10 or self.invalid[sensor] % 1000 == 0:
-            self.get_logger().warning(f'rejected {sensor} message ({self.invalid[sensor]} so far): {err}')
+        counter, kind = (self.overruns, 'overrun') if isinstance(err, Overrun) else (self.invalid, 'rejected')
+        counter[sensor] += 1
+        if counter[sensor] <= 10 or counter[sensor] % 1000 == 0:
+            self.get_logger().warning(f'{kind} {sensor} message ({counter[sensor]} so far): {err}')
+
+    def _arrived(self, topic: str) -> None:
+        self.last_arrival_ns = self._now_ns()
+        if topic in self._silent_topics:
+            self._silent_topics.discard(topic)
 
     def _on_led(self, msg: PointStamped, j: int) -> None:
         what = f'camera/led{j + 1}'
         self.received['camera'] += 1
+        self._arrived(f'led{j + 1}')
         try:
             t_ns, p = point_to_array(msg, FRAME_ATT, what)
             if abs(p[1] + self.f) > 1e-9 * max(1.0, self.f):
@@ -135,6 +206,7 @@ class EstimatorNode(Node):
 
     def _on_laser(self, msg: PointStamped) -> None:
         self.received['laser'] += 1
+        self._arrived('laser')
         try:
             t_ns, v = point_to_array(msg, FRAME_EDM, 'laser/reflector')
             self.engine.add_laser(t_ns, v, self._now_ns())
@@ -148,18 +220,46 @@ class EstimatorNode(Node):
         self._process()
         self._update_state()
 
+    def _coasting(self, now_ns: int) -> bool:
+        """No set fused and no sensor message for ``graph.coast_after_s`` (after the first update)."""
+        limit = self.cfg.graph.coast_after_s * 1e9
+        return (self.engine.initialised and now_ns - self.last_fused_ns > limit
+                and (self.last_arrival_ns is None or now_ns - self.last_arrival_ns > limit))
+
+    def _on_coast_timer(self) -> None:
+        """While coasting: publish the prediction to now, stamped now, with its grown covariance."""
+        now = self._now_ns()
+        if self.state == STATE_SAFE or not self._coasting(now):
+            return
+        event = self.engine.coast(now)
+        if event is None:
+            return
+        if event.safe_reason:
+            self._enter_safe(event)
+            return
+        msg = baseline_to_msg(event.output, now, self._out_msg)
+        self.pub.publish(msg)
+        self.published += 1
+        self.coasted += 1
+        self.coast_history.append((now, event.output.m, event.output.M,
+                                   np.asarray(msg.pose.covariance).reshape(6, 6)))
+        self._update_state()
+
     # ------------------------------------------------------------------ fusion
     def _process(self) -> None:
         for event in self.engine.release(self._now_ns()):
             self.last_event = event
             self.nis_history.append((event.t_ns,) + event.nis_total)
             if event.safe_reason:
-                self.state = STATE_SAFE
-                self.get_logger().error(f'output integrity check failed ({event.safe_reason}): not '
-                                        'published; re-initialising from the next valid measurements')
-                self._publish_diagnostics(event.t_ns)
+                self._enter_safe(event)
             elif event.output is not None:
                 self._publish(event.t_ns, event.output)
+
+    def _enter_safe(self, event) -> None:
+        self.state = STATE_SAFE
+        self.get_logger().error(f'output integrity check failed ({event.safe_reason}): not '
+                                'published; re-initialising from the next valid measurements')
+        self._publish_diagnostics(event.t_ns)
 
     def _publish(self, t_ns: int, out) -> None:
         msg = baseline_to_msg(out, t_ns, self._out_msg)
@@ -180,11 +280,26 @@ class EstimatorNode(Node):
         now = self._now_ns()
         return {s: (now - t) * 1e-9 if t is not None else float('inf') for s, t in self.last_seen_ns.items()}
 
+    def stale_sensors(self) -> dict:
+        """sensor -> why it is stale ('timeout' by stamp age, 'deadline' by QoS event), stale ones only."""
+        out = {}
+        for sensor, age in self.sensor_ages_s().items():
+            if age > self.cfg.graph.sensor_timeout_s:
+                out[sensor] = 'timeout'
+        expected = {f'led{j + 1}' for j in self.engine.assembler.expected_markers}
+        if expected and expected <= self._silent_topics:
+            out.setdefault('camera', 'deadline')
+        if 'laser' in self._silent_topics:
+            out.setdefault('laser', 'deadline')
+        return out
+
     def _update_state(self) -> None:
         if self.state in (STATE_INIT, STATE_SAFE):
             return
-        stale = any(age > self.cfg.graph.sensor_timeout_s for age in self.sensor_ages_s().values())
-        new = STATE_DEGRADED if stale else STATE_OK
+        if self._coasting(self._now_ns()):
+            new = STATE_COASTING
+        else:
+            new = STATE_DEGRADED if self.stale_sensors() else STATE_OK
         if new != self.state:
             self.state = new
             self._publish_diagnostics(self.last_fused_ns)
@@ -204,9 +319,21 @@ class EstimatorNode(Node):
             'nis_camera': nis['camera'], 'nis_laser': nis['laser'],
             'dof_camera': dof['camera'], 'dof_laser': dof['laser'],
             'age_camera_s': ages['camera'], 'age_laser_s': ages['laser'],
+            'age_estimate_s': ((self._now_ns() - self.last_fused_ns) * 1e-9 if self.last_fused_ns >= 0
+                               else float('inf')),
+            'stale': ','.join(f'{s}:{why}' for s, why in sorted(self.stale_sensors().items())),
+            'overruns_camera': self.overruns['camera'], 'overruns_laser': self.overruns['laser'],
+            'deadline_missed_camera': self.deadline_missed['camera'],
+            'deadline_missed_laser': self.deadline_missed['laser'],
+            'messages_lost_camera': self.messages_lost['camera'],
+            'messages_lost_laser': self.messages_lost['laser'],
+            'incompatible_qos': self.incompatible_qos,
             'reinits': e.reinits, 'safe_entries': self.engine.safe_entries,
+            'ceiling_hits': e.ceiling_hits,
             'callback_errors': self.callback_errors, 'published': self.published,
+            'coasted': self.coasted,
             'pending_stamps': len(self.engine.assembler.pending),
+            'pending_overflows': self.engine.assembler.overflows,
         }
 
     def _publish_diagnostics(self, t_ns: int) -> None:
@@ -219,7 +346,8 @@ class EstimatorNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_node(EstimatorNode, 'estimator', argv)
+    # on its own, nobody in the process reads the histories: keep none (memory stays flat)
+    return run_node(lambda: EstimatorNode(keep_history=False), 'estimator', argv)
 
 
 if __name__ == '__main__':

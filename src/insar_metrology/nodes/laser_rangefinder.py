@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from geometry_msgs.msg import PointStamped
 
-from .common import TOPICS, run_node
+from .common import TOPICS, run_node, sensor_qos
 from .convert import FRAME_EDM, point_msg
 from .sensor_base import SensorNode
 
@@ -23,7 +23,7 @@ class LaserRangefinderNode(SensorNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__('laser_rangefinder', **kwargs)
-        self.pub = self.create_publisher(PointStamped, TOPICS['laser'], self.qos)
+        self.pub = self.create_publisher(PointStamped, TOPICS['laser'], sensor_qos(self.cfg, 'laser'))
         self._msg = PointStamped()
         self.get_logger().info(f'scenario {self.cfg.name}: laser at {self.cfg.laser.rate_hz} Hz, '
                                f'seed {self.cfg.simulation.seed}')

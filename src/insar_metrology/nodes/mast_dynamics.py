@@ -51,7 +51,7 @@ class MastDynamicsNode(Node):
         self.received_estimates = 0
         self.done = False
         # (stamp_ns, m, M) of every published pose, for in-process runners (bounded)
-        self.history = collections.deque(maxlen=2_000_000)
+        self.history = collections.deque(maxlen=cfg.graph.history_length)
         self._msg = PoseStamped()
         qos = reliable_qos(cfg.graph.qos_depth)
         self.pub = self.create_publisher(PoseStamped, TOPICS['truth_pose'], qos)

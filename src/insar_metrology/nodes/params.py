@@ -43,6 +43,8 @@ def _descriptor(name: str, tp, meta) -> ParameterDescriptor:
         name=name,
         description=f'{doc} [{unit}]' if unit else doc,
         read_only=name not in RUNTIME_TUNABLE,
+        # our own check (same rules as files) answers a wrong type, naming the key
+        dynamic_typing=name in RUNTIME_TUNABLE,
     )
     bounds = meta.get('range')
     if bounds is not None and tp in (float, int):
