@@ -34,7 +34,7 @@ _LOADGEN = textwrap.dedent('''
     from geometry_msgs.msg import PointStamped
     from insar_metrology.core.config import load_scenario
     from insar_metrology.core.estimator import FilterModel
-    from insar_metrology.nodes.common import LED_TOPICS, TOPICS, reliable_qos
+    from insar_metrology.nodes.common import LED_TOPICS, TOPICS, sensor_qos
     from insar_metrology.nodes.convert import point_msg, FRAME_ATT, FRAME_EDM
     cfg_path, rate, duration = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
     cfg = load_scenario(cfg_path)
@@ -42,9 +42,8 @@ _LOADGEN = textwrap.dedent('''
     rng = np.random.default_rng(1)
     rclpy.init()
     node = rclpy.create_node('loadgen')
-    qos = reliable_qos(cfg.graph.qos_depth)
-    pubs = [node.create_publisher(PointStamped, t, qos) for t in LED_TOPICS]
-    las = node.create_publisher(PointStamped, TOPICS['laser'], qos)
+    pubs = [node.create_publisher(PointStamped, t, sensor_qos(cfg, 'camera')) for t in LED_TOPICS]
+    las = node.create_publisher(PointStamped, TOPICS['laser'], sensor_qos(cfg, 'laser'))
     t_end = time.time() + 30
     while time.time() < t_end and sum(p.get_subscription_count() for p in pubs + [las]) < 4:
         time.sleep(0.05)
@@ -55,12 +54,14 @@ _LOADGEN = textwrap.dedent('''
     sig = np.sqrt(np.diag(fm.R))
     msg = PointStamped()
     t0 = time.perf_counter()
+    t0_ns = time.time_ns()
+    period_ns = int(round(1e9 / rate))
     sent = 0
     for k in range(n):
         target = t0 + k * period
         while time.perf_counter() < target:
             pass
-        stamp = time.time_ns()
+        stamp = t0_ns + k * period_ns        # the acquisition schedule (late publishes count as latency)
         z = fm.meas.z0 + sig * rng.standard_normal(9)
         for j, p in enumerate(pubs):
             p.publish(point_msg((z[2 * j], -f, z[2 * j + 1]), stamp, FRAME_ATT, out=msg))
@@ -85,9 +86,10 @@ def _latency(duration: float) -> dict:
     run = run_graph(str(config_path('paper_a.yaml')), duration=duration, realtime=True,
                     extra_args=['-p', 'simulation.settle_s:=1.0'], executor_kind='events')
     lat = np.array(run.latencies_ns) * 1e-6
+    steady = lat[20:]                      # after the first second at 20 Hz
     return {'estimates': int(lat.size), 'p50_ms': float(np.percentile(lat, 50)),
             'p99_ms': float(np.percentile(lat, 99)), 'max_ms': float(lat.max()),
-            'drops': sum(run.drops.values())}
+            'p99_steady_ms': float(np.percentile(steady, 99)), 'drops': sum(run.drops.values())}
 
 
 def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
@@ -132,11 +134,14 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
             'received_camera': est.received['camera'], 'received_laser': est.received['laser'],
             'fused': len(est.nis_history), 'invalid': sum(est.invalid.values()),
             'drops': (expected['camera'] - est.received['camera']) + (expected['laser'] - est.received['laser']),
-            'backlog': len(est.assembler.pending),
+            'backlog': len(est.engine.assembler.pending),
             'latency_p50_ms': float(np.percentile(lat, 50)) if lat.size else float('nan'),
             'latency_p99_ms': float(np.percentile(lat, 99)) if lat.size else float('nan'),
-            'latency_first_last_ms': (float(lat[:50].mean()), float(lat[-50:].mean())) if lat.size else None,
+            # steady state: after the first second (discovery, first allocations)
+            'latency_p99_steady_ms': (float(np.percentile(lat[int(rate_hz):], 99))
+                                      if lat.size > 2 * rate_hz else float('nan')),
         }
+        res['overruns'] = sum(est.overruns.values())
         res['held'] = res['drops'] == 0 and res['fused'] == sent and res['invalid'] == 0 and sent > 0
         return res
     finally:
@@ -167,11 +172,13 @@ def bench_graph(args) -> int:
               f"{r['wall_s']:.2f} s -> real-time factor {r['real_time_factor']:.1f} (drops {r['drops']})")
     lat = res['latency']
     print(f"  real time: latency stamp -> estimate over {lat['estimates']} estimates: "
-          f"p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms, max {lat['max_ms']:.3f} ms")
+          f"p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms (after the first second "
+          f"{lat['p99_steady_ms']:.3f} ms), max {lat['max_ms']:.3f} ms")
     print('  sensor rate (estimator alone, load in a second process):')
     for r in res['rates']:
         print(f"    {r['rate_hz']:7.0f} Hz: sent {r['sets_sent']} sets, fused {r['fused']}, drops {r['drops']}, "
-              f"backlog {r['backlog']}, latency p99 {r['latency_p99_ms']:.3f} ms -> "
+              f"overruns {r['overruns']}, backlog {r['backlog']}, latency p50 {r['latency_p50_ms']:.3f} "
+              f"ms, p99 {r['latency_p99_ms']:.3f} ms (after 1 s {r['latency_p99_steady_ms']:.3f} ms) -> "
               f"{'held' if r['held'] else 'NOT held'}")
     print(f"  highest rate held with zero drops: {res['highest_rate_held_hz']:.0f} Hz")
     return 0
@@ -181,7 +188,7 @@ def add_bench_graph(bench_subparsers) -> None:
     b = bench_subparsers.add_parser('graph', help='ROS graph: real-time factor, latency, max rate')
     b.add_argument('--duration', type=float, default=100.0, help='accelerated run [s of sim time]')
     b.add_argument('--latency-duration', type=float, default=10.0, help='real-time run [s]')
-    b.add_argument('--rates', default='100,500,1000,2000', help='sensor rates to try [Hz]')
+    b.add_argument('--rates', default='100,500,1000,1500', help='sensor rates to try [Hz]')
     b.add_argument('--rate-duration', type=float, default=3.0, help='seconds per rate')
     b.add_argument('--json', action='store_true')
     b.set_defaults(func=bench_graph)

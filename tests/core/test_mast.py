@@ -127,3 +127,20 @@ def test_mode_matrix_with_antenna_offset():
     np.testing.assert_allclose(C[:, 0], [0, -0.5 * k1, 1 + k1, k1, 0, 0], atol=1e-15)
     # torsion: turn 1 rad about y: y x r = (0.5, 0, 0)
     np.testing.assert_allclose(C[:, 4], [0.5, 0, 0, 0, 1, 0], atol=1e-15)
+
+
+@pytest.mark.parametrize('noise_spec', ['per_step', 'continuous'])
+def test_blockwise_discretisation_equals_full_expm_and_van_loan(noise_spec):
+    from scipy.linalg import expm
+    cfg = MastConfig(noise_spec=noise_spec)
+    model = MastModel.from_config(cfg, 0.05, np.array([0, 60.0, 0]), np.eye(3))
+    Qc = np.diag(model.noise)
+    for dt in (1e-9, 0.0123, 0.05, 0.0500007, 3.7, 100.0):
+        Phi, Q = model.discretise(dt)
+        np.testing.assert_allclose(Phi, expm(model.F_full * dt), rtol=1e-12, atol=1e-13)
+        if noise_spec == 'continuous':
+            ref = van_loan(model.F_full, Qc, dt)[1]
+            # off-diagonal terms of a 1 ns step are pure rounding in both: compare to the scale
+            np.testing.assert_allclose(Q, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+        else:
+            np.testing.assert_allclose(Q, Qc * dt / 0.05, rtol=1e-15)

@@ -57,6 +57,8 @@ Process noise (eq. 11, ``Q = blkdiag(Thr, rho)``) has two readings, chosen by
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -217,13 +219,46 @@ class MastModel:
         hit = self._cache.get(key)
         if hit is not None:
             return hit
-        if self.noise_spec == 'continuous':
-            Phi, Q = van_loan(self.F_full, np.diag(self.noise), dt)
-        else:
-            Phi = transition(self.F_full, dt)
-            Q = np.diag(self.noise) * (dt / self.dt0)
-        if len(self._cache) < 64:
+        Phi, Q = self._discretise_blocks(float(dt))
+        if len(self._cache) < 256:
             self._cache[key] = (Phi, Q)
+        return Phi, Q
+
+    def _discretise_blocks(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """
+        ``expm(F dt)`` and ``Q(dt)`` block by block: ``F`` is block diagonal (the six bias states,
+        then one 2 x 2 oscillator per mode) and the noise is diagonal, so each block discretises
+        on its own.  The oscillator's transition has the closed form (``l = xi w``,
+        ``wd = w sqrt(1 - xi^2)``)::
+
+            e^{-l t} [[cos + (l/wd) sin, sin/wd], [-(w^2/wd) sin, cos - (l/wd) sin]]   (wd t)
+
+        and its continuous-noise covariance comes from Van Loan on the 4 x 4 block.  Equal to the
+        full 16-state ``expm`` / :func:`van_loan` to rounding (tested), and fast enough for a new
+        ``dt`` at every measurement of a real-time run.
+        """
+        n = N_STATE
+        Phi = np.eye(n)
+        Q = np.zeros((n, n))
+        scale = dt if self.noise_spec == 'continuous' else dt / self.dt0
+        Q[:6, :6] = np.diag(self.noise[:6]) * scale           # bias random walk: exact either way
+        for i in range(N_MODES):
+            b = slice(6 + 2 * i, 8 + 2 * i)
+            Fi = self.F_full[b, b]
+            w2, two_l = -Fi[1, 0], -Fi[1, 1]
+            if Fi[0, 1] == 1.0 and Fi[0, 0] == 0.0 and w2 > 0.0 and two_l * two_l < 4.0 * w2:
+                lam, wd = 0.5 * two_l, math.sqrt(w2 - 0.25 * two_l * two_l)
+                e, c, sn = math.exp(-lam * dt), math.cos(wd * dt), math.sin(wd * dt)
+                Phi[b, b] = e * np.array([[c + lam / wd * sn, sn / wd], [-w2 / wd * sn, c - lam / wd * sn]])
+                if self.noise_spec == 'continuous':
+                    Q[b, b] = van_loan(Fi, np.diag(self.noise[b]), dt)[1]
+            else:                                              # not an underdamped oscillator
+                if self.noise_spec == 'continuous':
+                    Phi[b, b], Q[b, b] = van_loan(Fi, np.diag(self.noise[b]), dt)
+                else:
+                    Phi[b, b] = transition(Fi, dt)
+            if self.noise_spec != 'continuous':
+                Q[b, b] = np.diag(self.noise[b]) * scale
         return Phi, Q
 
     def impulse(self) -> np.ndarray:
