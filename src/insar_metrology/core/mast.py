@@ -42,7 +42,8 @@ Dynamics and discretisation
 ---------------------------
 Each mode is a damped oscillator ``F_i = [[0, 1], [-w_i^2, -2 xi_i w_i]]`` with
 ``w_i = 2 pi f_i`` (paper A's frequencies are in Hz).  ``Phi(dt) = blkdiag(I6, expm(F dt))``
-(eq. 10), computed exactly with :func:`scipy.linalg.expm`.
+(eq. 10), computed exactly: block by block, each oscillator block in closed form (tested equal
+to :func:`scipy.linalg.expm` of the whole 16 x 16 ``F dt``; see ``MastModel._discretise_blocks``).
 
 Process noise (eq. 11, ``Q = blkdiag(Thr, rho)``) has two readings, chosen by
 ``MastConfig.noise_spec``:
