@@ -139,16 +139,9 @@ def bag_plot_data(cfg, truth: dict, estimates: dict, nis: dict) -> dict:
 
 # ---------------------------------------------------------------------------- figures
 def _band_axis(ax, t, err, sig, label, unit, color, settle_s):
-    ax.plot(t, err, color=color, lw=0.8, label=f'{label} error')
-    ax.plot(t, sig, 'k--', lw=0.7, label='±3σ (published covariance)')
-    ax.plot(t, -sig, 'k--', lw=0.7)
-    ax.axvline(settle_s, color='0.6', lw=0.6, ls=':')
-    lim = np.nanpercentile(np.abs(np.concatenate([err[1:], sig[len(sig) // 10:]])), 99.5) * 1.3
-    if np.isfinite(lim) and lim > 0:
-        ax.set_ylim(-lim, lim)
-    ax.set_ylabel(f'{label} [{unit}]')
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc='upper right', fontsize=7)
+    from .plots import _band_axis as band
+    band(ax, t, err, sig, label, unit, color, settle_s=settle_s,
+         sigma_label='±3σ (published covariance)')
 
 
 def plot_bag(d: dict, outdir: str | Path, title: str, nis_source: str = 'replay') -> list[Path]:

@@ -31,20 +31,14 @@ def _fmt_table(rows: list[tuple[str, str]]) -> str:
 
 def _load_with_overrides(args: argparse.Namespace):
     from .core.config import load_scenario
-    from .core.configtools import replace_path
+    from .core.configtools import apply_overrides, replace_path
 
     cfg = load_scenario(args.config)
     if getattr(args, 'seed', None) is not None:
         cfg = replace_path(cfg, 'simulation.seed', args.seed, source='--seed')
     if getattr(args, 'duration', None) is not None:
         cfg = replace_path(cfg, 'simulation.duration_s', args.duration, source='--duration')
-    for item in getattr(args, 'set', None) or []:
-        key, sep, text = item.partition('=')
-        if not sep:
-            raise ConfigError(f'--set {item!r}: expected KEY=VALUE')
-        import yaml
-        cfg = replace_path(cfg, key.strip(), yaml.safe_load(text), source='--set')
-    return cfg
+    return apply_overrides(cfg, getattr(args, 'set', None))
 
 
 def _simulate(args: argparse.Namespace) -> int:

@@ -129,10 +129,13 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _band_axis(ax, t, err, sig, label, unit, color):
+def _band_axis(ax, t, err, sig, label, unit, color, settle_s=None, sigma_label='±3σ (filter)'):
+    """An error curve with its ±3σ band; ``settle_s`` [s] draws the start of the settled part."""
     ax.plot(t, err, color=color, lw=0.8, label=f'{label} error')
-    ax.plot(t, sig, 'k--', lw=0.7, label='±3σ (filter)')
+    ax.plot(t, sig, 'k--', lw=0.7, label=sigma_label)
     ax.plot(t, -sig, 'k--', lw=0.7)
+    if settle_s is not None:
+        ax.axvline(settle_s, color='0.6', lw=0.6, ls=':')
     lim = np.nanpercentile(np.abs(np.concatenate([err[1:], sig[len(sig) // 10:]])), 99.5) * 1.3
     if np.isfinite(lim) and lim > 0:
         ax.set_ylim(-lim, lim)

@@ -237,21 +237,14 @@ def replay_config(rec: Recording, config: str | Path | None = None, overrides=()
     ``simulation`` section (dt, seed, settle time describe the recorded data, not the filter),
     then ``overrides`` (``'filter.process_noise_scale=4'``, validated like a file).
     """
-    import yaml
-
     from .core.config import load_scenario
-    from .core.configtools import replace_path
+    from .core.configtools import apply_overrides
 
     recorded = base if base is not None else recorded_config(rec, fallback=config)
     cfg = recorded
     if config is not None:
         cfg = dataclasses.replace(load_scenario(config), simulation=recorded.simulation)
-    for item in overrides or ():
-        key, sep, text = item.partition('=')
-        if not sep:
-            raise ConfigError(f'--set {item!r}: expected KEY=VALUE')
-        cfg = replace_path(cfg, key.strip(), yaml.safe_load(text), source='--set')
-    return cfg
+    return apply_overrides(cfg, overrides)
 
 
 # ---------------------------------------------------------------------------- the filter

@@ -83,3 +83,13 @@ def test_override_is_validated_by_the_same_rules():
         replace_path(cfg, 'simulation.seed', -3, source='--seed')
     with pytest.raises(ConfigError, match=r'simulation\.sed: unknown key'):
         replace_path(cfg, 'simulation.sed', 1)
+
+
+def test_set_overrides_are_validated_and_name_the_key():
+    from insar_metrology.core.configtools import apply_overrides
+    cfg = apply_overrides(ScenarioConfig(), ['filter.kind=ekf', 'laser.sigma_m=2.0e-3'])
+    assert (cfg.filter.kind, cfg.laser.sigma_m) == ('ekf', 2e-3)
+    with pytest.raises(ConfigError, match=r"--set 'laser\.sigma_m': expected KEY=VALUE"):
+        apply_overrides(cfg, ['laser.sigma_m'])
+    with pytest.raises(ConfigError, match=r'--set: filter\.kind: .ukf. is not one of'):
+        apply_overrides(cfg, ['filter.kind=ukf'])

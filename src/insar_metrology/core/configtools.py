@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 __all__ = ['ConfigError', 'spec', 'from_mapping', 'to_mapping', 'load_yaml_mapping', 'load_dataclass',
-           'replace_path', 'field_specs']
+           'replace_path', 'apply_overrides', 'field_specs']
 
 
 class ConfigError(ValueError):
@@ -206,6 +206,25 @@ def replace_path(obj: Any, dotted: str, value: Any, *, source: str = '<override>
         raise
     except ValueError as err:
         raise ConfigError(f'{source}: {dotted}: {err}') from None
+
+
+def apply_overrides(obj: Any, items, *, source: str = '--set') -> Any:
+    """
+    Apply ``KEY=VALUE`` overrides (``'filter.kind=ekf'``; the value is read as YAML) with
+    :func:`replace_path`, so they are validated by the same rules as a file.
+    """
+    import yaml
+
+    for item in items or ():
+        key, sep, text = item.partition('=')
+        if not sep:
+            raise ConfigError(f'{source} {item!r}: expected KEY=VALUE')
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise ConfigError(f'{source} {item!r}: the value is not valid YAML') from None
+        obj = replace_path(obj, key.strip(), value, source=source)
+    return obj
 
 
 def field_specs(cls: type, prefix: str = '') -> list[tuple[str, Any, Any, Mapping]]:
