@@ -14,6 +14,7 @@ and the real-time factor.  SIGINT/SIGTERM stop it cleanly (exit 0).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import sys
@@ -65,22 +66,26 @@ def graph_args(config: str, seed: int | None, duration: float | None, realtime: 
 def run_graph(config: str, *, seed: int | None = None, duration: float | None = None,
               realtime: bool = False, bag: str | None = None, progress=None,
               stop: threading.Event | None = None, extra_args: list[str] | None = None,
-              max_inflight_steps: int = 4, timeout_s: float | None = None,
+              max_inflight_steps: int | None = None, timeout_s: float | None = None,
               executor_kind: str = 'events') -> GraphRun:
     """
     Run the graph until the estimator has fused the last step (or ``stop`` is set).
 
-    :param max_inflight_steps: accelerated flow control (``graph.max_inflight_steps``).
+    :param max_inflight_steps: accelerated flow control (``graph.max_inflight_steps``); None:
+        the largest window the estimator allows (:func:`~insar_metrology.core.config.allowed_inflight_steps`,
+        2 steps for paper_a and srtm), 0: off.
     :param executor_kind: ``'events'`` (rclpy's EventsExecutor, C++, about twice as fast) or
         ``'single'`` (the SingleThreadedExecutor).
     """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.clock import Clock, ClockType
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
+    from rclpy.task import Future
 
-    from .core.config import load_scenario
+    from .core.config import allowed_inflight_steps, load_scenario
     from .nodes.camera import CameraNode
     from .nodes.common import TOPICS, check_security, reliable_qos
     from .nodes.estimator import EstimatorNode
@@ -90,6 +95,8 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
     check_security()
     cfg = load_scenario(config)                      # validate the file with file/key messages
     extra = list(extra_args or [])
+    if max_inflight_steps is None:
+        max_inflight_steps = allowed_inflight_steps(cfg)
     if not realtime and max_inflight_steps:
         extra += ['-p', f'graph.max_inflight_steps:={int(max_inflight_steps)}']
     args = graph_args(config, seed, duration, realtime, extra)
@@ -131,26 +138,44 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
             run.bag = str(bag)
         for n in nodes:
             executor.add_node(n)
-        last_ns = None
+        # what exists now lives as long as the run: keep it out of the garbage collector's scans
+        gc.collect()
+        gc.freeze()
+        # The executor spins (in C++ for the EventsExecutor) until ``finished`` completes; a
+        # steady 5 ms timer of the monitor ends the run (done, stop requested, time-out) and
+        # reports progress, instead of a Python loop around every single event.
+        finished = Future()
+        last_ns = [None]
         t_wall = time.perf_counter()
-        next_progress = t_wall
+        next_progress = [t_wall]
         deadline = None if timeout_s is None else t_wall + timeout_s
-        while context.ok():
-            executor.spin_once(timeout_sec=0.05)
-            if stop is not None and stop.is_set():
-                run.interrupted = True
-                break
-            if mast.done and last_ns is None and mast.history:
-                last_ns = mast.history[-1][0]             # the stamp of the last pose
-            if last_ns is not None and estimator.last_fused_ns >= last_ns:
-                break
+        timed_out = []
+
+        def check_done() -> None:
+            if finished.done():
+                return
+            if mast.done and last_ns[0] is None and mast.history:
+                last_ns[0] = mast.history[-1][0]          # the stamp of the last pose
             now = time.perf_counter()
-            if progress is not None and now >= next_progress:
+            if progress is not None and now >= next_progress[0]:
                 progress(mast.k, mast.steps, now - t_wall)
-                next_progress = now + 0.5
-            if deadline is not None and now > deadline:
-                raise TimeoutError(f'graph run did not finish within {timeout_s} s '
-                                   f'(step {mast.k}/{mast.steps}, fused {estimator.last_fused_ns})')
+                next_progress[0] = now + 0.5
+            if last_ns[0] is not None and estimator.last_fused_ns >= last_ns[0]:
+                finished.set_result('done')
+            elif stop is not None and stop.is_set():
+                finished.set_result('stopped')
+            elif deadline is not None and now > deadline:
+                timed_out.append(now)
+                finished.set_result('timeout')
+
+        monitor.create_timer(0.005, check_done, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        while context.ok() and not finished.done():
+            executor.spin_until_future_complete(finished, timeout_sec=0.1)
+        if finished.done() and finished.result() == 'stopped':
+            run.interrupted = True
+        if timed_out:
+            raise TimeoutError(f'graph run did not finish within {timeout_s} s '
+                               f'(step {mast.k}/{mast.steps}, fused {estimator.last_fused_ns})')
         # let the last estimate and diagnostics reach the monitor
         t_end = time.perf_counter() + 0.3
         while time.perf_counter() < t_end and context.ok() and mast.received_estimates < estimator.published:

@@ -65,6 +65,10 @@ def test_round_trip_through_mapping():
     ('simulation:\n  duration_s: 10\n  settle_s: 20\n',
      r'bad\.yaml: simulation\.settle_s: 20\.0 must be below simulation\.duration_s 10\.0'),
     ("laser: !!python/object/apply:os.system ['echo pwned']\n", r'bad\.yaml: refused YAML construct'),
+    ('graph:\n  max_inflight_steps: 3\n',          # 3 x 0.05 s > max_wait_s 0.1 s
+     r'bad\.yaml: graph\.max_inflight_steps: 3 steps of simulation\.dt_s 0\.05 s let /clock run '
+     r'0\.15 s ahead of a waiting measurement set, more than graph\.max_wait_s 0\.1 s .*use at '
+     r'most 2 steps'),
 ])
 def test_bad_yaml_is_rejected_with_file_and_key(tmp_path, text, match):
     with pytest.raises(ConfigError, match=match):
@@ -93,3 +97,15 @@ def test_set_overrides_are_validated_and_name_the_key():
         apply_overrides(cfg, ['laser.sigma_m'])
     with pytest.raises(ConfigError, match=r'--set: filter\.kind: .ukf. is not one of'):
         apply_overrides(cfg, ['filter.kind=ukf'])
+
+
+def test_inflight_window_follows_the_set_wait():
+    from insar_metrology.core.config import allowed_inflight_steps
+    cfg = load_scenario(CONFIG_DIR / 'paper_a.yaml')
+    assert allowed_inflight_steps(cfg) == 2                       # 0.1 s / 0.05 s
+    assert replace_path(cfg, 'graph.max_inflight_steps', 2).graph.max_inflight_steps == 2
+    slow = replace_path(cfg, 'graph.max_wait_s', 0.01)
+    assert allowed_inflight_steps(slow) == 1                      # never below one step
+    # the rule is about sim time running ahead: a real-time graph has no window
+    rt = replace_path(replace_path(cfg, 'graph.clock', 'realtime'), 'graph.max_inflight_steps', 50)
+    assert rt.graph.max_inflight_steps == 50

@@ -227,7 +227,7 @@ def test_a_killed_sensor_process_restarts_without_restarting_the_estimator(tmp_p
 
     ctx = rclpy.Context()
     rclpy.init(args=['--ros-args', '--params-file', str(PAPER_A), '-p', 'simulation.duration_s:=100000.0',
-                     '-p', 'graph.max_inflight_steps:=4', '-p', 'graph.accel_max_factor:=20.0'],
+                     '-p', 'graph.max_inflight_steps:=2', '-p', 'graph.accel_max_factor:=20.0'],
                context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     ex = SingleThreadedExecutor(context=ctx)
     nodes = []
@@ -260,6 +260,9 @@ def test_a_killed_sensor_process_restarts_without_restarting_the_estimator(tmp_p
         cam_updates = est.est.updates['camera']
         assert spin_until(lambda: est.state == 'DEGRADED' and mast.k > killed_at + 40, 20.0), \
             (mast.k, killed_at, est.diagnostics_values())
+        # the flow-control window (2 steps) is within graph.max_wait_s: only the stall escape
+        # moves the clock on far enough for the estimator to stop waiting for the dead camera
+        assert mast.stalled_steps > 0
         published_dead = est.published
         assert spin_until(lambda: est.published > published_dead + 40, 20.0)   # goes on, on the laser
         dead_cam = est.est.updates['camera'] - cam_updates

@@ -145,7 +145,7 @@ def _soak(seconds: float):
 
     ctx = rclpy.Context()
     rclpy.init(args=['--ros-args', '--params-file', str(PAPER_A), '-p', f'simulation.duration_s:={seconds}',
-                     '-p', 'graph.max_inflight_steps:=4', '-p', 'graph.history_length:=1000'],
+                     '-p', 'graph.max_inflight_steps:=2', '-p', 'graph.history_length:=1000'],
                context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     ex = EventsExecutor(context=ctx)
     nodes = []

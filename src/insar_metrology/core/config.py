@@ -20,7 +20,7 @@ Vec3 = tuple[float, float, float]
 
 __all__ = ['GeometryConfig', 'StructuralConfig', 'MastConfig', 'CameraConfig', 'LaserConfig',
            'InitialConfig', 'FilterConfig', 'SimulationConfig', 'GraphConfig', 'ScenarioConfig', 'load_scenario',
-           'ConfigError']
+           'allowed_inflight_steps', 'ConfigError']
 
 _POS = dict(unit='m', length=3)
 _ANG = dict(unit='rad', length=3, range=(-3.15, 3.15))
@@ -209,6 +209,10 @@ class GraphConfig:
     max_inflight_steps: int = spec(0, unit='1', range=(0, 100000),
                                    doc='accelerated flow control: mast_dynamics waits until the '
                                        'estimator is at most this many steps behind (0: off)')
+    flow_stall_s: float = spec(0.25, unit='s', range=(0.0, 1e6), lo_open=True,
+                               doc='accelerated flow control: when no estimate has come for this long '
+                                   '(wall time), mast_dynamics steps anyway, so that a dead sensor '
+                                   'cannot stop simulated time (the estimator then fuses without it)')
     accel_max_factor: float = spec(0.0, unit='1', range=(0.0, 1e6),
                                    doc='accelerated: cap on the real-time factor (0: unlimited)')
     qos_depth: int = spec(1000, unit='1', range=(1, 1000000), doc='reliable keep-last depth of every topic')
@@ -258,6 +262,23 @@ class ScenarioConfig:
         if self.simulation.settle_s >= self.simulation.duration_s:
             raise ConfigError(f'simulation.settle_s: {self.simulation.settle_s} must be below '
                               f'simulation.duration_s {self.simulation.duration_s}')
+        g, dt = self.graph, self.simulation.dt_s
+        if g.clock == 'accelerated' and g.max_inflight_steps * dt > g.max_wait_s * (1 + 1e-9):
+            # /clock leads the oldest waiting set by up to max_inflight_steps steps: beyond
+            # max_wait_s the estimator would fuse sets before their last parts arrive
+            raise ConfigError(
+                f'graph.max_inflight_steps: {g.max_inflight_steps} steps of simulation.dt_s {dt} s '
+                f'let /clock run {g.max_inflight_steps * dt:g} s ahead of a waiting measurement set, '
+                f'more than graph.max_wait_s {g.max_wait_s} s (sets would be fused incomplete); '
+                f'use at most {allowed_inflight_steps(self)} steps')
+
+
+def allowed_inflight_steps(cfg: 'ScenarioConfig') -> int:
+    """
+    The largest accelerated flow-control window [steps] that the estimator's set assembly allows:
+    ``floor(graph.max_wait_s / simulation.dt_s)``, at least 1.
+    """
+    return max(1, int(cfg.graph.max_wait_s / cfg.simulation.dt_s + 1e-9))
 
 
 def load_scenario(path: str | Path) -> ScenarioConfig:

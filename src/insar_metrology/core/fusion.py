@@ -26,6 +26,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf as _potrf
 
 from . import kalman
 from .assembler import MeasurementAssembler
@@ -52,14 +53,13 @@ def variance_ceilings(cfg: ScenarioConfig, P0: np.ndarray) -> np.ndarray:
 
 
 def positive_definite(C: np.ndarray) -> bool:
-    """Symmetric (to 1e-9 relative) and Cholesky-factorable."""
-    if not np.all(np.isfinite(C)) or np.abs(C - C.T).max() > 1e-9 * np.abs(C).max():
+    """Finite, symmetric (to 1e-9 relative) and Cholesky-factorable."""
+    if not math.isfinite(float(C.sum())):               # a NaN or an infinity anywhere
         return False
-    try:
-        np.linalg.cholesky(C)
-    except np.linalg.LinAlgError:
+    a = np.abs(C).max()
+    if np.abs(C - C.T).max() > 1e-9 * a:
         return False
-    return True
+    return _potrf(C, lower=1, clean=0)[1] == 0
 
 
 @dataclass
@@ -166,8 +166,8 @@ class FusionEngine:
 
     def _integrity(self, out: BaselineOutput) -> str:
         """Why ``out`` (and the filter behind it) must not be published, or ''."""
-        if not (np.all(np.isfinite(self.est.x)) and np.all(np.isfinite(self.est.P))
-                and np.all(np.isfinite(out.m)) and np.all(np.isfinite(out.M))
+        # a sum is NaN or infinite if any term is (or if it overflows: then too large anyway)
+        if not (math.isfinite(float(self.est.x.sum() + self.est.P.sum() + out.m.sum() + out.M.sum()))
                 and positive_definite(out.error_cov)):
             return 'estimate or covariance not finite / not positive definite'
         return ''

@@ -27,6 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.lapack
 import scipy.stats
 
 __all__ = [
@@ -39,6 +40,8 @@ __all__ = [
     'rts_smooth', 'rts_smooth_batch', 'SmootherResult',
     'riccati_step', 'steady_state_covariance', 'SteadyState',
 ]
+
+_potrf, _potrs = scipy.linalg.lapack.dpotrf, scipy.linalg.lapack.dpotrs
 
 # ---------------------------------------------------------------------------------------------
 # Paper A's state vector (eq. 7): X = [x_p, y_p, z_p, x_a, y_a, z_a, m1, m1', ..., m5, m5']
@@ -447,18 +450,24 @@ def _select_rows(z, H, R, mask):
 
 def _gain_and_nis(P, nu, H, R):
     """
-    (21): S = H P H^T + R; K = P H^T S^-1 and the NIS nu^T S^-1 nu from one solve of
-    S [W, w] = [H P, nu] (never an explicit inverse).  The Cholesky factorisation checks that S is
-    positive definite (it costs less than the solve).
+    (21): S = H P H^T + R; K = P H^T S^-1 and the NIS nu^T S^-1 nu from one Cholesky
+    factorisation of S and one solve S [W, w] = [H P, nu] (never an explicit inverse).  The
+    factorisation also checks that S is positive definite.  LAPACK is called directly (dpotrf,
+    dpotrs): for these small matrices the wrappers of numpy.linalg cost more than the arithmetic.
     """
     HP = H @ P
-    S = symmetrise(HP @ H.T + R)
-    try:
-        np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:
+    S = HP @ H.T + R
+    S = 0.5 * (S + S.T)
+    c, info = _potrf(S, lower=1, clean=0, overwrite_a=0)
+    if info != 0:
         raise np.linalg.LinAlgError('innovation covariance S = H P H^T + R is not positive '
-                                    'definite') from None
-    W = np.linalg.solve(S, np.column_stack([HP, nu]))
+                                    'definite')
+    rhs = np.empty((HP.shape[0], HP.shape[1] + 1), order='F')
+    rhs[:, :-1] = HP
+    rhs[:, -1] = nu
+    W, info = _potrs(c, rhs, lower=1, overwrite_b=1)
+    if info != 0:                                        # pragma: no cover  (argument error)
+        raise np.linalg.LinAlgError(f'LAPACK dpotrs failed (info {info})')
     K = W[:, :-1].T                                      # K^T = S^-1 H P (P, S symmetric)
     return S, K, float(nu @ W[:, -1])
 
@@ -500,9 +509,10 @@ def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.nda
     # (22) x_k = x_{k,k-1} + K nu
     x_new = x + K @ nu
     # (23), Joseph form: P = (I - K H) P (I - K H)^T + K R K^T
-    I_KH = np.eye(n) - K @ H
-    P_new = symmetrise(I_KH @ P @ I_KH.T + K @ R @ K.T)
-    return UpdateResult(x_new, P_new, nu, S, nis_value, True, m, K)
+    I_KH = -(K @ H)
+    I_KH.flat[::n + 1] += 1.0
+    P_new = I_KH @ P @ I_KH.T + K @ R @ K.T
+    return UpdateResult(x_new, 0.5 * (P_new + P_new.T), nu, S, nis_value, True, m, K)
 
 
 def update_standard(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray,

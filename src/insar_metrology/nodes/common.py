@@ -10,6 +10,7 @@ ends the node cleanly with exit code 0 (rclpy's own SIGTERM handling makes ``spi
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import sys
@@ -116,6 +117,8 @@ def run_node(make_node: Callable[[], Node], name: str, argv: list[str] | None = 
             return 2
         executor = SingleThreadedExecutor()
         executor.add_node(node)
+        gc.collect()
+        gc.freeze()               # the node lives as long as the process: out of the GC's scans
         try:
             while not stop.is_set() and rclpy.ok():
                 executor.spin_once(timeout_sec=0.1)

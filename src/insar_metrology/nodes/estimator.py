@@ -37,6 +37,7 @@ entries.  Every callback runs under :meth:`EstimatorNode._guard`: an exception i
 from __future__ import annotations
 
 import collections
+import math
 import time
 
 import numpy as np
@@ -56,6 +57,8 @@ __all__ = ['EstimatorNode', 'main']
 
 STATE_INIT, STATE_OK, STATE_DEGRADED, STATE_SAFE = 'INITIALISING', 'OK', 'DEGRADED', 'SAFE'
 STATE_COASTING = 'COASTING'
+_HOUSEKEEPING_S = 0.02            # [s] release of waiting sets, state update
+_LED_KEYS = tuple(f'led{j + 1}' for j in range(len(LED_TOPICS)))   # QoS event keys
 _LEVEL = {STATE_INIT: DiagnosticStatus.OK, STATE_OK: DiagnosticStatus.OK,
           STATE_DEGRADED: DiagnosticStatus.WARN, STATE_COASTING: DiagnosticStatus.WARN,
           STATE_SAFE: DiagnosticStatus.ERROR}
@@ -85,10 +88,18 @@ class EstimatorNode(Node):
                                  sensor_qos(self.cfg, 'laser'), event_callbacks=self._events('laser', 'laser'))
         self.pub = self.create_publisher(PoseWithCovarianceStamped, TOPICS['baseline'], qos)
         self.diag_pub = self.create_publisher(DiagnosticArray, TOPICS['diagnostics'], qos)
-        self.create_timer(0.02, lambda: self._guard(self._on_timer))
-        self.create_timer(1.0, lambda: self._guard(self._publish_diagnostics, self.last_fused_ns))
-        rate = max(self.cfg.camera.rate_hz, self.cfg.laser.rate_hz)
-        self.create_timer(1.0 / rate, lambda: self._guard(self._on_coast_timer))
+        # One housekeeping timer (every timer on the ROS clock costs at each /clock update) whose
+        # period divides the nominal sample period; by the node's clock it releases the sets
+        # whose wait is over and updates the state every ~20 ms, coasts at the nominal sample
+        # rate and publishes the diagnostics every second.  The decisions go by the clock, not
+        # by counting ticks: a sim-time timer fires once when /clock jumps over several periods.
+        sample = 1.0 / max(self.cfg.camera.rate_hz, self.cfg.laser.rate_hz)
+        period = sample / math.ceil(sample / _HOUSEKEEPING_S - 1e-9)
+        half = 0.5 * period
+        self._every_ns = {'process': int((_HOUSEKEEPING_S - half) * 1e9), 'coast': int((sample - half) * 1e9),
+                          'diagnostics': int((1.0 - half) * 1e9)}
+        self._next_ns = dict.fromkeys(self._every_ns, -1)
+        self.create_timer(period, self._on_housekeeping)
         self.get_logger().info(f'scenario {self.cfg.name}: {self.cfg.filter.kind} on the '
                                f'{self.cfg.simulation.measurement_model} measurement model')
 
@@ -121,6 +132,7 @@ class EstimatorNode(Node):
         self.coast_history = collections.deque(maxlen=n)
         self.last_event = None
         self._out_msg = PoseWithCovarianceStamped()
+        self._realtime = cfg.graph.clock == 'realtime'
 
     @property
     def est(self):
@@ -183,42 +195,57 @@ class EstimatorNode(Node):
         if counter[sensor] <= 10 or counter[sensor] % 1000 == 0:
             self.get_logger().warning(f'{kind} {sensor} message ({counter[sensor]} so far): {err}')
 
-    def _arrived(self, topic: str) -> None:
-        self.last_arrival_ns = self._now_ns()
+    def _arrived(self, topic: str, now: int) -> None:
+        self.last_arrival_ns = now
         if topic in self._silent_topics:
             self._silent_topics.discard(topic)
 
     def _on_led(self, msg: PointStamped, j: int) -> None:
-        what = f'camera/led{j + 1}'
+        what = LED_TOPICS[j]
+        now = self._now_ns()                 # one clock reading per message
         self.received['camera'] += 1
-        self._arrived(f'led{j + 1}')
+        self._arrived(_LED_KEYS[j], now)
         try:
             t_ns, p = point_to_array(msg, FRAME_ATT, what)
             if abs(p[1] + self.f) > 1e-9 * max(1.0, self.f):
                 raise MeasurementError(f'{what}: point.y is {p[1]!r}, expected -f = {-self.f!r} '
                                        '(an image point on the focal plane)')
-            self.engine.add_marker(j, t_ns, (p[0], p[2]), self._now_ns())
+            self.engine.add_marker(j, t_ns, (p[0], p[2]), now)
         except (MeasurementError, PartRejected) as err:
             self._reject('camera', err)
             return
         self.last_seen_ns['camera'] = t_ns
-        self._process()
+        self._process(now)
 
     def _on_laser(self, msg: PointStamped) -> None:
+        now = self._now_ns()
         self.received['laser'] += 1
-        self._arrived('laser')
+        self._arrived('laser', now)
         try:
             t_ns, v = point_to_array(msg, FRAME_EDM, 'laser/reflector')
-            self.engine.add_laser(t_ns, v, self._now_ns())
+            self.engine.add_laser(t_ns, v, now)
         except (MeasurementError, PartRejected) as err:
             self._reject('laser', err)
             return
         self.last_seen_ns['laser'] = t_ns
-        self._process()
+        self._process(now)
+
+    def _on_housekeeping(self) -> None:
+        now = self._now_ns()
+        due = [k for k, t in self._next_ns.items() if now >= t]
+        for k in due:
+            self._next_ns[k] = now + self._every_ns[k]
+        if 'process' in due:
+            self._guard(self._on_timer)
+        if 'coast' in due:
+            self._guard(self._on_coast_timer)
+        if 'diagnostics' in due:
+            self._guard(self._publish_diagnostics, self.last_fused_ns)
 
     def _on_timer(self) -> None:
-        self._process()
-        self._update_state()
+        now = self._now_ns()
+        self._process(now)
+        self._update_state(now)
 
     def _coasting(self, now_ns: int) -> bool:
         """No set fused and no sensor message for ``graph.coast_after_s`` (after the first update)."""
@@ -243,17 +270,18 @@ class EstimatorNode(Node):
         self.coasted += 1
         self.coast_history.append((now, event.output.m, event.output.M,
                                    np.asarray(msg.pose.covariance).reshape(6, 6)))
-        self._update_state()
+        self._update_state(now)
 
     # ------------------------------------------------------------------ fusion
-    def _process(self) -> None:
-        for event in self.engine.release(self._now_ns()):
+    def _process(self, now: int) -> None:
+        """Fuse the complete sets; ``now``: the node's clock [ns] when the callback began."""
+        for event in self.engine.release(now):
             self.last_event = event
             self.nis_history.append((event.t_ns,) + event.nis_total)
             if event.safe_reason:
                 self._enter_safe(event)
             elif event.output is not None:
-                self._publish(event.t_ns, event.output)
+                self._publish(event.t_ns, event.output, now)
 
     def _enter_safe(self, event) -> None:
         self.state = STATE_SAFE
@@ -261,29 +289,31 @@ class EstimatorNode(Node):
                                 'published; re-initialising from the next valid measurements')
         self._publish_diagnostics(event.t_ns)
 
-    def _publish(self, t_ns: int, out) -> None:
+    def _publish(self, t_ns: int, out, now: int) -> None:
         msg = baseline_to_msg(out, t_ns, self._out_msg)
         self.pub.publish(msg)
-        self.published += 1
-        self.output_history.append((t_ns, out.m, out.M, np.asarray(msg.pose.covariance).reshape(6, 6)))
-        if self.cfg.graph.clock == 'realtime':
+        if self._realtime:
             self.latencies_ns.append(time.time_ns() - t_ns)
+        self.published += 1
+        if self._keep_history:
+            self.output_history.append((t_ns, out.m, out.M, msg.pose.covariance.reshape(6, 6)))
         before = self.state
         if self.state in (STATE_INIT, STATE_SAFE):
             self.state = STATE_OK
-        self._update_state()
+        self._update_state(now)
         if self.state != before:
             self._publish_diagnostics(t_ns)
 
     # ------------------------------------------------------------------ health
-    def sensor_ages_s(self) -> dict:
-        now = self._now_ns()
+    def sensor_ages_s(self, now: int | None = None) -> dict:
+        """sensor -> age of its last accepted stamp at ``now`` (default: the clock now) [s]."""
+        now = self._now_ns() if now is None else now
         return {s: (now - t) * 1e-9 if t is not None else float('inf') for s, t in self.last_seen_ns.items()}
 
-    def stale_sensors(self) -> dict:
+    def stale_sensors(self, now: int | None = None) -> dict:
         """sensor -> why it is stale ('timeout' by stamp age, 'deadline' by QoS event), stale ones only."""
         out = {}
-        for sensor, age in self.sensor_ages_s().items():
+        for sensor, age in self.sensor_ages_s(now).items():
             if age > self.cfg.graph.sensor_timeout_s:
                 out[sensor] = 'timeout'
         expected = {f'led{j + 1}' for j in self.engine.assembler.expected_markers}
@@ -293,13 +323,14 @@ class EstimatorNode(Node):
             out.setdefault('laser', 'deadline')
         return out
 
-    def _update_state(self) -> None:
+    def _update_state(self, now: int | None = None) -> None:
         if self.state in (STATE_INIT, STATE_SAFE):
             return
-        if self._coasting(self._now_ns()):
+        now = self._now_ns() if now is None else now
+        if self._coasting(now):
             new = STATE_COASTING
         else:
-            new = STATE_DEGRADED if self.stale_sensors() else STATE_OK
+            new = STATE_DEGRADED if self.stale_sensors(now) else STATE_OK
         if new != self.state:
             self.state = new
             self._publish_diagnostics(self.last_fused_ns)

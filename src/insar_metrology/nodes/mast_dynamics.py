@@ -5,7 +5,8 @@ Publishes ``truth/outboard_pose`` (``PoseStamped``, frame ``ics``) every ``simul
 simulated time.  With ``graph.clock: accelerated`` it also drives ``/clock`` (every node then
 runs on sim time, ``use_sim_time: true``) and steps as fast as the graph follows
 (``graph.max_inflight_steps`` > 0: it waits until the estimator's output is at most that many
-steps behind); with ``realtime`` it steps on a wall timer.  It stops publishing after
+steps behind, or until no estimate has come for ``graph.flow_stall_s`` of wall time, so that a
+dead sensor cannot stop the simulation); with ``realtime`` it steps on a wall timer.  It stops publishing after
 ``simulation.duration_s``.  Randomness: the ``truth`` stream of ``simulation.seed``.
 """
 
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import struct
+import time
 
 from geometry_msgs.msg import PoseWithCovarianceStamped, PoseStamped
 from rclpy.clock import Clock, ClockType
@@ -57,6 +59,8 @@ class MastDynamicsNode(Node):
         self.pub = self.create_publisher(PoseStamped, TOPICS['truth_pose'], qos)
         self.estimate_stamp_ns = -1
         self.blocked = False
+        self.stalled_steps = 0           # steps taken by the flow_stall_s escape
+        self._progress_s = time.monotonic()  # wall time of the last estimate or step
         if self.accelerated:
             self.t0_ns = 0
             self.clock_pub = self.create_publisher(ClockMsg, '/clock', 10)
@@ -83,6 +87,7 @@ class MastDynamicsNode(Node):
         order = '<' if data[1] == 1 else '>'            # CDR_LE / CDR_BE encapsulation
         sec, nanosec = struct.unpack_from(order + 'iI', data, 4)
         self.estimate_stamp_ns = max(self.estimate_stamp_ns, sec * 1_000_000_000 + nanosec)
+        self._progress_s = time.monotonic()
         if self.blocked:                 # flow control: step now rather than at the next tick
             self._tick()
 
@@ -96,7 +101,14 @@ class MastDynamicsNode(Node):
             behind = (self.t0_ns + self.k * self.dt_ns - self.estimate_stamp_ns) // self.dt_ns
             self.blocked = behind > self.cfg.graph.max_inflight_steps
             if self.blocked:
-                return
+                if time.monotonic() - self._progress_s <= self.cfg.graph.flow_stall_s:
+                    return
+                self.stalled_steps += 1          # no estimate for flow_stall_s: step anyway
+                if self.stalled_steps == 1:
+                    self.get_logger().warning(
+                        f'no estimate for {self.cfg.graph.flow_stall_s} s: stepping without flow '
+                        'control until estimates come again (a sensor or the estimator is down)')
+            self._progress_s = time.monotonic()
         if self.accelerated:
             t_ns = self.t0_ns + (self.k + 1) * self.dt_ns
             dt = None
