@@ -24,7 +24,7 @@ topics:
     units: {point: m}
     rate: camera.rate_hz (20 Hz)
     qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth,
-          deadline: graph.deadline_periods / camera.rate_hz}
+          deadline: graph.deadline_periods / camera.rate_hz (graph.clock realtime; none if accelerated)}
     description: >-
       Image of LED marker 1 on the focal plane, in ATT axes: (x_1, -f, y_1) with
       [x, y] = -f [l_x / l_y, l_z / l_y] (paper A eq. 12). Not published when the marker is
@@ -37,7 +37,7 @@ topics:
     units: {point: m}
     rate: camera.rate_hz (20 Hz)
     qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth,
-          deadline: graph.deadline_periods / camera.rate_hz}
+          deadline: graph.deadline_periods / camera.rate_hz (graph.clock realtime; none if accelerated)}
     description: Image of LED marker 2 (as camera/led1).
   - name: camera/led3
     type: geometry_msgs/msg/PointStamped
@@ -47,7 +47,7 @@ topics:
     units: {point: m}
     rate: camera.rate_hz (20 Hz)
     qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth,
-          deadline: graph.deadline_periods / camera.rate_hz}
+          deadline: graph.deadline_periods / camera.rate_hz (graph.clock realtime; none if accelerated)}
     description: Image of LED marker 3, the stem of the T (as camera/led1).
   - name: laser/reflector
     type: geometry_msgs/msg/PointStamped
@@ -57,7 +57,7 @@ topics:
     units: {point: m}
     rate: laser.rate_hz (20 Hz)
     qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth,
-          deadline: graph.deadline_periods / laser.rate_hz}
+          deadline: graph.deadline_periods / laser.rate_hz (graph.clock realtime; none if accelerated)}
     description: >-
       Corner-cube vector v from the EDM emitter to the OCC origin (paper A eq. 6); frame edm has
       its origin at the emitter and axes parallel to ATT.

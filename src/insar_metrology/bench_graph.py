@@ -188,7 +188,7 @@ def add_bench_graph(bench_subparsers) -> None:
     b = bench_subparsers.add_parser('graph', help='ROS graph: real-time factor, latency, max rate')
     b.add_argument('--duration', type=float, default=100.0, help='accelerated run [s of sim time]')
     b.add_argument('--latency-duration', type=float, default=10.0, help='real-time run [s]')
-    b.add_argument('--rates', default='100,500,1000,1500', help='sensor rates to try [Hz]')
+    b.add_argument('--rates', default='20,100,500,1000,1500', help='sensor rates to try [Hz] (20: paper_a)')
     b.add_argument('--rate-duration', type=float, default=3.0, help='seconds per rate')
     b.add_argument('--json', action='store_true')
     b.set_defaults(func=bench_graph)

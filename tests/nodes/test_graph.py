@@ -288,3 +288,36 @@ def test_run_reports_the_scenario_the_estimator_runs(graph_runs):
     run = graph_runs('srtm')
     assert run.cfg.filter.kind == 'ekf'
     assert graph_metrics(run)['filter'] == 'ekf'
+
+
+# ------------------------------------------------------------------------- real time
+def test_realtime_samples_on_the_timer_schedule_with_the_core_truth(ros):
+    """
+    ``graph.clock: realtime``: every pose is stamped with the instant its timer call was due
+    (whole sample periods apart, never ahead of the wall clock), the truth at each stamp is the
+    core simulation's at that step (samples a late timer skipped included: the truth steps through
+    them), the estimator fuses what it gets, and each latency (stamp -> publication) is positive.
+    """
+    import time
+
+    cfg = load_scenario(ros.repo / 'config' / 'paper_a.yaml')
+    wall0 = time.time_ns()
+    run = run_graph(str(ros.repo / 'config' / 'paper_a.yaml'), duration=2.0, realtime=True,
+                    extra_args=['-p', 'simulation.settle_s:=1.0'], timeout_s=30.0)
+    wall1 = time.time_ns()
+    dt_ns = int(round(cfg.simulation.dt_s * 1e9))
+    stamps = np.array(sorted(run.truth))
+    assert wall0 < stamps[0] and stamps[-1] < wall1
+    steps = np.diff(stamps)
+    assert np.all(steps % dt_ns == 0) and np.all(steps >= dt_ns), set(steps.tolist())
+    index = (stamps - stamps[0]) // dt_ns + 1               # step number of each sample
+    n = round(2.0 / cfg.simulation.dt_s)
+    assert index[-1] <= n and len(stamps) >= 0.9 * n      # a late timer may skip a sample
+    sim = simulate(cfg, runs=1, seed=cfg.simulation.seed, duration_s=2.0, keep_runs=1)
+    T, geom = sim.fm.mast.T, sim.fm.geom
+    err = max(np.abs(run.truth[t][0] - (geom.m + T[:3] @ (sim.x_true[k, 0] + _offset(sim)))).max()
+              for t, k in zip(stamps.tolist(), index.tolist()))
+    assert err <= 1e-9, f'max |m_true_graph - m_true_sim| = {err:.3g} m'
+    assert set(run.estimates) <= set(stamps.tolist()) and len(run.estimates) >= 0.9 * len(stamps)
+    lat = np.array(run.latencies_ns)
+    assert lat.size == len(run.estimates) and np.all(lat > 0) and np.all(lat < 1e9)

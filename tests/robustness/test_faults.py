@@ -81,11 +81,12 @@ def test_camera_silences_degrade_predict_and_reconverge(rig):
         assert r.spin_until(lambda: r.last_state() == 'OK', 2.0), r.states_seen()
         report.append((gap, round(grown, 1), round(float(inside.min()), 3)))
     v = r.values()
-    # the 60 s gap lasted longer than the 0.125 s wall deadline (2.5 periods): QoS events came too;
-    # the laser was never silent (a rare miss of its wall-time deadline is the loaded test
-    # machine's scheduling, not a silence)
-    assert v['deadline_missed_camera'] >= 1
-    assert v['deadline_missed_laser'] <= max(1, v['deadline_missed_camera'] // 10), v
+    # sim time (graph.clock: accelerated): the silences were found by the stamp-age timeout in
+    # sim time; a wall-clock QoS deadline means nothing there, so none is requested even with
+    # graph.deadline_periods set (the wall-clock case: test_deadline_events_drive_the_detection)
+    assert v['deadline_missed_camera'] == 0 and v['deadline_missed_laser'] == 0, v
+    from insar_metrology.nodes.common import sensor_deadline_s
+    assert sensor_deadline_s(r.cfg, 'camera') == 0.0 and r.cfg.graph.deadline_periods == 2.5
     assert v['callback_errors'] == 0 and v['safe_entries'] == 0 and r.all_finite()
     print(f'\n[case 10] (gap s, attitude variance growth, worst component fraction inside 3 sigma): '
           f'{report}')
@@ -133,7 +134,7 @@ def test_deadline_events_drive_the_detection(rig):
     Case 10, wall clock: with ``graph.deadline_periods = 2.5`` (0.125 s at 20 Hz) the estimator
     reports the camera DEGRADED by its QoS deadline, before the 0.25 s stamp-age timeout could.
     """
-    r = rig(params={'graph.deadline_periods': 2.5}, sim_time=False)
+    r = rig(params={'graph.deadline_periods': 2.5, 'graph.clock': 'realtime'}, sim_time=False)
     traj = trajectory(r.cfg, 200, seed=1011)
     period = 1.0 / r.cfg.camera.rate_hz
     next_t = time.monotonic()

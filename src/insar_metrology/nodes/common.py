@@ -50,10 +50,14 @@ def sensor_deadline_s(cfg, sensor: str) -> float:
     QoS deadline of ``sensor``'s topics ('camera' or 'laser'): ``graph.deadline_periods`` sample
     periods of the sensor [s, wall time]; 0 means none.
 
-    DDS deadlines run on the wall clock: with ``graph.clock: accelerated`` the sensors publish
-    faster than their nominal rate, so the deadline is only missed when the graph stalls in wall
-    time (the sim-time check ``graph.sensor_timeout_s`` covers silences in simulated time).
+    DDS deadlines run on the wall clock, so they only mean "the sensor keeps its rate" on the
+    wall clock: with ``graph.clock: accelerated`` (sim time runs many sample periods per wall
+    period) there is none, and silences are caught in sim time by ``graph.sensor_timeout_s``.
+    (A deadline there would only fire when the whole graph stalls, and costs every publish a
+    DDS timer reset: 10 % of the accelerated graph's speed, measured.)
     """
+    if cfg.graph.clock == 'accelerated':
+        return 0.0
     rate = cfg.camera.rate_hz if sensor == 'camera' else cfg.laser.rate_hz
     return cfg.graph.deadline_periods / rate
 

@@ -50,6 +50,7 @@ class MastDynamicsNode(Node):
         self.dt_ns = int(round(cfg.simulation.dt_s * 1e9))
         self.accelerated = cfg.graph.clock == 'accelerated'
         self.published = 0
+        self.skipped = 0                 # real time: samples skipped by late timer calls
         self.received_estimates = 0
         self.done = False
         # (stamp_ns, m, M) of every published pose, for in-process runners (bounded)
@@ -82,6 +83,34 @@ class MastDynamicsNode(Node):
             f'scenario {cfg.name}: {self.steps} steps of {cfg.simulation.dt_s} s, clock '
             f'{cfg.graph.clock}, seed {cfg.simulation.seed}')
 
+    def _tick_end(self) -> None:
+        if not self.done:
+            self.done = True
+            self.get_logger().info(f'finished: {self.published} poses published'
+                                   + (f' ({self.skipped} samples skipped by late timer calls)'
+                                      if self.skipped else ''))
+
+    def _scheduled_sample(self) -> tuple[int, int]:
+        """
+        Real time: ``(stamp, steps)`` of this timer call.  The pose is sampled at the instant the
+        timer was due (its acquisition time, like a sensor on a hardware trigger): rcl timers keep
+        their schedule (no drift) and skip the periods they miss, so consecutive samples are whole
+        periods apart and the truth steps by exactly that many nominal steps; a late call's
+        delay counts in the latency from the stamp.
+        """
+        now = self.get_clock().now().nanoseconds
+        until = self.timer.time_until_next_call()
+        t_ns = now if until is None else now + until - self.dt_ns
+        t_ns = min(t_ns, now)             # never a stamp ahead of the clock
+        if self.last_ns is None:
+            self.t0_ns = self.last_ns = t_ns - self.dt_ns
+        n = int(round((t_ns - self.last_ns) / self.dt_ns))
+        if n <= 0:                        # a call within the same period: nothing is due
+            return t_ns, 0
+        t_ns = self.last_ns + n * self.dt_ns
+        self.last_ns = t_ns
+        return t_ns, n
+
     def _on_estimate(self, data: bytes) -> None:
         self.received_estimates += 1
         order = '<' if data[1] == 1 else '>'            # CDR_LE / CDR_BE encapsulation
@@ -93,10 +122,7 @@ class MastDynamicsNode(Node):
 
     def _tick(self) -> None:
         if self.k >= self.steps:
-            if not self.done:
-                self.done = True
-                self.get_logger().info(f'finished: {self.published} poses published')
-            return
+            return self._tick_end()
         if self.accelerated and self.cfg.graph.max_inflight_steps > 0 and self.k > 0:
             behind = (self.t0_ns + self.k * self.dt_ns - self.estimate_stamp_ns) // self.dt_ns
             self.blocked = behind > self.cfg.graph.max_inflight_steps
@@ -111,18 +137,17 @@ class MastDynamicsNode(Node):
             self._progress_s = time.monotonic()
         if self.accelerated:
             t_ns = self.t0_ns + (self.k + 1) * self.dt_ns
-            dt = None
+            n = 1
         else:
-            # real time: the pose is sampled now (its acquisition time), and the truth advances
-            # by the time that actually elapsed since the last sample
-            t_ns = self.get_clock().now().nanoseconds
-            if self.t0_ns is None:
-                self.t0_ns = t_ns - self.dt_ns
-                self.last_ns = self.t0_ns
-            dt = (t_ns - self.last_ns) * 1e-9
-            self.last_ns = t_ns
-        self.k += 1
-        self.X = self.truth.step(self.X, self.k, self.rng, dt)
+            t_ns, n = self._scheduled_sample()
+            if n == 0:
+                return
+            if self.k + n > self.steps:   # the run ends at duration_s: no sample beyond it
+                return self._tick_end()
+        for _ in range(n):               # n > 1: periods the timer missed (their samples skipped)
+            self.k += 1
+            self.X = self.truth.step(self.X, self.k, self.rng)
+        self.skipped += n - 1
         e = self.X[0] @ self.T.T                            # [dm; mu] = T X (eq. 8)
         m = self.geom.m + e[:3]
         M = dcm_from_rotvec(e[3:]) @ self.geom.M
