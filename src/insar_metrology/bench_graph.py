@@ -84,7 +84,7 @@ def _rtf(executor: str, duration: float) -> dict:
 def _latency(duration: float) -> dict:
     from .graph_cli import run_graph
     run = run_graph(str(config_path('paper_a.yaml')), duration=duration, realtime=True,
-                    extra_args=['-p', 'simulation.settle_s:=1.0'], executor_kind='events')
+                    extra_args=['-p', 'simulation.settle_s:=1.0'])      # the real-time default executor
     lat = np.array(run.latencies_ns) * 1e-6
     steady = lat[20:]                      # after the first second at 20 Hz
     return {'estimates': int(lat.size), 'p50_ms': float(np.percentile(lat, 50)),
@@ -95,8 +95,7 @@ def _latency(duration: float) -> dict:
 def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
     """Estimator in this process, load generator in a child process, at ``rate_hz``."""
     import rclpy
-    from rclpy.experimental import EventsExecutor
-    from rclpy.parameter import Parameter
+    from rclpy.executors import SingleThreadedExecutor
 
     from .nodes.estimator import EstimatorNode
 
@@ -114,7 +113,8 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
     context = rclpy.Context()
     rclpy.init(args=['--ros-args', '--params-file', str(params)], context=context)
     est = EstimatorNode(context=context)
-    ex = EventsExecutor(context=context)
+    # real time has sensor deadlines: the SingleThreadedExecutor (graph_cli.default_executor)
+    ex = SingleThreadedExecutor(context=context)
     ex.add_node(est)
     child = subprocess.Popen([sys.executable, '-c', _LOADGEN, str(params), str(rate_hz), str(duration)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -4,8 +4,8 @@
     insar-metrology run --config FILE --duration S [--realtime] [--bag DIR] [--seed K] [--json]
                         [--executor events|single]
 
-The four nodes (and the recorder with ``--bag``) spin in one executor (rclpy's EventsExecutor by
-default, or the SingleThreadedExecutor) with a
+The four nodes (and the recorder with ``--bag``) spin in one executor (rclpy's EventsExecutor
+when accelerated, the SingleThreadedExecutor in real time: :func:`default_executor`) with a
 monitor node that collects the truth, the estimates and the diagnostics.  At the end it prints
 the metrics of ``simulate`` (estimate against truth, one run), message counts, drops, wall time
 and the real-time factor.  SIGINT/SIGTERM stop it cleanly (exit 0).
@@ -63,11 +63,23 @@ def graph_args(config: str, seed: int | None, duration: float | None, realtime: 
     return args + list(extra or [])
 
 
+def default_executor(realtime: bool) -> str:
+    """
+    ``'events'`` for the accelerated clock, ``'single'`` for real time.  The EventsExecutor of
+    these wheels can deadlock when a QoS status event (a missed deadline, a lost message) fires
+    while it takes another one: a Fast DDS thread and the executor take the reader's mutex and
+    rmw_fastrtps' event mutex in opposite orders (ros2/rmw_fastrtps#890, fixed upstream in
+    2026-06, not in the PyPI build).  Real-time runs have sensor deadlines (their missed-deadline
+    events are how a silent sensor is seen on the wall clock), accelerated runs have none.
+    """
+    return 'single' if realtime else 'events'
+
+
 def run_graph(config: str, *, seed: int | None = None, duration: float | None = None,
               realtime: bool = False, bag: str | None = None, progress=None,
               stop: threading.Event | None = None, extra_args: list[str] | None = None,
               max_inflight_steps: int | None = None, timeout_s: float | None = None,
-              executor_kind: str = 'events') -> GraphRun:
+              executor_kind: str | None = None) -> GraphRun:
     """
     Run the graph until the estimator has fused the last step (or ``stop`` is set).
 
@@ -75,7 +87,7 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
         the largest window the estimator allows (:func:`~insar_metrology.core.config.allowed_inflight_steps`,
         2 steps for paper_a and srtm), 0: off.
     :param executor_kind: ``'events'`` (rclpy's EventsExecutor, C++, about twice as fast) or
-        ``'single'`` (the SingleThreadedExecutor).
+        ``'single'`` (the SingleThreadedExecutor); None: :func:`default_executor`.
     """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -104,6 +116,8 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
     rclpy.init(args=args, context=context, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     nodes = []
     run = GraphRun(cfg=None)
+    if executor_kind is None:
+        executor_kind = default_executor(realtime)
     if executor_kind == 'events':
         from rclpy.experimental import EventsExecutor
         executor = EventsExecutor(context=context)
@@ -357,6 +371,8 @@ def add_graph_commands(subparsers) -> None:
     p.add_argument('--bag', metavar='DIR', help='record the contract topics to this rosbag2 directory')
     p.add_argument('--seed', type=int)
     p.add_argument('--json', action='store_true')
-    p.add_argument('--executor', choices=('events', 'single'), default='events',
-                   help="rclpy executor: 'events' (EventsExecutor, default) or 'single'")
+    p.add_argument('--executor', choices=('events', 'single'), default=None,
+                   help="rclpy executor: 'events' (EventsExecutor; the default when accelerated) or "
+                        "'single' (SingleThreadedExecutor; the default with --realtime, see "
+                        "graph_cli.default_executor)")
     p.set_defaults(func=_run)

@@ -861,7 +861,7 @@ def update_grouped(X: np.ndarray, gid: np.ndarray, Pg: np.ndarray, Z: np.ndarray
     Kt = back_substitution(L, forward_substitution(L, HP))  # (G, m, n): K^T = S^-1 H P
     K = _t(Kt)
     nu = Z - X @ Ht                                        # (N, m)
-    w = forward_substitution(L[gid], nu)
+    w = _forward_grouped(L, gid, nu)
     nis_value = np.sum(w * w, axis=1)
     X_new = X + np.einsum('kji,kj->ki', Kt[gid], nu)
     I_KH = np.eye(n) - K @ H
@@ -884,5 +884,27 @@ def update_grouped(X: np.ndarray, gid: np.ndarray, Pg: np.ndarray, Z: np.ndarray
 def nees_grouped(err: np.ndarray, gid: np.ndarray, Pg: np.ndarray) -> np.ndarray:
     """NEES ``e^T P^-1 e`` of runs whose covariances are ``Pg[gid]``, one Cholesky per group."""
     L = _cholesky(np.asarray(Pg, dtype=float), 'P (NEES)')
-    w = forward_substitution(L[gid], np.asarray(err, dtype=float))
+    w = _forward_grouped(L, np.asarray(gid), np.asarray(err, dtype=float))
     return np.sum(w * w, axis=1)
+
+
+_FEW_GROUPS = 8
+
+
+def _forward_grouped(L: np.ndarray, gid: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """
+    ``forward_substitution(L[gid], B)`` for ``L`` (G, k, k) and ``B`` (N, k): with few groups
+    (the usual case: runs share their covariance until the gate splits them) one LAPACK
+    triangular solve per group on all its runs at once, else the vectorised row substitution.
+    """
+    G = L.shape[0]
+    if G > _FEW_GROUPS:
+        return forward_substitution(L[gid], B)
+    if G == 1:
+        return scipy.linalg.solve_triangular(L[0], B.T, lower=True, check_finite=False).T
+    out = np.empty_like(B)
+    for g in range(G):
+        idx = np.flatnonzero(gid == g)
+        if idx.size:
+            out[idx] = scipy.linalg.solve_triangular(L[g], B[idx].T, lower=True, check_finite=False).T
+    return out
