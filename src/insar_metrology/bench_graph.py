@@ -76,7 +76,11 @@ _LOADGEN = textwrap.dedent('''
 
 def _rtf(executor: str, duration: float) -> dict:
     from .graph_cli import run_graph
-    run = run_graph(str(config_path('paper_a.yaml')), duration=duration, executor_kind=executor)
+    from .core.config import load_scenario
+    path = str(config_path('paper_a.yaml'))
+    settle = load_scenario(path).simulation.settle_s
+    extra = [] if duration > settle else ['-p', f'simulation.settle_s:={0.5 * duration!r}']
+    run = run_graph(path, duration=duration, executor_kind=executor, extra_args=extra)
     return {'executor': executor, 'sim_s': run.sim_s, 'wall_s': run.wall_s,
             'real_time_factor': run.sim_s / run.wall_s, 'drops': sum(run.drops.values())}
 
