@@ -376,3 +376,23 @@ def test_an_exception_in_a_callback_is_counted_and_survived(rig):
     assert r.all_finite()
     r.spin_until(lambda: int(r.diagnostics[-1]['callback_errors']) == est.callback_errors, 2.0)
     assert int(r.diagnostics[-1]['callback_errors']) == est.callback_errors
+
+
+def test_housekeeping_goes_on_after_the_clock_jumps_back(rig):
+    """
+    A sim clock that jumps back (a simulator restart, a bag played in a loop): the estimator's
+    housekeeping (diagnostics every second, the release of waiting sets) is due at once again,
+    not only when the clock has caught up with where it was.
+    """
+    r = rig()
+    traj = trajectory(r.cfg, 300, seed=1515)
+    r.run(traj, range(1, 201))                      # 10 s of sim time
+    r.spin_until(lambda: len(r.diagnostics) > 0, 2.0)
+    t_back = int(traj.t_ns[20])                     # back to 1 s
+    n_diag = len(r.diagnostics)
+    for k in range(4):                              # the clock runs on from there for 0.15 s
+        r.clock(t_back + k * int(r.cfg.simulation.dt_s * 1e9))
+        r.spin_for(0.05)
+    assert r.spin_until(lambda: len(r.diagnostics) > n_diag, 2.0), \
+        'no diagnostics after the clock went back 9 s'
+    assert r.values()['callback_errors'] == 0

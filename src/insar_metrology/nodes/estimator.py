@@ -232,7 +232,8 @@ class EstimatorNode(Node):
 
     def _on_housekeeping(self) -> None:
         now = self._now_ns()
-        due = [k for k, t in self._next_ns.items() if now >= t]
+        # due when its time has come, or when the clock went back (a sim restart, a bag loop)
+        due = [k for k, t in self._next_ns.items() if now >= t or t - now > self._every_ns[k]]
         for k in due:
             self._next_ns[k] = now + self._every_ns[k]
         if 'process' in due:
