@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .core.configtools import ConfigError
+from .core.frames import ARCSEC
 from .replay import (
     CONFIG_KEY,
     REPRODUCE_TOL,
@@ -48,7 +49,6 @@ from .replay import (
 __all__ = ['analyze_bag', 'bag_plot_data', 'plot_bag', 'write_report', 'diagnostics_nis',
            'format_metrics', 'add_analysis_commands', 'PLOT_FILES', 'REPORT_FILE']
 
-ARCSEC = np.pi / 180.0 / 3600.0
 PLOT_FILES = ('fig3_x_error_before.png', 'fig4_x_error_after.png', 'fig5_length_error.png',
               'fig6_pointing_error.png', 'length_angle_error.png', 'nees_nis.png')
 REPORT_FILE = 'report.html'
@@ -149,9 +149,9 @@ def plot_bag(d: dict, outdir: str | Path, title: str, nis_source: str = 'replay'
     Write the figures of :func:`bag_plot_data` ``d`` as PNGs into ``outdir`` (created if needed);
     the names are :data:`PLOT_FILES`.  ``title`` goes under every figure title.
     """
-    from .plots import _plt, _save
+    from .plots import pyplot, save_figure
 
-    plt = _plt()
+    plt = pyplot()
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     t, st = d['t'], d['settle_s']
@@ -163,13 +163,13 @@ def plot_bag(d: dict, outdir: str | Path, title: str, nis_source: str = 'replay'
     ax.set_ylabel('x deviation before estimation [mm]')
     ax.set_title(f'Fig. 3: baseline x deviation from nominal (truth)\n{title}', fontsize=9)
     ax.grid(True, alpha=0.3)
-    paths.append(_save(fig, outdir / PLOT_FILES[0]))
+    paths.append(save_figure(fig, outdir / PLOT_FILES[0]))
 
     fig, ax = plt.subplots(figsize=(7, 3.6))
     _band_axis(ax, t, d['after_mm'][:, 0], d['after_3sigma_mm'][:, 0], 'x position', 'mm', 'C0', st)
     ax.set_xlabel('time [s]')
     ax.set_title(f'Fig. 4: baseline x error after estimation\n{title}', fontsize=9)
-    paths.append(_save(fig, outdir / PLOT_FILES[1]))
+    paths.append(save_figure(fig, outdir / PLOT_FILES[1]))
 
     for fname, key, unit, what in ((PLOT_FILES[2], 'after', 'mm',
                                     'Fig. 5: baseline position error after estimation (ICS)'),
@@ -181,14 +181,14 @@ def plot_bag(d: dict, outdir: str | Path, title: str, nis_source: str = 'replay'
             _band_axis(ax, t, err[:, i], sig[:, i], _AXES[i], unit, f'C{i}', st)
         axes[-1].set_xlabel('time [s]')
         axes[0].set_title(f'{what}\n{title}', fontsize=9)
-        paths.append(_save(fig, outdir / fname))
+        paths.append(save_figure(fig, outdir / fname))
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
     _band_axis(axes[0], t, d['length_mm'], d['length_3sigma_mm'], 'length L', 'mm', 'C0', st)
     _band_axis(axes[1], t, d['angle_arcsec'], d['angle_3sigma_arcsec'], 'angle J', 'arcsec', 'C1', st)
     axes[1].set_xlabel('time [s]')
     axes[0].set_title(f'Baseline length and angle error (paper B eqs 3-4)\n{title}', fontsize=9)
-    paths.append(_save(fig, outdir / PLOT_FILES[4]))
+    paths.append(save_figure(fig, outdir / PLOT_FILES[4]))
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
     ax = axes[0]
@@ -213,7 +213,7 @@ def plot_bag(d: dict, outdir: str | Path, title: str, nis_source: str = 'replay'
         ax.grid(True, alpha=0.3)
     axes[1].set_xlabel('time [s]')
     axes[0].set_title(f'Filter consistency: NEES and NIS against their χ² bands\n{title}', fontsize=9)
-    paths.append(_save(fig, outdir / PLOT_FILES[5]))
+    paths.append(save_figure(fig, outdir / PLOT_FILES[5]))
     return paths
 
 

@@ -99,7 +99,6 @@ def _latency(duration: float) -> dict:
 def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
     """Estimator in this process, load generator in a child process, at ``rate_hz``."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
 
     from .nodes.estimator import EstimatorNode
 
@@ -117,8 +116,8 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
     context = rclpy.Context()
     rclpy.init(args=['--ros-args', '--params-file', str(params)], context=context)
     est = EstimatorNode(context=context)
-    # real time has sensor deadlines: the SingleThreadedExecutor (graph_cli.default_executor)
-    ex = SingleThreadedExecutor(context=context)
+    from .graph_cli import default_executor, make_executor
+    ex = make_executor(default_executor(realtime=True), context)     # real time: sensor deadlines
     ex.add_node(est)
     child = subprocess.Popen([sys.executable, '-c', _LOADGEN, str(params), str(rate_hz), str(duration)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

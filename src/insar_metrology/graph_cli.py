@@ -24,8 +24,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .core.configtools import ConfigError
-
 
 @dataclass
 class GraphRun:
@@ -75,6 +73,15 @@ def default_executor(realtime: bool) -> str:
     return 'single' if realtime else 'events'
 
 
+def make_executor(kind: str, context):
+    """``'events'``: rclpy's EventsExecutor; ``'single'``: the SingleThreadedExecutor."""
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    from rclpy.executors import SingleThreadedExecutor
+    return SingleThreadedExecutor(context=context)
+
+
 def run_graph(config: str, *, seed: int | None = None, duration: float | None = None,
               realtime: bool = False, bag: str | None = None, progress=None,
               stop: threading.Event | None = None, extra_args: list[str] | None = None,
@@ -92,7 +99,6 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.clock import Clock, ClockType
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from rclpy.task import Future
@@ -116,13 +122,7 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
     rclpy.init(args=args, context=context, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     nodes = []
     run = GraphRun(cfg=None)
-    if executor_kind is None:
-        executor_kind = default_executor(realtime)
-    if executor_kind == 'events':
-        from rclpy.experimental import EventsExecutor
-        executor = EventsExecutor(context=context)
-    else:
-        executor = SingleThreadedExecutor(context=context)
+    executor = make_executor(executor_kind or default_executor(realtime), context)
     try:
         mast = MastDynamicsNode(context=context)
         run.cfg = mast.cfg
@@ -159,27 +159,26 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
         # steady 5 ms timer of the monitor ends the run (done, stop requested, time-out) and
         # reports progress, instead of a Python loop around every single event.
         finished = Future()
-        last_ns = [None]
+        last_ns = None
         t_wall = time.perf_counter()
-        next_progress = [t_wall]
+        next_progress = t_wall
         deadline = None if timeout_s is None else t_wall + timeout_s
-        timed_out = []
 
         def check_done() -> None:
+            nonlocal last_ns, next_progress
             if finished.done():
                 return
-            if mast.done and last_ns[0] is None and mast.history:
-                last_ns[0] = mast.history[-1][0]          # the stamp of the last pose
+            if mast.done and last_ns is None and mast.history:
+                last_ns = mast.history[-1][0]             # the stamp of the last pose
             now = time.perf_counter()
-            if progress is not None and now >= next_progress[0]:
+            if progress is not None and now >= next_progress:
                 progress(mast.k, mast.steps, now - t_wall)
-                next_progress[0] = now + 0.5
-            if last_ns[0] is not None and estimator.last_fused_ns >= last_ns[0]:
+                next_progress = now + 0.5
+            if last_ns is not None and estimator.last_fused_ns >= last_ns:
                 finished.set_result('done')
             elif stop is not None and stop.is_set():
                 finished.set_result('stopped')
             elif deadline is not None and now > deadline:
-                timed_out.append(now)
                 finished.set_result('timeout')
 
         monitor.create_timer(0.005, check_done, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -187,7 +186,7 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
             executor.spin_until_future_complete(finished, timeout_sec=0.1)
         if finished.done() and finished.result() == 'stopped':
             run.interrupted = True
-        if timed_out:
+        if finished.done() and finished.result() == 'timeout':
             raise TimeoutError(f'graph run did not finish within {timeout_s} s '
                                f'(step {mast.k}/{mast.steps}, fused {estimator.last_fused_ns})')
         # let the last estimate and diagnostics reach the monitor
@@ -250,7 +249,7 @@ def graph_metrics(run: GraphRun) -> dict:
     from scipy import stats
 
     from .core.estimator import FilterModel, length_angle, length_angle_gradients
-    from .core.simulation import ARCSEC
+    from .core.frames import ARCSEC
     from .core.frames import rotvec_from_dcm
 
     cfg = run.cfg

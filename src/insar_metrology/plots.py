@@ -20,13 +20,15 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
+from .core.frames import ARCSEC
+
 __all__ = ['simulation_plot_data', 'plot_simulation', 'consistency_bands']
 
-ARCSEC = np.pi / 180.0 / 3600.0
 _AXES = ('x', 'y', 'z')
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (imported on first use: the core never needs it)."""
     import matplotlib
 
     matplotlib.use('Agg')
@@ -120,12 +122,12 @@ def _title(result, what: str, run: int | None = 0) -> str:
             f'{result.fm.kind}), seed {result.seed}{who}')
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: str | Path, dpi: int = 90) -> Path:
+    """Lay out, write and close ``fig``; the path written."""
+    path = Path(path)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)
     return path
 
 
@@ -155,7 +157,7 @@ def plot_simulation(result, outdir: Path, run: int = 0) -> list[Path]:
 
     :return: the paths written, in that order.
     """
-    plt = _plt()
+    plt = pyplot()
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     d = simulation_plot_data(result, run)
@@ -168,13 +170,13 @@ def plot_simulation(result, outdir: Path, run: int = 0) -> list[Path]:
     ax.set_ylabel('x length error before estimation [mm]')
     ax.set_title(_title(result, 'Fig. 3: baseline x error before estimation (true T X)', run), fontsize=9)
     ax.grid(True, alpha=0.3)
-    paths.append(_save(fig, outdir / 'fig3_x_error_before.png'))
+    paths.append(save_figure(fig, outdir / 'fig3_x_error_before.png'))
 
     fig, ax = plt.subplots(figsize=(7, 3.6))
     _band_axis(ax, t, d['after_mm'][:, 0], d['after_3sigma_mm'][:, 0], 'x length', 'mm', 'C0')
     ax.set_xlabel('time [s]')
     ax.set_title(_title(result, 'Fig. 4: baseline x error after estimation', run), fontsize=9)
-    paths.append(_save(fig, outdir / 'fig4_x_error_after.png'))
+    paths.append(save_figure(fig, outdir / 'fig4_x_error_after.png'))
 
     for fname, key, unit, what in (('fig5_length_error.png', 'after', 'mm',
                                     'Fig. 5: baseline position error dm after estimation (ICS)'),
@@ -187,14 +189,14 @@ def plot_simulation(result, outdir: Path, run: int = 0) -> list[Path]:
             _band_axis(ax, t, err[:, i], sig[:, i], f'{_AXES[i]}', unit, f'C{i}')
         axes[-1].set_xlabel('time [s]')
         axes[0].set_title(_title(result, what, run), fontsize=9)
-        paths.append(_save(fig, outdir / fname))
+        paths.append(save_figure(fig, outdir / fname))
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
     _band_axis(axes[0], t, d['length_mm'], d['length_3sigma_mm'], 'length L', 'mm', 'C0')
     _band_axis(axes[1], t, d['angle_arcsec'], d['angle_3sigma_arcsec'], 'angle J', 'arcsec', 'C1')
     axes[1].set_xlabel('time [s]')
     axes[0].set_title(_title(result, 'Baseline length and angle error (paper B eqs 3-4)', run), fontsize=9)
-    paths.append(_save(fig, outdir / 'length_angle_error.png'))
+    paths.append(save_figure(fig, outdir / 'length_angle_error.png'))
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
     ts = d['t_stat']
@@ -210,5 +212,5 @@ def plot_simulation(result, outdir: Path, run: int = 0) -> list[Path]:
                   title_fontsize=7)
     axes[1].set_xlabel('time [s]')
     axes[0].set_title(_title(result, 'Filter consistency: run-averaged NEES and NIS', None), fontsize=9)
-    paths.append(_save(fig, outdir / 'nees_nis.png'))
+    paths.append(save_figure(fig, outdir / 'nees_nis.png'))
     return paths

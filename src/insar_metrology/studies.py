@@ -41,6 +41,8 @@ import numpy as np
 from scipy import stats
 
 from .core.configtools import ConfigError, replace_path
+from .core.frames import ARCSEC
+from .plots import pyplot, save_figure
 
 __all__ = ['ARCSEC', 'MismatchCase', 'default_mismatch_cases', 'consistency_summary', 'nees_band',
            'find_inflation', 'mismatch_study', 'bending_config', 'bending_study', 'along_mast_sigma',
@@ -48,7 +50,6 @@ __all__ = ['ARCSEC', 'MismatchCase', 'default_mismatch_cases', 'consistency_summ
            'zero_crossing_period', 'decay_peaks', 'plot_mismatch', 'plot_bending',
            'plot_roll_decay', 'add_study_commands', 'NONLINEAR_ROLL']
 
-ARCSEC = np.pi / 180.0 / 3600.0
 
 # SRTM-like nonlinear first roll mode for the ``srtm`` amplitude range (roll-1 tip amplitude of
 # 0.5-4 mm; the prior gives sigma 1 mm and 1 mm/s, i.e. ~2 mm of oscillation amplitude):
@@ -384,12 +385,12 @@ def roll_free_decay(a0_m: float, duration_s: float = 60.0, dt_s: float = 0.05,
                     ) -> tuple[np.ndarray, np.ndarray]:
     """
     Free decay of the truth's nonlinear first roll mode
-    (:func:`insar_metrology.core.simulation._nonlinear_roll`) from amplitude ``a0_m`` at rest.
+    (:func:`insar_metrology.core.truth._nonlinear_roll`) from amplitude ``a0_m`` at rest.
     Defaults: :data:`NONLINEAR_ROLL`.
 
     :return: ``t`` (K+1,) [s], ``a`` (K+1,) tip amplitude [m].
     """
-    from .core.simulation import _nonlinear_roll
+    from .core.truth import _nonlinear_roll
 
     nl = NONLINEAR_ROLL
     xi = nl['damping_roll1'] if damping is None else damping
@@ -425,18 +426,9 @@ def decay_peaks(t: np.ndarray, a: np.ndarray, floor: float = 0.0) -> tuple[np.nd
 # --------------------------------------------------------------------------------------------
 # figures
 # --------------------------------------------------------------------------------------------
-def _plt():
-    import matplotlib
-
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_mismatch(rows: list[dict], path: str | Path) -> Path:
     """NEES mean vs process-noise scale for each case, with the band and the matched reference."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     ax = axes[0]
     for j, row in enumerate(rows):
@@ -469,16 +461,12 @@ def plot_mismatch(rows: list[dict], path: str | Path) -> Path:
     ax.set_title('RMSE cost of the inflation (same truth draws)', fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(True, axis='y', alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_roll_decay(path: str | Path, amplitudes_m: Sequence[float] = (1e-3, 3e-3)) -> Path:
     """Free decay of the nonlinear roll truth at two amplitudes beside the linear model's."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 3.8))
     for j, a0 in enumerate(amplitudes_m):
         t, a = roll_free_decay(a0)
@@ -497,16 +485,12 @@ def plot_roll_decay(path: str | Path, amplitudes_m: Sequence[float] = (1e-3, 3e-
                  'linear model period 10.42 s', fontsize=9)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7, loc='upper right')
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_bending(rows: list[dict], path: str | Path) -> Path:
     """NEES mean and length/pointing RMSE of KF and EKF against the bending amplitude."""
-    plt = _plt()
+    plt = pyplot()
     A = np.array([r['amplitude_m'] for r in rows])
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.0))
     for kind, mk in (('kf', 'o-'), ('ekf', 's--')):
@@ -525,11 +509,7 @@ def plot_bending(rows: list[dict], path: str | Path) -> Path:
     axes[0].set_title(f"KF (fixed H) vs EKF, exact model\n{r0['scenario']}, {r0['runs']} runs x "
                       f"{r0['duration_s']:g} s, seed {r0['seed']}, along-mast: {r0['along_mast']}",
                       fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------------------------

@@ -119,7 +119,6 @@ class Rig:
 
         from insar_metrology.nodes.common import LED_TOPICS, TOPICS, reliable_qos, sensor_qos
         from insar_metrology.nodes.convert import msg_to_baseline
-        from insar_metrology.nodes.estimator import EstimatorNode
 
         self._PointStamped, self._Clock = PointStamped, Clock
         args = ['--ros-args', '--params-file', str(PAPER_A)]

@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from ..core.configtools import ConfigError
+from ..core.frames import ARCSEC
 
 __all__ = ['add_budget_commands', 'add_bench_budget']
 
@@ -138,7 +139,7 @@ def _cmd_montecarlo(args) -> int:
     out = res.summary()
     out.update(linear_length_k_sigma_mm=lin.length_k_sigma_mm, linear_angle_k_sigma_arcsec=lin.angle_k_sigma_arcsec,
                length_k_sigma_se_mm=args.confidence * se_l * 1e3,
-               angle_k_sigma_se_arcsec=args.confidence * se_j / 4.84813681109536e-06,
+               angle_k_sigma_se_arcsec=args.confidence * se_j / ARCSEC,
                allocation=alloc.description)
     if args.plot:
         from .plots import plot_histograms

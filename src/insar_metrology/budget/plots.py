@@ -6,23 +6,16 @@ from pathlib import Path
 
 import numpy as np
 
+from ..plots import pyplot, save_figure
+
 __all__ = ['plot_sensitivities', 'plot_sweep', 'plot_histograms']
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def plot_sensitivities(sens_display: np.ndarray, path: str | Path) -> Path:
     """Bar chart of the 84 sensitivities |value| (display units, log scale), one panel per table."""
     from .geometry import DOFS
 
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(14, 9))
     for o, out in enumerate(('length', 'angle')):
         for c, kind in enumerate(('position', 'angle')):
@@ -38,16 +31,12 @@ def plot_sensitivities(sens_display: np.ndarray, path: str | Path) -> Path:
                     ('angle', 'position'): 'arcsec/um', ('angle', 'angle'): 'arcsec/arcsec'}[(out, kind)]
             ax.set_title(f'baseline {out} vs {kind} parameters [{unit}]')
             ax.grid(True, axis='y', alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def plot_sweep(result, path: str | Path) -> Path:
     """Sensitivity vs install angle (figures 5-6), with min/max marked."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
     ext = result.extrema()
     for c, out in enumerate(('length', 'angle')):
@@ -68,11 +57,7 @@ def plot_sweep(result, path: str | Path) -> Path:
         ax.set_title(f'{out} sensitivity to S-B J{result.axis} (hold={result.hold})')
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def plot_histograms(dl_m: np.ndarray, dj_rad: np.ndarray, std_l_m: float, std_j_rad: float, k: float,
@@ -80,7 +65,7 @@ def plot_histograms(dl_m: np.ndarray, dj_rad: np.ndarray, std_l_m: float, std_j_
     """Histograms of the MC length [um] and angle [arcsec] errors with their +-k sigma lines (figure 7)."""
     from .sensitivity import ARCSEC
 
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for ax, x, s, unit, name in ((axes[0], dl_m * 1e6, std_l_m * 1e6, 'um', 'length'),
                                  (axes[1], dj_rad / ARCSEC, std_j_rad / ARCSEC, 'arcsec', 'angle')):
@@ -90,8 +75,4 @@ def plot_histograms(dl_m: np.ndarray, dj_rad: np.ndarray, std_l_m: float, std_j_
         ax.set_title(f'baseline {name} error: {k} sigma = {k * s:.4g} {unit}')
         ax.set_xlabel(f'{name} error [{unit}]')
         ax.set_ylabel('samples')
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)

@@ -8,17 +8,16 @@ arcsec/arcsec.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.frames import ARCSEC
 from .geometry import DOFS, LINK_LABELS, N_DOF
 
 __all__ = ['ARCSEC', 'UM', 'OUTPUTS', 'SensitivityRow', 'display_factors', 'to_display', 'rows',
            'format_tables', 'to_csv']
 
-ARCSEC = math.pi / (180.0 * 3600.0)     # [rad] per arcsec
 UM = 1e-6                               # [m] per um
 OUTPUTS = ('length', 'angle')
 _OUT_UNIT = {'length': ('um', UM), 'angle': ('arcsec', ARCSEC)}

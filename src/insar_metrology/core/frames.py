@@ -48,6 +48,7 @@ import math
 import numpy as np
 
 __all__ = [
+    'ARCSEC',
     'skew',
     'unskew',
     'small_rotation',
@@ -59,6 +60,8 @@ __all__ = [
     'right_jacobian',
     'rotvec_from_quat',
 ]
+
+ARCSEC = math.pi / (180.0 * 3600.0)     # [rad] per arcsec: reports and config edges only
 
 
 def skew(v: np.ndarray) -> np.ndarray:

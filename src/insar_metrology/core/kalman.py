@@ -509,10 +509,9 @@ def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.nda
     # (22) x_k = x_{k,k-1} + K nu
     x_new = x + K @ nu
     # (23), Joseph form: P = (I - K H) P (I - K H)^T + K R K^T
-    I_KH = -(K @ H)
-    I_KH.flat[::n + 1] += 1.0
-    P_new = I_KH @ P @ I_KH.T + K @ R @ K.T
-    return UpdateResult(x_new, 0.5 * (P_new + P_new.T), nu, S, nis_value, True, m, K)
+    I_KH = np.eye(n) - K @ H
+    P_new = symmetrise(I_KH @ P @ I_KH.T + K @ R @ K.T)
+    return UpdateResult(x_new, P_new, nu, S, nis_value, True, m, K)
 
 
 def update_standard(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray,

@@ -39,15 +39,13 @@ from . import kalman
 from .config import ScenarioConfig
 from .configtools import ConfigError
 from .estimator import FilterModel, length_angle, SENSORS
-from .frames import dcm_from_rotvec
+from .frames import ARCSEC, dcm_from_rotvec
 from .mast import MastModel
 from .measurement import CAMERA_ROWS, LASER_ROWS, Camera, Laser, jacobian_batch
 from .truth import MastTruth, SensorTruth, draw_structural, stream
-from .truth import _nonlinear_roll  # noqa: F401  (re-exported for the studies)
 
 __all__ = ['SimResult', 'simulate', 'TruthModel']
 
-ARCSEC = np.pi / 180.0 / 3600.0
 _ROWS = {'camera': CAMERA_ROWS, 'laser': LASER_ROWS}
 
 
