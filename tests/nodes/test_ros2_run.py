@@ -104,9 +104,13 @@ def test_ros2_run_starts_every_node_and_signal_stops_it(ros, prefix, procs, tmp_
         assert up(), {n for n, _ in probe.get_node_names_and_namespaces()}
         for name, line in START_LINES.items():
             assert started[name].wait_output(line, 10.0), started[name].report()
-        # and it is the real graph: the sensors are subscribed to the truth, the estimator to them
-        pubs = {i.node_name for i in probe.get_subscriptions_info_by_topic('/truth/outboard_pose')}
-        assert {'camera', 'laser_rangefinder'} <= pubs
+        # and it is the real graph: the sensors are subscribed to the truth (discovery of the
+        # endpoints may lag the node names a little: wait for it)
+        def subscribers():
+            return {i.node_name for i in probe.get_subscriptions_info_by_topic('/truth/outboard_pose')}
+
+        ros.wait_for(lambda: {'camera', 'laser_rangefinder'} <= subscribers(), 10.0)
+        assert {'camera', 'laser_rangefinder'} <= subscribers()
     finally:
         probe.destroy_node()
         rclpy.try_shutdown(context=ctx)
