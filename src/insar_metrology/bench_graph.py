@@ -35,7 +35,7 @@ _LOADGEN = textwrap.dedent('''
     from insar_metrology.core.config import load_scenario
     from insar_metrology.core.estimator import FilterModel
     from insar_metrology.nodes.common import LED_TOPICS, TOPICS, sensor_qos
-    from insar_metrology.nodes.convert import point_msg, FRAME_ATT, FRAME_EDM
+    from insar_metrology.nodes.convert import point_cdr, FRAME_ATT, FRAME_EDM
     cfg_path, rate, duration = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
     cfg = load_scenario(cfg_path)
     fm = FilterModel.from_config(cfg)
@@ -52,7 +52,6 @@ _LOADGEN = textwrap.dedent('''
     n = int(duration * rate)
     f = cfg.camera.focal_length_m
     sig = np.sqrt(np.diag(fm.R))
-    msg = PointStamped()
     t0 = time.perf_counter()
     t0_ns = time.time_ns()
     period_ns = int(round(1e9 / rate))
@@ -63,15 +62,35 @@ _LOADGEN = textwrap.dedent('''
             pass
         stamp = t0_ns + k * period_ns        # the acquisition schedule (late publishes count as latency)
         z = fm.meas.z0 + sig * rng.standard_normal(9)
-        for j, p in enumerate(pubs):
-            p.publish(point_msg((z[2 * j], -f, z[2 * j + 1]), stamp, FRAME_ATT, out=msg))
-        las.publish(point_msg(z[6:], stamp, FRAME_EDM, out=msg))
+        for j, p in enumerate(pubs):        # serialized like the sensor nodes (nodes.cdr)
+            p.publish(point_cdr((z[2 * j], -f, z[2 * j + 1]), stamp, FRAME_ATT))
+        las.publish(point_cdr(z[6:].tolist(), stamp, FRAME_EDM))
         sent += 1
     print(sent, flush=True)
     time.sleep(1.0)
     node.destroy_node()
     rclpy.shutdown()
 ''')
+
+
+def _idle_penalty(repeats: int = 40) -> dict:
+    """
+    The machine's cost of running after an idle period: one 16 x 16 matmul back to back, and
+    right after a 50 ms sleep (paper A's sample period).  On a shared VM the caches are cold
+    again after ~20 ms idle, so every 20 Hz sample pays it on every step of its path.
+    """
+    A = np.random.default_rng(0).standard_normal((16, 16))
+    out = {}
+    for name, pause in (('warm_us', 0.0), ('after_50ms_sleep_us', 0.05)):
+        t = []
+        for _ in range(repeats):
+            if pause:
+                time.sleep(pause)
+            t0 = time.perf_counter_ns()
+            A @ A
+            t.append(time.perf_counter_ns() - t0)
+        out[name] = float(np.median(t[5:])) * 1e-3
+    return out
 
 
 def _rtf(executor: str, duration: float) -> dict:
@@ -161,6 +180,7 @@ def bench_graph(args) -> int:
     for ex in ('events', 'single'):
         res['rtf'].append(_rtf(ex, args.duration))
     res['latency'] = _latency(args.latency_duration)
+    res['idle_penalty'] = _idle_penalty()
     with tempfile.TemporaryDirectory() as tmp:
         for rate in [float(r) for r in args.rates.split(',')]:
             res['rates'].append(_rate(rate, args.rate_duration, Path(tmp)))
@@ -177,6 +197,9 @@ def bench_graph(args) -> int:
     print(f"  real time: latency stamp -> estimate over {lat['estimates']} estimates: "
           f"p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms (after the first second "
           f"{lat['p99_steady_ms']:.3f} ms), max {lat['max_ms']:.3f} ms")
+    pen = res['idle_penalty']
+    print(f"  this machine: a 16x16 matmul takes {pen['warm_us']:.1f} us back to back, "
+          f"{pen['after_50ms_sleep_us']:.1f} us right after a 50 ms sleep (caches cold after idle)")
     print('  sensor rate (estimator alone, load in a second process):')
     for r in res['rates']:
         print(f"    {r['rate_hz']:7.0f} Hz: sent {r['sets_sent']} sets, fused {r['fused']}, drops {r['drops']}, "

@@ -318,6 +318,8 @@ def test_realtime_samples_on_the_timer_schedule_with_the_core_truth(ros):
     err = max(np.abs(run.truth[t][0] - (geom.m + T[:3] @ (sim.x_true[k, 0] + _offset(sim)))).max()
               for t, k in zip(stamps.tolist(), index.tolist()))
     assert err <= 1e-9, f'max |m_true_graph - m_true_sim| = {err:.3g} m'
+    # after the first tick the truth is computed half a period ahead: most samples, same truth
+    assert run.computed_ahead >= 0.5 * len(stamps), (run.computed_ahead, len(stamps))
     assert set(run.estimates) <= set(stamps.tolist()) and len(run.estimates) >= 0.9 * len(stamps)
     lat = np.array(run.latencies_ns)
     assert lat.size == len(run.estimates) and np.all(lat > 0) and np.all(lat < 1e9)

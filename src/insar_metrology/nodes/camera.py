@@ -13,7 +13,7 @@ import numpy as np
 from geometry_msgs.msg import PointStamped
 
 from .common import LED_TOPICS, run_node, sensor_qos
-from .convert import FRAME_ATT, point_msg
+from .convert import FRAME_ATT, point_cdr
 from .sensor_base import SensorNode
 
 __all__ = ['CameraNode', 'main']
@@ -26,7 +26,6 @@ class CameraNode(SensorNode):
         super().__init__('camera', **kwargs)
         qos = sensor_qos(self.cfg, 'camera')                 # offers the estimator's deadline
         self.pubs = [self.create_publisher(PointStamped, t, qos) for t in LED_TOPICS]
-        self._msg = PointStamped()
         self.f = self.cfg.camera.focal_length_m
         self.get_logger().info(f'scenario {self.cfg.name}: 3 markers at {self.cfg.camera.rate_hz} Hz, '
                                f'f = {self.f} m, seed {self.cfg.simulation.seed}')
@@ -34,7 +33,7 @@ class CameraNode(SensorNode):
     def publish_measurement(self, t_ns: int, z: np.ndarray, mask: np.ndarray) -> None:
         for j, pub in enumerate(self.pubs):
             if mask[2 * j]:
-                pub.publish(point_msg((z[2 * j], -self.f, z[2 * j + 1]), t_ns, FRAME_ATT, out=self._msg))
+                pub.publish(point_cdr((z[2 * j], -self.f, z[2 * j + 1]), t_ns, FRAME_ATT))
                 self.published += 1
 
 

@@ -13,6 +13,10 @@ Conventions (see ``msgs_spec/topics.md``):
   ``-(f / l_yj) l_j``).
 - Laser: ``PointStamped`` in frame ``edm`` (EDM origin, axes parallel to ATT): ``v`` [m] (eq. 6).
 - Stamps are acquisition times; internally integer nanoseconds.
+
+The nodes' per-sample paths take and publish the serialized bytes (``cdr_to_*``, ``*_cdr``,
+codec in :mod:`.cdr`); the message-object functions are the same conversions and checks for
+everything else (tests, replay, probes).
 """
 
 from __future__ import annotations
@@ -24,9 +28,11 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped, PoseStamped, PoseWithCovarianceStamped
 
 from ..core.frames import dcm_from_quat, quat_from_dcm
+from . import cdr
 
 __all__ = ['MeasurementError', 'stamp_ns', 'time_msg', 'pose_to_msg', 'msg_to_pose', 'point_to_array',
-           'baseline_to_msg', 'FRAME_ICS', 'FRAME_ATT', 'FRAME_EDM']
+           'point_msg', 'baseline_to_msg', 'baseline_covariance', 'msg_to_baseline', 'cdr_to_pose',
+           'cdr_to_point', 'point_cdr', 'pose_cdr', 'baseline_cdr', 'FRAME_ICS', 'FRAME_ATT', 'FRAME_EDM']
 
 FRAME_ICS = 'ics'
 FRAME_ATT = 'att'
@@ -76,37 +82,94 @@ def _finite(values, what: str) -> None:
             raise MeasurementError(f'{what}.{name} is not finite ({v!r})')
 
 
+def _check_stamp_frame(t_ns: int, frame_id: str, expected_frame: str, what: str) -> int:
+    if frame_id != expected_frame:
+        raise MeasurementError(f'{what}: header.frame_id is {frame_id!r}, expected {expected_frame!r}')
+    if t_ns <= 0:
+        raise MeasurementError(f'{what}: header.stamp is ' + ('zero' if t_ns == 0 else f'negative ({t_ns} ns)'))
+    return t_ns
+
+
 def check_header(header, expected_frame: str, what: str) -> int:
     """Validate ``frame_id`` and a non-zero stamp; return the stamp [ns]."""
-    if header.frame_id != expected_frame:
-        raise MeasurementError(f'{what}: header.frame_id is {header.frame_id!r}, expected '
-                               f'{expected_frame!r}')
-    t = stamp_ns(header.stamp)
-    if t <= 0:
-        raise MeasurementError(f'{what}: header.stamp is ' + ('zero' if t == 0 else f'negative ({t} ns)'))
-    return t
+    return _check_stamp_frame(stamp_ns(header.stamp), header.frame_id, expected_frame, what)
+
+
+_POSE_FIELDS = ('pose.position.x', 'pose.position.y', 'pose.position.z', 'pose.orientation.x',
+                'pose.orientation.y', 'pose.orientation.z', 'pose.orientation.w')
+_POINT_FIELDS = ('point.x', 'point.y', 'point.z')
+
+
+def _pose(t_ns: int, frame_id: str, v, what: str) -> tuple[int, np.ndarray, np.ndarray]:
+    """The checks and conversion of a pose: ``v`` = position x, y, z, orientation x, y, z, w."""
+    _finite(zip(_POSE_FIELDS, v), what)
+    qx, qy, qz, qw = v[3:7]
+    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    if abs(norm - 1.0) > 1e-6:
+        raise MeasurementError(f'{what}.pose.orientation is not a unit quaternion (norm {norm!r})')
+    t = _check_stamp_frame(t_ns, frame_id, FRAME_ICS, what)
+    M = dcm_from_quat(np.array(v[3:7])).T
+    return t, np.array(v[:3]), M
+
+
+def _point(t_ns: int, frame_id: str, v, frame: str, what: str) -> tuple[int, np.ndarray]:
+    _finite(zip(_POINT_FIELDS, v), what)
+    return _check_stamp_frame(t_ns, frame_id, frame, what), np.array(v)
 
 
 def msg_to_pose(msg: PoseStamped, what: str = 'pose') -> tuple[int, np.ndarray, np.ndarray]:
     """``PoseStamped`` -> ``(t_ns, m, M)``; raises :class:`MeasurementError` on bad input."""
     p, o = msg.pose.position, msg.pose.orientation
-    _finite([('pose.position.x', p.x), ('pose.position.y', p.y), ('pose.position.z', p.z),
-             ('pose.orientation.x', o.x), ('pose.orientation.y', o.y), ('pose.orientation.z', o.z),
-             ('pose.orientation.w', o.w)], what)
-    norm = math.sqrt(o.x * o.x + o.y * o.y + o.z * o.z + o.w * o.w)
-    if abs(norm - 1.0) > 1e-6:
-        raise MeasurementError(f'{what}.pose.orientation is not a unit quaternion (norm {norm!r})')
-    t = check_header(msg.header, FRAME_ICS, what)
-    M = dcm_from_quat(np.array([o.x, o.y, o.z, o.w])).T
-    return t, np.array([p.x, p.y, p.z]), M
+    return _pose(stamp_ns(msg.header.stamp), msg.header.frame_id, (p.x, p.y, p.z, o.x, o.y, o.z, o.w), what)
 
 
 def point_to_array(msg: PointStamped, frame: str, what: str) -> tuple[int, np.ndarray]:
     """``PointStamped`` -> ``(t_ns, xyz)``; raises :class:`MeasurementError` on bad input."""
     p = msg.point
-    _finite([('point.x', p.x), ('point.y', p.y), ('point.z', p.z)], what)
-    t = check_header(msg.header, frame, what)
-    return t, np.array([p.x, p.y, p.z])
+    return _point(stamp_ns(msg.header.stamp), msg.header.frame_id, (p.x, p.y, p.z), frame, what)
+
+
+def _decode(layout: cdr.Layout, msg_type, data: bytes, what: str):
+    """``(t_ns, frame_id, values)`` of serialized ``data`` (:mod:`.cdr`, else rclpy's deserialiser)."""
+    try:
+        out = layout.decode(data)
+    except cdr.CdrError as err:
+        raise MeasurementError(f'{what}: {err}') from None
+    if out is not None:
+        return out
+    from rclpy.serialization import deserialize_message
+    try:
+        msg = deserialize_message(data, msg_type)
+    except Exception as err:  # noqa: BLE001  (rmw raises RuntimeError-like types)
+        raise MeasurementError(f'{what}: cannot deserialise {layout.type_name} ({bytes(data[:4]).hex()} '
+                               f'encapsulation): {err}') from None
+    if msg_type is PointStamped:
+        values = (msg.point.x, msg.point.y, msg.point.z)
+    else:
+        p, o = msg.pose.position, msg.pose.orientation
+        values = (p.x, p.y, p.z, o.x, o.y, o.z, o.w)
+    return stamp_ns(msg.header.stamp), msg.header.frame_id, values
+
+
+def cdr_to_pose(data: bytes, what: str = 'pose') -> tuple[int, np.ndarray, np.ndarray]:
+    """Serialized ``PoseStamped`` -> ``(t_ns, m, M)``: :func:`msg_to_pose` on the bytes."""
+    return _pose(*_decode(cdr.POSE_STAMPED, PoseStamped, data, what), what)
+
+
+def cdr_to_point(data: bytes, frame: str, what: str) -> tuple[int, np.ndarray]:
+    """Serialized ``PointStamped`` -> ``(t_ns, xyz)``: :func:`point_to_array` on the bytes."""
+    t_ns, frame_id, v = _decode(cdr.POINT_STAMPED, PointStamped, data, what)
+    return _point(t_ns, frame_id, v, frame, what)
+
+
+def point_cdr(xyz, t_ns: int, frame_id: str) -> bytes:
+    """The serialized ``PointStamped`` of :func:`point_msg` (for ``publish``)."""
+    return cdr.POINT_STAMPED.encode(t_ns, frame_id, xyz)
+
+
+def pose_cdr(m: np.ndarray, M: np.ndarray, t_ns: int, frame_id: str = FRAME_ICS) -> bytes:
+    """The serialized ``PoseStamped`` of :func:`pose_to_msg` (for ``publish``)."""
+    return cdr.POSE_STAMPED.encode(t_ns, frame_id, (*m, *quat_from_dcm(np.asarray(M).T)))
 
 
 def point_msg(xyz, t_ns: int, frame_id: str, out: PointStamped | None = None) -> PointStamped:
@@ -118,12 +181,20 @@ def point_msg(xyz, t_ns: int, frame_id: str, out: PointStamped | None = None) ->
     return msg
 
 
+def baseline_covariance(out) -> np.ndarray:
+    """The published 6 x 6 covariance of ``[dm; M^T mu]`` (ICS axes) of a :class:`BaselineOutput`."""
+    J = np.eye(6)
+    J[3:, 3:] = out.M.T
+    C = J @ out.error_cov @ J.T
+    return 0.5 * (C + C.T)
+
+
 def baseline_to_msg(out, t_ns: int, msg: PoseWithCovarianceStamped | None = None
                     ) -> PoseWithCovarianceStamped:
     """
     :class:`insar_metrology.core.estimator.BaselineOutput` -> ``PoseWithCovarianceStamped``:
     position ``m_hat``, orientation of OCS in ICS, and the 6 x 6 covariance of
-    ``[dm; M^T mu]`` (ICS axes), row-major.
+    ``[dm; M^T mu]`` (ICS axes), row-major (:func:`baseline_covariance`).
     """
     msg = PoseWithCovarianceStamped() if msg is None else msg
     _set_stamp(msg.header, t_ns)
@@ -132,11 +203,14 @@ def baseline_to_msg(out, t_ns: int, msg: PoseWithCovarianceStamped | None = None
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in out.m)
     q = quat_from_dcm(out.M.T)
     pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
-    J = np.eye(6)
-    J[3:, 3:] = out.M.T
-    C = J @ out.error_cov @ J.T
-    msg.pose.covariance = (0.5 * (C + C.T)).ravel()
+    msg.pose.covariance = baseline_covariance(out).ravel()
     return msg
+
+
+def baseline_cdr(out, t_ns: int, cov: np.ndarray) -> bytes:
+    """The serialized :func:`baseline_to_msg` with ``cov`` = :func:`baseline_covariance` of ``out``."""
+    return cdr.POSE_WITH_COVARIANCE_STAMPED.encode(t_ns, FRAME_ICS, (*out.m, *quat_from_dcm(out.M.T),
+                                                                     *cov.ravel().tolist()))
 
 
 def msg_to_baseline(msg: PoseWithCovarianceStamped) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:

@@ -40,7 +40,6 @@ import collections
 import math
 import time
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -50,7 +49,8 @@ from ..core import kalman
 from ..core.assembler import Overrun, PartRejected
 from ..core.fusion import FusionEngine
 from .common import LED_TOPICS, TOPICS, reliable_qos, run_node, sensor_deadline_s, sensor_qos
-from .convert import FRAME_ATT, FRAME_EDM, MeasurementError, baseline_to_msg, point_to_array, time_msg
+from .convert import (FRAME_ATT, FRAME_EDM, MeasurementError, baseline_cdr, baseline_covariance,
+                      cdr_to_point, time_msg)
 from .params import add_runtime_validation, declare_scenario
 
 __all__ = ['EstimatorNode', 'main']
@@ -80,12 +80,14 @@ class EstimatorNode(Node):
         self._build()
         add_runtime_validation(self, lambda: self.cfg, self._apply_runtime)
         qos = reliable_qos(self.cfg.graph.qos_depth)
+        # raw: the serialized bytes, decoded by convert.cdr_to_point (see nodes.cdr)
         for j, topic in enumerate(LED_TOPICS):
-            self.create_subscription(PointStamped, topic, lambda msg, j=j: self._guard(self._on_led, msg, j),
-                                     sensor_qos(self.cfg, 'camera'),
+            self.create_subscription(PointStamped, topic, lambda data, j=j: self._guard(self._on_led, data, j),
+                                     sensor_qos(self.cfg, 'camera'), raw=True,
                                      event_callbacks=self._events('camera', f'led{j + 1}'))
-        self.create_subscription(PointStamped, TOPICS['laser'], lambda msg: self._guard(self._on_laser, msg),
-                                 sensor_qos(self.cfg, 'laser'), event_callbacks=self._events('laser', 'laser'))
+        self.create_subscription(PointStamped, TOPICS['laser'], lambda data: self._guard(self._on_laser, data),
+                                 sensor_qos(self.cfg, 'laser'), raw=True,
+                                 event_callbacks=self._events('laser', 'laser'))
         self.pub = self.create_publisher(PoseWithCovarianceStamped, TOPICS['baseline'], qos)
         self.diag_pub = self.create_publisher(DiagnosticArray, TOPICS['diagnostics'], qos)
         # One housekeeping timer (every timer on the ROS clock costs at each /clock update) whose
@@ -131,7 +133,6 @@ class EstimatorNode(Node):
         # the same for the coasted predictions (stamped at the time they were made)
         self.coast_history = collections.deque(maxlen=n)
         self.last_event = None
-        self._out_msg = PoseWithCovarianceStamped()
         self._realtime = cfg.graph.clock == 'realtime'
 
     @property
@@ -200,13 +201,13 @@ class EstimatorNode(Node):
         if topic in self._silent_topics:
             self._silent_topics.discard(topic)
 
-    def _on_led(self, msg: PointStamped, j: int) -> None:
+    def _on_led(self, data: bytes, j: int) -> None:
         what = LED_TOPICS[j]
         now = self._now_ns()                 # one clock reading per message
         self.received['camera'] += 1
         self._arrived(_LED_KEYS[j], now)
         try:
-            t_ns, p = point_to_array(msg, FRAME_ATT, what)
+            t_ns, p = cdr_to_point(data, FRAME_ATT, what)
             if abs(p[1] + self.f) > 1e-9 * max(1.0, self.f):
                 raise MeasurementError(f'{what}: point.y is {p[1]!r}, expected -f = {-self.f!r} '
                                        '(an image point on the focal plane)')
@@ -217,12 +218,12 @@ class EstimatorNode(Node):
         self.last_seen_ns['camera'] = t_ns
         self._process(now)
 
-    def _on_laser(self, msg: PointStamped) -> None:
+    def _on_laser(self, data: bytes) -> None:
         now = self._now_ns()
         self.received['laser'] += 1
         self._arrived('laser', now)
         try:
-            t_ns, v = point_to_array(msg, FRAME_EDM, 'laser/reflector')
+            t_ns, v = cdr_to_point(data, FRAME_EDM, 'laser/reflector')
             self.engine.add_laser(t_ns, v, now)
         except (MeasurementError, PartRejected) as err:
             self._reject('laser', err)
@@ -265,12 +266,11 @@ class EstimatorNode(Node):
         if event.safe_reason:
             self._enter_safe(event)
             return
-        msg = baseline_to_msg(event.output, now, self._out_msg)
-        self.pub.publish(msg)
+        cov = baseline_covariance(event.output)
+        self.pub.publish(baseline_cdr(event.output, now, cov))
         self.published += 1
         self.coasted += 1
-        self.coast_history.append((now, event.output.m, event.output.M,
-                                   np.asarray(msg.pose.covariance).reshape(6, 6)))
+        self.coast_history.append((now, event.output.m, event.output.M, cov))
         self._update_state(now)
 
     # ------------------------------------------------------------------ fusion
@@ -291,13 +291,13 @@ class EstimatorNode(Node):
         self._publish_diagnostics(event.t_ns)
 
     def _publish(self, t_ns: int, out, now: int) -> None:
-        msg = baseline_to_msg(out, t_ns, self._out_msg)
-        self.pub.publish(msg)
+        cov = baseline_covariance(out)
+        self.pub.publish(baseline_cdr(out, t_ns, cov))
         if self._realtime:
             self.latencies_ns.append(time.time_ns() - t_ns)
         self.published += 1
         if self._keep_history:
-            self.output_history.append((t_ns, out.m, out.M, msg.pose.covariance.reshape(6, 6)))
+            self.output_history.append((t_ns, out.m, out.M, cov))
         before = self.state
         if self.state in (STATE_INIT, STATE_SAFE):
             self.state = STATE_OK

@@ -12,7 +12,7 @@ import numpy as np
 from geometry_msgs.msg import PointStamped
 
 from .common import TOPICS, run_node, sensor_qos
-from .convert import FRAME_EDM, point_msg
+from .convert import FRAME_EDM, point_cdr
 from .sensor_base import SensorNode
 
 __all__ = ['LaserRangefinderNode', 'main']
@@ -24,12 +24,11 @@ class LaserRangefinderNode(SensorNode):
     def __init__(self, **kwargs) -> None:
         super().__init__('laser_rangefinder', **kwargs)
         self.pub = self.create_publisher(PointStamped, TOPICS['laser'], sensor_qos(self.cfg, 'laser'))
-        self._msg = PointStamped()
         self.get_logger().info(f'scenario {self.cfg.name}: laser at {self.cfg.laser.rate_hz} Hz, '
                                f'seed {self.cfg.simulation.seed}')
 
     def publish_measurement(self, t_ns: int, z: np.ndarray, mask: np.ndarray) -> None:
-        self.pub.publish(point_msg(z, t_ns, FRAME_EDM, out=self._msg))
+        self.pub.publish(point_cdr(z.tolist(), t_ns, FRAME_EDM))
         self.published += 1
 
 

@@ -6,8 +6,11 @@ simulated time.  With ``graph.clock: accelerated`` it also drives ``/clock`` (ev
 runs on sim time, ``use_sim_time: true``) and steps as fast as the graph follows
 (``graph.max_inflight_steps`` > 0: it waits until the estimator's output is at most that many
 steps behind, or until no estimate has come for ``graph.flow_stall_s`` of wall time, so that a
-dead sensor cannot stop the simulation); with ``realtime`` it steps on a wall timer.  It stops publishing after
-``simulation.duration_s``.  Randomness: the ``truth`` stream of ``simulation.seed``.
+dead sensor cannot stop the simulation); with ``realtime`` it steps on a wall timer, and a
+second timer half a period after it computes the next sample ahead (the tick then only stamps
+and publishes: the truth's own computation is not part of the sensors' latency).  It stops
+publishing after ``simulation.duration_s``.  Randomness: the ``truth`` stream of
+``simulation.seed``.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import collections
 import struct
 import time
 
+import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped, PoseStamped
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -27,7 +31,7 @@ from ..core.geometry import Geometry
 from ..core.mast import MastModel
 from ..core.truth import MastTruth, stream
 from .common import TOPICS, reliable_qos, run_node
-from .convert import pose_to_msg, time_msg
+from .convert import pose_cdr, time_msg
 from .params import declare_scenario
 
 __all__ = ['MastDynamicsNode', 'main']
@@ -51,11 +55,11 @@ class MastDynamicsNode(Node):
         self.accelerated = cfg.graph.clock == 'accelerated'
         self.published = 0
         self.skipped = 0                 # real time: samples skipped by late timer calls
+        self.computed_ahead = 0          # real time: samples published as _prepare computed them
         self.received_estimates = 0
         self.done = False
         # (stamp_ns, m, M) of every published pose, for in-process runners (bounded)
         self.history = collections.deque(maxlen=cfg.graph.history_length)
-        self._msg = PoseStamped()
         qos = reliable_qos(cfg.graph.qos_depth)
         self.pub = self.create_publisher(PoseStamped, TOPICS['truth_pose'], qos)
         self.estimate_stamp_ns = -1
@@ -79,6 +83,9 @@ class MastDynamicsNode(Node):
             self.t0_ns = None           # set at the first tick
             self.last_ns = None
             self.timer = self.create_timer(cfg.simulation.dt_s, self._tick)
+            self._phase_timer = None    # arms the _prepare timer half a period after the ticks
+        # real time: the next sample (k + 1, at the next stamp of the schedule) computed ahead
+        self._ready: tuple | None = None
         self.get_logger().info(
             f'scenario {cfg.name}: {self.steps} steps of {cfg.simulation.dt_s} s, clock '
             f'{cfg.graph.clock}, seed {cfg.simulation.seed}')
@@ -120,6 +127,32 @@ class MastDynamicsNode(Node):
         if self.blocked:                 # flow control: step now rather than at the next tick
             self._tick()
 
+    def _pose(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The outboard pose ``(m, M)`` of the mast state X (1, 16) (eq. 8)."""
+        e = X[0] @ self.T.T                                 # [dm; mu] = T X
+        return self.geom.m + e[:3], dcm_from_rotvec(e[3:]) @ self.geom.M
+
+    def _arm_prepare(self) -> None:
+        """One-shot, half a period after the first tick: start the periodic :meth:`_prepare`."""
+        self.destroy_timer(self._phase_timer)
+        self.create_timer(self.cfg.simulation.dt_s, self._prepare)
+        self._prepare()
+
+    def _prepare(self) -> None:
+        """
+        Real time, half a period after each tick: step the truth to the next sample and encode
+        its pose for the next stamp of the schedule, so that the tick only stamps and publishes
+        (the truth's own computation is not the sensors' latency; it is the same computation,
+        with the same random draws in the same order, as in the tick).
+        """
+        k = self.k + 1
+        if k > self.steps or (self._ready is not None and self._ready[0] == k):
+            return
+        X = self.truth.step(self.X, k, self.rng)
+        m, M = self._pose(X)
+        t_ns = self.last_ns + self.dt_ns
+        self._ready = (k, X, m, M, t_ns, pose_cdr(m, M, t_ns))
+
     def _tick(self) -> None:
         if self.k >= self.steps:
             return self._tick_end()
@@ -144,16 +177,28 @@ class MastDynamicsNode(Node):
                 return
             if self.k + n > self.steps:   # the run ends at duration_s: no sample beyond it
                 return self._tick_end()
-        for _ in range(n):               # n > 1: periods the timer missed (their samples skipped)
+            if self._phase_timer is None:
+                self._phase_timer = self.create_timer(0.5 * self.cfg.simulation.dt_s, self._arm_prepare)
+        steps = n
+        ready, self._ready = self._ready, None
+        if ready is not None and ready[0] == self.k + 1:      # step k + 1, computed ahead by _prepare
+            _, self.X, m, M, t_ready, data = ready
+            self.k += 1
+            steps -= 1
+            self.computed_ahead += steps == 0 and t_ready == t_ns
+        else:
+            t_ready = data = None
+        for _ in range(steps):           # steps not computed ahead (n > 1: periods the timer missed)
             self.k += 1
             self.X = self.truth.step(self.X, self.k, self.rng)
+        if steps:
+            m, M = self._pose(self.X)
+        if steps or t_ready != t_ns:
+            data = pose_cdr(m, M, t_ns)
         self.skipped += n - 1
-        e = self.X[0] @ self.T.T                            # [dm; mu] = T X (eq. 8)
-        m = self.geom.m + e[:3]
-        M = dcm_from_rotvec(e[3:]) @ self.geom.M
         if self.accelerated:
             self.clock_pub.publish(ClockMsg(clock=time_msg(t_ns)))
-        self.pub.publish(pose_to_msg(m, M, t_ns, out=self._msg))
+        self.pub.publish(data)
         self.published += 1
         self.history.append((t_ns, m, M))
 

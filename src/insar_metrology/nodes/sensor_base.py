@@ -15,7 +15,7 @@ from rclpy.node import Node
 from ..core.geometry import Geometry
 from ..core.truth import SensorTruth, draw_structural, pose_error, stream
 from .common import TOPICS, reliable_qos
-from .convert import MeasurementError, msg_to_pose
+from .convert import MeasurementError, cdr_to_pose
 from .params import declare_scenario
 
 
@@ -37,11 +37,12 @@ class SensorNode(Node):
         self.published = 0
         self.rejected = 0
         self.qos = reliable_qos(cfg.graph.qos_depth)
-        self.create_subscription(PoseStamped, TOPICS['truth_pose'], self._on_pose, self.qos)
+        # raw: the serialized bytes, decoded by convert.cdr_to_pose (see nodes.cdr)
+        self.create_subscription(PoseStamped, TOPICS['truth_pose'], self._on_pose, self.qos, raw=True)
 
-    def _on_pose(self, msg: PoseStamped) -> None:
+    def _on_pose(self, data: bytes) -> None:
         try:
-            t_ns, m, M = msg_to_pose(msg, 'truth pose')
+            t_ns, m, M = cdr_to_pose(data, 'truth pose')
         except MeasurementError as err:
             self.rejected += 1
             self.get_logger().warning(f'rejected truth pose: {err}')
