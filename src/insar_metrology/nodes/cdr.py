@@ -68,13 +68,12 @@ class Layout:
         ``values`` (``n`` floats); raises :class:`CdrError` if the stamp's seconds do not fit
         int32 or the number of values is wrong.
         """
-        enc = self._encoders.get(frame_id)
-        if enc is None:
+        cached = self._encoders.get(frame_id)          # one Struct per frame (the graph has three)
+        if cached is None:
             raw = frame_id.encode('utf-8') + b'\x00'
             pad = _values_at(len(raw)) - _BODY - 12 - len(raw)
-            enc = struct.Struct(f'<4siII{len(raw)}s{pad}x{self.n}d')
-            self._encoders[frame_id] = enc = (enc, raw)
-        fmt, raw = enc
+            cached = self._encoders[frame_id] = (struct.Struct(f'<4siII{len(raw)}s{pad}x{self.n}d'), raw)
+        fmt, raw = cached
         sec, nanosec = divmod(int(t_ns), _NS)
         try:
             return fmt.pack(b'\x00\x01\x00\x00', sec, nanosec, len(raw), raw, *values)
