@@ -5,7 +5,8 @@
    process (EventsExecutor and SingleThreadedExecutor).
 2. Real-time latency: the graph on wall-clock timers; for every estimate, the time from the
    measurements' stamp (their acquisition time, set by mast_dynamics) to the estimate's
-   publication, p50 and p99.
+   publication, p50 and p99, and the estimator's own share of it (from the start of the
+   callback that took the set's last part to the publication).
 3. Highest sensor rate held with zero drops: the estimator node in this process, a sensor load
    generator (3 LED markers + laser per stamp, realistic values) in a second process publishing
    at rate R on wall time; a rate is held when every message is received and fused and the
@@ -109,10 +110,13 @@ def _latency(duration: float) -> dict:
     run = run_graph(str(config_path('paper_a.yaml')), duration=duration, realtime=True,
                     extra_args=['-p', 'simulation.settle_s:=1.0'])      # the real-time default executor
     lat = np.array(run.latencies_ns) * 1e-6
+    proc = np.array(run.processing_ns) * 1e-6
     steady = lat[20:]                      # after the first second at 20 Hz
     return {'estimates': int(lat.size), 'p50_ms': float(np.percentile(lat, 50)),
             'p99_ms': float(np.percentile(lat, 99)), 'max_ms': float(lat.max()),
-            'p99_steady_ms': float(np.percentile(steady, 99)), 'drops': sum(run.drops.values())}
+            'p99_steady_ms': float(np.percentile(steady, 99)), 'drops': sum(run.drops.values()),
+            'processing_p50_ms': float(np.percentile(proc, 50)),
+            'processing_p99_ms': float(np.percentile(proc, 99))}
 
 
 def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
@@ -151,6 +155,7 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
         sent = int(out.split()[0]) if out.split() else 0
         expected = {'camera': 3 * sent, 'laser': sent}
         lat = np.array(est.latencies_ns) * 1e-6
+        proc = np.array(est.processing_ns) * 1e-6
         res = {
             'rate_hz': rate_hz, 'sets_sent': sent,
             'received_camera': est.received['camera'], 'received_laser': est.received['laser'],
@@ -162,6 +167,8 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
             # steady state: after the first second (discovery, first allocations)
             'latency_p99_steady_ms': (float(np.percentile(lat[int(rate_hz):], 99))
                                       if lat.size > 2 * rate_hz else float('nan')),
+            'processing_p50_ms': float(np.percentile(proc, 50)) if proc.size else float('nan'),
+            'processing_p99_ms': float(np.percentile(proc, 99)) if proc.size else float('nan'),
         }
         res['overruns'] = sum(est.overruns.values())
         res['held'] = res['drops'] == 0 and res['fused'] == sent and res['invalid'] == 0 and sent > 0
@@ -196,7 +203,9 @@ def bench_graph(args) -> int:
     lat = res['latency']
     print(f"  real time: latency stamp -> estimate over {lat['estimates']} estimates: "
           f"p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms (after the first second "
-          f"{lat['p99_steady_ms']:.3f} ms), max {lat['max_ms']:.3f} ms")
+          f"{lat['p99_steady_ms']:.3f} ms), max {lat['max_ms']:.3f} ms; of which the estimator "
+          f"(last part taken -> publication) p50 {lat['processing_p50_ms']:.3f} ms, "
+          f"p99 {lat['processing_p99_ms']:.3f} ms")
     pen = res['idle_penalty']
     print(f"  this machine: a 16x16 matmul takes {pen['warm_us']:.1f} us back to back, "
           f"{pen['after_50ms_sleep_us']:.1f} us right after a 50 ms sleep (caches cold after idle)")
@@ -204,7 +213,8 @@ def bench_graph(args) -> int:
     for r in res['rates']:
         print(f"    {r['rate_hz']:7.0f} Hz: sent {r['sets_sent']} sets, fused {r['fused']}, drops {r['drops']}, "
               f"overruns {r['overruns']}, backlog {r['backlog']}, latency p50 {r['latency_p50_ms']:.3f} "
-              f"ms, p99 {r['latency_p99_ms']:.3f} ms (after 1 s {r['latency_p99_steady_ms']:.3f} ms) -> "
+              f"ms, p99 {r['latency_p99_ms']:.3f} ms (after 1 s {r['latency_p99_steady_ms']:.3f} ms; "
+              f"estimator p50 {r['processing_p50_ms']:.3f}, p99 {r['processing_p99_ms']:.3f} ms) -> "
               f"{'held' if r['held'] else 'NOT held'}")
     print(f"  highest rate held with zero drops: {res['highest_rate_held_hz']:.0f} Hz")
     return 0

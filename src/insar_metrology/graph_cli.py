@@ -41,6 +41,7 @@ class GraphRun:
     interrupted: bool = False
     diagnostics: dict = field(default_factory=dict)
     latencies_ns: list = field(default_factory=list)
+    processing_ns: list = field(default_factory=list)  # estimator: last part taken -> publication
     computed_ahead: int = 0                            # real time: poses the mast computed ahead
     bag: str | None = None
     recording: object = None
@@ -214,6 +215,7 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
         }
         run.drops['estimator_invalid'] = estimator.invalid['camera'] + estimator.invalid['laser']
         run.latencies_ns = list(estimator.latencies_ns)
+        run.processing_ns = list(estimator.processing_ns)
         run.computed_ahead = mast.computed_ahead
         run.nis = {t: (v, d) for t, v, d in estimator.nis_history}
         if recorder is not None:

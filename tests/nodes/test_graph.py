@@ -323,3 +323,6 @@ def test_realtime_samples_on_the_timer_schedule_with_the_core_truth(ros):
     assert set(run.estimates) <= set(stamps.tolist()) and len(run.estimates) >= 0.9 * len(stamps)
     lat = np.array(run.latencies_ns)
     assert lat.size == len(run.estimates) and np.all(lat > 0) and np.all(lat < 1e9)
+    # the estimator's own share (last part taken -> publication) is positive and inside the latency
+    proc = np.array(run.processing_ns)
+    assert proc.size == lat.size and np.all(proc > 0) and np.all(proc < lat)

@@ -242,7 +242,7 @@ def test_a_standalone_estimator_keeps_no_history(monkeypatch):
             monkeypatch.setattr(Node, '__init__', with_context)
             node = make_node()
             made.append({k: getattr(node, k).maxlen for k in
-                         ('output_history', 'nis_history', 'coast_history', 'latencies_ns')})
+                         ('output_history', 'nis_history', 'coast_history', 'latencies_ns', 'processing_ns')})
             node.destroy_node()
         finally:
             rclpy.try_shutdown(context=ctx)
@@ -250,4 +250,5 @@ def test_a_standalone_estimator_keeps_no_history(monkeypatch):
 
     monkeypatch.setattr(mod, 'run_node', fake_run_node)
     assert mod.main([]) == 0
-    assert made == [{'output_history': 0, 'nis_history': 0, 'coast_history': 0, 'latencies_ns': 0}]
+    assert made == [{'output_history': 0, 'nis_history': 0, 'coast_history': 0, 'latencies_ns': 0,
+                     'processing_ns': 0}]

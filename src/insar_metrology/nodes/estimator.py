@@ -69,7 +69,7 @@ class EstimatorNode(Node):
     The onboard estimator; see the module docstring.
 
     :param keep_history: keep the in-process histories (``output_history``, ``nis_history``,
-        ``coast_history``, ``latencies_ns``; ``graph.history_length`` entries each) that
+        ``coast_history``, ``latencies_ns``, ``processing_ns``; ``graph.history_length`` entries each) that
         in-process runners read; ``main()`` (a node on its own) keeps none.
     """
 
@@ -125,7 +125,11 @@ class EstimatorNode(Node):
         # QoS deadline missed on these topics since their last message ('led1'.., 'laser')
         self._silent_topics: set[str] = set()
         n = cfg.graph.history_length if self._keep_history else 0
+        # real time, per published estimate [ns, wall clock]: stamp -> publication (latencies_ns),
+        # and the callback that completed the set (its start, when the last part was taken) ->
+        # publication (processing_ns: this node's own share of the latency)
         self.latencies_ns = collections.deque(maxlen=min(n, 100_000))
+        self.processing_ns = collections.deque(maxlen=min(n, 100_000))
         # per fused stamp: (stamp_ns, NIS camera + laser, their dof), for in-process monitors
         self.nis_history = collections.deque(maxlen=n)
         # (stamp_ns, m, M, covariance as published) of every fused estimate, for in-process runners
@@ -294,7 +298,9 @@ class EstimatorNode(Node):
         cov = baseline_covariance(out)
         self.pub.publish(baseline_cdr(out, t_ns, cov))
         if self._realtime:
-            self.latencies_ns.append(time.time_ns() - t_ns)
+            published_ns = time.time_ns()
+            self.latencies_ns.append(published_ns - t_ns)
+            self.processing_ns.append(published_ns - now)
         self.published += 1
         if self._keep_history:
             self.output_history.append((t_ns, out.m, out.M, cov))
