@@ -19,6 +19,7 @@ from geometry_msgs.msg import PointStamped, PoseStamped, PoseWithCovarianceStamp
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 
 from insar_metrology.core.estimator import BaselineOutput  # noqa: E402
+from insar_metrology.core.frames import dcm_from_quat, dcm_from_rotvec  # noqa: E402
 from insar_metrology.nodes import cdr  # noqa: E402
 from insar_metrology.nodes.convert import (  # noqa: E402
     FRAME_ATT,
@@ -163,7 +164,6 @@ def test_pose_bytes_round_trip_like_the_message():
     for _ in range(20):
         m = rng.standard_normal(3) * 30.0
         q = rng.standard_normal(4)
-        from insar_metrology.core.frames import dcm_from_quat
         M = dcm_from_quat(q / np.linalg.norm(q)).T
         t_ns = int(rng.integers(1, 2**31 * 1_000_000_000))
         assert pose_cdr(m, M, t_ns) == serialize_message(pose_to_msg(m, M, t_ns))
@@ -179,7 +179,6 @@ def test_pose_bytes_round_trip_like_the_message():
 def test_baseline_bytes_are_the_baseline_message():
     rng = np.random.default_rng(6)
     A = rng.standard_normal((6, 6))
-    from insar_metrology.core.frames import dcm_from_rotvec
     M = dcm_from_rotvec(np.array([0.1, -0.2, 0.3]))
     out = BaselineOutput(t=1.0, error=np.zeros(6), error_cov=A @ A.T, m=np.array([0.1, 60.0, -0.2]), M=M,
                          length_m=60.0, sigma_length_m=0.0, angle_rad=0.0, sigma_angle_rad=0.0)

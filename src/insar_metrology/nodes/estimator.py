@@ -69,8 +69,8 @@ class EstimatorNode(Node):
     The onboard estimator; see the module docstring.
 
     :param keep_history: keep the in-process histories (``output_history``, ``nis_history``,
-        ``coast_history``, ``latencies_ns``, ``processing_ns``; ``graph.history_length`` entries each) that
-        in-process runners read; ``main()`` (a node on its own) keeps none.
+        ``coast_history``, ``latencies_ns``, ``processing_ns``; ``graph.history_length`` entries
+        each) that in-process runners read; ``main()`` (a node on its own) keeps none.
     """
 
     def __init__(self, keep_history: bool = True, **kwargs) -> None:
