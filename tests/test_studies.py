@@ -127,9 +127,9 @@ def test_kf_degrades_under_large_bending_and_ekf_does_not():
     # 1 cm: KF and EKF the same (the geometry is linear at cm level)
     assert small['kf']['length_rmse_mm'] == pytest.approx(small['ekf']['length_rmse_mm'], rel=0.02)
     assert small['kf']['consistent'] and small['ekf']['consistent']
-    # 0.5 m: the fixed-H KF is inconsistent and its pointing worse; the EKF stays consistent
+    # 0.5 m: the fixed-H KF is inconsistent and its baseline angle worse; the EKF stays consistent
     assert large['kf']['nees_mean'] > 3 * large['kf']['band'][1]
-    assert large['length_rmse_ratio_kf_ekf'] > 1.5 and large['pointing_rmse_ratio_kf_ekf'] > 1.5
+    assert large['length_rmse_ratio_kf_ekf'] > 1.5 and large['baseline_angle_rmse_ratio_kf_ekf'] > 1.5
     assert large['ekf']['nees_mean'] < 2 * large['ekf']['band'][1]
     # the per-axis prior was restored after the study
     from insar_metrology.core.estimator import initial_covariance

@@ -35,6 +35,7 @@ import numpy as np
 
 from .core.configtools import ConfigError
 from .core.frames import ARCSEC
+from .plots import PAPER_A_FIGURES
 from .replay import (
     CONFIG_KEY,
     REPRODUCE_TOL,
@@ -49,10 +50,8 @@ from .replay import (
 __all__ = ['analyze_bag', 'bag_plot_data', 'plot_bag', 'write_report', 'diagnostics_nis',
            'format_metrics', 'add_analysis_commands', 'PLOT_FILES', 'REPORT_FILE']
 
-PLOT_FILES = ('fig3_x_error_before.png', 'fig4_x_error_after.png', 'fig5_length_error.png',
-              'fig6_pointing_error.png', 'length_angle_error.png', 'nees_nis.png')
+PLOT_FILES = PAPER_A_FIGURES + ('nees_nis.png',)
 REPORT_FILE = 'report.html'
-_AXES = ('x', 'y', 'z')
 
 
 # ---------------------------------------------------------------------------- NIS
@@ -138,57 +137,17 @@ def bag_plot_data(cfg, truth: dict, estimates: dict, nis: dict) -> dict:
 
 
 # ---------------------------------------------------------------------------- figures
-def _band_axis(ax, t, err, sig, label, unit, color, settle_s):
-    from .plots import _band_axis as band
-    band(ax, t, err, sig, label, unit, color, settle_s=settle_s,
-         sigma_label='±3σ (published covariance)')
-
-
 def plot_bag(d: dict, outdir: str | Path, title: str, nis_source: str = 'replay') -> list[Path]:
     """
     Write the figures of :func:`bag_plot_data` ``d`` as PNGs into ``outdir`` (created if needed);
     the names are :data:`PLOT_FILES`.  ``title`` goes under every figure title.
     """
-    from .plots import pyplot, save_figure
+    from .plots import plot_paper_a_figures, pyplot, save_figure
 
     plt = pyplot()
     outdir = Path(outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
     t, st = d['t'], d['settle_s']
-    paths = []
-
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    ax.plot(t, d['before_mm'][:, 0], lw=0.8)
-    ax.set_xlabel('time [s]')
-    ax.set_ylabel('x deviation before estimation [mm]')
-    ax.set_title(f'Fig. 3: baseline x deviation from nominal (truth)\n{title}', fontsize=9)
-    ax.grid(True, alpha=0.3)
-    paths.append(save_figure(fig, outdir / PLOT_FILES[0]))
-
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    _band_axis(ax, t, d['after_mm'][:, 0], d['after_3sigma_mm'][:, 0], 'x position', 'mm', 'C0', st)
-    ax.set_xlabel('time [s]')
-    ax.set_title(f'Fig. 4: baseline x error after estimation\n{title}', fontsize=9)
-    paths.append(save_figure(fig, outdir / PLOT_FILES[1]))
-
-    for fname, key, unit, what in ((PLOT_FILES[2], 'after', 'mm',
-                                    'Fig. 5: baseline position error after estimation (ICS)'),
-                                   (PLOT_FILES[3], 'pointing', 'arcsec',
-                                    'Fig. 6: pointing error after estimation (OCS turn, ICS axes)')):
-        err, sig = d[f'{key}_{unit}'], d[f'{key}_3sigma_{unit}']
-        fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
-        for i, ax in enumerate(axes):
-            _band_axis(ax, t, err[:, i], sig[:, i], _AXES[i], unit, f'C{i}', st)
-        axes[-1].set_xlabel('time [s]')
-        axes[0].set_title(f'{what}\n{title}', fontsize=9)
-        paths.append(save_figure(fig, outdir / fname))
-
-    fig, axes = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
-    _band_axis(axes[0], t, d['length_mm'], d['length_3sigma_mm'], 'length L', 'mm', 'C0', st)
-    _band_axis(axes[1], t, d['angle_arcsec'], d['angle_3sigma_arcsec'], 'angle J', 'arcsec', 'C1', st)
-    axes[1].set_xlabel('time [s]')
-    axes[0].set_title(f'Baseline length and angle error (paper B eqs 3-4)\n{title}', fontsize=9)
-    paths.append(save_figure(fig, outdir / PLOT_FILES[4]))
+    paths = plot_paper_a_figures(d, outdir, title, settle_s=st, sigma_label='±3σ (published covariance)')
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
     ax = axes[0]
@@ -338,7 +297,8 @@ def format_metrics(m: dict) -> str:
     lines = [f"analyze {m['bag']}: {m['scenario']} ({m['measurement_model']} model, {m['filter']}), "
              f"seed {m['seed']}",
              f"  length RMSE        {m['length_rmse_mm']:.4f} mm",
-             f"  pointing RMSE      {m['pointing_rmse_arcsec']:.4f} arcsec",
+             f"  baseline angle RMSE {m['baseline_angle_rmse_arcsec']:.4f} arcsec (paper B's J)",
+             f"  pointing RMSE      {m['pointing_rmse_arcsec']:.4f} arcsec per axis (paper A's mu)",
              f"  NEES (6 dof) in band {m['nees_fraction_in_band']:.3f} of {m['steps']} estimates; "
              f"NIS in band {m['nis_fraction_in_band']:.3f} (NIS {m['nis_source']})",
              f"  messages           {', '.join(f'{k} {v}' for k, v in m['messages'].items())}"]

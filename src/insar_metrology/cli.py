@@ -71,20 +71,23 @@ def _simulate(args: argparse.Namespace) -> int:
         ('scenario', f"{m['scenario']} ({m['measurement_model']} model, {m['filter']})"),
         ('runs x steps', f"{m['runs']} x {m['steps']}  (settled from t = {m['settled_from_s']} s)"),
         ('length RMSE', f"{m['length_rmse_mm']:.4f} mm   (1.6 sigma {m['length_1p6sigma_mm']:.4f} mm)"),
-        ('pointing RMSE', f"{m['pointing_rmse_arcsec']:.4f} arcsec   (1.6 sigma "
-                          f"{m['pointing_1p6sigma_arcsec']:.4f} arcsec)"),
-        ('position RMSE x y z', '  '.join(f'{v:.4f}' for v in m['position_rmse_mm_xyz']) + ' mm'),
-        ('attitude RMSE x y z', '  '.join(f'{v:.2f}' for v in m['attitude_rmse_arcsec_xyz']) + ' arcsec'),
+        ('baseline angle RMSE', f"{m['baseline_angle_rmse_arcsec']:.4f} arcsec   (1.6 sigma "
+                                f"{m['baseline_angle_1p6sigma_arcsec']:.4f} arcsec; paper B's J)"),
+        ('position RMSE x y z', '  '.join(f'{v:.4f}' for v in m['position_rmse_mm_xyz'])
+         + ' mm   (dm, ICS; paper A figs 4-5)'),
+        ('pointing RMSE x y z', '  '.join(f'{v:.3f}' for v in m['pointing_rmse_arcsec_xyz'])
+         + f" arcsec   (mu, OCS; per axis pooled {m['pointing_rmse_arcsec']:.3f}; paper A fig 6)"),
         ('NEES in 95 % band', f"{m['nees_fraction_in_band']:.3f} of steps (mean {m['nees_mean']:.2f}, 16 dof)"),
         ('NIS in 95 % band', f"{m['nis_fraction_in_band']:.3f} of steps (mean/dof {m['nis_mean_per_dof']:.3f})"),
-        ('CRLB ratio', f"length {m['crlb_ratio_length']:.3f}, pointing {m['crlb_ratio_pointing']:.3f}"),
+        ('CRLB ratio', f"length {m['crlb_ratio_length']:.3f}, baseline angle {m['crlb_ratio_baseline_angle']:.3f}, "
+                       f"pointing {m['crlb_ratio_pointing']:.3f}"),
         ('gate rejections', ', '.join(f'{k} {v}' for k, v in m['rejected'].items())),
     ]
     if 'smoother_length_rmse_mm' in m:
-        rows.append(('RTS smoother', f"length {m['smoother_length_rmse_mm']:.4f} mm, pointing "
-                                     f"{m['smoother_pointing_rmse_arcsec']:.4f} arcsec "
+        rows.append(('RTS smoother', f"length {m['smoother_length_rmse_mm']:.4f} mm, baseline angle "
+                                     f"{m['smoother_baseline_angle_rmse_arcsec']:.4f} arcsec "
                                      f"(filter on the same runs: {m['filter_length_rmse_mm_kept']:.4f} mm, "
-                                     f"{m['filter_pointing_rmse_arcsec_kept']:.4f} arcsec)"))
+                                     f"{m['filter_baseline_angle_rmse_arcsec_kept']:.4f} arcsec)"))
     rows.append(('wall time', f"{m['wall_s']:.2f} s, seed {m['seed']}"))
     print(_fmt_table(rows))
     return 0

@@ -272,14 +272,17 @@ def graph_metrics(run: GraphRun) -> dict:
     L_t, J_t = length_angle(m_true)
     dL, dJ = (L_e - L_t)[settled], (J_e - J_t)[settled]
     # NEES of the published 6-dof pose error with the published covariance (ICS axes)
-    nees = []
+    nees, mu = [], []
     for t in stamps:
         m, M, C = run.estimates[t]
         mt, Mt = run.truth[t]
         rot = rotvec_from_dcm(M.T @ Mt)            # OCS turn estimate -> truth, in ICS axes
         e = np.concatenate([m - mt, -rot])
         nees.append(kalman_nees(e, C))
+        mu.append(-rot)
     nees = np.array(nees)
+    # pointing error mu (paper A eq. 4), per axis; ICS axes, equal to OCS axes to first order (M ~ I)
+    mu_xyz = np.sqrt(np.mean(np.array(mu)[settled] ** 2, axis=0))
     lo, hi = stats.chi2.ppf(0.025, 6), stats.chi2.ppf(0.975, 6)
     nis_pairs = [run.nis[t] for t in stamps if t in run.nis and run.nis[t][1] > 0]
     nis_in = [stats.chi2.ppf(0.025, d) <= v <= stats.chi2.ppf(0.975, d) for v, d in nis_pairs]
@@ -290,14 +293,16 @@ def graph_metrics(run: GraphRun) -> dict:
     return {
         'scenario': cfg.name, 'measurement_model': cfg.simulation.measurement_model,
         'filter': cfg.filter.kind,
-        'length_rmse_mm': rms(dL) * 1e3, 'pointing_rmse_arcsec': rms(dJ) / ARCSEC,
+        'length_rmse_mm': rms(dL) * 1e3, 'baseline_angle_rmse_arcsec': rms(dJ) / ARCSEC,
+        'pointing_rmse_arcsec': float(np.sqrt(np.mean(mu_xyz ** 2))) / ARCSEC,
+        'pointing_rmse_arcsec_xyz': [float(v) / ARCSEC for v in mu_xyz],
         'nees_fraction_in_band': float(np.mean((nees >= lo) & (nees <= hi))),
         'nis_fraction_in_band': float(np.mean(nis_in)) if nis_in else float('nan'),
         'nees_mean_6dof': float(nees.mean()),
         # one run: the bound is the filter's own covariance (the Riccati covariance for the
         # linear model); see simulate for the Monte Carlo PCRLB
         'crlb_ratio_length': rms(dL) / float(np.sqrt(var_L)),
-        'crlb_ratio_pointing': rms(dJ) / float(np.sqrt(var_J)),
+        'crlb_ratio_baseline_angle': rms(dJ) / float(np.sqrt(var_J)),
         'runs': 1, 'steps': len(stamps), 'settled_from_s': cfg.simulation.settle_s,
         'seed': cfg.simulation.seed,
     }
@@ -354,7 +359,9 @@ def _run(args: argparse.Namespace) -> int:
         print(f"  {m['error']}")
     else:
         print(f"  length RMSE        {m['length_rmse_mm']:.4f} mm")
-        print(f"  pointing RMSE      {m['pointing_rmse_arcsec']:.4f} arcsec")
+        print(f"  baseline angle RMSE {m['baseline_angle_rmse_arcsec']:.4f} arcsec (paper B's J)")
+        print(f"  pointing RMSE      {m['pointing_rmse_arcsec']:.4f} arcsec per axis (paper A's mu; x y z "
+              f"{' '.join(f'{v:.3f}' for v in m['pointing_rmse_arcsec_xyz'])})")
         print(f"  NEES (6 dof) in band {m['nees_fraction_in_band']:.3f} of {m['steps']} estimates; "
               f"NIS in band {m['nis_fraction_in_band']:.3f}")
     print(f"  messages           {', '.join(f'{k} {v}' for k, v in run.counts.items())}")

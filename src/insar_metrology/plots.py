@@ -22,7 +22,8 @@ from scipy import stats
 
 from .core.frames import ARCSEC
 
-__all__ = ['simulation_plot_data', 'plot_simulation', 'consistency_bands']
+__all__ = ['simulation_plot_data', 'plot_simulation', 'plot_paper_a_figures', 'band_axis',
+           'consistency_bands', 'PAPER_A_FIGURES', 'pyplot', 'save_figure']
 
 _AXES = ('x', 'y', 'z')
 
@@ -131,14 +132,26 @@ def save_figure(fig, path: str | Path, dpi: int = 90) -> Path:
     return path
 
 
-def _band_axis(ax, t, err, sig, label, unit, color, settle_s=None, sigma_label='±3σ (filter)'):
-    """An error curve with its ±3σ band; ``settle_s`` [s] draws the start of the settled part."""
+def band_axis(ax, t, err, sig, label, unit, color, settle_s=None, sigma_label='±3σ (filter)',
+              paper=None):
+    """
+    An error curve with its ±3σ band on ``ax``.
+
+    :param settle_s: draws the start of the settled part [s] (None: not drawn).
+    :param paper: ``(value, label)`` in the plotted unit: the paper's stated magnitude, drawn as
+        ±value (dotted red), so a figure shows ours against the paper's.
+    """
     ax.plot(t, err, color=color, lw=0.8, label=f'{label} error')
     ax.plot(t, sig, 'k--', lw=0.7, label=sigma_label)
     ax.plot(t, -sig, 'k--', lw=0.7)
     if settle_s is not None:
         ax.axvline(settle_s, color='0.6', lw=0.6, ls=':')
     lim = np.nanpercentile(np.abs(np.concatenate([err[1:], sig[len(sig) // 10:]])), 99.5) * 1.3
+    if paper is not None:
+        value, text = paper
+        ax.axhline(value, color='C3', lw=0.9, ls=':', label=text)
+        ax.axhline(-value, color='C3', lw=0.9, ls=':')
+        lim = max(lim, 1.3 * value) if np.isfinite(lim) else 1.3 * value
     if np.isfinite(lim) and lim > 0:
         ax.set_ylim(-lim, lim)
     ax.set_ylabel(f'{label} [{unit}]')
@@ -146,57 +159,93 @@ def _band_axis(ax, t, err, sig, label, unit, color, settle_s=None, sigma_label='
     ax.legend(loc='upper right', fontsize=7)
 
 
-def plot_simulation(result, outdir: Path, run: int = 0) -> list[Path]:
-    """
-    Write the figures of ``result`` as PNGs into ``outdir`` (created if needed).
+#: File names of paper A's figures 3-6 and the extra baseline length / angle figure, in order.
+PAPER_A_FIGURES = ('fig3_x_error_before.png', 'fig4_x_error_after.png', 'fig5_length_error.png',
+                   'fig6_pointing_error.png', 'length_angle_error.png')
 
-    ``fig3_x_error_before.png``, ``fig4_x_error_after.png``, ``fig5_length_error.png``,
-    ``fig6_pointing_error.png`` (paper A's figures 3-6, run ``run``), ``length_angle_error.png``
-    (paper B's L and J with 3-sigma) and ``nees_nis.png`` (run-averaged NEES and NIS against their
-    95 % chi^2 bands).
 
-    :return: the paths written, in that order.
+def plot_paper_a_figures(d: dict, outdir: Path, title: str, settle_s: float | None = None,
+                         sigma_label: str = '±3σ (filter)') -> list[Path]:
     """
+    Paper A's figures 3-6 as the paper plots them, and paper B's ``L``/``J`` as an extra figure.
+
+    Fig. 3 the x component of the baseline error before estimation; Fig. 4 the x error after
+    estimation; Fig. 5 the three components of ``dm`` (ICS); Fig. 6 the three components of the
+    pointing error ``mu`` (eq. 4) -- each with the paper's stated magnitude marked
+    (:mod:`insar_metrology.core.paper_a`).  ``length_angle_error.png``: paper B's baseline length
+    ``L`` and angle ``J`` (not paper A's pointing).
+
+    :param d: plot data with ``t``, ``before_mm``, ``after_mm``, ``after_3sigma_mm``,
+        ``pointing_arcsec``, ``pointing_3sigma_arcsec``, ``length_mm``, ``length_3sigma_mm``,
+        ``angle_arcsec``, ``angle_3sigma_arcsec`` (:func:`simulation_plot_data`,
+        :func:`insar_metrology.analysis.bag_plot_data`).
+    :return: the paths written, in the order of :data:`PAPER_A_FIGURES`.
+    """
+    from .core import paper_a
+
     plt = pyplot()
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    d = simulation_plot_data(result, run)
     t = d['t']
+    x_paper = (paper_a.FIG4_X_ERROR_M * 1e3, 'paper A: ≈0.2 mm (Fig. 4)')
     paths = []
 
     fig, ax = plt.subplots(figsize=(7, 3.6))
     ax.plot(t, d['before_mm'][:, 0], lw=0.8)
     ax.set_xlabel('time [s]')
-    ax.set_ylabel('x length error before estimation [mm]')
-    ax.set_title(_title(result, 'Fig. 3: baseline x error before estimation (true T X)', run), fontsize=9)
+    ax.set_ylabel('x error before estimation [mm]')
+    ax.set_title(f'Fig. 3: baseline x error before estimation (true dm_x, ICS)\n{title}', fontsize=9)
     ax.grid(True, alpha=0.3)
-    paths.append(save_figure(fig, outdir / 'fig3_x_error_before.png'))
+    paths.append(save_figure(fig, outdir / PAPER_A_FIGURES[0]))
 
     fig, ax = plt.subplots(figsize=(7, 3.6))
-    _band_axis(ax, t, d['after_mm'][:, 0], d['after_3sigma_mm'][:, 0], 'x length', 'mm', 'C0')
+    band_axis(ax, t, d['after_mm'][:, 0], d['after_3sigma_mm'][:, 0], 'x', 'mm', 'C0', settle_s,
+              sigma_label, paper=x_paper)
     ax.set_xlabel('time [s]')
-    ax.set_title(_title(result, 'Fig. 4: baseline x error after estimation', run), fontsize=9)
-    paths.append(save_figure(fig, outdir / 'fig4_x_error_after.png'))
+    ax.set_title(f'Fig. 4: baseline x error after estimation (dm_x, ICS)\n{title}', fontsize=9)
+    paths.append(save_figure(fig, outdir / PAPER_A_FIGURES[1]))
 
-    for fname, key, unit, what in (('fig5_length_error.png', 'after', 'mm',
-                                    'Fig. 5: baseline position error dm after estimation (ICS)'),
-                                   ('fig6_pointing_error.png', 'pointing', 'arcsec',
-                                    'Fig. 6: pointing error mu after estimation (OCS)')):
-        err = d[f'{key}_mm'] if unit == 'mm' else d[f'{key}_arcsec']
-        sig = d[f'{key}_3sigma_mm'] if unit == 'mm' else d[f'{key}_3sigma_arcsec']
+    for fname, key, unit, paper, what in (
+            (PAPER_A_FIGURES[2], 'after', 'mm', (paper_a.FIG5_LENGTH_ERROR_M * 1e3, 'paper A: ≈2 mm (Fig. 5)'),
+             'Fig. 5: baseline length error dm after estimation, three components (ICS)'),
+            (PAPER_A_FIGURES[3], 'pointing', 'arcsec',
+             (paper_a.FIG6_POINTING_ERROR_RAD / ARCSEC, 'paper A: ≈3″ (Fig. 6)'),
+             'Fig. 6: pointing error mu (eq. 4) after estimation, three components (OCS)')):
+        err, sig = d[f'{key}_{unit}'], d[f'{key}_3sigma_{unit}']
         fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
         for i, ax in enumerate(axes):
-            _band_axis(ax, t, err[:, i], sig[:, i], f'{_AXES[i]}', unit, f'C{i}')
+            band_axis(ax, t, err[:, i], sig[:, i], _AXES[i], unit, f'C{i}', settle_s, sigma_label,
+                      paper=paper)
         axes[-1].set_xlabel('time [s]')
-        axes[0].set_title(_title(result, what, run), fontsize=9)
+        axes[0].set_title(f'{what}\n{title}', fontsize=9)
         paths.append(save_figure(fig, outdir / fname))
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
-    _band_axis(axes[0], t, d['length_mm'], d['length_3sigma_mm'], 'length L', 'mm', 'C0')
-    _band_axis(axes[1], t, d['angle_arcsec'], d['angle_3sigma_arcsec'], 'angle J', 'arcsec', 'C1')
+    band_axis(axes[0], t, d['length_mm'], d['length_3sigma_mm'], 'length L', 'mm', 'C0', settle_s,
+              sigma_label)
+    band_axis(axes[1], t, d['angle_arcsec'], d['angle_3sigma_arcsec'], 'baseline angle J', 'arcsec',
+              'C1', settle_s, sigma_label)
     axes[1].set_xlabel('time [s]')
-    axes[0].set_title(_title(result, 'Baseline length and angle error (paper B eqs 3-4)', run), fontsize=9)
-    paths.append(save_figure(fig, outdir / 'length_angle_error.png'))
+    axes[0].set_title(f'Baseline length L and baseline angle J (paper B eqs 3-4; not paper A\'s '
+                      f'pointing)\n{title}', fontsize=9)
+    paths.append(save_figure(fig, outdir / PAPER_A_FIGURES[4]))
+    return paths
+
+
+def plot_simulation(result, outdir: Path, run: int = 0) -> list[Path]:
+    """
+    Write the figures of ``result`` as PNGs into ``outdir`` (created if needed).
+
+    :data:`PAPER_A_FIGURES` (paper A's figures 3-6 of run ``run``, and paper B's L and J with
+    3-sigma; :func:`plot_paper_a_figures`), then ``nees_nis.png`` (run-averaged NEES and NIS
+    against their 95 % chi^2 bands).
+
+    :return: the paths written, in that order.
+    """
+    plt = pyplot()
+    outdir = Path(outdir)
+    d = simulation_plot_data(result, run)
+    paths = plot_paper_a_figures(d, outdir, _title(result, '', run).strip())
 
     fig, axes = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
     ts = d['t_stat']

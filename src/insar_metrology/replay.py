@@ -395,6 +395,7 @@ def run_replay(bag: str | Path, config: str | Path | None = None, overrides=(),
     from .graph_cli import GraphRun, graph_metrics
     live = graph_metrics(GraphRun(cfg=recorded, truth=rec.truth, estimates=rec.estimates))
     out['recorded_length_rmse_mm'] = live.get('length_rmse_mm')
+    out['recorded_baseline_angle_rmse_arcsec'] = live.get('baseline_angle_rmse_arcsec')
     out['recorded_pointing_rmse_arcsec'] = live.get('pointing_rmse_arcsec')
     return out
 
@@ -409,8 +410,10 @@ def format_replay(m: dict) -> str:
     else:
         lines += [
             f"  length RMSE        {m['length_rmse_mm']:.4f} mm      (recorded {m['recorded_length_rmse_mm']:.4f} mm)",
+            f"  baseline angle RMSE {m['baseline_angle_rmse_arcsec']:.4f} arcsec (recorded "
+            f"{m['recorded_baseline_angle_rmse_arcsec']:.4f} arcsec; paper B's J)",
             f"  pointing RMSE      {m['pointing_rmse_arcsec']:.4f} arcsec  (recorded "
-            f"{m['recorded_pointing_rmse_arcsec']:.4f} arcsec)",
+            f"{m['recorded_pointing_rmse_arcsec']:.4f} arcsec; paper A's mu, per axis)",
             f"  NEES (6 dof) in band {m['nees_fraction_in_band']:.3f} of {m['steps']} estimates; "
             f"NIS in band {m['nis_fraction_in_band']:.3f}",
         ]

@@ -91,7 +91,7 @@ def consistency_summary(result) -> dict:
         ``nees_fraction_all_steps`` (the simulator's metric over all k >= 1), ``baseline_nees_mean``
         (6 dof NEES of the baseline error ``T x``, kept runs), ``nees_blocks`` (mean NEES of each
         state block on the kept runs, with its dof), ``nis_mean_per_dof``, ``length_rmse_mm``,
-        ``pointing_rmse_arcsec``, ``rejected``.
+        ``baseline_angle_rmse_arcsec`` (paper B J), ``rejected``.
     """
     N = result.runs
     settled = result.t >= result.cfg.simulation.settle_s
@@ -119,9 +119,9 @@ def consistency_summary(result) -> dict:
         'nees_blocks': blocks,
         'nis_mean_per_dof': m['nis_mean_per_dof'],
         'length_rmse_mm': m['length_rmse_mm'],
-        'pointing_rmse_arcsec': m['pointing_rmse_arcsec'],
+        'baseline_angle_rmse_arcsec': m['baseline_angle_rmse_arcsec'],
         'length_sigma_filter_mm': m['length_sigma_filter_mm'],
-        'pointing_sigma_filter_arcsec': m['pointing_sigma_filter_arcsec'],
+        'baseline_angle_sigma_filter_arcsec': m['baseline_angle_sigma_filter_arcsec'],
         'rejected': m['rejected'],
         'wall_s': m['wall_s'],
     }
@@ -264,7 +264,7 @@ def mismatch_study(base_cfg, runs: int = 30, seed: int | None = None, duration_s
         ``duration_s``, ``reference``, ``mismatched`` and ``inflated`` (each a
         :func:`consistency_summary`, ``inflated`` None if no scale up to ``max_scale`` works),
         ``inflation``, ``trace``, and the RMSE cost ``length_rmse_ratio`` /
-        ``pointing_rmse_ratio`` (inflated over reference).
+        ``baseline_angle_rmse_ratio`` (inflated over reference).
     """
     seed = base_cfg.simulation.seed if seed is None else int(seed)
     base_cfg = replace_path(base_cfg, 'filter.process_noise_scale', 1.0, source='mismatch_study')
@@ -291,7 +291,7 @@ def mismatch_study(base_cfg, runs: int = 30, seed: int | None = None, duration_s
             'reference': ref, 'mismatched': found['at_one'], 'inflation': found['scale'],
             'inflated': inf, 'trace': found['trace'],
             'length_rmse_ratio': inf['length_rmse_mm'] / ref['length_rmse_mm'] if inf else None,
-            'pointing_rmse_ratio': inf['pointing_rmse_arcsec'] / ref['pointing_rmse_arcsec'] if inf else None,
+            'baseline_angle_rmse_ratio': inf['baseline_angle_rmse_arcsec'] / ref['baseline_angle_rmse_arcsec'] if inf else None,
         })
     return rows
 
@@ -349,7 +349,7 @@ def bending_study(base_cfg, amplitudes_m: Sequence[float] = (0.01, 0.05, 0.2, 0.
 
     :return: one dict per amplitude: ``amplitude_m``, ``tip_slope_sigma_deg``,
         ``along_mast_sigma_m``, ``kf``, ``ekf`` (:func:`consistency_summary` each),
-        ``length_rmse_ratio_kf_ekf``, ``pointing_rmse_ratio_kf_ekf``.
+        ``length_rmse_ratio_kf_ekf``, ``baseline_angle_rmse_ratio_kf_ekf``.
     """
     seed = base_cfg.simulation.seed if seed is None else int(seed)
     rows = []
@@ -367,11 +367,11 @@ def bending_study(base_cfg, amplitudes_m: Sequence[float] = (0.01, 0.05, 0.2, 0.
                 s = row[kind]
                 log(f'[study nonlinear] A = {A:g} m, {kind:3s}: NEES mean {s["nees_mean"]:10.3f} '
                     f'(in band {s["nees_fraction"]:.2f}), length RMSE {s["length_rmse_mm"]:.4f} mm, '
-                    f'pointing RMSE {s["pointing_rmse_arcsec"]:.4f} arcsec, rejected {s["rejected"]}, '
+                    f'baseline angle RMSE {s["baseline_angle_rmse_arcsec"]:.4f} arcsec, rejected {s["rejected"]}, '
                     f'{s["wall_s"]:.1f} s')
         row['length_rmse_ratio_kf_ekf'] = row['kf']['length_rmse_mm'] / row['ekf']['length_rmse_mm']
-        row['pointing_rmse_ratio_kf_ekf'] = (row['kf']['pointing_rmse_arcsec']
-                                             / row['ekf']['pointing_rmse_arcsec'])
+        row['baseline_angle_rmse_ratio_kf_ekf'] = (row['kf']['baseline_angle_rmse_arcsec']
+                                             / row['ekf']['baseline_angle_rmse_arcsec'])
         rows.append(row)
     return rows
 
@@ -489,14 +489,14 @@ def plot_roll_decay(path: str | Path, amplitudes_m: Sequence[float] = (1e-3, 3e-
 
 
 def plot_bending(rows: list[dict], path: str | Path) -> Path:
-    """NEES mean and length/pointing RMSE of KF and EKF against the bending amplitude."""
+    """NEES mean and length and baseline-angle RMSE of KF and EKF against the bending amplitude."""
     plt = pyplot()
     A = np.array([r['amplitude_m'] for r in rows])
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.0))
     for kind, mk in (('kf', 'o-'), ('ekf', 's--')):
         axes[0].loglog(A, [r[kind]['nees_mean'] for r in rows], mk, label=kind.upper())
         axes[1].loglog(A, [r[kind]['length_rmse_mm'] for r in rows], mk, label=kind.upper())
-        axes[2].loglog(A, [r[kind]['pointing_rmse_arcsec'] for r in rows], mk, label=kind.upper())
+        axes[2].loglog(A, [r[kind]['baseline_angle_rmse_arcsec'] for r in rows], mk, label=kind.upper())
     lo, hi = rows[0]['kf']['band']
     axes[0].axhspan(lo, hi, color='0.85', label='95 % band')
     for ax, ylab in zip(axes, ('mean NEES, settled [1] (16 dof)', 'baseline length RMSE [mm]',
@@ -556,7 +556,7 @@ def _study_mismatch(args: argparse.Namespace) -> int:
               f"{r['mismatched']['nees_fraction']:7.2f} {_fmt(r['inflation'], '9.3g')} "
               f"{_fmt(inf.get('nees_mean'), '7.2f')} {_fmt(inf.get('nees_fraction'), '7.2f')} "
               f"{r['reference']['length_rmse_mm']:11.4f}/{_fmt(inf.get('length_rmse_mm'), '.4f'):<10} "
-              f"{r['reference']['pointing_rmse_arcsec']:10.4f}/{_fmt(inf.get('pointing_rmse_arcsec'), '.4f')}")
+              f"{r['reference']['baseline_angle_rmse_arcsec']:10.4f}/{_fmt(inf.get('baseline_angle_rmse_arcsec'), '.4f')}")
     for p in plots:
         print(f'  wrote {p}')
     return 0
@@ -590,8 +590,8 @@ def _study_nonlinear(args: argparse.Namespace) -> int:
         k, e = r['kf'], r['ekf']
         print(f"  {r['amplitude_m']:6g} {r['tip_slope_sigma_deg']:11.3f} {k['nees_mean']:10.2f} "
               f"{e['nees_mean']:8.2f} {k['nees_fraction']:10.2f} {e['nees_fraction']:5.2f} "
-              f"{k['length_rmse_mm']:10.4f} {e['length_rmse_mm']:9.4f} {k['pointing_rmse_arcsec']:10.4f} "
-              f"{e['pointing_rmse_arcsec']:8.4f}")
+              f"{k['length_rmse_mm']:10.4f} {e['length_rmse_mm']:9.4f} {k['baseline_angle_rmse_arcsec']:10.4f} "
+              f"{e['baseline_angle_rmse_arcsec']:8.4f}")
     for p in plots:
         print(f'  wrote {p}')
     return 0

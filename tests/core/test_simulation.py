@@ -52,6 +52,7 @@ def test_crlb_ratio_is_one_for_the_linear_model(paper_a_run):
     m = paper_a_run.metrics
     # RMSE over 60 runs x 750 steps (correlated): a few percent of sampling error
     assert 0.93 <= m['crlb_ratio_length'] <= 1.07
+    assert 0.93 <= m['crlb_ratio_baseline_angle'] <= 1.07
     assert 0.93 <= m['crlb_ratio_pointing'] <= 1.07
     # for the linear model the PCRLB equals the filter's own (Riccati) covariance
     Tp = paper_a_run.fm.mast.T[:3]
@@ -72,7 +73,7 @@ def test_gate_rejection_rate_is_one_minus_alpha(paper_a_run):
 def test_smoother_rmse_below_filter(paper_a_run):
     sm = smoother_metrics(paper_a_run, smooth_kept_runs(paper_a_run))
     assert sm['smoother_length_rmse_mm'] < 0.95 * sm['filter_length_rmse_mm_kept']
-    assert sm['smoother_pointing_rmse_arcsec'] < sm['filter_pointing_rmse_arcsec_kept']
+    assert sm['smoother_baseline_angle_rmse_arcsec'] < sm['filter_baseline_angle_rmse_arcsec_kept']
 
 
 def test_paper_a_magnitudes(paper_a_run):
@@ -80,7 +81,7 @@ def test_paper_a_magnitudes(paper_a_run):
     # paper A: x length error settles near 0.2 mm; length ~2 mm; pointing ~3 arcsec
     assert 0.15 <= m['position_rmse_mm_xyz'][0] <= 0.3
     assert m['length_rmse_mm'] <= 2.0
-    assert m['pointing_rmse_arcsec'] <= 3.0
+    assert m['baseline_angle_rmse_arcsec'] <= 3.0
 
 
 def test_dump_replays_with_an_independent_textbook_filter(paper_a_run, tmp_path):
@@ -118,8 +119,12 @@ def test_simulate_cli_json_keys(capsys):
                '--seed', '9', '--json'])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
-    assert {'length_rmse_mm', 'pointing_rmse_arcsec', 'nees_fraction_in_band', 'nis_fraction_in_band',
-            'crlb_ratio_length', 'crlb_ratio_pointing', 'runs', 'steps', 'wall_s', 'seed'} <= set(out)
+    assert {'length_rmse_mm', 'baseline_angle_rmse_arcsec', 'pointing_rmse_arcsec', 'pointing_rmse_arcsec_xyz',
+            'position_rmse_mm_xyz', 'nees_fraction_in_band', 'nis_fraction_in_band', 'crlb_ratio_length',
+            'crlb_ratio_baseline_angle', 'crlb_ratio_pointing', 'runs', 'steps', 'wall_s', 'seed'} <= set(out)
+    assert 'attitude_rmse_arcsec_xyz' not in out           # renamed: mu is the pointing
+    # the pooled pointing RMSE is the RMS of the three per-axis RMSEs (one of Fig. 6's curves)
+    assert out['pointing_rmse_arcsec'] == pytest.approx(np.sqrt(np.mean(np.square(out['pointing_rmse_arcsec_xyz']))))
     assert (out['runs'], out['steps'], out['seed']) == (3, 500, 9)
 
 

@@ -17,9 +17,18 @@ the best the estimator can do is the *apparent* state ``X_app = X - [s6; 0]`` wi
 structural part of eq. (3)-(4).  NEES, RMSE and the CRLB use ``X_app``; the structural part is
 reported separately (``structural_*``).
 
-Metrics (``settle_s`` <= t): baseline length error ``|m_hat| - |m|`` and baseline angle error
-``J(m_hat) - J(m)`` (paper B eqs 3-4; "pointing" is this angle), each RMSE over runs and settled
-steps.  NEES/NIS fractions: fraction of steps (all k >= 1) whose run-averaged NEES (16 dof) /
+Metrics (``settle_s`` <= t), each an RMSE over runs and settled steps:
+
+- the estimation error of paper A's outputs ``[dm; mu]`` (eq. 8): the baseline vector error ``dm``
+  per ICS axis (``position_rmse_mm_xyz``, the three curves of paper A's Fig. 5; ``x`` is Fig. 4)
+  and the **pointing** error ``mu`` of ``M`` (eq. 4, OCS axes) per axis
+  (``pointing_rmse_arcsec_xyz``, the three curves of Fig. 6: "基线指向用坐标系转换矩阵M表示", the
+  pointing is the matrix M).  ``pointing_rmse_arcsec`` is the RMS over the three axes pooled,
+  ``sqrt(mean(mu_x^2 + mu_y^2 + mu_z^2) / 3)``: the size of one of Fig. 6's curves, not of
+  ``|mu|`` (which is sqrt(3) larger);
+- paper B's baseline length error ``|m_hat| - |m|`` (``length_rmse_mm``, eq. 3) and baseline
+  angle error ``J(m_hat) - J(m)`` (``baseline_angle_rmse_arcsec``, eq. 4: the angle of the
+  baseline to the horizontal plane, not paper A's pointing).  NEES/NIS fractions: fraction of steps (all k >= 1) whose run-averaged NEES (16 dof) /
 NIS (the camera and laser NIS of the step summed, with their summed dof) lies inside the two-sided
 95 % chi^2 band.  CRLB: the posterior Cramer-Rao bound by Tichavsky's recursion in covariance
 form along the true trajectories, ``P_{k}^-1 = (Phi P_{k-1} Phi' + Q)^-1 + E[H_k' R^-1 H_k]``
@@ -333,26 +342,34 @@ def compute_metrics(r: SimResult) -> dict:
     sig_J = float(np.sqrt(np.mean(np.einsum('i,krij,j->kr', aJ, P_k, aJ))))
     rejected = {s: int((~r.accepted[s][1:]).sum()) for s in SENSORS}
     T = fm.mast.T
-    att_err = (r.x_filt[settled] - r.x_true[settled]) @ T[3:].T
-    pos_err = (r.x_filt[settled] - r.x_true[settled]) @ T[:3].T
+    att_err = (r.x_filt[settled] - r.x_true[settled]) @ T[3:].T      # mu, OCS axes [rad]
+    pos_err = (r.x_filt[settled] - r.x_true[settled]) @ T[:3].T      # dm, ICS axes [m]
+    att_xyz = np.sqrt(np.mean(att_err ** 2, axis=(0, 1)))
+    pos_xyz = np.sqrt(np.mean(pos_err ** 2, axis=(0, 1)))
+    rmse_mu = float(np.sqrt(np.mean(att_xyz ** 2)))                 # pooled over the three axes
+    var_mu = np.einsum('ij,kjl,il->k', T[3:], crlb, T[3:]) / 3.0     # mean per-axis bound
+    sig_mu = np.sqrt(np.mean(np.einsum('ij,krjl,il->kr', T[3:], P_k, T[3:]) / 3.0))
     return {
         'scenario': r.cfg.name,
         'measurement_model': r.cfg.simulation.measurement_model,
         'filter': fm.kind,
         'length_rmse_mm': rmse_L * 1e3,
-        'pointing_rmse_arcsec': rmse_J / ARCSEC,
+        'baseline_angle_rmse_arcsec': rmse_J / ARCSEC,
         'length_1p6sigma_mm': 1.6 * rmse_L * 1e3,
-        'pointing_1p6sigma_arcsec': 1.6 * rmse_J / ARCSEC,
+        'baseline_angle_1p6sigma_arcsec': 1.6 * rmse_J / ARCSEC,
         'length_sigma_filter_mm': sig_L * 1e3,
-        'pointing_sigma_filter_arcsec': sig_J / ARCSEC,
-        'position_rmse_mm_xyz': [float(v) for v in np.sqrt(np.mean(pos_err ** 2, axis=(0, 1))) * 1e3],
-        'attitude_rmse_arcsec_xyz': [float(v) for v in np.sqrt(np.mean(att_err ** 2, axis=(0, 1))) / ARCSEC],
+        'baseline_angle_sigma_filter_arcsec': sig_J / ARCSEC,
+        'position_rmse_mm_xyz': [float(v) for v in pos_xyz * 1e3],
+        'pointing_rmse_arcsec': rmse_mu / ARCSEC,
+        'pointing_rmse_arcsec_xyz': [float(v) for v in att_xyz / ARCSEC],
+        'pointing_sigma_filter_arcsec': float(sig_mu) / ARCSEC,
         'nees_fraction_in_band': nees_frac,
         'nis_fraction_in_band': nis_frac,
         'nees_mean': float(r.nees[steps].mean()),
         'nis_mean_per_dof': float(r.nis[steps].sum() / max(1, r.nis_dof[steps].sum())),
         'crlb_ratio_length': rmse_L / float(np.sqrt(np.mean(var_L))),
-        'crlb_ratio_pointing': rmse_J / float(np.sqrt(np.mean(var_J))),
+        'crlb_ratio_baseline_angle': rmse_J / float(np.sqrt(np.mean(var_J))),
+        'crlb_ratio_pointing': rmse_mu / float(np.sqrt(np.mean(var_mu))),
         'rejected': rejected,
         'structural_length_rms_mm': float(np.sqrt(np.mean((C_L @ r.structural[:, :3].T) ** 2))) * 1e3,
         'runs': r.runs,
@@ -371,7 +388,7 @@ def smooth_kept_runs(r: SimResult) -> np.ndarray:
 
 
 def smoother_metrics(r: SimResult, x_smooth: np.ndarray) -> dict:
-    """Length/pointing RMSE of the RTS smoother and of the filter on the same (kept) runs."""
+    """Length and baseline-angle RMSE of the RTS smoother and of the filter on the same (kept) runs."""
     n_keep = x_smooth.shape[1]
     settled = r.t >= r.cfg.simulation.settle_s
     settled[0] = False
@@ -382,9 +399,9 @@ def smoother_metrics(r: SimResult, x_smooth: np.ndarray) -> dict:
     return {
         'smoother_runs': n_keep,
         'smoother_length_rmse_mm': rms(dL_s) * 1e3,
-        'smoother_pointing_rmse_arcsec': rms(dJ_s) / ARCSEC,
+        'smoother_baseline_angle_rmse_arcsec': rms(dJ_s) / ARCSEC,
         'filter_length_rmse_mm_kept': rms(dL_f) * 1e3,
-        'filter_pointing_rmse_arcsec_kept': rms(dJ_f) / ARCSEC,
+        'filter_baseline_angle_rmse_arcsec_kept': rms(dJ_f) / ARCSEC,
     }
 
 
