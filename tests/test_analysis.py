@@ -77,6 +77,9 @@ def _assert_same_metrics(live: dict, got: dict, tol: float = 1e-9) -> None:
         if isinstance(want, float):
             assert math.isfinite(want), key
             assert have == pytest.approx(want, rel=tol, abs=tol), key
+        elif isinstance(want, list) and want and all(isinstance(v, float) for v in want):
+            assert all(math.isfinite(v) for v in want), key
+            assert have == pytest.approx(want, rel=tol, abs=tol), key
         else:
             assert have == want, key
 
