@@ -1,21 +1,33 @@
-# Paper A (Wang, Wang, Yang 2010), section 5.1, values as printed.
+# Paper A (Wang, Wang, Yang 2010), section 5.1, values as printed, under the reading that the
+# search of `insar-metrology study reading` ranks first (docs/reproduction.md; issue #12).
+# Written by `insar-metrology study reading --write ...`; do not edit by hand.
 #
-# This file is both a scenario (`insar-metrology simulate|run --config config/paper_a.yaml`) and a
-# ROS 2 parameters file (`ros2 run insar_metrology <node> --ros-args --params-file ...`): the
-# `/**` block is read by every node, the `estimator` block by the estimator only.
+# This file is both a scenario (`insar-metrology simulate|run --config FILE`) and a ROS 2
+# parameters file (`ros2 run insar_metrology <node> --ros-args --params-file FILE`): the `/**`
+# block is read by every node, the `estimator` block by the estimator only.  The linear model
+# `Z = H X + U` (eq. 16) is what the paper simulated; the exact sensors work under this reading
+# too (`--set simulation.measurement_model=exact`).
 #
-# Unit reading (the paper prints no units). Everything is SI except where said:
-#   P0, Thr, rho : m^2 for positions, rad^2 for angles, (m/s)^2 / (rad/s)^2 for modal rates,
-#                  per 0.05 s step (a discrete-time filter, so Q is per step: noise_spec per_step).
-#   omega        : Hz ("of the order of 0.1 Hz"), so w_i = 2 pi f_i in F_i.
-#   R            : laser entries 1e-6 m^2 (1 mm, 1 sigma, per axis); camera entries 1e-6 mm^2 on the
-#                  focal plane, i.e. 1 um (1e-6 m) centroid noise, with f = 0.5 m (our choice: the
-#                  paper gives no focal length).  Read in m^2 the camera entries would be 1 mm on
-#                  the focal plane, and the x error would settle near 13 mm instead of the paper's
-#                  0.2 mm; this reading gives 0.24 mm (see README, "Paper A unit reading").
-# The attitude bias random walk of 1e-4 rad^2 per step (0.01 rad per step) is what the paper
-# prints; an exact camera would lose its targets, so this scenario runs the linear model Z = H X + U
-# exactly as the paper simulated it.
+# Reading (the paper prints no units; SI inside):
+#   P0  = diag(1e-5 I3, 1e-4 I3, 1e-4 I10): positions in mm^2, attitudes in mrad^2,
+#         modal states with prefix milli (bending m, m/s; torsion rad, rad/s)
+#   Thr = diag(1e-6 I3, 1e-4 I3): positions m^2, attitudes arcsec^2, per step
+#   rho = diag(0, 1e-4, ...): modal rates with prefix micro, per step
+#   R   = diag(1e-6 I6, 1e-6 I3): camera in (mm)^2 on the focal plane, f = 0.5 m
+#         (the paper gives no focal length: the one free choice); laser in m^2
+#   omega in Hz ("of the order of 0.1 Hz"), w_i = 2 pi f_i.
+# Rank 1 of 109350 readings (covariance recursion over the paper's 100 s; figures: 3 sigma at
+# t = 100 s, largest component): x 0.204 mm (paper ~0.2), length 2.35 mm (~2),
+# mu 4.27 arcsec (~3); sigma_x falls by x1.01 from the first update
+# and settles (10 %) at 0 s; score max|ln ratio| = 0.354.
+# 1 sigma at t = 100 s: dm = 0.0679, 0.782, 0.0679 mm (ICS x, y, z),
+# mu = 1.34, 0.734, 1.42 arcsec (OCS x, y, z)
+# (the three figures within a factor 1.5; Fig. 4's decrease
+# NOT visible: no match).
+# No reading of the 109350 matches all three figures within a factor 1.5
+# with Fig. 4's decrease visible, under any of the 4 target readings.
+# Closest with the decrease visible (rank 61 of the family): P0 mm,rad,1 | Thr m,arcsec /step | rho micro | cam mm f0.5 | laser m:
+#   x 0.204 mm, length 2.35 mm, mu 5.76 arcsec (score 0.653).
 /**:
   ros__parameters:
     name: paper_a
@@ -28,23 +40,23 @@
     mast:
       length_m: 60.0
       frequencies_hz: [0.096, 0.127, 0.188, 0.845, 0.851]
-      damping: [0.146, 0.176, 0.105, 0.061, 0.010]
+      damping: [0.146, 0.176, 0.105, 0.061, 0.01]
       noise_spec: per_step
-      thermal_var: [1.0e-6, 1.0e-6, 1.0e-6, 1.0e-4, 1.0e-4, 1.0e-4]       # Thr = diag(1e-6 I3, 1e-4 I3)
-      modal_var: [0.0, 1.0e-4, 0.0, 1.0e-4, 0.0, 1.0e-4, 0.0, 1.0e-4, 0.0, 1.0e-4]  # rho = diag(0, 1e-4, ...)
+      thermal_var: [1.0e-6, 1.0e-6, 1.0e-6, 2.35044305390979e-15, 2.35044305390979e-15, 2.35044305390979e-15]   # Thr = diag(1e-6 I3, 1e-4 I3)
+      modal_var: [0.0, 1.0e-16, 0.0, 1.0e-16, 0.0, 1.0e-16, 0.0, 1.0e-16, 0.0, 1.0e-16]   # rho
     camera:
       rate_hz: 20.0
       focal_length_m: 0.5
-      centroid_sigma_m: 1.0e-6  # R camera entries 1e-6, read in mm^2
+      centroid_sigma_m: 1.0e-6   # R camera entries 1e-6 mm^2
       fov_half_angle_rad: 0.1
     laser:
       rate_hz: 20.0
-      sigma_m: 1.0e-3           # R laser entries 1e-6 m^2
+      sigma_m: 0.001             # R laser entries 1e-6 m^2
     initial:
-      bias_pos_var_m2: 1.0e-5   # P0 = diag(1e-5 I3, 1e-4 I3, 1e-4 I10)
-      bias_att_var_rad2: 1.0e-4
-      modal_var: 1.0e-4
-      truth_from_prior: true    # the estimate starts at X0 = 0 as in the paper; the truth ~ N(0, P0)
+      bias_pos_var_m2: 1.0e-11   # P0 = diag(1e-5 I3, 1e-4 I3, 1e-4 I10)
+      bias_att_var_rad2: 1.0e-10
+      modal_var: 1.0e-10
+      truth_from_prior: true   # the estimate starts at X0 = 0 as in the paper; the truth ~ N(0, P0)
 estimator:
   ros__parameters:
     filter:

@@ -22,7 +22,9 @@ PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
 @pytest.fixture(scope='module')
 def result():
     cfg = replace_path(load_scenario(CONFIG), 'simulation.settle_s', 5.0)
-    return simulate(cfg, runs=6, seed=7, duration_s=20.0, keep_runs=2)
+    # 20 runs: paper A's attitude biases barely move (0.01 arcsec per step), so their NEES terms
+    # are constant in time and the run average of a few runs is far from its mean for whole runs
+    return simulate(cfg, runs=20, seed=7, duration_s=20.0, keep_runs=2)
 
 
 def test_plot_files_are_pngs(result, tmp_path):

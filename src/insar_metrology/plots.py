@@ -133,13 +133,15 @@ def save_figure(fig, path: str | Path, dpi: int = 90) -> Path:
 
 
 def band_axis(ax, t, err, sig, label, unit, color, settle_s=None, sigma_label='±3σ (filter)',
-              paper=None):
+              paper=None, whole_band=False):
     """
     An error curve with its ±3σ band on ``ax``.
 
     :param settle_s: draws the start of the settled part [s] (None: not drawn).
     :param paper: ``(value, label)`` in the plotted unit: the paper's stated magnitude, drawn as
         ±value (dotted red), so a figure shows ours against the paper's.
+    :param whole_band: scale the y axis to the whole band after the first step (the convergence
+        shows), not only its settled part.
     """
     ax.plot(t, err, color=color, lw=0.8, label=f'{label} error')
     ax.plot(t, sig, 'k--', lw=0.7, label=sigma_label)
@@ -147,6 +149,8 @@ def band_axis(ax, t, err, sig, label, unit, color, settle_s=None, sigma_label='�
     if settle_s is not None:
         ax.axvline(settle_s, color='0.6', lw=0.6, ls=':')
     lim = np.nanpercentile(np.abs(np.concatenate([err[1:], sig[len(sig) // 10:]])), 99.5) * 1.3
+    if whole_band and len(sig) > 1:
+        lim = max(lim, 1.1 * float(np.nanmax(sig[1:])))
     if paper is not None:
         value, text = paper
         ax.axhline(value, color='C3', lw=0.9, ls=':', label=text)
@@ -200,7 +204,7 @@ def plot_paper_a_figures(d: dict, outdir: Path, title: str, settle_s: float | No
 
     fig, ax = plt.subplots(figsize=(7, 3.6))
     band_axis(ax, t, d['after_mm'][:, 0], d['after_3sigma_mm'][:, 0], 'x', 'mm', 'C0', settle_s,
-              sigma_label, paper=x_paper)
+              sigma_label, paper=x_paper, whole_band=True)
     ax.set_xlabel('time [s]')
     ax.set_title(f'Fig. 4: baseline x error after estimation (dm_x, ICS)\n{title}', fontsize=9)
     paths.append(save_figure(fig, outdir / PAPER_A_FIGURES[1]))

@@ -629,3 +629,5 @@ def add_study_commands(subparsers) -> None:
                    help="along-mast (y) position sigma: 'foreshortening' 2 A^2 / (3 L) (pure "
                         "bending, default) or 'same' A (the scalar initial.bias_pos_var_m2)")
     p.set_defaults(func=_study_nonlinear)
+    from .reading import add_reading_command    # study reading: paper A's unit reading (issue #12)
+    add_reading_command(ssub)

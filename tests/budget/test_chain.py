@@ -44,10 +44,19 @@ def test_analytic_equals_central_differences(chain):
 
 
 def test_first_order_by_hand(chain):
-    # A translation error of S-B1 along S's Y moves A1 by R_OS e_y: dL = u . R_OS e_y (eq. 6)
+    # A translation error of S-B1 along the Y axis of its frame moves A1 by R_OS e_y (S axes, 'parent')
+    # or R_OS R_SB e_y (B1 axes, 'child'): dL = u . that (eq. 6).  R_SB = R_x R_y R_z of the install
+    # angles, built here with scipy (intrinsic 'XYZ'), independently of geometry.py
+    from scipy.spatial.transform import Rotation
+
     u = chain.baseline_o_m / chain.length_m
     s = chain.sensitivities()
-    ey_o = chain.dcm_o_from_s[:, 1]
+    s_b = chain.config.side1.s_b
+    r_sb = Rotation.from_euler('XYZ', s_b.angles_xyz_deg, degrees=True).as_matrix()
+    r_os = Rotation.from_euler('XYZ', chain.config.s_in_o.angles_xyz_deg, degrees=True).as_matrix()
+    np.testing.assert_allclose(chain.dcm_o_from_s, r_os, atol=1e-15)
+    ey_o = r_os @ (r_sb[:, 1] if s_b.translation_error_axes == 'child' else np.array([0.0, 1.0, 0.0]))
+    assert chain.config.side2.s_b.translation_error_axes == s_b.translation_error_axes
     assert s[0, dof_index('S-B1', 'Y')] == pytest.approx(u @ ey_o, rel=1e-12)
     # side 2 enters with the opposite sign (b = T_OA1 - T_OA2)
     assert s[0, dof_index('S-B2', 'Y')] == pytest.approx(-(u @ ey_o), rel=1e-12)
@@ -62,7 +71,12 @@ def test_first_order_by_hand(chain):
 
 def test_rotation_convention_is_frames(chain):
     # the child frame turned by theta: dcm_child_from_parent -> dcm_from_rotvec(theta) @ dcm (frames.py);
-    # with the S-B1 angle error only, A1 in S axes is T_SB + R_SB E^T w_1 (E = dcm_from_rotvec(theta))
+    # with the S-B1 angle error only, A1 in S axes is T_SB + R_SB E^T w_1 (E = dcm_from_rotvec(theta)).
+    # This is the `child` rotation-error convention, set here whatever the shipped geometry uses.
+    import dataclasses
+    cfg = chain.config
+    side1 = dataclasses.replace(cfg.side1, s_b=dataclasses.replace(cfg.side1.s_b, rotation_error_axes='child'))
+    chain = Chain(dataclasses.replace(cfg, side1=side1))
     th = np.array([2e-4, -1e-4, 3e-4])
     sd = chain.sides[1]
     w1 = sd.w[1]

@@ -1,5 +1,6 @@
 """Configuration: typed defaults, YAML validation with messages that name the file and the key."""
 
+import math
 from pathlib import Path
 
 import pytest
@@ -16,21 +17,35 @@ def _write(tmp_path, text):
     return p
 
 
-@pytest.mark.parametrize('name', ['paper_a', 'srtm'])
+@pytest.mark.parametrize('name', ['paper_a', 'paper_a_decreasing', 'paper_a_literal', 'srtm'])
 def test_shipped_configs_load(name):
     cfg = load_scenario(CONFIG_DIR / f'{name}.yaml')
     assert cfg.name == name
 
 
+ARCSEC = math.pi / 180 / 3600
+
+
 def test_paper_a_holds_the_paper_values():
+    """The printed numbers of section 5.1 times the units of the reading (docs/reproduction.md), by hand."""
     cfg = load_scenario(CONFIG_DIR / 'paper_a.yaml')
     assert cfg.mast.frequencies_hz == (0.096, 0.127, 0.188, 0.845, 0.851)
     assert cfg.mast.damping == (0.146, 0.176, 0.105, 0.061, 0.010)
-    assert cfg.mast.thermal_var == (1e-6,) * 3 + (1e-4,) * 3
-    assert cfg.mast.modal_var == (0.0, 1e-4) * 5
+    assert cfg.mast.noise_spec == 'per_step'
+    # Thr = diag(1e-6 I3, 1e-4 I3): m^2 and arcsec^2 per step
+    assert cfg.mast.thermal_var == pytest.approx((1e-6,) * 3 + (1e-4 * ARCSEC ** 2,) * 3, rel=1e-12)
+    # rho = diag(0, 1e-4, ...): micro (m/s)^2 (rad/s)^2 per step
+    assert cfg.mast.modal_var == pytest.approx((0.0, 1e-4 * 1e-12) * 5, rel=1e-12)
     assert (cfg.simulation.duration_s, cfg.simulation.dt_s) == (100.0, 0.05)
-    assert cfg.laser.sigma_m ** 2 == pytest.approx(1e-6)
+    assert cfg.laser.sigma_m ** 2 == pytest.approx(1e-6)                  # 1e-6 m^2
+    assert cfg.camera.centroid_sigma_m ** 2 == pytest.approx(1e-6 * 1e-6)  # 1e-6 mm^2
+    # P0 = diag(1e-5 I3, 1e-4 I3, 1e-4 I10): mm^2, mrad^2, milli-modal^2
     assert (cfg.initial.bias_pos_var_m2, cfg.initial.bias_att_var_rad2, cfg.initial.modal_var) == \
+        pytest.approx((1e-5 * 1e-6, 1e-4 * 1e-6, 1e-4 * 1e-6), rel=1e-12)
+    literal = load_scenario(CONFIG_DIR / 'paper_a_literal.yaml')     # the same numbers read in SI
+    assert literal.mast.thermal_var == (1e-6,) * 3 + (1e-4,) * 3
+    assert literal.mast.modal_var == (0.0, 1e-4) * 5
+    assert (literal.initial.bias_pos_var_m2, literal.initial.bias_att_var_rad2, literal.initial.modal_var) == \
         (1e-5, 1e-4, 1e-4)
 
 

@@ -24,12 +24,13 @@ from insar_metrology.core.mast import MastModel
 from insar_metrology.core.truth import MastTruth, SensorTruth, draw_structural, stream
 
 REPO = Path(__file__).resolve().parents[2]
-PAPER_A = REPO / 'config' / 'paper_a.yaml'
+# the SI-literal reading of paper A: large random walks and a broad prior (see its header)
+PAPER_A = REPO / 'config' / 'paper_a_literal.yaml'
 T0_NS = 1_000_000_000            # stamp of step 0 (stamps must be > 0)
 
 
 def scenario(overrides: dict | None = None) -> ScenarioConfig:
-    """Paper A (``config/paper_a.yaml``, estimator block included) with dotted-key overrides."""
+    """Paper A read literally (``config/paper_a_literal.yaml``, estimator block included) with dotted-key overrides."""
     cfg = load_scenario(PAPER_A)
     for key, value in (overrides or {}).items():
         cfg = replace_path(cfg, key, value)

@@ -14,6 +14,12 @@ so that no output exceeds its requirement and the output that binds for a DOF is
 the linear model.  The result is one allocation file (3-sigma, paper units) that ``budget
 montecarlo`` reads; :func:`invert_allocation` also returns the linear prediction.  The inversion is
 not unique (the paper says so); this principle is the simplest one that is stated and checkable.
+
+:func:`iterate_allocation` is the paper's own procedure instead (section 4, Fig. 4: "根据实际测量值或
+经验值进行预分配,通过误差合成结果检验误差分配是否与预期结果相符,再通过多次迭代得到的误差分配结果", a
+pre-allocation from measured or empirical values, checked by the error synthesis against the
+expected result, and the allocation obtained through several iterations): pre-allocate, synthesise
+(MC + linear), check against the requirement with a margin, scale the adjusted terms, repeat.
 """
 
 from __future__ import annotations
@@ -27,7 +33,8 @@ from .chain import Chain
 from .geometry import DOFS, LINKS, N_DOF
 from .sensitivity import ARCSEC, UM
 
-__all__ = ['InversionResult', 'invert_allocation', 'InfeasibleError']
+__all__ = ['InversionResult', 'invert_allocation', 'InfeasibleError', 'IterationRow', 'IterationResult',
+           'iterate_allocation']
 
 
 class InfeasibleError(ValueError):
@@ -103,3 +110,102 @@ def invert_allocation(chain: Chain, length_req_mm: float, angle_req_arcsec: floa
     fixed_ks = (k * np.sqrt(f[0]) * 1e3, k * np.sqrt(f[1]) / ARCSEC)
     return InversionResult(alloc, (float(pred[0]), float(pred[1])), (float(fixed_ks[0]), float(fixed_ks[1])),
                            use, binding)
+
+
+# -- the paper's Fig. 4 loop -----------------------------------------------------------------------
+@dataclass
+class IterationRow:
+    """
+    One pass of the loop: the allocation synthesised (``scale`` = cumulative factor on the adjusted
+    terms relative to the pre-allocation), its MC and linear ``k``-sigma figures (length [mm], angle
+    [arcsec]), the MC result over the target per output, the binding output and what was done.
+    """
+
+    iteration: int
+    scale: float
+    allocation: Allocation
+    mc_k_sigma: tuple[float, float]
+    linear_k_sigma: tuple[float, float]
+    ratio: tuple[float, float]
+    binding: str
+    action: str
+
+    def as_dict(self) -> dict:
+        return dict(iteration=self.iteration, scale=self.scale, mc_length_mm=self.mc_k_sigma[0],
+                    mc_angle_arcsec=self.mc_k_sigma[1], linear_length_mm=self.linear_k_sigma[0],
+                    linear_angle_arcsec=self.linear_k_sigma[1], length_over_target=self.ratio[0],
+                    angle_over_target=self.ratio[1], binding=self.binding, action=self.action)
+
+
+@dataclass
+class IterationResult:
+    """The loop's rows, the final allocation and whether the requirement holds within the margin."""
+
+    rows: list[IterationRow]
+    allocation: Allocation
+    converged: bool
+    target_k_sigma: tuple[float, float]
+    rule: str
+
+
+def iterate_allocation(chain: Chain, length_req_mm: float, angle_req_arcsec: float, confidence: float = 1.6,
+                       *, base: Allocation, rule: str = 'physical', sources: tuple[str, ...] = ('measurement',),
+                       links: tuple[str, ...] | None = ('B1-T1', 'B2-T2'), margin: float = 0.95,
+                       tol: float = 0.02, max_iter: int = 20, samples: int = 200_000,
+                       seed: int = 0) -> IterationResult:
+    """
+    Paper B Fig. 4: pre-allocation, synthesis, check, adjustment, repeated.
+
+    - **pre-allocation**: ``base`` (e.g. Table 5 on both B-T links);
+    - **synthesis**: the exact-chain Monte Carlo of ``samples`` draws under ``rule`` with the same
+      ``seed`` every pass (common random numbers: the check then moves smoothly with the
+      allocation, not with sampling noise), and the linear ``J Sigma J^T`` twin;
+    - **check**: target ``t_o = margin * req_o`` per output; ``q_o = MC_o / t_o``; the binding output
+      is the one with the largest ``q_o``.  Accepted when ``1 - tol <= max q_o <= 1``: the
+      requirement holds with the margin and the binding output uses at least ``1 - tol`` of it;
+    - **adjustment**: the 3-sigma values of ``sources`` on ``links`` are multiplied by
+      ``1 / q_binding`` (target over result of the binding output; the other output then stays
+      below its target).  The fixed terms do not scale, so one pass under-corrects by their share
+      and the loop converges geometrically.
+
+    :raises InfeasibleError: when the adjusted terms contribute nothing (scaling cannot help).
+    """
+    from .allocation import error_inputs, scale_sources
+    from .montecarlo import linear_budget, run_rule_montecarlo
+
+    if not 0 < margin <= 1 or not 0 < tol < 1 or max_iter < 1:
+        raise ValueError('need 0 < margin <= 1, 0 < tol < 1 and max_iter >= 1')
+    req = np.array([length_req_mm, angle_req_arcsec], dtype=float)
+    target = margin * req
+    g = chain.sensitivities()
+    moved = scale_sources(base, 2.0, sources, links)
+    if np.allclose((g * g) @ error_inputs(moved, rule).sigma_si ** 2,
+                   (g * g) @ error_inputs(base, rule).sigma_si ** 2, rtol=1e-12, atol=0.0):
+        raise InfeasibleError(f'the adjusted terms ({", ".join(sources)} on '
+                              f'{", ".join(links) if links else "all links"}) are zero in the pre-allocation')
+    rows: list[IterationRow] = []
+    scale = 1.0
+    converged = False
+    for it in range(max_iter + 1):
+        alloc = scale_sources(base, scale, sources, links,
+                              description=f'{base.description}; Fig. 4 loop pass {it}: {", ".join(sources)} '
+                                          f'x{scale:.6g}, rule {rule}')
+        mc = run_rule_montecarlo(chain, alloc, samples, rule=rule, confidence=confidence, seed=seed)
+        lin = linear_budget(chain, alloc, confidence, rule=rule)
+        res = np.array([mc.length_k_sigma_mm, mc.angle_k_sigma_arcsec])
+        q = res / target
+        b = int(np.argmax(q))
+        name = ('length', 'angle')[b]
+        if 1.0 - tol <= q[b] <= 1.0:
+            action, converged = 'accept: holds with the margin', True
+        elif it == max_iter:
+            action = 'stop: max iterations'
+        else:
+            action = f'scale {", ".join(sources)} x{1.0 / q[b]:.4f} ({name} binds)'
+        rows.append(IterationRow(it, scale, alloc, (float(res[0]), float(res[1])),
+                                 (lin.length_k_sigma_mm, lin.angle_k_sigma_arcsec), (float(q[0]), float(q[1])),
+                                 name, action))
+        if converged or it == max_iter:
+            break
+        scale /= q[b]
+    return IterationResult(rows, rows[-1].allocation, converged, (float(target[0]), float(target[1])), rule)

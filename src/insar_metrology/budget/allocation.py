@@ -17,9 +17,12 @@ them::
 Link keys: ``s_b1, b1_t1, t1_a1p, a1p_a1, s_b2, b2_t2, t2_a2p, a2p_a2`` (the paper's links (1), (2),
 (3), (3+), (4), (5), (6), (6+)).  Translations are in the link's parent axes, angles are rotations of
 the link's child frame in its own axes (:mod:`.geometry`).  Every source is an independent,
-zero-mean normal error: ``calibration`` (ground calibration residual, systematic: one draw per Monte
-Carlo sample, fixed over an epoch) and ``measurement``, ``thermal`` (force/thermal deformation),
-``drift`` (long-term drift), random.  A missing link or source is zero.
+zero-mean normal error: ``calibration`` (ground calibration residual, systematic) and
+``measurement``, ``thermal`` (force/thermal deformation), ``drift`` (long-term drift), random.  A
+missing link or source is zero.  How the values become Monte Carlo inputs is the *rule*
+(:func:`error_inputs`): ``physical`` (sigma = value / 3, sources root-sum-square, calibration drawn
+per sample) or ``paper`` (section 5 as written: the random terms summed and used as sigma,
+calibration one offset per run).
 """
 
 from __future__ import annotations
@@ -36,7 +39,9 @@ from .sensitivity import ARCSEC, UM
 
 __all__ = ['SOURCES', 'LINK_KEYS', 'Sigma3', 'Sigma3Position', 'SourcesFull', 'SourcesPosition',
            'LinksAllocation', 'Allocation', 'load_allocation', 'sigma_by_source', 'sigma_total',
-           'allocation_from_sigma', 'dump_allocation', 'paper_b_allocation', 'ConfigError']
+           'allocation_from_sigma', 'dump_allocation', 'paper_b_allocation', 'ConfigError',
+           'RULES', 'DEFAULT_RULE', 'RANDOM_SOURCES', 'SYSTEMATIC_SOURCES', 'ErrorInputs', 'error_inputs',
+           'scale_sources']
 
 SOURCES = ('calibration', 'measurement', 'thermal', 'drift')
 #: YAML key of each link, in geometry.LINKS order
@@ -125,6 +130,78 @@ def sigma_total(alloc: Allocation) -> np.ndarray:
     """
     by = sigma_by_source(alloc)
     return np.sqrt(sum(v * v for v in by.values()))
+
+
+# -- how an allocation becomes Monte Carlo inputs: the one home of the rule ------------------------
+#: ``physical``: every source an independent normal with sigma = (3-sigma value) / 3, drawn per sample
+#: (today's behaviour).  ``paper``: paper B section 5 as written, "代入表5中分配的随机误差项之和作为对应
+#: 坐标系间的误差输入" (the sum of the random error terms allocated in Table 5 is the error input
+#: between the frames) and "利用 Matlab 提供的 random() 函数,产生服从标准正态分布的随机数序列以代表随机
+#: 误差" (standard-normal numbers represent the random error): per DOF the per-sample sigma is the
+#: *sum* measurement + thermal + drift of the Table-5 values, used as printed (a standard normal times
+#: the input); the calibration residual, "系统误差主要考虑地面标定残差" (the systematic error is mainly
+#: the ground-calibration residual), is one offset per run, the same for every sample (it shifts
+#: the mean, not the std the paper reports).
+RULES = ('physical', 'paper')
+DEFAULT_RULE = 'physical'
+RANDOM_SOURCES = ('measurement', 'thermal', 'drift')
+SYSTEMATIC_SOURCES = ('calibration',)
+
+
+@dataclass(frozen=True)
+class ErrorInputs:
+    """
+    What the Monte Carlo draws, per DOF, SI (m, rad), geometry.DOFS order:
+
+    - ``sigma_si`` (42,): 1-sigma of the per-sample draw (a standard normal times this);
+    - ``systematic_si`` (42,): 1-sigma of the one offset drawn per run and added to every sample
+      (zeros under ``physical``, where calibration is drawn per sample);
+    - ``variance_parts``: per source (42,), an additive split of ``sigma_si**2`` (squares under
+      ``physical``; ``a_s * sum_s a_s`` under ``paper``, whose sources add linearly);
+    - ``systematic_parts``: per source (42,), the same for ``systematic_si**2``.
+    """
+
+    rule: str
+    sigma_si: np.ndarray
+    systematic_si: np.ndarray
+    variance_parts: dict
+    systematic_parts: dict
+
+
+def error_inputs(alloc: Allocation, rule: str = DEFAULT_RULE) -> ErrorInputs:
+    """The per-DOF inputs of ``alloc`` under ``rule`` (:data:`RULES`, module comment above)."""
+    by = sigma_by_source(alloc)                       # (3-sigma value) / 3, SI
+    zero = np.zeros(N_DOF)
+    if rule == 'physical':
+        parts = {s: by[s] * by[s] for s in SOURCES}
+        return ErrorInputs(rule, np.sqrt(sum(parts.values())), zero.copy(), parts,
+                           {s: zero.copy() for s in SOURCES})
+    if rule == 'paper':
+        face = {s: 3.0 * by[s] for s in SOURCES}      # the Table-5 figures as printed, SI
+        total = sum(face[s] for s in RANDOM_SOURCES)
+        parts = {s: (face[s] * total if s in RANDOM_SOURCES else zero.copy()) for s in SOURCES}
+        sys_total = sum(face[s] for s in SYSTEMATIC_SOURCES)
+        sys_parts = {s: (face[s] * sys_total if s in SYSTEMATIC_SOURCES else zero.copy()) for s in SOURCES}
+        return ErrorInputs(rule, total, sys_total, parts, sys_parts)
+    raise ValueError(f'unknown rule {rule!r} (--rule: one of {", ".join(RULES)})')
+
+
+def scale_sources(alloc: Allocation, factor: float | np.ndarray, sources: tuple[str, ...] = ('measurement',),
+                  links: tuple[str, ...] | None = None, description: str | None = None) -> Allocation:
+    """
+    ``alloc`` with the 3-sigma values of ``sources`` on ``links`` (geometry.LINKS names; default all)
+    multiplied by ``factor`` (a scalar or a (42,) array); everything else unchanged.
+    """
+    unknown = set(sources) - set(SOURCES)
+    if unknown:
+        raise ValueError(f'unknown sources {sorted(unknown)} (allowed: {", ".join(SOURCES)})')
+    if links is not None and set(links) - set(LINKS):
+        raise ValueError(f'unknown links {sorted(set(links) - set(LINKS))} (allowed: {", ".join(LINKS)})')
+    units = np.array([ARCSEC if d.kind == 'angle' else UM for d in DOFS])
+    use = np.array([links is None or d.link in links for d in DOFS])
+    f = np.where(use, np.broadcast_to(np.asarray(factor, dtype=float), (N_DOF,)), 1.0)
+    sigma3 = {s: 3.0 * v / units * (f if s in sources else 1.0) for s, v in sigma_by_source(alloc).items()}
+    return allocation_from_sigma(sigma3, alloc.description if description is None else description)
 
 
 def allocation_from_sigma(sigma3_by_source: dict[str, np.ndarray], description: str = '') -> Allocation:

@@ -8,15 +8,26 @@ Per side, with level ``k`` = 0 (S-B), 1 (B-T), 2 (T-A'), 3 (A'-A), ``R_k`` the n
     w_3 = t_3                      (A in A' axes)
     w_k = t_k + R_k w_{k+1}        (A in the parent-of-k axes);  T_OA = T_OS + R_OS w_0 (O axes)
 
-With errors ``dt_k`` (parent axes, [m]) and ``theta_k`` (child axes, [rad]), the perturbed link is
-``R_k' = R_k E_k^T``, ``E_k = dcm_from_rotvec(theta_k)`` (:mod:`insar_metrology.core.frames`), and
-the *error* of ``w`` obeys, exactly::
+With errors ``dt_k`` [m] and ``theta_k`` [rad] in the axes that the link's configuration names
+(:class:`~.geometry.LinkPose` ``translation_error_axes``, ``rotation_error_axes``), the perturbed
+link is ``t_k' = t_k + P_k dt_k`` (``P_k = I`` for 'parent', ``R_k`` for 'child': nominal child
+axes) and, with ``E_k = dcm_from_rotvec(theta_k)`` (:mod:`insar_metrology.core.frames`),
+
+- 'child':  ``R_k' = R_k E_k^T``  (the default);
+- 'parent': ``R_k' = E_k^T R_k``;
+- 'euler':  ``R_k' = M0 X M1 Y M2 Z`` with ``R_k = M0 M1 M2`` (:meth:`~.geometry.LinkPose.euler_factors`)
+  and ``X, Y, Z`` the active rotations by ``theta_k`` x, y, z about e_x, e_y, e_z, i.e. the install
+  angles perturbed.
+
+The *error* of ``w`` then obeys, exactly, with ``v = w_{k+1} + dw_{k+1}`` and
+``D(theta) = E^T - I`` (``D(theta) u = s theta x u + c theta x (theta x u)``, Rodrigues,
+``s = sin t / t``, ``c = (1 - cos t) / t^2``, ``t = |theta|``)::
 
     dw_3 = dt_3
-    dw_k = dt_k + R_k [ D_k (w_{k+1} + dw_{k+1}) + dw_{k+1} ],   D_k = E_k^T - I
-         = dt_k + R_k [ s theta_k x v + c theta_k x (theta_k x v) + dw_{k+1} ],  v = w_{k+1} + dw_{k+1}
-
-(Rodrigues, ``s = sin t / t``, ``c = (1 - cos t) / t^2``, ``t = |theta_k|``).  Working with the
+    'child':  dw_k = P_k dt_k + R_k [ D(theta_k) v + dw_{k+1} ]
+    'parent': dw_k = P_k dt_k + D(theta_k) (R_k v) + R_k dw_{k+1}
+    'euler':  the same step through the three factors, each elementary rotation in error form.
+  Working with the
 errors instead of differencing two 60 m chains keeps full relative precision on micrometre errors,
 which is what lets the vectorised and per-sample implementations agree to 1e-12.
 
@@ -51,6 +62,10 @@ class _Side:
     t: tuple[np.ndarray, ...]         # child origin in parent axes [m], levels 0..3, (3,)
     w: tuple[np.ndarray, ...]         # A in the parent-of-level-k axes [m], levels 0..3, (3,)
     dcm_o_from_parent: tuple[np.ndarray, ...]   # levels 0..3, (3, 3)
+    t_axes: tuple[str, ...]           # translation_error_axes, levels 0..2 (level 3: parent)
+    r_axes: tuple[str, ...]           # rotation_error_axes, levels 0..2
+    M: tuple[tuple[np.ndarray, ...], ...]        # euler factors (M0, M1, M2), levels 0..2
+    Mw: tuple[tuple[np.ndarray, np.ndarray], ...]  # (M2 w_{k+1}, M1 M2 w_{k+1}), levels 0..2
 
 
 def _side(cfg: SideConfig, dcm_o_from_s: np.ndarray) -> _Side:
@@ -64,7 +79,16 @@ def _side(cfg: SideConfig, dcm_o_from_s: np.ndarray) -> _Side:
     c = [dcm_o_from_s]
     for k in range(3):
         c.append(c[-1] @ R[k])
-    return _Side(R, t, tuple(w), tuple(c))
+    M = tuple(p.euler_factors() for p in links)
+    Mw = tuple((M[k][2] @ w[k + 1], M[k][1] @ M[k][2] @ w[k + 1]) for k in range(3))
+    return _Side(R, t, tuple(w), tuple(c), tuple(p.translation_error_axes for p in links),
+                 tuple(p.rotation_error_axes for p in links), M, Mw)
+
+
+def _euler_axes(M: tuple[np.ndarray, ...]) -> np.ndarray:
+    """(3, 3): columns are the parent-axes rotation axes of the three install angles (x, y', z'')."""
+    m0, m1, m2 = M
+    return np.column_stack([m0[:, 0], (m0 @ m1)[:, 1], (m0 @ m1 @ m2)[:, 2]])
 
 
 class Chain:
@@ -112,13 +136,22 @@ class Chain:
             sign = 1.0 if i == 1 else -1.0
             base = _SIDE_SLICES[i].start
             for k, (ts, rs) in enumerate(_LEVEL_SLICES):
-                # translation error of level k, parent axes: d T_OA = dcm_o_from_parent dt
-                jac[:, base + ts.start: base + ts.stop] = sign * sd.dcm_o_from_parent[k]
-                if rs is not None:
-                    # rotation error of the child of level k, child axes:
+                # translation error of level k: d T_OA = dcm_o_from_parent dt (parent axes) or
+                # dcm_o_from_child dt (child axes)
+                child_t = k < 3 and sd.t_axes[k] == 'child'
+                jac[:, base + ts.start: base + ts.stop] = sign * sd.dcm_o_from_parent[k + 1 if child_t else k]
+                if rs is None:
+                    continue
+                if sd.r_axes[k] == 'child':
                     # d T_OA = dcm_o_from_child (theta x w_{k+1}) = -dcm_o_from_child [w_{k+1} x] theta
-                    jac[:, base + rs.start: base + rs.stop] = (
-                        -sign * sd.dcm_o_from_parent[k + 1] @ skew(sd.w[k + 1]))
+                    block = -sd.dcm_o_from_parent[k + 1] @ skew(sd.w[k + 1])
+                else:
+                    # parent axes: d T_OA = dcm_o_from_parent (omega x R_k w_{k+1}), omega = theta
+                    # ('parent') or the install-angle axes times theta ('euler')
+                    block = -sd.dcm_o_from_parent[k] @ skew(sd.R[k] @ sd.w[k + 1])
+                    if sd.r_axes[k] == 'euler':
+                        block = block @ _euler_axes(sd.M[k])
+                jac[:, base + rs.start: base + rs.stop] = sign * block
         return jac
 
     def sensitivities(self) -> np.ndarray:
@@ -149,22 +182,32 @@ class Chain:
         dw = e[18:21].copy()                                  # dw_3 = dt_3, A' axes
         for k in (2, 1, 0):
             ts, rs = _LEVEL_SLICES[k]
-            th = e[rs]                                        # (3, n), child axes
-            v = dw + sd.w[k + 1][:, None]                     # w_{k+1} + dw_{k+1}
-            s, c = _rodrigues_coefficients(th)
-            # u = theta x v; r = theta x u
-            u0 = th[1] * v[2] - th[2] * v[1]
-            u1 = th[2] * v[0] - th[0] * v[2]
-            u2 = th[0] * v[1] - th[1] * v[0]
-            r0 = th[1] * u2 - th[2] * u1
-            r1 = th[2] * u0 - th[0] * u2
-            r2 = th[0] * u1 - th[1] * u0
-            inner = np.empty_like(v)
-            inner[0] = s * u0 + c * r0 + dw[0]
-            inner[1] = s * u1 + c * r1 + dw[1]
-            inner[2] = s * u2 + c * r2 + dw[2]
-            dw = sd.R[k] @ inner
-            dw += e[ts]
+            th = e[rs]                                        # (3, n), axes per sd.r_axes[k]
+            mode = sd.r_axes[k]
+            child_t = sd.t_axes[k] == 'child'                 # then R_k dt_k: folded into R_k (...)
+            if mode == 'child':
+                v = dw + sd.w[k + 1][:, None]                 # w_{k+1} + dw_{k+1}
+                inner = _rot_minus_identity(th, v)
+                inner += dw
+                if child_t:
+                    inner += e[ts]
+                dw = sd.R[k] @ inner
+            elif mode == 'parent':
+                u = sd.R[k] @ (dw + sd.w[k + 1][:, None])     # R_k v, parent axes
+                dw = _rot_minus_identity(th, u) + sd.R[k] @ (dw + e[ts] if child_t else dw)
+            else:                                             # 'euler': through M2 Z, M1 Y, M0 X
+                m0, m1, m2 = sd.M[k]
+                zero = np.zeros_like(th[0])
+                v = dw + sd.w[k + 1][:, None]
+                d = m2 @ (_rot_minus_identity(np.stack([zero, zero, th[2]]), v) + dw)
+                p = d + sd.Mw[k][0][:, None]                  # M2 Z v
+                d = m1 @ (_rot_minus_identity(np.stack([zero, th[1], zero]), p) + d)
+                q = d + sd.Mw[k][1][:, None]                  # M1 Y M2 Z v
+                dw = m0 @ (_rot_minus_identity(np.stack([th[0], zero, zero]), q) + d)
+                if child_t:
+                    dw += sd.R[k] @ e[ts]
+            if not child_t:
+                dw += e[ts]
         return dw
 
     def output_errors(self, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -188,6 +231,22 @@ class Chain:
         dx[idx, N_DOF + idx] = -h
         dl, dj = self.output_errors(dx)
         return np.vstack([(dl[:N_DOF] - dl[N_DOF:]) / (2 * h), (dj[:N_DOF] - dj[N_DOF:]) / (2 * h)])
+
+
+def _rot_minus_identity(th: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``D(theta) v = (E^T - I) v = s theta x v + c theta x (theta x v)``, columns of (3, n), exactly."""
+    s, c = _rodrigues_coefficients(th)
+    u0 = th[1] * v[2] - th[2] * v[1]
+    u1 = th[2] * v[0] - th[0] * v[2]
+    u2 = th[0] * v[1] - th[1] * v[0]
+    r0 = th[1] * u2 - th[2] * u1
+    r1 = th[2] * u0 - th[0] * u2
+    r2 = th[0] * u1 - th[1] * u0
+    out = np.empty_like(v)
+    out[0] = s * u0 + c * r0
+    out[1] = s * u1 + c * r1
+    out[2] = s * u2 + c * r2
+    return out
 
 
 def _rodrigues_coefficients(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -256,12 +315,36 @@ def baseline_error_loop(chain: Chain, dx: np.ndarray) -> np.ndarray:
                     t = math.sqrt(t2)
                     s = math.sin(t) / t
                     c = 2.0 * math.sin(0.5 * t) ** 2 / t2
+                dt = sd.R[k] @ es[ts] if sd.t_axes[k] == 'child' else es[ts]
+                mode = sd.r_axes[k]
+                if mode == 'euler':       # the three factors as matrices, perturbed one by one
+                    m0, m1, m2 = sd.M[k]
+                    dm = [_d_matrix(np.array([th[0], 0.0, 0.0])), _d_matrix(np.array([0.0, th[1], 0.0])),
+                          _d_matrix(np.array([0.0, 0.0, th[2]]))]
+                    v = sd.w[k + 1] + dw
+                    d = m2 @ (dm[2] @ v + dw)
+                    d = m1 @ (dm[1] @ (sd.Mw[k][0] + d) + d)
+                    dw = dt + m0 @ (dm[0] @ (sd.Mw[k][1] + d) + d)
+                    continue
                 K = skew(th)
                 D = s * K + c * (K @ K)
-                dw = es[ts] + sd.R[k] @ (D @ (sd.w[k + 1] + dw) + dw)
+                if mode == 'child':
+                    dw = dt + sd.R[k] @ (D @ (sd.w[k + 1] + dw) + dw)
+                else:
+                    dw = dt + D @ (sd.R[k] @ (sd.w[k + 1] + dw)) + sd.R[k] @ dw
             dw_side.append(dw)
         out[:, j] = chain.dcm_o_from_s @ (dw_side[0] - dw_side[1])
     return out
+
+
+def _d_matrix(th: np.ndarray) -> np.ndarray:
+    """``D(theta) = E^T - I = s [theta x] + c [theta x]^2`` as a (3, 3) matrix (the loop oracle's form)."""
+    t2 = float(th @ th)
+    if t2 == 0.0:
+        return np.zeros((3, 3))
+    t = math.sqrt(t2)
+    K = skew(th)
+    return math.sin(t) / t * K + 2.0 * math.sin(0.5 * t) ** 2 / t2 * (K @ K)
 
 
 def output_errors_loop(chain: Chain, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -285,12 +368,22 @@ def exact_outputs_naive(config: DualSideConfig, dx: np.ndarray) -> tuple[float, 
     def side(cfg: SideConfig, e: np.ndarray) -> np.ndarray:
         poses = (cfg.s_b, cfg.b_t, cfg.t_ap)
         R = []
+        t = []
         for k, p in enumerate(poses):
             yaw = dcm_from_rotvec(np.array([0.0, 0.0, math.radians(p.reference_yaw_deg)]))
             install = dcm_from_angles_xyz(np.asarray(p.angles_xyz_deg) * _DEG)
-            dcm_c_p = dcm_from_rotvec(e[6 * k + 3: 6 * k + 6]) @ install @ yaw
+            th = e[6 * k + 3: 6 * k + 6]
+            if p.rotation_error_axes == 'child':
+                dcm_c_p = dcm_from_rotvec(th) @ install @ yaw
+            elif p.rotation_error_axes == 'parent':
+                dcm_c_p = install @ yaw @ dcm_from_rotvec(th)
+            else:                                              # 'euler': the install angles perturbed
+                dcm_c_p = dcm_from_angles_xyz(np.asarray(p.angles_xyz_deg) * _DEG + th) @ yaw
             R.append(dcm_c_p.T)
-        t = [np.asarray(p.translation_m) + e[6 * k: 6 * k + 3] for k, p in enumerate(poses)]
+            dt = e[6 * k: 6 * k + 3]
+            if p.translation_error_axes == 'child':           # nominal child axes
+                dt = (install @ yaw).T @ dt
+            t.append(np.asarray(p.translation_m) + dt)
         t_apa = np.asarray(cfg.ap_a.translation_m) + e[18:21]
         R_os = (dcm_from_angles_xyz(np.asarray(config.s_in_o.angles_xyz_deg) * _DEG) @ dcm_from_rotvec(
             np.array([0.0, 0.0, math.radians(config.s_in_o.reference_yaw_deg)]))).T

@@ -7,6 +7,7 @@ Command-line front end of the paper-B budget: ``insar-metrology budget ...`` and
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -81,39 +82,99 @@ def _cmd_sensitivity(args) -> int:
 
 # -- sweep -----------------------------------------------------------------------------------------
 def _cmd_sweep(args) -> int:
-    from .sweep import sweep_install_angle
+    from . import sweep as sw
 
     try:
         chain = _load_chain(args.config)
+        alloc = _load_alloc(args.allocation) if args.synthesise else None
     except ConfigError as e:
         return _err(str(e))
+    d = sw.DEFAULT_READING
     try:
-        res = sweep_install_angle(chain.config, args.axis, args.start, args.stop, args.step, hold=args.hold)
+        # --axis keeps its per-side curves of both sides unless --sides says otherwise
+        sides = args.sides or ('both' if args.axis else d.sides)
+        reading = sw.Reading(args.quantity or d.quantity, args.hold or d.hold, sides)
+        bounds = sw.parse_bounds(args.bounds_deg)
+        if args.confidence <= 0:
+            raise ValueError(f'--confidence must be > 0, got {args.confidence}')
+        if args.readings:
+            table = sw.evaluate_readings(chain.config, args.step, start_deg=args.start, stop_deg=args.stop)
+            if args.json:
+                print(json.dumps([dict(reading=dataclasses.asdict(r), score=sc, features=[x.as_dict() for x in rows])
+                                  for r, rows, sc in table], indent=1))
+            else:
+                print(sw.format_readings(table))
+            return 0
+        if args.axis:
+            return _sweep_one_axis(args, chain, reading, sw)
+        sweeps = {a: sw.sweep_install_angle(chain.config, a, args.start, args.stop, args.step, reading.hold,
+                                            sw.SIDES[reading.sides]) for a in 'xyz'}
+        feats = sw.sweep_features(chain.config, reading, args.start, args.stop, args.step,
+                                  sweeps={(a, reading.hold, reading.sides): r for a, r in sweeps.items()})
+        rows = sw.compare_with_paper(feats)
+        score = sw.score_rows(rows)
+        # the synthesis sets the install angles of both devices (identical systems, Tables 3-4 have
+        # both at 1 deg) unless --sides names one
+        syn = (sw.synthesise_install_angles(chain.config, alloc, bounds, reading.hold, sw.SIDES[args.sides or 'both'],
+                                            args.confidence, axis_step_deg=args.step, grid_step_deg=args.grid_step)
+               if args.synthesise else None)
     except ValueError as e:
         return _err(str(e))
+    plot = args.plot or 'budget_sweep_features.png'
+    from .plots import plot_sweep_features
+
+    plot_sweep_features(sweeps, reading.quantity, plot, reading.label)
+    if args.json:
+        out = dict(reading=dataclasses.asdict(reading), plot=str(plot), score=score,
+                   features=[r.as_dict() for r in rows],
+                   curve_features={f'{o} {a}': f.as_dict() for (o, a), f in feats.items()})
+        if syn is not None:
+            out['synthesis'] = syn.summary()
+        print(json.dumps(out, indent=1))
+        return 0
+    print(f'install-angle sweeps about x, y, z from {args.start} to {args.stop} deg step {args.step}; '
+          f'plot: {plot}')
+    print(sw.format_features(reading, rows, score))
+    if syn is not None:
+        print()
+        print(sw.format_synthesis(syn))
+    return 0
+
+
+def _sweep_one_axis(args, chain, reading, sw) -> int:
+    res = sw.sweep_install_angle(chain.config, args.axis, args.start, args.stop, args.step, hold=reading.hold,
+                                 sides=sw.SIDES[reading.sides])
     ext = res.extrema()
     plot = args.plot or f'budget_sweep_{args.axis}.png'
     from .plots import plot_sweep
 
     plot_sweep(res, plot)
+    f = {o: sw.curve_features(res.angles_deg, res.quantity_per_deg(reading.quantity, o)) for o in ('length', 'angle')}
     if args.json:
-        print(json.dumps(dict(axis=res.axis, hold=res.hold, plot=str(plot), extrema=ext,
+        print(json.dumps(dict(axis=res.axis, hold=res.hold, sides=list(res.sides), plot=str(plot), extrema=ext,
+                              reading=dataclasses.asdict(reading),
+                              features={o: v.as_dict() for o, v in f.items()},
                               angles_deg=res.angles_deg.tolist(),
                               curves={k: v.tolist() for k, v in res.curves.items()}), indent=1))
         return 0
     print(f'install-angle sweep about {args.axis} from {args.start} to {args.stop} deg step {args.step} '
-          f'(hold={args.hold}); plot: {plot}')
+          f'(hold={res.hold}, sides={reading.sides}); plot: {plot}')
     print(f'  {"curve":<20}{"min |s|":>12}{"at [deg]":>10}{"max |s|":>12}{"at [deg]":>10}')
     for name, e in ext.items():
         print(f'  {name:<20}{e["min"]:>12.5g}{e["min_at_deg"]:>10.2f}{e["max"]:>12.5g}{e["max_at_deg"]:>10.2f}')
     print('  units: length curves um/arcsec, angle curves arcsec/arcsec')
+    for o, v in f.items():
+        unit = 'um/deg' if o == 'length' else 'arcsec/deg'
+        pk, vl = v.peak_near_zero, v.valley_near_zero
+        print(f'  {reading.quantity} {o} [{unit}]: max {v.max_value:.4g} at {v.max_at_deg:.2f}, min {v.min_value:.4g} '
+              f'at {v.min_at_deg:.2f}; local max nearest 0: {"none" if pk is None else f"{pk.at_deg:.2f}"}, '
+              f'local min nearest 0: {"none" if vl is None else f"{vl.at_deg:.2f}"} deg')
     return 0
 
 
 # -- montecarlo / covariance -----------------------------------------------------------------------
 def _cmd_montecarlo(args) -> int:
-    from .allocation import sigma_total
-    from .montecarlo import linear_budget, run_montecarlo
+    from .montecarlo import linear_budget, repeat_montecarlo, run_rule_montecarlo
 
     try:
         chain = _load_chain(args.config)
@@ -122,6 +183,8 @@ def _cmd_montecarlo(args) -> int:
         return _err(str(e))
     if args.samples < 2:
         return _err('--samples must be >= 2')
+    if args.repeat is not None and args.repeat < 2:
+        return _err('--repeat must be >= 2')
 
     step = max(args.samples // 10, 1)
 
@@ -130,13 +193,17 @@ def _cmd_montecarlo(args) -> int:
             print(f'\r  {done}/{total} samples', end='', file=sys.stderr, flush=True)
 
     keep = min(args.samples, 1_000_000) if args.plot else 0
-    res = run_montecarlo(chain, sigma_total(alloc), args.samples, confidence=args.confidence, seed=args.seed,
-                         chunk=args.chunk, keep=keep, progress=progress)
+    res = run_rule_montecarlo(chain, alloc, args.samples, rule=args.rule, confidence=args.confidence,
+                              seed=args.seed, chunk=args.chunk, keep=keep, progress=progress)
     if not args.json and args.samples >= 5 * args.chunk:
         print(file=sys.stderr)
-    lin = linear_budget(chain, alloc, args.confidence)
+    lin = linear_budget(chain, alloc, args.confidence, rule=args.rule)
     se_l, se_j = res.std_standard_error()
-    out = res.summary()
+    out = dict(rule=args.rule, **res.summary())
+    if args.repeat is not None:
+        out['repeat'] = repeat_montecarlo(chain, alloc, args.repeat_samples, args.repeat, rule=args.rule,
+                                          confidence=args.confidence, seed0=args.seed,
+                                          chunk=args.chunk).summary()
     out.update(linear_length_k_sigma_mm=lin.length_k_sigma_mm, linear_angle_k_sigma_arcsec=lin.angle_k_sigma_arcsec,
                length_k_sigma_se_mm=args.confidence * se_l * 1e3,
                angle_k_sigma_se_arcsec=args.confidence * se_j / ARCSEC,
@@ -151,11 +218,24 @@ def _cmd_montecarlo(args) -> int:
         print(json.dumps(out, indent=1))
         return 0
     k = args.confidence
-    print(f'Monte Carlo: {res.samples} samples, seed {res.seed}, {res.wall_s:.3f} s; allocation: {alloc.description}')
+    print(f'Monte Carlo, rule {args.rule}: {res.samples} samples, seed {res.seed}, {res.wall_s:.3f} s; '
+          f'allocation: {alloc.description}')
     print(f'  baseline length error: {res.length_k_sigma_mm:.4f} mm ({k} sigma) '
           f'+- {out["length_k_sigma_se_mm"]:.4f} (std. error); linear {lin.length_k_sigma_mm:.4f} mm')
     print(f'  baseline angle error : {res.angle_k_sigma_arcsec:.4f} arcsec ({k} sigma) '
           f'+- {out["angle_k_sigma_se_arcsec"]:.4f}; linear {lin.angle_k_sigma_arcsec:.4f} arcsec')
+    if args.repeat is not None:
+        r = out['repeat']
+        print(f'  {r["repeats"]} runs of {r["samples"]} samples (seeds {r["seeds"][0]}..{r["seeds"][1]}): '
+              f'length {r["length_k_sigma_mm"]["mean"]:.4f} +- {r["length_k_sigma_mm"]["std"]:.4f} mm '
+              f'[{r["length_k_sigma_mm"]["min"]:.4f}, {r["length_k_sigma_mm"]["max"]:.4f}], '
+              f'angle {r["angle_k_sigma_arcsec"]["mean"]:.4f} +- {r["angle_k_sigma_arcsec"]["std"]:.4f} arcsec '
+              f'[{r["angle_k_sigma_arcsec"]["min"]:.4f}, {r["angle_k_sigma_arcsec"]["max"]:.4f}] (mean +- std)')
+    if lin.systematic_cov[0, 0] > 0:
+        s = lin.summary()
+        print(f'  systematic (one offset per run, not in the std): {s["systematic_length_k_sigma_mm"]:.4f} mm, '
+              f'{s["systematic_angle_k_sigma_arcsec"]:.4f} arcsec ({k} sigma of the offset); this run\'s mean '
+              f'{res.mean_length_m * 1e3:+.4f} mm, {res.mean_angle_rad / ARCSEC:+.4f} arcsec')
     if args.plot:
         print(f'  histograms: {args.plot}')
     return 0
@@ -169,16 +249,19 @@ def _cmd_covariance(args) -> int:
         alloc = _load_alloc(args.allocation)
     except ConfigError as e:
         return _err(str(e))
-    lin = linear_budget(chain, alloc, args.confidence)
+    lin = linear_budget(chain, alloc, args.confidence, rule=args.rule)
     s = lin.summary()
     if args.json:
         print(json.dumps(s, indent=1))
         return 0
     k = args.confidence
-    print(f'linear budget J Sigma J^T ({alloc.description})')
+    print(f'linear budget J Sigma J^T, rule {args.rule} ({alloc.description})')
     print(f'  baseline length error: {s["length_k_sigma_mm"]:.4f} mm ({k} sigma)')
     print(f'  baseline angle error : {s["angle_k_sigma_arcsec"]:.4f} arcsec ({k} sigma)')
     print(f'  correlation(dL, dJ) = {s["correlation"]:.3f}')
+    if lin.systematic_cov[0, 0] > 0:
+        print(f'  systematic offset (not in the std): {s["systematic_length_k_sigma_mm"]:.4f} mm, '
+              f'{s["systematic_angle_k_sigma_arcsec"]:.4f} arcsec ({k} sigma)')
     for title, group in (('source', s['by_source']), ('link', s['by_link'])):
         print(f'  by {title}: {"length [mm]":>14}{"share":>8}{"angle [arcsec]":>16}{"share":>8}')
         for name, c in group.items():
@@ -192,6 +275,11 @@ def _cmd_allocate(args) -> int:
     from .allocate import InfeasibleError, invert_allocation
     from .allocation import dump_allocation, load_allocation, sigma_total
     from .montecarlo import run_montecarlo
+
+    if args.iterate:
+        return _cmd_allocate_iterate(args)
+    if args.rule != 'physical':
+        return _err('--rule applies to --iterate only (the inversion is the physical rule)')
 
     try:
         chain = _load_chain(args.config)
@@ -228,6 +316,129 @@ def _cmd_allocate(args) -> int:
     return 0 if ok else 1
 
 
+def _cmd_allocate_iterate(args) -> int:
+    from .allocate import InfeasibleError, iterate_allocation
+    from .allocation import dump_allocation, load_allocation
+    from .montecarlo import run_rule_montecarlo
+
+    try:
+        chain = _load_chain(args.config)
+        if args.base == 'none':
+            return _err('--iterate needs a pre-allocation: --base FILE or the default Table 5')
+        base = _load_alloc(args.base)
+    except ConfigError as e:
+        return _err(str(e))
+    links = tuple(s.strip() for s in args.links.split(',')) if args.links else None
+    sources = tuple(s.strip() for s in args.adjust.split(',') if s.strip())
+    if args.verify_samples < 2:
+        return _err('--verify-samples must be >= 2')
+    try:
+        it = iterate_allocation(chain, args.length_req_mm, args.angle_req_arcsec, args.confidence, base=base,
+                                rule=args.rule, sources=sources, links=links, margin=args.margin, tol=args.tol,
+                                max_iter=args.max_iter, samples=args.verify_samples, seed=args.seed)
+    except (InfeasibleError, ValueError) as e:
+        return _err(str(e))
+    last = it.rows[-1]
+    header = (f'Written by `insar-metrology budget allocate --iterate` (paper B Fig. 4 loop), rule {it.rule}.\n'
+              f'{len(it.rows)} passes; final MC ({args.verify_samples} samples, seed {args.seed}): '
+              f'{last.mc_k_sigma[0]:.4f} mm, {last.mc_k_sigma[1]:.4f} arcsec at {args.confidence} sigma; '
+              f'target {it.target_k_sigma[0]:.4f} mm / {it.target_k_sigma[1]:.4f} arcsec '
+              f'(margin {args.margin}).\n3-sigma values, units in the key names.')
+    dump_allocation(it.allocation, args.out, header)
+    back = load_allocation(args.out)        # verify what was written, not what is in memory
+    res = run_rule_montecarlo(chain, back, args.verify_samples, rule=it.rule, confidence=args.confidence,
+                              seed=args.seed)
+    ok = res.length_k_sigma_mm <= args.length_req_mm and res.angle_k_sigma_arcsec <= args.angle_req_arcsec
+    from .allocation import sigma_by_source
+    from .geometry import DOFS
+    from .sensitivity import UM
+
+    def meas(alloc):                         # the adjusted terms of the first adjusted link, display units
+        by = sigma_by_source(alloc)
+        first = links[0] if links else DOFS[0].link
+        return {d.parameter: 3.0 * sum(by[s][d.index] for s in sources) / (ARCSEC if d.kind == 'angle' else UM)
+                for d in DOFS if d.link == first}
+
+    out = dict(rule=it.rule, converged=it.converged, target_length_mm=it.target_k_sigma[0],
+               target_angle_arcsec=it.target_k_sigma[1], margin=args.margin, tol=args.tol,
+               adjusted_sources=list(sources), adjusted_links=list(links) if links else 'all',
+               iterations=[dict(r.as_dict(), adjusted_3sigma=meas(r.allocation)) for r in it.rows],
+               allocation=str(args.out), verify=res.summary(), meets_requirement=ok)
+    if args.json:
+        print(json.dumps(out, indent=1))
+    else:
+        first = links[0] if links else 'first link'
+        print(f'Fig. 4 loop, rule {it.rule}: requirement {args.length_req_mm} mm / {args.angle_req_arcsec} arcsec '
+              f'at {args.confidence} sigma, target x{args.margin} = {it.target_k_sigma[0]:.4f} mm / '
+              f'{it.target_k_sigma[1]:.4f} arcsec, accept when the binding output is within {args.tol:.1%} below; '
+              f'MC {args.verify_samples} samples, seed {args.seed} every pass')
+        print(f'  adjusted: {", ".join(sources)} on {", ".join(links) if links else "all links"}; '
+              f'3-sigma shown for {first} (X Y Z um, Jx Jy Jz arcsec)')
+        print(f'  {"it":>2} {"scale":>8} {"X":>7} {"Y":>7} {"Z":>7} {"Jx":>6} {"Jy":>6} {"Jz":>6}'
+              f' {"MC L mm":>8} {"MC J as":>8} {"lin L":>8} {"lin J":>8} {"L/tgt":>6} {"J/tgt":>6}  action')
+        for r in it.rows:
+            m = meas(r.allocation)
+            print(f'  {r.iteration:>2} {r.scale:>8.4f} {m["X"]:>7.1f} {m["Y"]:>7.1f} {m["Z"]:>7.1f} {m["Jx"]:>6.1f}'
+                  f' {m["Jy"]:>6.1f} {m["Jz"]:>6.1f} {r.mc_k_sigma[0]:>8.4f} {r.mc_k_sigma[1]:>8.4f}'
+                  f' {r.linear_k_sigma[0]:>8.4f} {r.linear_k_sigma[1]:>8.4f} {r.ratio[0]:>6.3f} {r.ratio[1]:>6.3f}'
+                  f'  {r.action}')
+        print(f'wrote {args.out}; read back: MC {res.length_k_sigma_mm:.4f} mm, {res.angle_k_sigma_arcsec:.4f} arcsec '
+              f'-> {"meets" if ok else "FAILS"} {args.length_req_mm} mm / {args.angle_req_arcsec} arcsec'
+              f'{"" if it.converged else " (loop did not converge within --max-iter)"}')
+    return 0 if ok and it.converged else 1
+
+
+# -- fit (issue #12 item 4: Tables 3-4 by a fitted chain) ------------------------------------------
+def _cmd_fit(args) -> int:
+    from .fit import HAND_DERIVED, fit, format_report, report, score
+    from .geometry import dump_dual_side
+
+    try:
+        chain = _load_chain(args.config)
+    except ConfigError as e:
+        return _err(str(e))
+    before = score(HAND_DERIVED)
+    if args.refit:
+        res = fit(starts=args.starts, seed=args.seed, anchor_weight=args.anchor_weight,
+                  progress=None if args.json else (lambda t: print(f'  {t}', file=sys.stderr, flush=True)))
+        cfg, after = res.config, res.after
+        note = (f'refit: 216 convention combinations, {args.starts} random starts (seed {args.seed}), '
+                f'anchor weight {args.anchor_weight:g}, {res.wall_s:.0f} s')
+    else:
+        cfg, after = chain.config, score(chain.config)
+        note = f'geometry: {args.config or "built-in (= config/dual_side.yaml)"}; --refit re-runs the search'
+    if args.out:
+        dump_dual_side(cfg, args.out, f'Written by `insar-metrology budget fit`: {note}.\n'
+                       f'RMS ln(|model|/paper) over the 83 nonzero entries of paper B Tables 3-4: '
+                       f'{after.rms_83:.4f} (hand-derived geometry: {before.rms_83:.4f}).')
+    if args.json:
+        out = report(before, after, cfg)
+        out.update(note=note, out=args.out)
+        print(json.dumps(out, indent=1))
+    else:
+        print(f'paper B Tables 3-4 against the chain; before = the hand-derived geometry, fitted = {note}\n')
+        print(format_report(before, after, cfg))
+        if args.out:
+            print(f'wrote {args.out}')
+    return 0
+
+
+def _add_fit_parser(sub) -> None:
+    from .fit import ANCHOR_WEIGHT
+
+    p = sub.add_parser('fit', help='fit geometry and error-axes conventions to Tables 3-4')
+    _common(p)
+    p.add_argument('--refit', action='store_true', help='re-run the search (216 conventions x least '
+                   'squares, 5-10 min on a shared 2-core machine) instead of scoring --config')
+    p.add_argument('--starts', type=int, default=3, help='--refit: random starts per refined combination')
+    p.add_argument('--seed', type=int, default=0, help='--refit: seed of the random starts')
+    p.add_argument('--anchor-weight', type=float, default=ANCHOR_WEIGHT,
+                   help="--refit: objective weight of the entries the paper's text singles out (fit.ANCHORS) (1 = plain)")
+    p.add_argument('--out', metavar='FILE.yaml', help='write the (fitted) geometry as YAML')
+    p.add_argument('--json', action='store_true')
+    p.set_defaults(func=_cmd_fit)
+
+
 # -- bench -----------------------------------------------------------------------------------------
 def _cmd_bench(args) -> int:
     from .allocation import sigma_total
@@ -245,6 +456,8 @@ def _cmd_bench(args) -> int:
 
 def add_budget_commands(subparsers) -> None:
     """Register ``budget`` with its sub-commands on an argparse ``subparsers`` object."""
+    from .allocation import DEFAULT_RULE, RULES
+
     budget = subparsers.add_parser('budget', help='paper-B error budget (sensitivities, MC, allocation)',
                                    description='Paper-B error budget of the dual-side baseline measurement.')
     sub = budget.add_subparsers(dest='budget_command', required=True)
@@ -260,13 +473,30 @@ def add_budget_commands(subparsers) -> None:
 
     p = sub.add_parser('sweep', help='install-angle sweep (figures 5-6)')
     _common(p)
-    p.add_argument('--axis', choices=('x', 'y', 'z'), required=True)
+    p.add_argument('--axis', choices=('x', 'y', 'z'),
+                   help='one axis: its per-side curves; default: all three, with the paper\'s named features')
     p.add_argument('--from', dest='start', type=float, default=-90.0, help='[deg]')
     p.add_argument('--to', dest='stop', type=float, default=90.0, help='[deg]')
-    p.add_argument('--step', type=float, default=0.5, help='[deg]')
-    p.add_argument('--hold', choices=('chain', 'target'), default='chain',
-                   help="chain: T_BT, R_BT fixed in B (the paper's eq. 1); target: antenna fixed in S")
-    p.add_argument('--plot', metavar='PNG', help='plot path (default budget_sweep_<axis>.png)')
+    p.add_argument('--step', type=float, default=0.1, help='[deg]')
+    p.add_argument('--hold', choices=('chain', 'target'), default=None,
+                   help="chain (default): T_BT, R_BT fixed in B (the paper's eq. 1); target: antenna fixed in S")
+    p.add_argument('--quantity', default=None, metavar='Q',
+                   help='what the figures plot: error (S-B rotation-error sensitivity, RSS over the swept '
+                        'sides), error-B1, error-B2, error-xyz (RSS over the three axes too), install '
+                        '(d L / d install angle); default: the best-scoring reading (docs/budget.md)')
+    p.add_argument('--sides', choices=('both', '1', '2'), default=None,
+                   help='sides whose install angle turns (default: the default reading; both with --axis)')
+    p.add_argument('--readings', action='store_true',
+                   help='score every reading against the paper and print the table (slow: 18 sweeps)')
+    p.add_argument('--synthesise', action='store_true',
+                   help='install angles minimising the k-sigma angle error of the linear budget within --bounds-deg')
+    p.add_argument('--bounds-deg', default=None, metavar='LO,HI[;LO,HI;LO,HI]',
+                   help='installation bounds, all axes or x;y;z [deg] (default -30,30: see docs/budget.md)')
+    p.add_argument('--grid-step', type=float, default=None, help='joint-search grid step [deg]')
+    p.add_argument('--allocation', help='allocation YAML for --synthesise (default: Table 5 on both B-T links)')
+    p.add_argument('--confidence', type=float, default=1.6, help='k of the k-sigma results')
+    p.add_argument('--plot', metavar='PNG',
+                   help='plot path (default budget_sweep_<axis>.png, or budget_sweep_features.png)')
     p.add_argument('--json', action='store_true')
     p.set_defaults(func=_cmd_sweep)
 
@@ -277,8 +507,16 @@ def add_budget_commands(subparsers) -> None:
         p.add_argument('--allocation', help='allocation YAML (default: Table 5 on both B-T links, '
                                             '= config/budget_paper_b.yaml)')
         p.add_argument('--confidence', type=float, default=1.6, help='k of the k-sigma results')
+        p.add_argument('--rule', choices=RULES, default=DEFAULT_RULE,
+                       help='physical (default): sigma = 3-sigma value / 3, sources independent, calibration '
+                            'drawn per sample; paper: section 5 as written, sigma = sum of the random terms '
+                            '(measurement + thermal + drift) as printed, calibration one offset per run')
         p.add_argument('--json', action='store_true')
         if name == 'montecarlo':
+            p.add_argument('--repeat', type=int, default=None, metavar='K',
+                           help='also K seeded runs (seeds SEED..SEED+K-1) of --repeat-samples: mean +- std')
+            p.add_argument('--repeat-samples', type=int, default=2000,
+                           help='samples per repeated run (default 2000, the paper\'s)')
             p.add_argument('--samples', type=int, default=100_000)
             p.add_argument('--seed', type=int, default=0)
             p.add_argument('--chunk', type=int, default=16384, help='samples per chunk (memory bound)')
@@ -296,10 +534,23 @@ def add_budget_commands(subparsers) -> None:
                    help="comma-separated links to allocate (default B1-T1,B2-T2; '' = all 42 DOF)")
     p.add_argument('--margin', type=float, default=0.95, help='fraction of the requirement targeted')
     p.add_argument('--out', default='budget_allocated.yaml', help='allocation YAML to write')
-    p.add_argument('--verify-samples', type=int, default=200_000)
+    p.add_argument('--verify-samples', type=int, default=200_000,
+                   help='MC samples of the check (and of every --iterate pass)')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--json', action='store_true')
+    p.add_argument('--iterate', action='store_true',
+                   help="the paper's Fig. 4 loop instead of the one-shot inversion: pre-allocation (--base), "
+                        'synthesis, check, adjustment, repeated')
+    p.add_argument('--rule', choices=RULES, default=DEFAULT_RULE, help='--iterate: how the allocation '
+                   'becomes MC inputs (see budget montecarlo --rule)')
+    p.add_argument('--adjust', default='measurement',
+                   help='--iterate: comma-separated sources scaled on --links (default measurement)')
+    p.add_argument('--tol', type=float, default=0.02,
+                   help='--iterate: accept when the binding output is within this fraction below its target')
+    p.add_argument('--max-iter', type=int, default=20, help='--iterate: maximum adjustments')
     p.set_defaults(func=_cmd_allocate)
+
+    _add_fit_parser(sub)
 
 
 def add_bench_budget(subparsers) -> None:

@@ -16,12 +16,15 @@ Frames, per side ``i`` (1 = +Y arm, 2 = -Y arm), from the orbit frame outwards::
   ``C = dcm_from_rotvec``; its transpose is the paper's ``R_{parent child} = R_x R_y R_z``
   (active elementary rotations), section 3.
 
-The 42 degrees of freedom (paper section 4) are, per side, the translation errors (parent axes,
-[m]) and the rotation errors (child axes, [rad]) of S-B, B-T and T-A', and the translation error of
-A'-A (no rotation: the orientation of A does not move its origin).  A rotation error ``theta`` turns
-the child frame: ``dcm_child_from_parent -> dcm_from_rotvec(theta) @ dcm_child_from_parent``, i.e.
-``(I - theta x) dcm_child_from_parent`` to first order, the project's convention.  For S-B this is
-exactly the paper's ``mu`` (eq. 10); see ``docs/budget.md`` for ``lambda`` and ``delta``.
+The 42 degrees of freedom (paper section 4) are, per side, the translation errors [m] and the
+rotation errors [rad] of S-B, B-T and T-A', and the translation error of A'-A (parent axes; no
+rotation: the orientation of A does not move its origin).  The axes of each link's errors are
+configuration (``translation_error_axes``, ``rotation_error_axes`` of :class:`LinkPose`); the
+defaults are parent axes for translations and child axes for rotations.  A child-axes rotation
+error ``theta`` turns the child frame: ``dcm_child_from_parent -> dcm_from_rotvec(theta) @
+dcm_child_from_parent``, i.e. ``(I - theta x) dcm_child_from_parent`` to first order, the project's
+convention.  For S-B this is exactly the paper's ``mu`` (eq. 10); see ``docs/budget.md`` for
+``lambda`` and ``delta``.
 """
 
 from __future__ import annotations
@@ -35,10 +38,15 @@ import numpy as np
 from ..core.configtools import ConfigError, load_dataclass, spec
 from ..core.frames import dcm_from_rotvec
 
-__all__ = ['LinkPose', 'Offset', 'SideConfig', 'DualSideConfig', 'load_dual_side', 'dcm_from_angles_xyz',
-           'LINKS', 'LINK_LABELS', 'DOFS', 'N_DOF', 'Dof', 'dof_index', 'ConfigError']
+__all__ = ['LinkPose', 'Offset', 'SideConfig', 'DualSideConfig', 'load_dual_side', 'dump_dual_side',
+           'dcm_from_angles_xyz', 'LINKS', 'LINK_LABELS', 'DOFS', 'N_DOF', 'Dof', 'dof_index', 'ConfigError',
+           'TRANSLATION_ERROR_AXES', 'ROTATION_ERROR_AXES']
 
 Vec3 = tuple[float, float, float]
+#: Axes in which a link's translation error is expressed (see :class:`LinkPose`).
+TRANSLATION_ERROR_AXES = ('parent', 'child')
+#: Axes in which a link's rotation error is expressed (see :class:`LinkPose`).
+ROTATION_ERROR_AXES = ('child', 'parent', 'euler')
 _ANG = dict(unit='deg', length=3, range=(-180.0, 180.0))
 _POS = dict(unit='m', length=3, range=(-1.0e4, 1.0e4))
 
@@ -70,11 +78,32 @@ class LinkPose:
     reference_yaw_deg: float = spec(0.0, unit='deg', range=(-180.0, 180.0),
                                     doc='yaw of the mounting reference about the parent z axis, before '
                                         'the install angles (180 for a device mirrored onto the -Y side)')
+    translation_error_axes: str = spec(
+        'parent', choices=TRANSLATION_ERROR_AXES,
+        doc="axes of the link's translation error: 'parent' (the axes of T_{parent child}) or 'child' "
+            '(the nominal child axes: t -> t + R_{parent child} dt); unused for s_in_o')
+    rotation_error_axes: str = spec(
+        'child', choices=ROTATION_ERROR_AXES,
+        doc="axes of the link's rotation error theta: 'child' (R -> R E^T, the child frame turned about "
+            "its own axes), 'parent' (R -> E^T R, turned about the parent axes) or 'euler' (theta "
+            'perturbs the install angles: R -> R_x(ax+th_x) R_y(ay+th_y) R_z(az+th_z)); E^T = '
+            'dcm_from_rotvec(theta)^T, R = R_{parent child}; unused for s_in_o')
 
     def dcm_child_from_parent(self) -> np.ndarray:
         """``dcm_child_from_parent``, shape (3, 3), from the reference yaw and the install angles."""
         yaw = dcm_from_rotvec(np.array([0.0, 0.0, math.radians(self.reference_yaw_deg)]))
         return dcm_from_angles_xyz(np.radians(self.angles_xyz_deg)) @ yaw
+
+    def euler_factors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        ``(M0, M1, M2)`` with ``R_{parent child} = M0 M1 M2``: ``M0 = Yaw^T R_x(ax)``, ``M1 = R_y(ay)``,
+        ``M2 = R_z(az)`` (active elementary rotations, each (3, 3)); the factors between which an
+        ``'euler'`` rotation error enters.
+        """
+        ax, ay, az = np.radians(self.angles_xyz_deg)
+        yaw = dcm_from_rotvec(np.array([0.0, 0.0, math.radians(self.reference_yaw_deg)]))
+        return (yaw.T @ dcm_from_rotvec(np.array([ax, 0.0, 0.0])).T,
+                dcm_from_rotvec(np.array([0.0, ay, 0.0])).T, dcm_from_rotvec(np.array([0.0, 0.0, az])).T)
 
 
 @dataclass(frozen=True)
@@ -95,27 +124,34 @@ class SideConfig:
     ap_a: Offset = spec(Offset(), doc="A' -> A: on-orbit deformation of the antenna centre")
 
 
-# Default geometry: the paper-B reconstruction (docs/budget.md, "Geometry"). config/dual_side.yaml
-# repeats it with comments.
+# Default geometry: fitted to paper B's Tables 3-4 (budget/fit.py, issue #12 item 4; docs/budget.md,
+# "Geometry"). config/dual_side.yaml repeats it with comments; a test checks they are identical.
 _SIDE1 = SideConfig(
-    s_b=LinkPose((1.03, 0.485, 0.0), (1.0, 1.0, 1.0)),
-    b_t=LinkPose((-1.222, 60.55, -4.236), (0.0, 0.0, 0.0)),
-    t_ap=LinkPose((0.5, 0.5126, 0.4872), (34.45, 0.0, 0.0)),
-    ap_a=Offset((0.0, -0.039, -0.176)),
+    s_b=LinkPose((0.99869, 0.55942, -0.01238), (1.0, 1.0, 1.0),
+                 translation_error_axes='parent', rotation_error_axes='euler'),
+    b_t=LinkPose((-1.27705, 61.94183, -3.64022), (-2.12037, -2.68978, -3.12009),
+                 translation_error_axes='parent', rotation_error_axes='euler'),
+    t_ap=LinkPose((0.50425, -0.81839, -0.24486), (-33.09052, 0.4716, 1.24773),
+                 translation_error_axes='parent', rotation_error_axes='euler'),
+    ap_a=Offset((0.00052, 0.1121, -0.06086)),
 )
 _SIDE2 = SideConfig(
-    s_b=LinkPose((0.0, -0.485, 0.0), (1.0, 1.0, 1.0)),
-    b_t=LinkPose((-3.43, -62.33, -2.504), (0.0, 0.0, 0.0)),
-    t_ap=LinkPose((0.5, -0.3582, 0.8393), (-32.54, 0.0, 0.0)),
-    ap_a=Offset((0.0, 0.039, -0.176)),
+    s_b=LinkPose((0.0, -0.485, 0.0), (1.0, 1.0, 1.0),
+                 translation_error_axes='parent', rotation_error_axes='euler'),
+    b_t=LinkPose((-2.36808, -62.15121, -1.20955), (-0.58371, -3.89819, -1.35696),
+                 translation_error_axes='parent', rotation_error_axes='euler'),
+    t_ap=LinkPose((-0.50418, -0.67763, -0.54242), (-45.57174, 1.67914, 0.13177),
+                 translation_error_axes='parent', rotation_error_axes='euler'),
+    ap_a=Offset((0.00251, 0.13511, 0.01217)),
 )
+_S_IN_O = LinkPose((0.0, 0.0, 0.0), (0.0, 1.15126, 0.0))
 
 
 @dataclass(frozen=True)
 class DualSideConfig:
     """Paper B dual-side geometry (nominal values, "truth" of the sensitivity analysis)."""
 
-    s_in_o: LinkPose = spec(LinkPose((0.0, 0.0, 0.0), (0.0, 0.98, 0.0)), doc='O -> S: star-sensor reference in the orbit frame '
+    s_in_o: LinkPose = spec(_S_IN_O, doc='O -> S: star-sensor reference in the orbit frame '
                                             '(cancels from the baseline vector, not from its angle)')
     side1: SideConfig = spec(_SIDE1, doc='the +Y side (antenna 1)')
     side2: SideConfig = spec(_SIDE2, doc='the -Y side (antenna 2)')
@@ -126,6 +162,17 @@ def load_dual_side(path: str | Path) -> DualSideConfig:
     return load_dataclass(DualSideConfig, path)
 
 
+def dump_dual_side(config: DualSideConfig, path: str | Path, header: str = '') -> None:
+    """Write ``config`` as YAML that :func:`load_dual_side` reads back equal; ``header`` becomes comments."""
+    import yaml
+
+    from ..core.configtools import to_mapping
+
+    text = ''.join(f'# {line}\n' for line in header.splitlines())
+    text += yaml.safe_dump(to_mapping(config), sort_keys=False, default_flow_style=None)
+    Path(path).write_text(text, encoding='utf-8')
+
+
 # ---------------------------------------------------------------------------------------------
 # The 42 degrees of freedom, in the paper's link numbering (1), (2), (3), (3+), (4), (5), (6), (6+).
 LINKS = ('S-B1', 'B1-T1', "T1-A1'", "A1'-A1", 'S-B2', 'B2-T2', "T2-A2'", "A2'-A2")
@@ -134,7 +181,10 @@ LINK_LABELS = dict(zip(LINKS, ('(1)', '(2)', '(3)', '(3+)', '(4)', '(5)', '(6)',
 
 @dataclass(frozen=True)
 class Dof:
-    """One degree of freedom: ``kind`` is 'position' ([m], parent axes) or 'angle' ([rad], child axes)."""
+    """
+    One degree of freedom: ``kind`` is 'position' [m] or 'angle' [rad]; the axes are the link's
+    ``translation_error_axes`` / ``rotation_error_axes`` (defaults: parent / child).
+    """
 
     index: int
     link: str

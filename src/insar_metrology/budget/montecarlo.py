@@ -1,12 +1,14 @@
 """
 Monte Carlo synthesis of the baseline error (paper B section 5, Table 5) and its linear twin.
 
-Every error source of every DOF is an independent zero-mean normal (the 3-sigma inputs of the
-allocation, divided by 3).  The sum of independent normals is one normal with the summed variance,
-so one standard normal is drawn per DOF per sample and scaled by the combined 1-sigma; the per-source
-breakdown is reported through the linear model (:func:`linear_budget`).  The calibration residual
-is systematic over an epoch but, in a single-epoch synthesis, it is drawn once per sample like the
-others, which is why it combines the same way.
+How an allocation becomes inputs is the *rule* (:func:`.allocation.error_inputs`, the one home of
+it): ``physical`` draws every source as an independent zero-mean normal with sigma = (3-sigma
+value) / 3, calibration included, per sample; ``paper`` follows section 5's text: the per-sample
+sigma of a DOF is the sum of its random terms (measurement + thermal + drift, Table-5 values as
+printed), and the calibration residual is systematic, one offset per run shared by all samples.
+Independent normals of one DOF sum to one normal, so one standard normal is drawn per DOF per
+sample and scaled by that DOF's sigma; the per-source breakdown comes from the linear model
+(:func:`linear_budget`).
 
 Each sample goes through the *exact* chain (:meth:`Chain.output_errors`); samples are processed in
 fixed-size chunks, so memory does not grow with ``N``.  Results are ``k``-sigma values of the sample
@@ -21,13 +23,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .allocation import SOURCES, Allocation, sigma_by_source
+from .allocation import DEFAULT_RULE, SOURCES, Allocation, ErrorInputs, error_inputs
 from .chain import Chain, output_errors_loop
 from .geometry import DOFS, LINKS, N_DOF
 from .sensitivity import ARCSEC
 
 __all__ = ['MonteCarloResult', 'LinearBudget', 'run_montecarlo', 'run_montecarlo_loop', 'linear_budget',
-           'draw_standard_normals', 'make_rng', 'DEFAULT_CHUNK']
+           'draw_standard_normals', 'make_rng', 'DEFAULT_CHUNK', 'run_rule_montecarlo', 'RepeatedResult',
+           'repeat_montecarlo', 'systematic_offset', 'residual_equivalents']
 
 DEFAULT_CHUNK = 16384
 
@@ -112,7 +115,7 @@ def draw_standard_normals(rng: np.random.Generator, n: int, out: np.ndarray | No
 
 def run_montecarlo(chain: Chain, sigma_si: np.ndarray, samples: int, *, confidence: float = 1.6,
                    seed: int | None = 0, chunk: int = DEFAULT_CHUNK, keep: int = 0,
-                   progress=None) -> MonteCarloResult:
+                   progress=None, offset_si: np.ndarray | None = None) -> MonteCarloResult:
     """
     Vectorised Monte Carlo of the exact chain.
 
@@ -124,10 +127,13 @@ def run_montecarlo(chain: Chain, sigma_si: np.ndarray, samples: int, *, confiden
         the result depends on ``seed`` and ``chunk`` only.
     :param keep: keep the first ``keep`` sample errors (for histograms).
     :param progress: optional callable ``(done, total)``.
+    :param offset_si: a fixed DOF error added to every sample, shape (42,) [m, rad] (a systematic
+        term, :func:`systematic_offset`); default none.
     """
     if samples < 2:
         raise ValueError('samples must be >= 2')
     sigma = np.asarray(sigma_si, dtype=float).reshape(N_DOF, 1)
+    offset = None if offset_si is None else np.asarray(offset_si, dtype=float).reshape(N_DOF, 1)
     rng = make_rng(seed)
     buf = np.empty((N_DOF, min(chunk, samples)))
     ml, mj = _Moments(), _Moments()
@@ -139,6 +145,8 @@ def run_montecarlo(chain: Chain, sigma_si: np.ndarray, samples: int, *, confiden
         n = min(chunk, samples - done)
         dx = draw_standard_normals(rng, n, buf)
         dx *= sigma
+        if offset is not None:
+            dx += offset
         dl, dj = chain.output_errors(dx)
         ml.add(dl)
         mj.add(dj)
@@ -154,6 +162,61 @@ def run_montecarlo(chain: Chain, sigma_si: np.ndarray, samples: int, *, confiden
     return MonteCarloResult(samples, confidence, seed, ml.mean, mj.mean, ml.std, mj.std, wall,
                             np.concatenate(kept_l) if kept_l else None,
                             np.concatenate(kept_j) if kept_j else None)
+
+
+def systematic_offset(inputs: ErrorInputs, seed: int | None) -> np.ndarray | None:
+    """
+    The one systematic offset of a run, shape (42,) [m, rad]: ``systematic_si`` times standard
+    normals from its own stream (``SeedSequence(seed).spawn`` key 1, so the per-sample stream of
+    ``seed`` is the same under both rules); ``None`` when the rule has no systematic term.
+    """
+    if not np.any(inputs.systematic_si > 0):
+        return None
+    ss = np.random.SeedSequence(seed).spawn(2)[1]
+    return np.random.Generator(np.random.SFC64(ss)).standard_normal(N_DOF) * inputs.systematic_si
+
+
+def run_rule_montecarlo(chain: Chain, alloc: Allocation, samples: int, *, rule: str = DEFAULT_RULE,
+                        confidence: float = 1.6, seed: int | None = 0, chunk: int = DEFAULT_CHUNK,
+                        keep: int = 0, progress=None) -> MonteCarloResult:
+    """:func:`run_montecarlo` of ``alloc`` under ``rule`` (:func:`.allocation.error_inputs`)."""
+    inputs = error_inputs(alloc, rule)
+    return run_montecarlo(chain, inputs.sigma_si, samples, confidence=confidence, seed=seed, chunk=chunk,
+                          keep=keep, progress=progress, offset_si=systematic_offset(inputs, seed))
+
+
+@dataclass
+class RepeatedResult:
+    """``repeats`` seeded runs of ``samples`` each (seeds ``seed0 .. seed0 + repeats - 1``)."""
+
+    samples: int
+    repeats: int
+    seed0: int
+    confidence: float
+    length_k_sigma_mm: np.ndarray        # (repeats,)
+    angle_k_sigma_arcsec: np.ndarray     # (repeats,)
+
+    def summary(self) -> dict:
+        def stat(v: np.ndarray) -> dict:
+            return dict(mean=float(np.mean(v)), std=float(np.std(v, ddof=1)) if v.size > 1 else 0.0,
+                        min=float(np.min(v)), max=float(np.max(v)))
+
+        return dict(samples=self.samples, repeats=self.repeats, seeds=[self.seed0, self.seed0 + self.repeats - 1],
+                    confidence=self.confidence, length_k_sigma_mm=stat(self.length_k_sigma_mm),
+                    angle_k_sigma_arcsec=stat(self.angle_k_sigma_arcsec))
+
+
+def repeat_montecarlo(chain: Chain, alloc: Allocation, samples: int, repeats: int, *, rule: str = DEFAULT_RULE,
+                      confidence: float = 1.6, seed0: int = 0, chunk: int = DEFAULT_CHUNK) -> RepeatedResult:
+    """The spread of the ``k``-sigma figures over ``repeats`` runs of ``samples`` (e.g. the paper's 2000)."""
+    if repeats < 1:
+        raise ValueError('repeats must be >= 1')
+    ls, js = np.empty(repeats), np.empty(repeats)
+    for r in range(repeats):
+        res = run_rule_montecarlo(chain, alloc, samples, rule=rule, confidence=confidence, seed=seed0 + r,
+                                  chunk=chunk)
+        ls[r], js[r] = res.length_k_sigma_mm, res.angle_k_sigma_arcsec
+    return RepeatedResult(samples, repeats, seed0, confidence, ls, js)
 
 
 def run_montecarlo_loop(chain: Chain, sigma_si: np.ndarray, samples: int, *, confidence: float = 1.6,
@@ -184,13 +247,17 @@ def run_montecarlo_loop(chain: Chain, sigma_si: np.ndarray, samples: int, *, con
 class LinearBudget:
     """
     Linear (first-order) budget ``J Sigma J^T``: ``cov`` is the 2x2 covariance of (dL [m], dJ [rad]);
-    ``by_source`` and ``by_link`` the variance contributions (2,) of each source and each link.
+    ``by_source`` and ``by_link`` the variance contributions (2,) of each source and each link
+    (additive: they sum to the diagonal of ``cov``).  ``systematic_cov`` is the covariance of the one
+    systematic offset of a run (``paper`` rule: calibration), which biases a run and is not in its std.
     """
 
     cov: np.ndarray
     confidence: float
     by_source: dict[str, np.ndarray]
     by_link: dict[str, np.ndarray]
+    rule: str = DEFAULT_RULE
+    systematic_cov: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
 
     @property
     def std_length_m(self) -> float:
@@ -212,30 +279,61 @@ class LinearBudget:
         k = self.confidence
 
         def contrib(var: np.ndarray) -> dict:
-            return dict(length_k_sigma_mm=k * math.sqrt(var[0]) * 1e3,
-                        angle_k_sigma_arcsec=k * math.sqrt(var[1]) / ARCSEC,
+            return dict(length_k_sigma_mm=k * math.sqrt(max(var[0], 0.0)) * 1e3,
+                        angle_k_sigma_arcsec=k * math.sqrt(max(var[1], 0.0)) / ARCSEC,
                         length_variance_share=float(var[0] / self.cov[0, 0]) if self.cov[0, 0] else 0.0,
                         angle_variance_share=float(var[1] / self.cov[1, 1]) if self.cov[1, 1] else 0.0)
 
-        return dict(length_k_sigma_mm=self.length_k_sigma_mm, angle_k_sigma_arcsec=self.angle_k_sigma_arcsec,
+        return dict(rule=self.rule, length_k_sigma_mm=self.length_k_sigma_mm,
+                    angle_k_sigma_arcsec=self.angle_k_sigma_arcsec,
                     confidence=k, correlation=float(self.cov[0, 1] / math.sqrt(self.cov[0, 0] * self.cov[1, 1]))
                     if self.cov[0, 0] > 0 and self.cov[1, 1] > 0 else 0.0,
+                    systematic_length_k_sigma_mm=k * math.sqrt(self.systematic_cov[0, 0]) * 1e3,
+                    systematic_angle_k_sigma_arcsec=k * math.sqrt(self.systematic_cov[1, 1]) / ARCSEC,
                     by_source={s: contrib(v) for s, v in self.by_source.items()},
                     by_link={s: contrib(v) for s, v in self.by_link.items() if np.any(v > 0)})
 
 
 def linear_budget(chain: Chain, alloc: Allocation, confidence: float = 1.6,
-                  sens_si: np.ndarray | None = None) -> LinearBudget:
+                  sens_si: np.ndarray | None = None, rule: str = DEFAULT_RULE) -> LinearBudget:
     """
     ``J Sigma J^T`` with ``J`` the analytic sensitivities (2, 42) and ``Sigma`` the diagonal DOF
-    covariance of the allocation (all sources independent), plus per-source and per-link shares.
+    covariance of the allocation under ``rule`` (:func:`.allocation.error_inputs`), plus per-source
+    and per-link shares, and the covariance of the rule's systematic offset.
     """
     g = chain.sensitivities() if sens_si is None else sens_si
-    by_src = sigma_by_source(alloc)
-    var_dof = sum(v * v for v in by_src.values())
+    inputs = error_inputs(alloc, rule)
+    var_dof = inputs.sigma_si ** 2
     cov = (g * var_dof) @ g.T
-    by_source = {s: (g * g) @ (v * v) for s, v in by_src.items()}
+    by_source = {s: (g * g) @ v for s, v in inputs.variance_parts.items()}
     link_of = np.array([LINKS.index(d.link) for d in DOFS])
     by_link = {link: (g[:, link_of == li] ** 2) @ var_dof[link_of == li] for li, link in enumerate(LINKS)}
     assert set(by_source) == set(SOURCES)
-    return LinearBudget(cov, confidence, by_source, by_link)
+    sys_cov = (g * inputs.systematic_si ** 2) @ g.T
+    return LinearBudget(cov, confidence, by_source, by_link, rule, sys_cov)
+
+
+def residual_equivalents(chain: Chain, lin: LinearBudget, reference_k_sigma: tuple[float, float],
+                         dofs: list[int], sens_si: np.ndarray | None = None) -> dict:
+    """
+    What an unmodelled part of an allocation would have to add to ``lin`` to reach a reference
+    (e.g. the paper's 0.8591 mm / 1.8022 arcsec): the missing variance per output
+    ``(ref / k)^2 - var`` (negative: the model is already above), and, for each DOF in ``dofs``
+    taken alone, the 1-sigma [m or rad] that closes the *angle* gap and the length it would add.
+
+    :return: ``{'missing_length_k_sigma_mm', 'missing_angle_k_sigma_arcsec', 'dofs': [...]}``, the
+        missing parts as ``k * sqrt(missing variance)`` (NaN when negative); per DOF ``sigma_si``,
+        ``length_k_sigma_mm`` (its length contribution) and ``angle_sensitivity``.
+    """
+    g = chain.sensitivities() if sens_si is None else sens_si
+    k = lin.confidence
+    ref = np.array([reference_k_sigma[0] * 1e-3, reference_k_sigma[1] * ARCSEC]) / k
+    miss = ref * ref - np.diag(lin.cov)
+    out = dict(missing_length_k_sigma_mm=k * math.sqrt(miss[0]) * 1e3 if miss[0] > 0 else float('nan'),
+               missing_angle_k_sigma_arcsec=k * math.sqrt(miss[1]) / ARCSEC if miss[1] > 0 else float('nan'),
+               missing_variance=miss.tolist(), dofs=[])
+    for j in dofs:
+        s = math.sqrt(max(miss[1], 0.0)) / abs(g[1, j]) if g[1, j] != 0 else float('inf')
+        out['dofs'].append(dict(index=j, link=DOFS[j].link, parameter=DOFS[j].parameter, sigma_si=s,
+                                length_k_sigma_mm=k * abs(g[0, j]) * s * 1e3, angle_sensitivity=float(g[1, j])))
+    return out

@@ -129,3 +129,34 @@ PAPER_MC_LENGTH_MM = 0.8591       # baseline length error, 1.6 sigma (section 5)
 PAPER_MC_ANGLE_ARCSEC = 1.8022    # baseline angle error, 1.6 sigma
 PAPER_CONFIDENCE = 1.6
 PAPER_SAMPLES = 2000
+
+
+# -- Figures 5-6 (section 4): the install-angle sweep, the features the text names ------------------
+# The figures themselves are images (not in the seed text); these are the numbers the text states,
+# each with the sentence it comes from.  Locations [deg] are B-to-S install angles swept from -90 to
+# 90 deg one axis at a time ("三轴角度分别在 -90° 到 90° 条件下"), the other two at 1 deg.
+PAPER_FIG5_6 = dict(
+    sweep_range_deg=(-90.0, 90.0),
+    nominal_install_deg=1.0,
+    length_y_max_um_per_deg=0.044,     # fig. 5, the Y-axis length sensitivity maximum, um/(deg)
+    length_x_min_at_deg=2.6,           # fig. 5, X-axis length sensitivity minimum
+    length_z_min_at_deg=1.6,           # fig. 5, Z-axis length sensitivity minimum
+    angle_x_peak_at_deg=1.9,           # fig. 6, X-axis angle sensitivity peak
+    angle_y_valley_at_deg=10.7,        # fig. 6, Y-axis angle sensitivity valley nearer zero
+    angle_z_valley_at_deg=25.2,        # fig. 6, Z-axis angle sensitivity valley nearer zero
+    # verbatim substrings of the seed text (its LaTeX included); tests check them against the seed
+    quotes=dict(
+        sweep='计算了基线测量系统相对星本体系三轴角度分别在 -90° 到 90° 条件下基线角度灵敏度、基线长度灵敏度的数值,'
+              '并将最大、最小值标注在图上',
+        length_y_max='Y 轴灵敏度最大为 $0.044 \\mu\\text{m}/(^\\circ)$,低于 X 轴 Z 轴灵敏度最小值,其他角度处更是差出数个量级。',
+        length_xz_min='X, Z 轴最小值在 2.6° 与 1.6° 处,且角度越靠近两端灵敏度越大',
+        length_1deg='因此考虑基线长度误差较小的情况下, 1° 的安装角度是较为合适的。',
+        angle_peak_valleys='X 轴灵敏度峰值在 1.9° 位置, Y, Z 轴则是灵敏度谷值更靠近零点,分别为 10.7° 和 25.2°',
+        angle_orders='很明显 X 轴角度灵敏度比其他两轴高一到两个量级,这也能说明为什么在三轴均为 1° 时 X 轴角度灵敏度'
+                     '比另外两轴大一个数量级。',
+        synthesis='为反演出最佳安装角度,将不同灵敏度数据代入基线角度误差求解过程中,根据计算得到的误差选择更优的三轴角度。'
+                  '很显然,灵敏度在各自的谷值处基线角度误差最小。越靠近 $\\pm 90^\\circ$, X 轴角度越小,但实际安装的俯仰角'
+                  '不可能这么大,应当在满足安装约束的前提下选择灵敏度尽量小的角度位置。',
+    ),
+)
+__all__ += ['PAPER_FIG5_6']

@@ -76,3 +76,36 @@ def plot_histograms(dl_m: np.ndarray, dj_rad: np.ndarray, std_l_m: float, std_j_
         ax.set_xlabel(f'{name} error [{unit}]')
         ax.set_ylabel('samples')
     return save_figure(fig, path, dpi=110)
+
+
+def plot_sweep_features(sweeps: dict, quantity: str, path: str | Path, title: str = '') -> Path:
+    """
+    Figures 5-6 side by side for one reading: ``|quantity|`` of the length [um/deg] and angle
+    [arcsec/deg] against the install angle of each axis (``sweeps[axis]`` a ``SweepResult``), log
+    scale, with the paper's named feature locations as dashed lines in the axis colour.
+    """
+    from .paper import PAPER_FIG5_6 as P
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
+    named = {'length': {'x': P['length_x_min_at_deg'], 'z': P['length_z_min_at_deg']},
+             'angle': {'x': P['angle_x_peak_at_deg'], 'y': P['angle_y_valley_at_deg'],
+                       'z': P['angle_z_valley_at_deg']}}
+    for c, out in enumerate(('length', 'angle')):
+        ax = axes[c]
+        for n, axis in enumerate('xyz'):
+            res = sweeps[axis]
+            v = res.quantity_per_deg(quantity, out)
+            ax.semilogy(res.angles_deg, np.maximum(v, 1e-12), color=f'C{n}', label=f'{axis.upper()} axis')
+            if axis in named[out]:
+                ax.axvline(named[out][axis], color=f'C{n}', ls='--', lw=0.8)
+        if out == 'length':
+            ax.axhline(P['length_y_max_um_per_deg'], color='C1', ls=':', lw=0.8)
+        ax.set_xlabel('B-to-S install angle [deg] (other two at their configured values)')
+        ax.set_ylabel(f'|{quantity}| [{"um/deg" if out == "length" else "arcsec/deg"}]')
+        ax.set_title(f'baseline {out} ({"fig. 5" if out == "length" else "fig. 6"}); dashed: paper features')
+        ax.grid(True, which='both', alpha=0.3)
+        ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return save_figure(fig, path, dpi=110)
