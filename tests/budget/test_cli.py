@@ -1,20 +1,11 @@
 """The budget commands, through a parser built as cli.py will build it."""
 
-import argparse
 import json
 
 from insar_metrology.budget.allocation import load_allocation
-from insar_metrology.budget.cli import add_bench_budget, add_budget_commands
+from budget_cli import run
 
 
-def run(argv, capsys):
-    p = argparse.ArgumentParser()
-    sub = p.add_subparsers(dest='command', required=True)
-    add_budget_commands(sub)
-    add_bench_budget(sub)
-    args = p.parse_args(argv)
-    rc = args.func(args)
-    return rc, capsys.readouterr()
 
 
 def test_sensitivity_json(capsys):

@@ -1,6 +1,5 @@
 """The fit of geometry and conventions to paper B's Tables 3-4 (issue #12 item 4)."""
 
-import argparse
 import itertools
 import json
 import math
@@ -11,7 +10,7 @@ import pytest
 
 from insar_metrology.budget import fit as F
 from insar_metrology.budget.chain import Chain, exact_outputs_naive, output_errors_loop
-from insar_metrology.budget.cli import add_budget_commands
+from budget_cli import run
 from insar_metrology.budget.geometry import (DOFS, DualSideConfig, ConfigError, dof_index, dump_dual_side,
                                              load_dual_side)
 from insar_metrology.budget.paper import TABLE3_LENGTH, TABLE4_ANGLE
@@ -165,12 +164,9 @@ def test_small_fit_lowers_the_cost_and_keeps_bounds():
 
 
 def test_cli_fit_json(capsys):
-    p = argparse.ArgumentParser()
-    sub = p.add_subparsers(dest='command', required=True)
-    add_budget_commands(sub)
-    args = p.parse_args(['budget', 'fit', '--json'])
-    assert args.func(args) == 0
-    d = json.loads(capsys.readouterr().out)
+    rc, out = run(['budget', 'fit', '--json'], capsys)
+    assert rc == 0
+    d = json.loads(out.out)
     assert len(d['entries']) == 84
     assert round(d['rms_log_ratio_83_before'], 2) == 0.84
     assert d['rms_log_ratio_83'] < 0.69

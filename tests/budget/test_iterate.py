@@ -1,6 +1,5 @@
 """budget allocate --iterate: the paper's Fig. 4 loop (pre-allocation, synthesis, check, adjustment)."""
 
-import argparse
 import json
 
 import numpy as np
@@ -9,7 +8,7 @@ import pytest
 from insar_metrology.budget.allocate import InfeasibleError, iterate_allocation
 from insar_metrology.budget.allocation import load_allocation, paper_b_allocation
 from insar_metrology.budget.chain import Chain
-from insar_metrology.budget.cli import add_budget_commands
+from budget_cli import run as _run
 from insar_metrology.budget.geometry import DualSideConfig
 from insar_metrology.budget.montecarlo import linear_budget, run_rule_montecarlo
 
@@ -66,12 +65,6 @@ def test_nothing_to_adjust_is_infeasible(chain):
         iterate_allocation(chain, 1.0, 2.0, base=paper_b_allocation(), links=('S-B1',), samples=1000)
 
 
-def _run(argv, capsys):
-    p = argparse.ArgumentParser()
-    sub = p.add_subparsers(dest='command', required=True)
-    add_budget_commands(sub)
-    args = p.parse_args(argv)
-    return args.func(args), capsys.readouterr()
 
 
 def test_cli_iterate_writes_and_verifies(capsys, tmp_path):

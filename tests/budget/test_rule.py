@@ -1,6 +1,5 @@
 """The --rule paper|physical inputs (paper B section 5) and Table 5 by the paper's rule."""
 
-import argparse
 import json
 import math
 
@@ -11,7 +10,7 @@ from scipy import stats
 from insar_metrology.budget.allocation import (Allocation, LinksAllocation, Sigma3, SourcesFull, error_inputs,
                                                paper_b_allocation, scale_sources, sigma_total)
 from insar_metrology.budget.chain import Chain
-from insar_metrology.budget.cli import add_budget_commands
+from budget_cli import run as _run
 from insar_metrology.budget.geometry import DualSideConfig, dof_index
 from insar_metrology.budget.montecarlo import (linear_budget, repeat_montecarlo, residual_equivalents,
                                                run_montecarlo, run_rule_montecarlo)
@@ -171,12 +170,6 @@ def test_scale_sources():
         scale_sources(paper_b_allocation(), 2.0, ('measurement',), ('B3-T3',))
 
 
-def _run(argv, capsys):
-    p = argparse.ArgumentParser()
-    sub = p.add_subparsers(dest='command', required=True)
-    add_budget_commands(sub)
-    args = p.parse_args(argv)
-    return args.func(args), capsys.readouterr()
 
 
 def test_cli_rule_and_repeat(capsys):

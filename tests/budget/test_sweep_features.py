@@ -4,7 +4,6 @@ central differences of the nominal chain, the comparison with the paper's named 
 install-angle synthesis.  Nothing here depends on the exact default geometry.
 """
 
-import argparse
 import dataclasses
 import json
 import math
@@ -15,7 +14,7 @@ import pytest
 
 from insar_metrology.budget.allocation import paper_b_allocation
 from insar_metrology.budget.chain import Chain
-from insar_metrology.budget.cli import add_budget_commands
+from budget_cli import run as _run
 from insar_metrology.budget.geometry import DualSideConfig, dof_index
 from insar_metrology.budget.paper import PAPER_FIG5_6
 from insar_metrology.budget.sweep import (Reading, angle_budget_at, compare_with_paper, curve_features,
@@ -219,11 +218,6 @@ def test_synthesis_optimum_is_a_bounded_minimum():
 
 
 # -- the command ---------------------------------------------------------------------------------
-def _run(argv, capsys):
-    p = argparse.ArgumentParser()
-    add_budget_commands(p.add_subparsers(dest='command', required=True))
-    args = p.parse_args(argv)
-    return args.func(args), capsys.readouterr()
 
 
 def test_cli_features_and_synthesis_json(capsys, tmp_path):
