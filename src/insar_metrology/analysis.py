@@ -90,10 +90,9 @@ def bag_plot_data(cfg, truth: dict, estimates: dict, nis: dict) -> dict:
         ``C_J`` at the nominal baseline; ``nees`` (K,) 6-dof NEES with ``nees_lo``, ``nees_hi``
         (95 % band); ``t_nis``, ``nis``, ``nis_lo``, ``nis_hi`` per stamp with dof > 0.
     """
-    from scipy import stats
-
     from .core.estimator import FilterModel, length_angle, length_angle_gradients
     from .core.frames import rotvec_from_dcm
+    from .core.kalman import chi2_band, chi2_band_total
     from .core.kalman import nees as kalman_nees
 
     fm = FilterModel.from_config(cfg)
@@ -128,11 +127,11 @@ def bag_plot_data(cfg, truth: dict, estimates: dict, nis: dict) -> dict:
         'angle_arcsec': (J_e - J_t) / ARCSEC,
         'angle_3sigma_arcsec': 3.0 * np.sqrt(np.einsum('i,kij,j->k', C_J, Cp, C_J)) / ARCSEC,
         'nees': nees,
-        'nees_lo': float(stats.chi2.ppf(0.025, 6)), 'nees_hi': float(stats.chi2.ppf(0.975, 6)),
+        'nees_lo': chi2_band(6, 1, 0.95)[0], 'nees_hi': chi2_band(6, 1, 0.95)[1],
         't_nis': np.array([(s - t0) * 1e-9 for s in nis_st]),
         'nis': np.array([nis[s][0] for s in nis_st]),
-        'nis_lo': stats.chi2.ppf(0.025, dof) if dof.size else np.zeros(0),
-        'nis_hi': stats.chi2.ppf(0.975, dof) if dof.size else np.zeros(0),
+        'nis_lo': chi2_band_total(dof, 1, 0.95)[0],
+        'nis_hi': chi2_band_total(dof, 1, 0.95)[1],
     }
 
 

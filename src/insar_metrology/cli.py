@@ -4,8 +4,9 @@ The ``insar-metrology`` command.
 Sub-commands::
 
     simulate   closed-loop Monte Carlo of the metrology system and the estimator (core, no ROS)
-    bench      benchmarks (filter, budget)
-    budget     paper B error budget (sensitivity, sweep, montecarlo, covariance, allocate)
+    bench      benchmarks (filter, graph, budget)
+    budget     paper B error budget (sensitivity, fit, sweep, montecarlo, covariance, allocate)
+    study      model studies (mismatch, nonlinear) and paper A's unit reading (reading)
     run        the whole ROS 2 graph in one process
     bag        rosbag2 helpers (salvage)
     analyze    metrics and plots of a recorded bag
@@ -15,8 +16,6 @@ Sub-commands::
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -127,20 +126,21 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument('--json', action='store_true')
     b.set_defaults(func=_bench_filter)
 
-    for mod, fn, target in (('bench_graph', 'add_bench_graph', bsub),
-                            ('budget.cli', 'add_budget_commands', sub),
-                            ('budget.cli', 'add_bench_budget', sub),
-                            ('bag.cli', 'add_bag_commands', sub),
-                            ('graph_cli', 'add_graph_commands', sub),
-                            ('studies', 'add_study_commands', sub),
-                            ('analysis', 'add_analysis_commands', sub)):
-        try:
-            found = importlib.util.find_spec(f'insar_metrology.{mod}') is not None
-        except ModuleNotFoundError:
-            found = False
-        if not found:
-            continue                    # a capability not in this build
-        getattr(importlib.import_module(f'insar_metrology.{mod}'), fn)(target)
+    # every sub-command of the tool, registered explicitly (a module that fails to import fails here)
+    from .analysis import add_analysis_commands
+    from .bag.cli import add_bag_commands
+    from .bench_graph import add_bench_graph
+    from .budget.cli import add_bench_budget, add_budget_commands
+    from .graph_cli import add_graph_commands
+    from .studies import add_study_commands
+
+    add_bench_graph(bsub)
+    add_bench_budget(bsub)
+    add_budget_commands(sub)
+    add_bag_commands(sub)
+    add_graph_commands(sub)
+    add_study_commands(sub)
+    add_analysis_commands(sub)
     return parser
 
 

@@ -250,7 +250,8 @@ def scenario_custom_data(cfg) -> dict[str, str]:
 
 def graph_metrics(run: GraphRun) -> dict:
     """The ``simulate`` metrics of one graph run (estimate against truth, settled part)."""
-    from scipy import stats
+    from .core import kalman
+    from .core.kalman import chi2_band, chi2_band_total
 
     from .core.estimator import FilterModel, length_angle, length_angle_gradients
     from .core.frames import ARCSEC
@@ -278,14 +279,15 @@ def graph_metrics(run: GraphRun) -> dict:
         mt, Mt = run.truth[t]
         rot = rotvec_from_dcm(M.T @ Mt)            # OCS turn estimate -> truth, in ICS axes
         e = np.concatenate([m - mt, -rot])
-        nees.append(kalman_nees(e, C))
+        nees.append(kalman.nees(e, C))
         mu.append(-rot)
     nees = np.array(nees)
     # pointing error mu (paper A eq. 4), per axis; ICS axes, equal to OCS axes to first order (M ~ I)
     mu_xyz = np.sqrt(np.mean(np.array(mu)[settled] ** 2, axis=0))
-    lo, hi = stats.chi2.ppf(0.025, 6), stats.chi2.ppf(0.975, 6)
-    nis_pairs = [run.nis[t] for t in stamps if t in run.nis and run.nis[t][1] > 0]
-    nis_in = [stats.chi2.ppf(0.025, d) <= v <= stats.chi2.ppf(0.975, d) for v, d in nis_pairs]
+    lo, hi = chi2_band(6, 1, 0.95)
+    nis_pairs = np.array([run.nis[t] for t in stamps if t in run.nis and run.nis[t][1] > 0]).reshape(-1, 2)
+    nis_lo, nis_hi = chi2_band_total(nis_pairs[:, 1], 1, 0.95)
+    nis_in = (nis_lo <= nis_pairs[:, 0]) & (nis_pairs[:, 0] <= nis_hi)
     C_L, C_J = length_angle_gradients(fm.geom.m)
     var_L = np.mean([C_L @ run.estimates[t][2][:3, :3] @ C_L for t in np.array(stamps)[settled]])
     var_J = np.mean([C_J @ run.estimates[t][2][:3, :3] @ C_J for t in np.array(stamps)[settled]])
@@ -297,7 +299,7 @@ def graph_metrics(run: GraphRun) -> dict:
         'pointing_rmse_arcsec': float(np.sqrt(np.mean(mu_xyz ** 2))) / ARCSEC,
         'pointing_rmse_arcsec_xyz': [float(v) / ARCSEC for v in mu_xyz],
         'nees_fraction_in_band': float(np.mean((nees >= lo) & (nees <= hi))),
-        'nis_fraction_in_band': float(np.mean(nis_in)) if nis_in else float('nan'),
+        'nis_fraction_in_band': float(np.mean(nis_in)) if nis_in.size else float('nan'),
         'nees_mean_6dof': float(nees.mean()),
         # one run: the bound is the filter's own covariance (the Riccati covariance for the
         # linear model); see simulate for the Monte Carlo PCRLB
@@ -306,11 +308,6 @@ def graph_metrics(run: GraphRun) -> dict:
         'runs': 1, 'steps': len(stamps), 'settled_from_s': cfg.simulation.settle_s,
         'seed': cfg.simulation.seed,
     }
-
-
-def kalman_nees(e, C):
-    from .core.kalman import nees
-    return nees(e, C)
 
 
 def _run(args: argparse.Namespace) -> int:

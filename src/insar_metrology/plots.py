@@ -18,7 +18,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 from .core.frames import ARCSEC
 
@@ -47,15 +46,13 @@ def consistency_bands(values: np.ndarray, dof: np.ndarray, p: float = 0.95) -> d
     :return: ``avg`` (K,) = mean over runs; ``lo``, ``hi`` (K,) =
         ``chi2.ppf((1 -/+ p)/2, sum of dof) / N`` (NaN where a step has no dof).
     """
+    from .core.kalman import chi2_band_total
+
     values = np.asarray(values, dtype=float)
     N = values.shape[1]
     dof_sum = np.broadcast_to(np.asarray(dof, dtype=float), values.shape).sum(axis=1)
-    ok = dof_sum > 0
-    lo = np.full(dof_sum.shape, np.nan)
-    hi = np.full(dof_sum.shape, np.nan)
-    lo[ok] = stats.chi2.ppf((1 - p) / 2, dof_sum[ok]) / N
-    hi[ok] = stats.chi2.ppf((1 + p) / 2, dof_sum[ok]) / N
-    avg = np.where(ok, values.sum(axis=1) / N, np.nan)
+    lo, hi = chi2_band_total(dof_sum, N, p)
+    avg = np.where(dof_sum > 0, values.sum(axis=1) / N, np.nan)
     return {'avg': avg, 'lo': lo, 'hi': hi}
 
 

@@ -38,10 +38,10 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
-from scipy import stats
 
 from .core.configtools import ConfigError, replace_path
 from .core.frames import ARCSEC
+from .core.state import BIAS_ATT, BIAS_POS, N_MODES, mode_block
 from .plots import pyplot, save_figure
 
 __all__ = ['ARCSEC', 'MismatchCase', 'default_mismatch_cases', 'consistency_summary', 'nees_band',
@@ -69,13 +69,14 @@ _BANDS_P = 0.95
 # consistency statistics of one simulation
 # --------------------------------------------------------------------------------------------
 def nees_band(runs: int, dof: int = 16, p: float = _BANDS_P) -> tuple[float, float]:
-    """Two-sided ``p`` band of a run-averaged chi^2(dof) statistic over ``runs`` runs."""
-    return (float(stats.chi2.ppf((1 - p) / 2, dof * runs) / runs),
-            float(stats.chi2.ppf((1 + p) / 2, dof * runs) / runs))
+    """Two-sided ``p`` band of a run-averaged chi^2(dof) statistic over ``runs`` runs (:func:`kalman.chi2_band`)."""
+    from .core.kalman import chi2_band
+
+    return chi2_band(dof, runs, p)
 
 
-_BLOCKS = [('bias_pos', slice(0, 3)), ('bias_att', slice(3, 6))] + [
-    (f'mode{i + 1}', slice(6 + 2 * i, 8 + 2 * i)) for i in range(5)]
+_BLOCKS = [('bias_pos', BIAS_POS), ('bias_att', BIAS_ATT)] + [
+    (f'mode{i + 1}', mode_block(i)) for i in range(N_MODES)]
 
 
 def _mahalanobis(e: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -385,12 +386,12 @@ def roll_free_decay(a0_m: float, duration_s: float = 60.0, dt_s: float = 0.05,
                     ) -> tuple[np.ndarray, np.ndarray]:
     """
     Free decay of the truth's nonlinear first roll mode
-    (:func:`insar_metrology.core.truth._nonlinear_roll`) from amplitude ``a0_m`` at rest.
+    (:func:`insar_metrology.core.truth.nonlinear_roll`) from amplitude ``a0_m`` at rest.
     Defaults: :data:`NONLINEAR_ROLL`.
 
     :return: ``t`` (K+1,) [s], ``a`` (K+1,) tip amplitude [m].
     """
-    from .core.truth import _nonlinear_roll
+    from .core.truth import nonlinear_roll
 
     nl = NONLINEAR_ROLL
     xi = nl['damping_roll1'] if damping is None else damping
@@ -402,7 +403,7 @@ def roll_free_decay(a0_m: float, duration_s: float = 60.0, dt_s: float = 0.05,
     out = np.empty(K + 1)
     out[0] = x[0]
     for i in range(1, K + 1):
-        x, v = _nonlinear_roll(x, v, w, xi, dt_s, k, c)
+        x, v = nonlinear_roll(x, v, w, xi, dt_s, k, c)
         out[i] = x[0]
     return np.arange(K + 1) * dt_s, out
 

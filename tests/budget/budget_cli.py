@@ -12,7 +12,7 @@ def run(argv: list[str], capsys) -> tuple[int, object]:
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest='command', required=True)
     add_budget_commands(sub)
-    add_bench_budget(sub)
+    add_bench_budget(sub.add_parser('bench').add_subparsers(dest='bench', required=True))
     args = p.parse_args(argv)
     rc = args.func(args)
     return rc, capsys.readouterr()

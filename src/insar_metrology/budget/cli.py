@@ -553,21 +553,9 @@ def add_budget_commands(subparsers) -> None:
     _add_fit_parser(sub)
 
 
-def add_bench_budget(subparsers) -> None:
-    """
-    Register ``budget`` on a ``bench`` parser: ``insar-metrology bench budget``.  ``subparsers`` is
-    the top-level subparsers object; a ``bench`` parser is created unless one exists.
-    """
-    bench = subparsers.choices.get('bench') if hasattr(subparsers, 'choices') else None
-    if bench is None:
-        bench = subparsers.add_parser('bench', help='benchmarks (figures measured in one run)')
-    bsub = None
-    for action in bench._actions:                      # reuse bench's subparsers if already there
-        if isinstance(action, argparse._SubParsersAction):
-            bsub = action
-    if bsub is None:
-        bsub = bench.add_subparsers(dest='bench_command', required=True)
-    p = bsub.add_parser('budget', help='Monte Carlo throughput: vectorised vs loop vs drawing alone')
+def add_bench_budget(bench_subparsers) -> None:
+    """Register ``budget`` on the ``bench`` sub-parsers: ``insar-metrology bench budget``."""
+    p = bench_subparsers.add_parser('budget', help='Monte Carlo throughput: vectorised vs loop vs drawing alone')
     _common(p)
     p.add_argument('--allocation')
     p.add_argument('--samples', type=int, default=1_000_000)

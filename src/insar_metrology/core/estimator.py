@@ -175,6 +175,11 @@ class BaselineEstimator:
         self.var_ceiling = None if var_ceiling is None else np.asarray(var_ceiling, dtype=float)
         self.ceiling_hits = 0            # predictions whose covariance was capped
         self._multi_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # counters of the whole life of the filter (a reset keeps them)
+        self.updates = {s: 0 for s in SENSORS}
+        self.rejections = {s: 0 for s in SENSORS}
+        self.reinits = 0
+        self.last_nis = {s: float('nan') for s in SENSORS}
         self.reset(t0)
 
     def reset(self, t0: float) -> None:
@@ -184,11 +189,6 @@ class BaselineEstimator:
         self.P = self.model.P0.copy()
         self.t = float(t0)
         self.guard.reset()
-        if not hasattr(self, 'updates'):
-            self.updates = {s: 0 for s in SENSORS}
-            self.rejections = {s: 0 for s in SENSORS}
-            self.reinits = 0
-            self.last_nis = {s: float('nan') for s in SENSORS}
 
     def predict_to(self, t: float) -> None:
         """Propagate to time ``t`` [s] (``t >= self.t``; a negative step raises ValueError)."""

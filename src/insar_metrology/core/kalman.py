@@ -30,10 +30,14 @@ import scipy.linalg
 import scipy.linalg.lapack
 import scipy.stats
 
+# paper A's state layout (eq. 7), re-exported: its one home is core.state
+from .state import (BIAS, BIAS_ATT, BIAS_POS, MODE_AMPLITUDES, MODE_RATES, MODES, N_BIAS, N_MODES, N_STATE,
+                    mode_amplitude, mode_rate)
+
 __all__ = [
     'N_BIAS', 'N_MODES', 'N_STATE', 'BIAS_POS', 'BIAS_ATT', 'BIAS', 'MODES', 'MODE_AMPLITUDES',
     'MODE_RATES', 'mode_amplitude', 'mode_rate',
-    'symmetrise', 'is_spd', 'nees', 'nis', 'chi2_band',
+    'symmetrise', 'is_spd', 'nees', 'nis', 'chi2_band', 'chi2_band_total',
     'predict', 'update', 'update_standard', 'UpdateResult',
     'ChiSquareGate', 'LockoutGuard', 'LOCKOUT_ACTIONS',
     'predict_batch', 'update_batch', 'BatchUpdateResult',
@@ -42,38 +46,6 @@ __all__ = [
 ]
 
 _potrf, _potrs = scipy.linalg.lapack.dpotrf, scipy.linalg.lapack.dpotrs
-
-# ---------------------------------------------------------------------------------------------
-# Paper A's state vector (eq. 7): X = [x_p, y_p, z_p, x_a, y_a, z_a, m1, m1', ..., m5, m5']
-# ---------------------------------------------------------------------------------------------
-N_BIAS = 6                       # still-mast baseline bias: 3 position [m] + 3 attitude [rad]
-N_MODES = 5                      # 1st roll, 1st yaw, 2nd roll, 2nd yaw, torsion
-_STATES_PER_MODE = 2             # (amplitude, rate)
-N_STATE = N_BIAS + _STATES_PER_MODE * N_MODES   # 16
-
-BIAS_POS = slice(0, 3)           # x_p, y_p, z_p [m]
-BIAS_ATT = slice(3, N_BIAS)      # x_a, y_a, z_a [rad]
-BIAS = slice(0, N_BIAS)          # the whole bias block x of eq. (7)
-MODES = slice(N_BIAS, N_STATE)   # the ten modal states
-MODE_AMPLITUDES = slice(N_BIAS, N_STATE, _STATES_PER_MODE)      # m^i, i = 1..5
-MODE_RATES = slice(N_BIAS + 1, N_STATE, _STATES_PER_MODE)       # dm^i/dt, i = 1..5
-
-
-def _check_mode(i: int) -> int:
-    if not 0 <= int(i) < N_MODES:
-        raise IndexError(f'mode index {i} outside 0..{N_MODES - 1} (0 = 1st roll, ..., 4 = torsion)')
-    return int(i)
-
-
-def mode_amplitude(i: int) -> int:
-    """State index of the amplitude m^(i+1) of mode ``i`` (0-based: 0 = 1st roll): ``6 + 2 i``."""
-    return N_BIAS + _STATES_PER_MODE * _check_mode(i)
-
-
-def mode_rate(i: int) -> int:
-    """State index of the rate dm^(i+1)/dt of mode ``i`` (0-based): ``7 + 2 i``."""
-    return N_BIAS + _STATES_PER_MODE * _check_mode(i) + 1
-
 
 # ---------------------------------------------------------------------------------------------
 # Small helpers
@@ -235,14 +207,32 @@ def chi2_band(dof: int, n_runs: int, probability: float = 0.95) -> tuple[float, 
     :param probability: coverage of the band, in (0, 1).
     :return: (lower, upper) bounds of the averaged statistic [1].
     """
-    if not 0.0 < probability < 1.0:
-        raise ValueError(f'probability must lie in (0, 1), got {probability}')
     if dof < 1 or n_runs < 1:
         raise ValueError(f'dof and n_runs must be >= 1, got dof={dof}, n_runs={n_runs}')
-    total = n_runs * dof
-    lo = scipy.stats.chi2.ppf(0.5 * (1.0 - probability), total) / n_runs
-    hi = scipy.stats.chi2.ppf(0.5 * (1.0 + probability), total) / n_runs
+    lo, hi = chi2_band_total(n_runs * dof, n_runs, probability)
     return float(lo), float(hi)
+
+
+def chi2_band_total(total_dof, n_runs: int, probability: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """
+    The band of :func:`chi2_band` from the total degrees of freedom of the averaged sum, for
+    statistics whose dof vary (per step, per stamp): ``chi2.ppf((1 -/+ p)/2, total_dof) / n_runs``.
+
+    :param total_dof: summed dof of the ``n_runs`` statistics averaged, scalar or array; NaN bounds
+        where it is 0 (nothing was measured).
+    :return: (lower, upper), arrays of the shape of ``total_dof`` [1].
+    """
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f'probability must lie in (0, 1), got {probability}')
+    if n_runs < 1:
+        raise ValueError(f'n_runs must be >= 1, got {n_runs}')
+    total = np.asarray(total_dof, dtype=float)
+    ok = total > 0
+    lo = np.full(total.shape, np.nan)
+    hi = np.full(total.shape, np.nan)
+    lo[ok] = scipy.stats.chi2.ppf(0.5 * (1.0 - probability), total[ok]) / n_runs
+    hi[ok] = scipy.stats.chi2.ppf(0.5 * (1.0 + probability), total[ok]) / n_runs
+    return lo, hi
 
 
 # ---------------------------------------------------------------------------------------------

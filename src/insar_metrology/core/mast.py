@@ -67,12 +67,11 @@ from scipy.linalg import expm
 
 from .config import MastConfig
 from .frames import skew
+from .state import BIAS, MODE_AMPLITUDES, MODE_RATES, MODES, N_BIAS, N_MODES, N_STATE, mode_block
 
 __all__ = ['N_STATE', 'N_MODES', 'cantilever_tip_slope', 'mode_matrix', 'state_map',
            'modal_F', 'continuous_F', 'transition', 'van_loan', 'noise_factor', 'MastModel']
 
-N_MODES = 5
-N_STATE = 6 + 2 * N_MODES
 _BETA_L = (1.8751040687119611, 4.6940911329741745)
 
 
@@ -119,8 +118,8 @@ def mode_matrix(cfg: MastConfig, m_ics: np.ndarray, M: np.ndarray) -> np.ndarray
 def state_map(C: np.ndarray) -> np.ndarray:
     """``T = [I6, C E1, 0, ..., C E5, 0]`` of eq. (8), shape (6, 16)."""
     T = np.zeros((6, N_STATE))
-    T[:, :6] = np.eye(6)
-    T[:, 6::2] = C
+    T[:, BIAS] = np.eye(N_BIAS)
+    T[:, MODE_AMPLITUDES] = C
     return T
 
 
@@ -139,7 +138,7 @@ def modal_F(frequencies_hz, damping) -> np.ndarray:
 def continuous_F(frequencies_hz, damping) -> np.ndarray:
     """The 16 x 16 continuous-time system matrix ``blkdiag(0_6, F)``."""
     Ff = np.zeros((N_STATE, N_STATE))
-    Ff[6:, 6:] = modal_F(frequencies_hz, damping)
+    Ff[MODES, MODES] = modal_F(frequencies_hz, damping)
     return Ff
 
 
@@ -242,9 +241,9 @@ class MastModel:
         Phi = np.eye(n)
         Q = np.zeros((n, n))
         scale = dt if self.noise_spec == 'continuous' else dt / self.dt0
-        Q[:6, :6] = np.diag(self.noise[:6]) * scale           # bias random walk: exact either way
+        Q[BIAS, BIAS] = np.diag(self.noise[BIAS]) * scale     # bias random walk: exact either way
         for i in range(N_MODES):
-            b = slice(6 + 2 * i, 8 + 2 * i)
+            b = mode_block(i)
             Fi = self.F_full[b, b]
             w2, two_l = -Fi[1, 0], -Fi[1, 1]
             if Fi[0, 1] == 1.0 and Fi[0, 0] == 0.0 and w2 > 0.0 and two_l * two_l < 4.0 * w2:
@@ -265,5 +264,5 @@ class MastModel:
     def impulse(self) -> np.ndarray:
         """State increment ``Psi u_k`` of one thruster impulse (16,)."""
         du = np.zeros(N_STATE)
-        du[7::2] = self.impulse_rate
+        du[MODE_RATES] = self.impulse_rate
         return du

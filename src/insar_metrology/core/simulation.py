@@ -42,7 +42,6 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy import stats
 
 from . import kalman
 from .config import ScenarioConfig
@@ -51,6 +50,7 @@ from .estimator import FilterModel, length_angle, SENSORS
 from .frames import ARCSEC, dcm_from_rotvec
 from .mast import MastModel
 from .measurement import CAMERA_ROWS, LASER_ROWS, Camera, Laser, jacobian_batch
+from .state import BIAS
 from .truth import MastTruth, SensorTruth, draw_structural, stream
 
 __all__ = ['SimResult', 'simulate', 'TruthModel']
@@ -159,7 +159,7 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
     structural = draw_structural(cfg, geom, stream(seed, 'structural'), N)
     s6 = structural.s6
     offset = np.zeros((N, n))
-    offset[:, :6] = s6
+    offset[:, BIAS] = s6
     sensors = SensorTruth(cfg, structural)
 
     # --- initial truth and filter
@@ -309,8 +309,7 @@ def fraction_in_band(values_sum: np.ndarray, dof_sum: np.ndarray, runs: int, p: 
     ``p`` chi^2 band of ``dof_sum`` total degrees of freedom (steps with no dof are skipped).
     """
     ok = dof_sum > 0
-    lo = stats.chi2.ppf((1 - p) / 2, dof_sum[ok]) / runs
-    hi = stats.chi2.ppf((1 + p) / 2, dof_sum[ok]) / runs
+    lo, hi = kalman.chi2_band_total(dof_sum[ok], runs, p)
     avg = values_sum[ok] / runs
     return float(np.mean((avg >= lo) & (avg <= hi)))
 

@@ -28,8 +28,9 @@ from .frames import dcm_from_rotvec, rotvec_from_dcm
 from .geometry import Geometry, error_map_full
 from .mast import MastModel, noise_factor
 from .measurement import CAMERA_ROWS, LASER_ROWS, Camera, Laser, MeasurementModel
+from .state import mode_amplitude, mode_rate
 
-__all__ = ['STREAMS', 'stream', 'StructuralErrors', 'draw_structural', 'pose_error', 'SensorTruth',
+__all__ = ['STREAMS', 'stream', 'nonlinear_roll', 'StructuralErrors', 'draw_structural', 'pose_error', 'SensorTruth',
            'MastTruth']
 
 STREAMS = {'truth': 0, 'structural': 1, 'camera': 2, 'laser': 3}
@@ -133,7 +134,7 @@ class SensorTruth:
         return v, np.ones((N, 3), dtype=bool)
 
 
-def _nonlinear_roll(x, v, w, xi, dt, k_stiff, c_fric, substeps=8):
+def nonlinear_roll(x, v, w, xi, dt, k_stiff, c_fric, substeps=8):
     """
     RK4 of the SRTM-like nonlinear first roll mode over ``dt``:
     ``a'' = -2 xi w a' - w^2 (1 + k a^2) a - c tanh(a' / 1e-4)`` (amplitude-dependent frequency,
@@ -197,10 +198,11 @@ class MastTruth:
         Xn = X @ PhiT + W
         m = self.cfg.mast
         if m.nonlinear_roll_mode:
-            a, v = _nonlinear_roll(X[:, 6], X[:, 7], 2.0 * np.pi * m.frequencies_hz[0], m.damping[0],
-                                   dt, m.nonlinear_stiffening, m.nonlinear_friction)
-            Xn[:, 6] = a + W[:, 6]
-            Xn[:, 7] = v + W[:, 7]
+            ia, iv = mode_amplitude(0), mode_rate(0)               # the 1st roll mode
+            a, v = nonlinear_roll(X[:, ia], X[:, iv], 2.0 * np.pi * m.frequencies_hz[0], m.damping[0],
+                                  dt, m.nonlinear_stiffening, m.nonlinear_friction)
+            Xn[:, ia] = a + W[:, ia]
+            Xn[:, iv] = v + W[:, iv]
         if self.impulse_every and k % self.impulse_every == 0:
             Xn = Xn + self.du
         return Xn

@@ -1,0 +1,81 @@
+"""One home per concept: names that several modules need are defined once and imported elsewhere."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parents[2] / 'src' / 'insar_metrology'
+
+
+def _module_level_definitions(name: str) -> list[str]:
+    """Files (relative to the package) that assign ``name`` at module level."""
+    out = []
+    for path in sorted(SRC.rglob('*.py')):
+        tree = ast.parse(path.read_text(encoding='utf-8'), filename=str(path))
+        for node in tree.body:
+            targets = (node.targets if isinstance(node, ast.Assign)
+                       else [node.target] if isinstance(node, ast.AnnAssign) else [])
+            if any(isinstance(t, ast.Name) and t.id == name for t in targets):
+                out.append(str(path.relative_to(SRC)))
+    return out
+
+
+@pytest.mark.parametrize('name', ['N_STATE', 'N_MODES', 'N_BIAS', 'BIAS_POS', 'BIAS_ATT', 'MODE_AMPLITUDES',
+                                  'MODE_RATES'])
+def test_the_state_layout_has_one_home(name):
+    assert _module_level_definitions(name) == ['core/state.py']
+
+
+def test_the_state_layout_is_paper_a_eq7():
+    from insar_metrology.core import state
+    import numpy as np
+
+    idx = np.arange(state.N_STATE)
+    assert state.N_STATE == 16
+    assert list(idx[state.BIAS_POS]) == [0, 1, 2] and list(idx[state.BIAS_ATT]) == [3, 4, 5]
+    assert list(idx[state.MODE_AMPLITUDES]) == [6, 8, 10, 12, 14]
+    assert list(idx[state.MODE_RATES]) == [7, 9, 11, 13, 15]
+    assert [state.mode_block(i) for i in (0, 4)] == [slice(6, 8), slice(14, 16)]
+    with pytest.raises(IndexError, match='mode index 5 outside 0..4'):
+        state.mode_amplitude(5)
+
+
+def test_chi2_bands_are_computed_in_one_module():
+    """Every chi^2 quantile of the package comes from core/kalman.py (chi2_band, chi2_band_total, the gate)."""
+    users = []
+    for path in sorted(SRC.rglob('*.py')):
+        tree = ast.parse(path.read_text(encoding='utf-8'))
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and node.attr == 'ppf' and isinstance(node.value, ast.Attribute)
+                    and node.value.attr == 'chi2') or (isinstance(node, ast.Attribute) and node.attr == 'ppf'
+                                                      and isinstance(node.value, ast.Name) and node.value.id == 'chi2'):
+                users.append(str(path.relative_to(SRC)))
+    assert sorted(set(users)) == ['core/kalman.py']
+
+
+def test_chi2_band_total_equals_chi2_band_and_marks_empty_steps():
+    import numpy as np
+    from insar_metrology.core.kalman import chi2_band, chi2_band_total
+
+    lo, hi = chi2_band_total(np.array([0, 16 * 30, 9]), 30, 0.95)
+    assert np.isnan(lo[0]) and np.isnan(hi[0])
+    assert (lo[1], hi[1]) == pytest.approx(chi2_band(16, 30, 0.95))
+    assert (lo[2] * 30, hi[2] * 30) == pytest.approx((2.7004, 19.0228), abs=1e-4)   # chi^2(9) 2.5 / 97.5 % tabulated
+
+
+def test_the_cli_registers_every_sub_command():
+    """An explicit registry: every sub-command is there (a module that fails to import fails the build)."""
+    import argparse
+
+    from insar_metrology.cli import build_parser
+
+    def choices(parser):
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))  # test-only introspection
+        return sub.choices
+
+    top = choices(build_parser())
+    assert set(top) == {'simulate', 'bench', 'budget', 'bag', 'run', 'study', 'analyze', 'replay'}
+    assert set(choices(top['bench'])) == {'filter', 'graph', 'budget'}
+    assert {'reading', 'mismatch', 'nonlinear'} <= set(choices(top['study']))
+    assert {'sensitivity', 'fit', 'sweep', 'montecarlo', 'covariance', 'allocate'} <= set(choices(top['budget']))
