@@ -1,10 +1,12 @@
 # The topic contract of insar_metrology: every topic of the node graph.
 # Machine-readable; tests/nodes/test_graph.py checks the live graph against it, both ways.
 # Names are relative (a second mast runs under another namespace, e.g. /left, /right); /clock is
-# global. Units are SI. QoS: reliable, volatile, keep-last `graph.qos_depth` (default 1000).
+# global. `key` is the name the code uses for the topic (nodes.topics.topic_names: the one home of
+# the topic names). Units are SI. QoS: reliable, volatile, keep-last `graph.qos_depth` (default 1000).
 version: 1
 topics:
   - name: truth/outboard_pose
+    key: truth_pose
     type: geometry_msgs/msg/PoseStamped
     publisher: mast_dynamics
     subscribers: [camera, laser_rangefinder]
@@ -17,6 +19,7 @@ topics:
       origin, ICS axes); orientation = orientation of OCS in ICS (quaternion of M^T). The
       estimator never subscribes to it.
   - name: camera/led1
+    key: led1
     type: geometry_msgs/msg/PointStamped
     publisher: camera
     subscribers: [estimator]
@@ -30,6 +33,7 @@ topics:
       [x, y] = -f [l_x / l_y, l_z / l_y] (paper A eq. 12). Not published when the marker is
       outside the field of view.
   - name: camera/led2
+    key: led2
     type: geometry_msgs/msg/PointStamped
     publisher: camera
     subscribers: [estimator]
@@ -40,6 +44,7 @@ topics:
           deadline: graph.deadline_periods / camera.rate_hz (graph.clock realtime; none if accelerated)}
     description: Image of LED marker 2 (as camera/led1).
   - name: camera/led3
+    key: led3
     type: geometry_msgs/msg/PointStamped
     publisher: camera
     subscribers: [estimator]
@@ -50,6 +55,7 @@ topics:
           deadline: graph.deadline_periods / camera.rate_hz (graph.clock realtime; none if accelerated)}
     description: Image of LED marker 3, the stem of the T (as camera/led1).
   - name: laser/reflector
+    key: laser
     type: geometry_msgs/msg/PointStamped
     publisher: laser_rangefinder
     subscribers: [estimator]
@@ -62,6 +68,7 @@ topics:
       Corner-cube vector v from the EDM emitter to the OCC origin (paper A eq. 6); frame edm has
       its origin at the emitter and axes parallel to ATT.
   - name: baseline
+    key: baseline
     type: geometry_msgs/msg/PoseWithCovarianceStamped
     publisher: estimator
     subscribers: [mast_dynamics]
@@ -75,6 +82,7 @@ topics:
       being a small turn of OCS in ICS axes. Stamp = acquisition time of the fused measurements.
       mast_dynamics subscribes only for accelerated-clock flow control.
   - name: diagnostics
+    key: diagnostics
     type: diagnostic_msgs/msg/DiagnosticArray
     publisher: estimator
     subscribers: []
@@ -87,6 +95,7 @@ topics:
       invalid-message counts per sensor, last NIS and its dof per sensor, sensor ages [s],
       re-initialisations, safe-state entries, callback errors.
   - name: /clock
+    key: clock
     type: rosgraph_msgs/msg/Clock
     publisher: mast_dynamics
     subscribers: [estimator]

@@ -159,20 +159,33 @@ def test_table_is_exhaustive_and_ranked(table):
     assert today[0]['1sigma-max']['mu_arcsec'] > 50
 
 
-def test_the_best_reading_meets_the_criterion_or_none_does(table):
+def test_the_verdict_no_reading_meets_all_four_results(table):
+    """The measured verdict (docs/reproduction.md): the figures fit, Fig. 4's decrease does not."""
     rows = table['rows']
     best = rows[0]
-    if best['match']:
-        f = best[rd.PRIMARY]
-        assert max(abs(math.log(f[k] / table['paper'][k])) for k in table['paper']) <= math.log(1.5)
-        assert best['decrease']['visible']
-    else:
-        # no recomputed reading matches under any target reading; the recomputed set holds every
-        # reading that can (screen within the factor and the decrease ratio possible)
-        for t in rd.TARGET_READINGS:
-            assert table['alternatives'][t]['matches'] == 0
-            assert not any(r[t]['match'] for r in rows)
+    f = best[rd.PRIMARY]
+    assert max(abs(math.log(f[k] / table['paper'][k])) for k in table['paper']) <= math.log(1.5)
+    assert not best['decrease']['visible'] and not best['match']
+    # no recomputed reading matches under any target reading; the recomputed set holds every
+    # reading that can (screen within the factor and the decrease ratio possible)
+    for t in rd.TARGET_READINGS:
+        assert table['alternatives'][t]['matches'] == 0
+        assert not any(r[t]['match'] for r in rows)
+    # the count of readings whose figures are within the factor is over the whole family
+    assert table['alternatives'][rd.PRIMARY]['figures_within'] >= sum(
+        r[rd.PRIMARY]['score'] <= math.log(1.5) for r in rows)
     assert best['score'] == pytest.approx(min(r['score'] for r in rows), abs=1e-6)   # ties: 6 digits
+
+
+def test_a_reading_that_hits_the_targets_matches(table, monkeypatch):
+    """Negative control of the verdict: with the paper's targets moved onto a reading whose Fig. 4
+    decreases, the same scoring finds that reading and calls it a match."""
+    alt = table['alternatives'][rd.PRIMARY]['best_with_decrease']
+    monkeypatch.setattr(rd, 'PAPER_TARGETS', {k: alt[k] for k in ('x_mm', 'length_mm', 'mu_arcsec')})
+    res = rd.score_family(BASE, readings=[rd.Reading(**alt['units']), rd.TODAY], top=2, extra=())
+    top = res['rows'][0]
+    assert top['units'] == alt['units'] and top['match'] and top['score'] < 1e-9
+    assert res['alternatives'][rd.PRIMARY]['matches'] == 1
 
 
 def _assert_file_is(path, reading: rd.Reading, row: dict) -> None:

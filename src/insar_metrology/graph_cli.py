@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import signal
 import sys
 import threading
@@ -107,7 +108,7 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
 
     from .core.config import allowed_inflight_steps, load_scenario
     from .nodes.camera import CameraNode
-    from .nodes.common import TOPICS, check_security, reliable_qos
+    from .nodes.common import LED_TOPICS, TOPICS, check_security, reliable_qos
     from .nodes.estimator import EstimatorNode
     from .nodes.laser_rangefinder import LaserRangefinderNode
     from .nodes.mast_dynamics import MastDynamicsNode
@@ -202,16 +203,18 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
         cam, las = nodes[1], nodes[2]
         run.truth = {t: (m, M) for t, m, M in mast.history}
         run.estimates = {t: (m, M, C) for t, m, M, C in estimator.output_history}
-        run.counts = {'truth/outboard_pose': mast.published, 'camera/led*': cam.published,
-                      'laser/reflector': las.published, 'baseline': estimator.published}
+        truth, leds = TOPICS['truth_pose'], os.path.commonprefix(LED_TOPICS) + '*'
+        laser, baseline = TOPICS['laser'], TOPICS['baseline']
+        run.counts = {truth: mast.published, leds: cam.published, laser: las.published,
+                      baseline: estimator.published}
         # drops: published minus received, per topic and subscriber (0 when interrupted early)
         run.drops = {} if run.interrupted else {
-            'truth/outboard_pose->camera': mast.published - cam.received - cam.rejected,
-            'truth/outboard_pose->laser_rangefinder': mast.published - las.received - las.rejected,
-            'camera/led*->estimator': cam.published - estimator.received['camera'],
-            'laser/reflector->estimator': las.published - estimator.received['laser'],
-            'baseline->mast_dynamics': (estimator.published - mast.received_estimates
-                                        if run.cfg.graph.max_inflight_steps else 0),
+            f'{truth}->camera': mast.published - cam.received - cam.rejected,
+            f'{truth}->laser_rangefinder': mast.published - las.received - las.rejected,
+            f'{leds}->estimator': cam.published - estimator.received['camera'],
+            f'{laser}->estimator': las.published - estimator.received['laser'],
+            f'{baseline}->mast_dynamics': (estimator.published - mast.received_estimates
+                                           if run.cfg.graph.max_inflight_steps else 0),
         }
         run.drops['estimator_invalid'] = estimator.invalid['camera'] + estimator.invalid['laser']
         run.latencies_ns = list(estimator.latencies_ns)
@@ -278,11 +281,11 @@ def graph_metrics(run: GraphRun) -> dict:
         m, M, C = run.estimates[t]
         mt, Mt = run.truth[t]
         rot = rotvec_from_dcm(M.T @ Mt)            # OCS turn estimate -> truth, in ICS axes
-        e = np.concatenate([m - mt, -rot])
+        e = np.concatenate([m - mt, -rot])         # the axes of the published covariance
         nees.append(kalman.nees(e, C))
-        mu.append(-rot)
+        # pointing error mu_hat - mu (paper A eq. 4) in OCS axes: M_hat M^T = R(mu_hat - mu)
+        mu.append(rotvec_from_dcm(M @ Mt.T))
     nees = np.array(nees)
-    # pointing error mu (paper A eq. 4), per axis; ICS axes, equal to OCS axes to first order (M ~ I)
     mu_xyz = np.sqrt(np.mean(np.array(mu)[settled] ** 2, axis=0))
     lo, hi = chi2_band(6, 1, 0.95)
     nis_pairs = np.array([run.nis[t] for t in stamps if t in run.nis and run.nis[t][1] > 0]).reshape(-1, 2)

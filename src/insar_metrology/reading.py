@@ -109,7 +109,6 @@ PRINTED = {
 PAPER_TARGETS = {'x_mm': paper_a.FIG4_X_ERROR_M * 1e3, 'length_mm': paper_a.FIG5_LENGTH_ERROR_M * 1e3,
                  'mu_arcsec': paper_a.FIG6_POINTING_ERROR_RAD / ARCSEC}
 MATCH_FACTOR = 1.5                 # "within a factor 1.5" of every target (issue #12)
-SCREEN_FACTOR = 3.0                # screened readings within this factor get the exact recursion
 
 # units: the SI value of one unit (variances scale by its square)
 LENGTH_UNITS = {'m': 1.0, 'mm': 1e-3, 'um': 1e-6}
@@ -442,6 +441,11 @@ def score_family(base: ScenarioConfig | None = None, readings: Sequence[Reading]
         deviation of the screen from the exact recursion on the recomputed rows).
     """
     base = _default_base() if base is None else base
+    for sensor in ('camera', 'laser'):            # the recursion updates both sensors every step
+        rate = getattr(base, sensor).rate_hz
+        if abs(rate * PRINTED['dt_s'] - 1.0) > 1e-9:
+            raise ConfigError(f'{sensor}.rate_hz: the reading study runs paper A\'s filter with every sensor '
+                              f'at 1 / dt = {1 / PRINTED["dt_s"]:g} Hz, got {rate:g} Hz')
     readings = family() if readings is None else list(readings)
     steps = int(round(PRINTED['duration_s'] / PRINTED['dt_s']))
     si, pi, stack, p0s, T = _systems(readings, base)
@@ -507,7 +511,8 @@ def score_family(base: ScenarioConfig | None = None, readings: Sequence[Reading]
         with_decrease = [r for r in ranked if r['decrease']['visible']]
         alternatives[t] = {
             'matches': int(sum(r[t]['match'] for r in rows)),
-            'figures_within': int(sum(r[t]['score'] <= math.log(MATCH_FACTOR) for r in rows)),
+            # over the whole family (the screen, exact to a few 1e-12 on the recomputed rows)
+            'figures_within': int(np.sum(scores_screen[t] <= math.log(MATCH_FACTOR))),
             'best': _summary(ranked[0], t),
             'best_with_decrease': _summary(with_decrease[0], t) if with_decrease else None}
     return {'family_size': len(readings), 'declared_size': FAMILY_SIZE, 'systems': len(stack[0]),

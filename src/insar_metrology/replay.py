@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from .core.configtools import ConfigError
+from .nodes.topics import topic_names
 
 __all__ = ['RecordingError', 'Recording', 'ReplayResult', 'OfflineEstimator', 'load_recording',
            'recorded_config', 'replay', 'compare_estimates', 'replay_config', 'CONFIG_KEY',
@@ -52,9 +53,10 @@ SEED_KEY = 'insar_metrology.seed'
 SCENARIO_KEY = 'insar_metrology.scenario'
 
 # contract topics, relative to the mast's namespace (msgs_spec/topics.yaml)
-TRUTH, BASELINE, DIAGNOSTICS = 'truth/outboard_pose', 'baseline', 'diagnostics'
-LEDS = ('camera/led1', 'camera/led2', 'camera/led3')
-LASER = 'laser/reflector'
+_TOPICS = topic_names()
+TRUTH, BASELINE, DIAGNOSTICS = _TOPICS['truth_pose'], _TOPICS['baseline'], _TOPICS['diagnostics']
+LEDS = tuple(_TOPICS[f'led{j}'] for j in (1, 2, 3))
+LASER = _TOPICS['laser']
 
 
 class RecordingError(ValueError):
@@ -262,21 +264,19 @@ class OfflineEstimator:
         from .core.fusion import FusionEngine
 
         self.cfg = cfg
-        self.engine = FusionEngine(cfg)
+        self.engine = FusionEngine(cfg, part_names=LEDS + (LASER,))
         self.f = cfg.camera.focal_length_m
         self.result = ReplayResult(cfg=cfg)
 
     def add_marker(self, j: int, msg, now_ns: int) -> None:
         """Marker ``j`` (0..2) of a ``PointStamped`` in frame ``att``; bad input is counted."""
         from .core.assembler import PartRejected
-        from .nodes.convert import FRAME_ATT, MeasurementError, point_to_array
+        from .nodes.convert import FRAME_ATT, MeasurementError, image_point, point_to_array
 
-        what = f'camera/led{j + 1}'
+        what = LEDS[j]
         try:
             t_ns, p = point_to_array(msg, FRAME_ATT, what)
-            if abs(p[1] + self.f) > 1e-9 * max(1.0, self.f):
-                raise MeasurementError(f'{what}: point.y is {p[1]!r}, expected -f = {-self.f!r}')
-            self.engine.add_marker(j, t_ns, (p[0], p[2]), now_ns)
+            self.engine.add_marker(j, t_ns, image_point(p, self.f, what), now_ns)
         except (MeasurementError, PartRejected):
             self.result.rejected['camera'] += 1
 
@@ -286,7 +286,7 @@ class OfflineEstimator:
         from .nodes.convert import FRAME_EDM, MeasurementError, point_to_array
 
         try:
-            t_ns, v = point_to_array(msg, FRAME_EDM, 'laser/reflector')
+            t_ns, v = point_to_array(msg, FRAME_EDM, LASER)
             self.engine.add_laser(t_ns, v, now_ns)
         except (MeasurementError, PartRejected):
             self.result.rejected['laser'] += 1

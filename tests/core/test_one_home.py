@@ -79,3 +79,45 @@ def test_the_cli_registers_every_sub_command():
     assert set(choices(top['bench'])) == {'filter', 'graph', 'budget'}
     assert {'reading', 'mismatch', 'nonlinear'} <= set(choices(top['study']))
     assert {'sensitivity', 'fit', 'sweep', 'montecarlo', 'covariance', 'allocate'} <= set(choices(top['budget']))
+
+
+def _docstring_nodes(tree) -> set[int]:
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                out.add(id(first.value))
+    return out
+
+
+def test_topic_names_come_from_the_contract_only():
+    """No topic name is written in the code: it comes from msgs_spec/topics.yaml (nodes.topics).
+    Checked for the names with a path ('camera/led1', ...; 'baseline' and 'diagnostics' are words
+    the code also uses otherwise); docstrings may name topics."""
+    import yaml
+
+    contract = yaml.safe_load((SRC.parents[1] / 'msgs_spec' / 'topics.yaml').read_text(encoding='utf-8'))
+    names = [t['name'] for t in contract['topics'] if '/' in t['name'].strip('/')]
+    assert len(names) == 5
+    import os
+
+    prefixes = sorted(set(names) | {os.path.commonprefix([n for n in names if n.startswith('camera/')])})
+    assert 'camera/led' in prefixes
+    found = []
+    for path in sorted(SRC.rglob('*.py')):
+        tree = ast.parse(path.read_text(encoding='utf-8'))
+        docs = _docstring_nodes(tree)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs:
+                if any(p in node.value for p in prefixes):
+                    found.append(f'{path.relative_to(SRC)}:{node.lineno}: {node.value!r}')
+    assert not found, '\n'.join(found)
+
+
+def test_the_nodes_use_the_contract_names():
+    from insar_metrology.nodes.topics import load_contract, topic_names
+
+    names = topic_names()
+    assert names['laser'] == 'laser/reflector' and names['led3'] == 'camera/led3'
+    assert sorted(names.values()) == sorted(t['name'] for t in load_contract())

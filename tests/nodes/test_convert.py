@@ -245,3 +245,12 @@ def test_measurement_error_is_a_value_error():
     assert issubclass(MeasurementError, ValueError)
     with pytest.raises(ValueError):
         point_to_array(PointStamped(), FRAME_ATT, 'camera/led3')     # '' frame, zero stamp
+
+
+def test_image_point_is_on_the_focal_plane():
+    from insar_metrology.nodes.convert import image_point
+
+    assert image_point(np.array([1e-3, -0.5, -2e-3]), 0.5, 'camera/led1') == (1e-3, -2e-3)
+    with pytest.raises(MeasurementError, match=r'^camera/led2: point\.y is -0\.4, expected -f = -0\.5 '
+                                               r'\(an image point on the focal plane\)$'):
+        image_point(np.array([0.0, -0.4, 0.0]), 0.5, 'camera/led2')

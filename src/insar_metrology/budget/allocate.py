@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .allocation import SOURCES, Allocation, allocation_from_sigma, sigma_by_source
+from .allocation import DEFAULT_RULE, SOURCES, Allocation, allocation_from_sigma, sigma_by_source
 from .chain import Chain
 from .geometry import DOFS, LINKS, N_DOF
 from .sensitivity import ARCSEC, UM
@@ -149,7 +149,7 @@ class IterationResult:
 
 
 def iterate_allocation(chain: Chain, length_req_mm: float, angle_req_arcsec: float, confidence: float = 1.6,
-                       *, base: Allocation, rule: str = 'physical', sources: tuple[str, ...] = ('measurement',),
+                       *, base: Allocation, rule: str = DEFAULT_RULE, sources: tuple[str, ...] = ('measurement',),
                        links: tuple[str, ...] | None = ('B1-T1', 'B2-T2'), margin: float = 0.95,
                        tol: float = 0.02, max_iter: int = 20, samples: int = 200_000,
                        seed: int = 0) -> IterationResult:

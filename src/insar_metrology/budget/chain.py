@@ -42,13 +42,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.frames import skew
+from ..core.frames import DEG, skew
 from .geometry import DOFS, N_DOF, DualSideConfig, SideConfig, dcm_from_angles_xyz
 
 __all__ = ['Chain', 'output_errors_from_baseline_error', 'baseline_error_loop', 'output_errors_loop',
            'exact_outputs_naive']
 
-_DEG = math.pi / 180.0
 # Per side: 21 error components, in the DOF order of geometry.DOFS.
 _SIDE_SLICES = {1: slice(0, 21), 2: slice(21, 42)}
 # Offsets inside one side's 21-vector: (translation slice, rotation slice or None) per level.
@@ -371,21 +370,21 @@ def exact_outputs_naive(config: DualSideConfig, dx: np.ndarray) -> tuple[float, 
         t = []
         for k, p in enumerate(poses):
             yaw = dcm_from_rotvec(np.array([0.0, 0.0, math.radians(p.reference_yaw_deg)]))
-            install = dcm_from_angles_xyz(np.asarray(p.angles_xyz_deg) * _DEG)
+            install = dcm_from_angles_xyz(np.asarray(p.angles_xyz_deg) * DEG)
             th = e[6 * k + 3: 6 * k + 6]
             if p.rotation_error_axes == 'child':
                 dcm_c_p = dcm_from_rotvec(th) @ install @ yaw
             elif p.rotation_error_axes == 'parent':
                 dcm_c_p = install @ yaw @ dcm_from_rotvec(th)
             else:                                              # 'euler': the install angles perturbed
-                dcm_c_p = dcm_from_angles_xyz(np.asarray(p.angles_xyz_deg) * _DEG + th) @ yaw
+                dcm_c_p = dcm_from_angles_xyz(np.asarray(p.angles_xyz_deg) * DEG + th) @ yaw
             R.append(dcm_c_p.T)
             dt = e[6 * k: 6 * k + 3]
             if p.translation_error_axes == 'child':           # nominal child axes
                 dt = (install @ yaw).T @ dt
             t.append(np.asarray(p.translation_m) + dt)
         t_apa = np.asarray(cfg.ap_a.translation_m) + e[18:21]
-        R_os = (dcm_from_angles_xyz(np.asarray(config.s_in_o.angles_xyz_deg) * _DEG) @ dcm_from_rotvec(
+        R_os = (dcm_from_angles_xyz(np.asarray(config.s_in_o.angles_xyz_deg) * DEG) @ dcm_from_rotvec(
             np.array([0.0, 0.0, math.radians(config.s_in_o.reference_yaw_deg)]))).T
         t_os = np.asarray(config.s_in_o.translation_m)
         # eq. (1): T_OA = R_OS R_SB R_BT R_TA' T_A'A + R_OS R_SB R_BT T_TA' + R_OS R_SB T_BT + R_OS T_SB + T_OS

@@ -273,12 +273,12 @@ def _cmd_covariance(args) -> int:
 # -- allocate --------------------------------------------------------------------------------------
 def _cmd_allocate(args) -> int:
     from .allocate import InfeasibleError, invert_allocation
-    from .allocation import dump_allocation, load_allocation, sigma_total
+    from .allocation import DEFAULT_RULE, dump_allocation, load_allocation, sigma_total
     from .montecarlo import run_montecarlo
 
     if args.iterate:
         return _cmd_allocate_iterate(args)
-    if args.rule != 'physical':
+    if args.rule != DEFAULT_RULE:
         return _err('--rule applies to --iterate only (the inversion is the physical rule)')
 
     try:

@@ -164,7 +164,7 @@ class FitParameter:
 
 def parameters() -> tuple[FitParameter, ...]:
     """
-    The fitted parameters and their physical bounds (the one home of the bounds; docs/drafts/fit.md
+    The fitted parameters and their physical bounds (the one home of the bounds; docs/budget.md, "Geometry",
     gives the reasons).  Signs: side 1 is the +Y arm, side 2 the -Y arm.
     """
     out = [FitParameter('s_in_o.angles_xyz_deg[1]', -5.0, 5.0, 'deg',

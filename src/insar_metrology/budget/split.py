@@ -144,7 +144,9 @@ def chain_groups(chain: Chain) -> dict[str, np.ndarray]:
     """
     The chain's own first-order Jacobian (:meth:`Chain.baseline_jacobian`, whatever error axes its
     links are configured with) split by eq. (11)'s groups: ``{group: (3, 42)}``, zero outside the
-    group's columns.  Equals :func:`split_jacobian` of the convention the chain's links use.
+    group's columns.  Equals :func:`split_jacobian` of the convention the chain's links use when
+    their rotation errors are in child or parent axes (eq. 10's forms, tested); for install-angle
+    (``euler``) errors, as in the shipped geometry, only this function splits the chain's Jacobian.
     """
     jac = chain.baseline_jacobian()
     out = {}

@@ -38,10 +38,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.frames import ARCSEC, dcm_from_rotvec
+from ..core.frames import ARCSEC, DEG, dcm_from_rotvec
 from .chain import Chain
 from .geometry import DualSideConfig, dof_index
-from .sensitivity import to_display
+from .sensitivity import UM, to_display
 
 __all__ = ['SweepResult', 'sweep_install_angle', 'QUANTITIES', 'SIDES', 'with_install_angles',
            'install_rotation_axes', 'Extremum', 'local_extrema', 'CurveFeatures', 'curve_features',
@@ -53,8 +53,6 @@ __all__ = ['SweepResult', 'sweep_install_angle', 'QUANTITIES', 'SIDES', 'with_in
 QUANTITIES = ('error', 'error-B1', 'error-B2', 'error-xyz', 'install')
 #: the swept sides, by their command-line name
 SIDES = {'both': (1, 2), '1': (1,), '2': (2,)}
-_DEG = math.pi / 180.0
-_UM = 1e-6
 
 
 @dataclass
@@ -145,7 +143,7 @@ def install_rotation_axes(angles_xyz_deg) -> np.ndarray:
     Rows ``u_x, u_y, u_z`` (3, 3): the child-axis rotation-error vectors equivalent to a unit
     increase of each intrinsic x-y-z install angle (``d C / d a_k = -[u_k x] C``).
     """
-    ax, ay, az = (float(a) * _DEG for a in angles_xyz_deg)
+    ax, ay, az = (float(a) * DEG for a in angles_xyz_deg)
     cz = dcm_from_rotvec(np.array([0.0, 0.0, az]))
     cy = dcm_from_rotvec(np.array([0.0, ay, 0.0]))
     return np.array([cz @ cy @ np.array([1.0, 0.0, 0.0]), cz @ np.array([0.0, 1.0, 0.0]),
@@ -467,7 +465,7 @@ def sweep_features(cfg: DualSideConfig, reading: Reading, start_deg: float = -90
 def _signed_per_deg(res: SweepResult, quantity: str, output: str) -> np.ndarray:
     if quantity not in QUANTITIES:
         raise ValueError(f'quantity must be one of {QUANTITIES}, got {quantity!r}')
-    return res.quantity_si[(quantity, output)] * (_DEG / (_UM if output == 'length' else ARCSEC))
+    return res.quantity_si[(quantity, output)] * (DEG / (UM if output == 'length' else ARCSEC))
 
 
 def evaluate_readings(cfg: DualSideConfig, step_deg: float = 0.1, readings: list[Reading] | None = None,

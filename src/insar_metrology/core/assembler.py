@@ -30,7 +30,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ['PartRejected', 'Overrun', 'MeasurementSet', 'MeasurementAssembler']
+__all__ = ['PartRejected', 'Overrun', 'MeasurementSet', 'MeasurementAssembler', 'DEFAULT_PART_NAMES']
+
+#: names of the four parts in rejection messages when the caller gives none
+DEFAULT_PART_NAMES = ('marker 1', 'marker 2', 'marker 3', 'laser')
 
 
 class PartRejected(ValueError):
@@ -81,8 +84,12 @@ class MeasurementAssembler:
 
     def __init__(self, dt_ns: int, every: dict, max_wait_ns: int, future_skew_ns: int,
                  min_spacing: float = 0.0, max_pending: int | None = None,
-                 stale_ns: int | None = None) -> None:
+                 stale_ns: int | None = None, part_names: tuple[str, ...] | None = None) -> None:
         self.dt_ns = int(dt_ns)
+        # names of the parts (markers 1..3, laser) in rejection messages: the caller's topic names
+        self.part_names = tuple(part_names) if part_names is not None else DEFAULT_PART_NAMES
+        if len(self.part_names) != 4:
+            raise ValueError(f'part_names: 4 names (3 markers, the laser), got {self.part_names!r}')
         self.every = dict(every)
         self.max_wait_ns = int(max_wait_ns)
         self.future_skew_ns = int(future_skew_ns)
@@ -136,7 +143,7 @@ class MeasurementAssembler:
 
     def add_marker(self, j: int, t_ns: int, xy, now_ns: int) -> None:
         """Add marker ``j``'s image ``(x, y)`` [m] at ``t_ns``; raises :class:`PartRejected`."""
-        what = f'camera/led{j + 1}'
+        what = self.part_names[j]
         self._check(t_ns, now_ns, what, 'camera')
         self._rate_guard('camera', f'led{j + 1}', t_ns, what)
         slot = self._slot(t_ns, now_ns)
@@ -148,11 +155,12 @@ class MeasurementAssembler:
 
     def add_laser(self, t_ns: int, v, now_ns: int) -> None:
         """Add the laser vector ``v`` [m] at ``t_ns``; raises :class:`PartRejected`."""
-        self._check(t_ns, now_ns, 'laser/reflector', 'laser')
-        self._rate_guard('laser', 'laser', t_ns, 'laser/reflector')
+        what = self.part_names[3]
+        self._check(t_ns, now_ns, what, 'laser')
+        self._rate_guard('laser', 'laser', t_ns, what)
         slot = self._slot(t_ns, now_ns)
         if slot.laser is not None:
-            raise PartRejected(f'laser/reflector: duplicate stamp {t_ns} ns')
+            raise PartRejected(f'{what}: duplicate stamp {t_ns} ns')
         slot.laser = np.asarray(v, dtype=float)
         self.last_part_ns['laser'] = t_ns
         self._seen('laser', t_ns)

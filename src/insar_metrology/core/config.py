@@ -20,7 +20,7 @@ Vec3 = tuple[float, float, float]
 
 __all__ = ['GeometryConfig', 'StructuralConfig', 'MastConfig', 'CameraConfig', 'LaserConfig',
            'InitialConfig', 'FilterConfig', 'SimulationConfig', 'GraphConfig', 'ScenarioConfig', 'load_scenario',
-           'allowed_inflight_steps', 'ConfigError']
+           'allowed_inflight_steps', 'sensor_decimation', 'ConfigError']
 
 _POS = dict(unit='m', length=3)
 _ANG = dict(unit='rad', length=3, range=(-3.15, 3.15))
@@ -279,6 +279,17 @@ def allowed_inflight_steps(cfg: 'ScenarioConfig') -> int:
     ``floor(graph.max_wait_s / simulation.dt_s)``, at least 1.
     """
     return max(1, int(cfg.graph.max_wait_s / cfg.simulation.dt_s + 1e-9))
+
+
+def sensor_decimation(cfg: 'ScenarioConfig') -> dict[str, int]:
+    """
+    Every how many simulation steps each sensor samples: ``round(1 / (rate_hz * dt_s))``, at least 1
+    (``{'camera': n, 'laser': n}``; 1 = every step).  The one rule for the simulation, the sensor
+    nodes and the estimator's set assembly.
+    """
+    dt = cfg.simulation.dt_s
+    return {'camera': max(1, int(round(1.0 / (cfg.camera.rate_hz * dt)))),
+            'laser': max(1, int(round(1.0 / (cfg.laser.rate_hz * dt))))}
 
 
 def load_scenario(path: str | Path) -> ScenarioConfig:

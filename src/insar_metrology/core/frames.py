@@ -48,7 +48,7 @@ import math
 import numpy as np
 
 __all__ = [
-    'ARCSEC',
+    'ARCSEC', 'DEG',
     'skew',
     'unskew',
     'small_rotation',
@@ -62,6 +62,7 @@ __all__ = [
 ]
 
 ARCSEC = math.pi / (180.0 * 3600.0)     # [rad] per arcsec: reports and config edges only
+DEG = math.pi / 180.0                   # [rad] per degree: reports and config edges only
 
 
 def skew(v: np.ndarray) -> np.ndarray:

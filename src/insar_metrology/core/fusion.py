@@ -30,7 +30,7 @@ from scipy.linalg.lapack import dpotrf as _potrf
 
 from . import kalman
 from .assembler import MeasurementAssembler
-from .config import ScenarioConfig
+from .config import ScenarioConfig, sensor_decimation
 from .estimator import BaselineEstimator, BaselineOutput, FilterModel
 
 __all__ = ['FusionEvent', 'FusionEngine', 'positive_definite', 'variance_ceilings']
@@ -92,21 +92,24 @@ class FusionEvent:
 class FusionEngine:
     """See the module docstring.  :param cfg: the scenario."""
 
-    def __init__(self, cfg: ScenarioConfig) -> None:
+    def __init__(self, cfg: ScenarioConfig, part_names: tuple[str, ...] | None = None) -> None:
+        """
+        :param part_names: the names of the four measurement parts (three markers, the laser) in
+            rejection messages: the graph's topic names (default: the assembler's).
+        """
         self.cfg = cfg
         self.model = FilterModel.from_config(cfg)
         self.var_ceiling = variance_ceilings(cfg, self.model.P0)
         self.est = BaselineEstimator(self.model, var_ceiling=self.var_ceiling)
         dt = cfg.simulation.dt_s
         self.dt_ns = int(round(dt * 1e9))
-        every = {'camera': max(1, int(round(1.0 / (cfg.camera.rate_hz * dt)))),
-                 'laser': max(1, int(round(1.0 / (cfg.laser.rate_hz * dt))))}
+        every = sensor_decimation(cfg)
         g = cfg.graph
         self.assembler = MeasurementAssembler(self.dt_ns, every, int(g.max_wait_s * 1e9),
                                               int(g.future_skew_s * 1e9),
                                               min_spacing=g.min_sample_spacing,
                                               max_pending=g.max_pending_stamps,
-                                              stale_ns=int(g.sensor_timeout_s * 1e9))
+                                              stale_ns=int(g.sensor_timeout_s * 1e9), part_names=part_names)
         self.origin_ns: int | None = None
         self.initialised = False
         self.last_fused_ns = -1

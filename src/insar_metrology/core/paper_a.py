@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from .frames import ARCSEC
 
-__all__ = ['FIG4_X_ERROR_M', 'FIG5_LENGTH_ERROR_M', 'FIG6_POINTING_ERROR_RAD', 'STATED_RESULTS']
+__all__ = ['FIG4_X_ERROR_M', 'FIG5_LENGTH_ERROR_M', 'FIG6_POINTING_ERROR_RAD']
 
 #: Fig. 4: the x component of dm after estimation settles at "约0.2mm" [m].
 FIG4_X_ERROR_M = 0.2e-3
@@ -31,10 +31,3 @@ FIG4_X_ERROR_M = 0.2e-3
 FIG5_LENGTH_ERROR_M = 2.0e-3
 #: Fig. 6: the three components of mu (eq. 4) after estimation, "约3″" [rad].
 FIG6_POINTING_ERROR_RAD = 3.0 * ARCSEC
-
-#: name -> (value [SI], unit of display, the paper's words).
-STATED_RESULTS = {
-    'fig4_x_error': (FIG4_X_ERROR_M, 'mm', '估计后的误差呈递减趋势,并最终达到稳定值(约0.2mm)'),
-    'fig5_length_error': (FIG5_LENGTH_ERROR_M, 'mm', '最终长度误差可达毫米量级(约 2 mm)'),
-    'fig6_pointing_error': (FIG6_POINTING_ERROR_RAD, 'arcsec', "指向误差可达角秒量级(约3')"),
-}

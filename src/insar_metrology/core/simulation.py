@@ -44,7 +44,7 @@ from typing import Callable
 import numpy as np
 
 from . import kalman
-from .config import ScenarioConfig
+from .config import ScenarioConfig, sensor_decimation
 from .configtools import ConfigError
 from .estimator import FilterModel, length_angle, SENSORS
 from .frames import ARCSEC, dcm_from_rotvec
@@ -152,8 +152,7 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
     Phi_t, Q_t = truth.mast.discretise(dt)
     Phi_f, Q_f = fm.discretise(dt)
     exact = sim.measurement_model == 'exact'
-    every = {'camera': max(1, int(round(1.0 / (cfg.camera.rate_hz * dt)))),
-             'laser': max(1, int(round(1.0 / (cfg.laser.rate_hz * dt))))}
+    every = sensor_decimation(cfg)
 
     # --- per-run structural errors and the apparent-state offset s6 (eqs 3-4, first order)
     structural = draw_structural(cfg, geom, stream(seed, 'structural'), N)

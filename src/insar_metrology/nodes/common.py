@@ -24,19 +24,14 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..core.configtools import ConfigError
+from .topics import topic_names
 
 __all__ = ['TOPICS', 'LED_TOPICS', 'reliable_qos', 'sensor_deadline_s', 'sensor_qos', 'check_security',
            'SecurityError', 'run_node']
 
-# Relative topic names (a second mast runs under another namespace: /left, /right).
-TOPICS = {
-    'truth_pose': 'truth/outboard_pose',
-    'led': 'camera/led{}',
-    'laser': 'laser/reflector',
-    'baseline': 'baseline',
-    'diagnostics': 'diagnostics',
-}
-LED_TOPICS = tuple(TOPICS['led'].format(j) for j in (1, 2, 3))
+# Relative topic names from the contract (a second mast runs under another namespace: /left, /right).
+TOPICS = topic_names()
+LED_TOPICS = tuple(TOPICS[f'led{j}'] for j in (1, 2, 3))
 
 
 def reliable_qos(depth: int) -> QoSProfile:

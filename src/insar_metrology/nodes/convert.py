@@ -30,7 +30,7 @@ from geometry_msgs.msg import PointStamped, PoseStamped, PoseWithCovarianceStamp
 from ..core.frames import dcm_from_quat, quat_from_dcm
 from . import cdr
 
-__all__ = ['MeasurementError', 'stamp_ns', 'time_msg', 'pose_to_msg', 'msg_to_pose', 'point_to_array',
+__all__ = ['MeasurementError', 'image_point', 'stamp_ns', 'time_msg', 'pose_to_msg', 'msg_to_pose', 'point_to_array',
            'point_msg', 'baseline_to_msg', 'baseline_covariance', 'msg_to_baseline', 'cdr_to_pose',
            'cdr_to_point', 'point_cdr', 'pose_cdr', 'baseline_cdr', 'FRAME_ICS', 'FRAME_ATT', 'FRAME_EDM']
 
@@ -121,6 +121,19 @@ def msg_to_pose(msg: PoseStamped, what: str = 'pose') -> tuple[int, np.ndarray, 
     """``PoseStamped`` -> ``(t_ns, m, M)``; raises :class:`MeasurementError` on bad input."""
     p, o = msg.pose.position, msg.pose.orientation
     return _pose(stamp_ns(msg.header.stamp), msg.header.frame_id, (p.x, p.y, p.z, o.x, o.y, o.z, o.w), what)
+
+
+def image_point(p: np.ndarray, focal_length_m: float, what: str) -> tuple[float, float]:
+    """
+    The focal-plane coordinates ``(x, y)`` [m] of a camera point ``p = (x, -f, y)`` in ATT axes
+    (msgs_spec: the image point is published as a 3-D point on the focal plane); raises
+    :class:`MeasurementError` when ``p`` is not on the focal plane ``y = -f``.
+    """
+    f = focal_length_m
+    if abs(p[1] + f) > 1e-9 * max(1.0, f):
+        raise MeasurementError(f'{what}: point.y is {float(p[1])!r}, expected -f = {-f!r} '
+                               '(an image point on the focal plane)')
+    return float(p[0]), float(p[2])
 
 
 def point_to_array(msg: PointStamped, frame: str, what: str) -> tuple[int, np.ndarray]:

@@ -50,7 +50,7 @@ from ..core.assembler import Overrun, PartRejected
 from ..core.fusion import FusionEngine
 from .common import LED_TOPICS, TOPICS, reliable_qos, run_node, sensor_deadline_s, sensor_qos
 from .convert import (FRAME_ATT, FRAME_EDM, MeasurementError, baseline_cdr, baseline_covariance,
-                      cdr_to_point, time_msg)
+                      cdr_to_point, image_point, time_msg)
 from .params import add_runtime_validation, declare_scenario
 
 __all__ = ['EstimatorNode', 'main']
@@ -108,7 +108,7 @@ class EstimatorNode(Node):
     # ------------------------------------------------------------------ setup
     def _build(self) -> None:
         cfg = self.cfg
-        self.engine = FusionEngine(cfg)
+        self.engine = FusionEngine(cfg, part_names=LED_TOPICS + (TOPICS['laser'],))
         self.f = cfg.camera.focal_length_m
         self.last_seen_ns = {'camera': None, 'laser': None}      # stamp of the last accepted message
         self.last_arrival_ns = None                             # clock at the last sensor message
@@ -212,10 +212,7 @@ class EstimatorNode(Node):
         self._arrived(_LED_KEYS[j], now)
         try:
             t_ns, p = cdr_to_point(data, FRAME_ATT, what)
-            if abs(p[1] + self.f) > 1e-9 * max(1.0, self.f):
-                raise MeasurementError(f'{what}: point.y is {p[1]!r}, expected -f = {-self.f!r} '
-                                       '(an image point on the focal plane)')
-            self.engine.add_marker(j, t_ns, (p[0], p[2]), now)
+            self.engine.add_marker(j, t_ns, image_point(p, self.f, what), now)
         except (MeasurementError, PartRejected) as err:
             self._reject('camera', err)
             return
@@ -227,7 +224,7 @@ class EstimatorNode(Node):
         self.received['laser'] += 1
         self._arrived('laser', now)
         try:
-            t_ns, v = cdr_to_point(data, FRAME_EDM, 'laser/reflector')
+            t_ns, v = cdr_to_point(data, FRAME_EDM, TOPICS['laser'])
             self.engine.add_laser(t_ns, v, now)
         except (MeasurementError, PartRejected) as err:
             self._reject('laser', err)

@@ -12,6 +12,7 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 
+from ..core.config import sensor_decimation
 from ..core.geometry import Geometry
 from ..core.truth import SensorTruth, draw_structural, pose_error, stream
 from .common import TOPICS, reliable_qos
@@ -31,8 +32,7 @@ class SensorNode(Node):
         # the structural errors are the same draw in both sensors (their own stream)
         self.truth = SensorTruth(cfg, draw_structural(cfg, geom, stream(cfg.simulation.seed, 'structural'), 1))
         self.rng = stream(cfg.simulation.seed, self.sensor)
-        rate = cfg.camera.rate_hz if self.sensor == 'camera' else cfg.laser.rate_hz
-        self.every = max(1, int(round(1.0 / (rate * cfg.simulation.dt_s))))
+        self.every = sensor_decimation(cfg)[self.sensor]
         self.received = 0
         self.published = 0
         self.rejected = 0

@@ -1,6 +1,11 @@
-"""The topic contract (``msgs_spec/topics.yaml``) as data."""
+"""
+The topic contract (``msgs_spec/topics.yaml``) as data: the one home of the topic names.  No
+rclpy: offline tools (replay, analyze) use it too.
+"""
 
 from __future__ import annotations
+
+from functools import lru_cache
 
 from ..core.configtools import load_yaml_mapping
 from ..resources import spec_path
@@ -9,6 +14,16 @@ from ..resources import spec_path
 def load_contract() -> list[dict]:
     """Every topic of the contract (dicts with name, type, publisher, subscribers, ...)."""
     return load_yaml_mapping(spec_path('topics.yaml'))['topics']
+
+
+@lru_cache(maxsize=1)
+def _names() -> tuple[tuple[str, str], ...]:
+    return tuple((t['key'], t['name']) for t in load_contract())
+
+
+def topic_names() -> dict[str, str]:
+    """``key -> name`` of every contract topic (``'laser' -> 'laser/reflector'``, ``'led1'``, ...)."""
+    return dict(_names())
 
 
 def contract_topics(namespace: str = '/', include_clock: bool = False) -> list[str]:
