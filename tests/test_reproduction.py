@@ -129,15 +129,16 @@ CJK = '\u4e00-\u9fff'
 def test_every_chinese_passage_in_the_docs_is_in_the_papers():
     """Quotes are the paper's words: each run of Chinese characters occurs in the OCR text (with
     every non-Chinese character removed on both sides, so formulae and spacing do not matter)."""
-    seeds = ''.join(re.findall(f'[{CJK}]+', ''.join(p.read_text(encoding='utf-8')
-                                                       for p in sorted(SEEDS.glob('*.txt')))))
+    # each paper on its own: a passage must stand in one of them, not across the two
+    seeds = [''.join(re.findall(f'[{CJK}]+', p.read_text(encoding='utf-8'))) for p in sorted(SEEDS.glob('*.txt'))]
+    assert len(seeds) == 2
     files = [ROOT / 'README.md', *sorted((ROOT / 'docs').rglob('*.md')), *sorted((ROOT / 'src').rglob('*.py')),
              *sorted(CONFIG.glob('*.yaml')), *sorted((ROOT / 'msgs_spec').glob('*'))]
     runs, missing = 0, []
     for f in files:
         for run in re.findall(f'[{CJK}]{{2,}}', f.read_text(encoding='utf-8')):
             runs += 1
-            if run not in seeds:
+            if not any(run in seed for seed in seeds):
                 missing.append(f'{f.relative_to(ROOT)}: {run}')
     assert runs > 100                                  # the docs do quote the papers
     assert not missing, '\n'.join(missing)
