@@ -18,7 +18,9 @@ Output integrity.  Before publishing, the estimate must be finite and its covari
 definite; otherwise nothing is published, the filter re-initialises from the next valid
 measurements (state ``SAFE``) and diagnostics say so.
 
-States (diagnostics ``message`` and ``state``): ``INITIALISING`` until the first accepted update
+States (diagnostics ``message`` and ``state``; the state machine is :mod:`insar_metrology.core.health`,
+which this node feeds with arrivals, accepted stamps, QoS deadline events, publications and
+integrity failures, and asks on its housekeeping timer): ``INITIALISING`` until the first accepted update
 (nothing is published before it); ``OK``; ``DEGRADED`` while a sensor is stale (its last accepted
 stamp older than ``graph.sensor_timeout_s`` on the node's clock, or a QoS deadline missed on its
 topics, ``graph.deadline_periods``); ``COASTING`` while no set has been fused and no sensor message
@@ -48,6 +50,7 @@ from rclpy.node import Node
 from ..core import kalman
 from ..core.assembler import Overrun, PartRejected
 from ..core.fusion import FusionEngine
+from ..core.health import STATE_COASTING, STATE_DEGRADED, STATE_INIT, STATE_OK, STATE_SAFE, HealthMonitor
 from .common import LED_TOPICS, TOPICS, reliable_qos, run_node, sensor_deadline_s, sensor_qos
 from .convert import (FRAME_ATT, FRAME_EDM, MeasurementError, baseline_cdr, baseline_covariance,
                       cdr_to_point, image_point, time_msg)
@@ -55,8 +58,6 @@ from .params import add_runtime_validation, declare_scenario
 
 __all__ = ['EstimatorNode', 'main']
 
-STATE_INIT, STATE_OK, STATE_DEGRADED, STATE_SAFE = 'INITIALISING', 'OK', 'DEGRADED', 'SAFE'
-STATE_COASTING = 'COASTING'
 _HOUSEKEEPING_S = 0.02            # [s] release of waiting sets, state update
 _LED_KEYS = tuple(f'led{j + 1}' for j in range(len(LED_TOPICS)))   # QoS event keys
 _LEVEL = {STATE_INIT: DiagnosticStatus.OK, STATE_OK: DiagnosticStatus.OK,
@@ -110,9 +111,8 @@ class EstimatorNode(Node):
         cfg = self.cfg
         self.engine = FusionEngine(cfg, part_names=LED_TOPICS + (TOPICS['laser'],))
         self.f = cfg.camera.focal_length_m
-        self.last_seen_ns = {'camera': None, 'laser': None}      # stamp of the last accepted message
-        self.last_arrival_ns = None                             # clock at the last sensor message
-        self.state = STATE_INIT
+        # the state machine (core.health): this node feeds it and publishes what it says
+        self.health = HealthMonitor(cfg.graph.sensor_timeout_s, cfg.graph.coast_after_s)
         self.published = 0                                      # every baseline message
         self.coasted = 0                                        # of which predictions (COASTING)
         self.invalid = collections.Counter()
@@ -122,8 +122,6 @@ class EstimatorNode(Node):
         self.messages_lost = collections.Counter()
         self.incompatible_qos = 0
         self.callback_errors = 0
-        # QoS deadline missed on these topics since their last message ('led1'.., 'laser')
-        self._silent_topics: set[str] = set()
         n = cfg.graph.history_length if self._keep_history else 0
         # real time, per published estimate [ns, wall clock]: stamp -> publication (latencies_ns),
         # and the callback that completed the set (its start, when the last part was taken) ->
@@ -162,7 +160,7 @@ class EstimatorNode(Node):
         """QoS event callbacks of one sensor topic: deadline missed, messages lost, incompatible QoS."""
         def on_deadline(info) -> None:
             self.deadline_missed[sensor] += info.total_count_change
-            self._silent_topics.add(topic)
+            self.health.deadline_missed(topic)
             self._update_state()
 
         def on_lost(info) -> None:
@@ -201,9 +199,7 @@ class EstimatorNode(Node):
             self.get_logger().warning(f'{kind} {sensor} message ({counter[sensor]} so far): {err}')
 
     def _arrived(self, topic: str, now: int) -> None:
-        self.last_arrival_ns = now
-        if topic in self._silent_topics:
-            self._silent_topics.discard(topic)
+        self.health.arrived(topic, now)
 
     def _on_led(self, data: bytes, j: int) -> None:
         what = LED_TOPICS[j]
@@ -216,7 +212,7 @@ class EstimatorNode(Node):
         except (MeasurementError, PartRejected) as err:
             self._reject('camera', err)
             return
-        self.last_seen_ns['camera'] = t_ns
+        self.health.accepted('camera', t_ns)
         self._process(now)
 
     def _on_laser(self, data: bytes) -> None:
@@ -229,7 +225,7 @@ class EstimatorNode(Node):
         except (MeasurementError, PartRejected) as err:
             self._reject('laser', err)
             return
-        self.last_seen_ns['laser'] = t_ns
+        self.health.accepted('laser', t_ns)
         self._process(now)
 
     def _on_housekeeping(self) -> None:
@@ -250,11 +246,14 @@ class EstimatorNode(Node):
         self._process(now)
         self._update_state(now)
 
+    @property
+    def state(self) -> str:
+        """The health state (:mod:`insar_metrology.core.health`)."""
+        return self.health.state
+
     def _coasting(self, now_ns: int) -> bool:
         """No set fused and no sensor message for ``graph.coast_after_s`` (after the first update)."""
-        limit = self.cfg.graph.coast_after_s * 1e9
-        return (self.engine.initialised and now_ns - self.last_fused_ns > limit
-                and (self.last_arrival_ns is None or now_ns - self.last_arrival_ns > limit))
+        return self.health.coasting(now_ns, self.engine.initialised, self.last_fused_ns)
 
     def _on_coast_timer(self) -> None:
         """While coasting: publish the prediction to now, stamped now, with its grown covariance."""
@@ -286,7 +285,7 @@ class EstimatorNode(Node):
                 self._publish(event.t_ns, event.output, now)
 
     def _enter_safe(self, event) -> None:
-        self.state = STATE_SAFE
+        self.health.integrity_failed()
         self.get_logger().error(f'output integrity check failed ({event.safe_reason}): not '
                                 'published; re-initialising from the next valid measurements')
         self._publish_diagnostics(event.t_ns)
@@ -302,8 +301,7 @@ class EstimatorNode(Node):
         if self._keep_history:
             self.output_history.append((t_ns, out.m, out.M, cov))
         before = self.state
-        if self.state in (STATE_INIT, STATE_SAFE):
-            self.state = STATE_OK
+        self.health.published()
         self._update_state(now)
         if self.state != before:
             self._publish_diagnostics(t_ns)
@@ -311,32 +309,17 @@ class EstimatorNode(Node):
     # ------------------------------------------------------------------ health
     def sensor_ages_s(self, now: int | None = None) -> dict:
         """sensor -> age of its last accepted stamp at ``now`` (default: the clock now) [s]."""
-        now = self._now_ns() if now is None else now
-        return {s: (now - t) * 1e-9 if t is not None else float('inf') for s, t in self.last_seen_ns.items()}
+        return self.health.sensor_ages_s(self._now_ns() if now is None else now)
 
     def stale_sensors(self, now: int | None = None) -> dict:
         """sensor -> why it is stale ('timeout' by stamp age, 'deadline' by QoS event), stale ones only."""
-        out = {}
-        for sensor, age in self.sensor_ages_s(now).items():
-            if age > self.cfg.graph.sensor_timeout_s:
-                out[sensor] = 'timeout'
-        expected = {f'led{j + 1}' for j in self.engine.assembler.expected_markers}
-        if expected and expected <= self._silent_topics:
-            out.setdefault('camera', 'deadline')
-        if 'laser' in self._silent_topics:
-            out.setdefault('laser', 'deadline')
-        return out
+        return self.health.stale_sensors(self._now_ns() if now is None else now,
+                                         self.engine.assembler.expected_markers)
 
     def _update_state(self, now: int | None = None) -> None:
-        if self.state in (STATE_INIT, STATE_SAFE):
-            return
         now = self._now_ns() if now is None else now
-        if self._coasting(now):
-            new = STATE_COASTING
-        else:
-            new = STATE_DEGRADED if self.stale_sensors(now) else STATE_OK
-        if new != self.state:
-            self.state = new
+        if self.health.update(now, self.engine.initialised, self.last_fused_ns,
+                              self.engine.assembler.expected_markers):
             self._publish_diagnostics(self.last_fused_ns)
 
     def diagnostics_values(self) -> dict:

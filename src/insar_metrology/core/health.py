@@ -1,0 +1,106 @@
+"""
+The estimator's health state machine, driven by the caller's clock (no ROS: the node feeds it and
+publishes what it says; the tests drive it with a fake clock).
+
+States (the diagnostics ``state``):
+
+- ``INITIALISING`` until the first published estimate (nothing is published before it);
+- ``OK``;
+- ``DEGRADED`` while a sensor is stale: its last accepted stamp is older than ``sensor_timeout_s``
+  on the clock (``'timeout'``), or a QoS deadline was missed on its topics and no message has
+  arrived since (``'deadline'``; the camera only when every expected marker is silent);
+- ``COASTING`` while, after the first estimate, no set has been fused and no sensor message has
+  arrived for ``coast_after_s``;
+- ``SAFE`` after a failed output integrity check, until the next published estimate.
+
+Every time argument is the caller's clock [ns] (sim time or wall time, as the node's clock).
+"""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+__all__ = ['STATE_INIT', 'STATE_OK', 'STATE_DEGRADED', 'STATE_COASTING', 'STATE_SAFE', 'STATES', 'SENSORS',
+           'HealthMonitor']
+
+STATE_INIT, STATE_OK, STATE_DEGRADED, STATE_COASTING, STATE_SAFE = (
+    'INITIALISING', 'OK', 'DEGRADED', 'COASTING', 'SAFE')
+STATES = (STATE_INIT, STATE_OK, STATE_DEGRADED, STATE_COASTING, STATE_SAFE)
+SENSORS = ('camera', 'laser')
+
+
+class HealthMonitor:
+    """
+    The state machine of the module docstring.
+
+    :param sensor_timeout_s: stamp age after which a sensor is stale [s] (``graph.sensor_timeout_s``).
+    :param coast_after_s: silence after which the estimator coasts [s] (``graph.coast_after_s``).
+    """
+
+    def __init__(self, sensor_timeout_s: float, coast_after_s: float) -> None:
+        if not sensor_timeout_s > 0 or not coast_after_s > 0:
+            raise ValueError(f'sensor_timeout_s and coast_after_s must be > 0, got {sensor_timeout_s}, '
+                             f'{coast_after_s}')
+        self.timeout_ns = sensor_timeout_s * 1e9
+        self.coast_ns = coast_after_s * 1e9
+        self.state = STATE_INIT
+        self.last_seen_ns: dict[str, int | None] = dict.fromkeys(SENSORS)   # last accepted stamp
+        self.last_arrival_ns: int | None = None                              # clock at the last message
+        self.silent: set[str] = set()          # topics ('led1'.., 'laser') with a missed deadline
+
+    # ---------------------------------------------------------------- inputs
+    def arrived(self, topic: str, now_ns: int) -> None:
+        """A message of ``topic`` ('led1'..'led3', 'laser') arrived at ``now_ns`` (valid or not)."""
+        self.last_arrival_ns = now_ns
+        self.silent.discard(topic)
+
+    def accepted(self, sensor: str, stamp_ns: int) -> None:
+        """A part of ``sensor`` with stamp ``stamp_ns`` was accepted."""
+        self.last_seen_ns[sensor] = stamp_ns
+
+    def deadline_missed(self, topic: str) -> None:
+        """The middleware reported a missed QoS deadline on ``topic``."""
+        self.silent.add(topic)
+
+    def published(self) -> None:
+        """An estimate was published: the first one, or the first after ``SAFE``, makes the state ``OK``."""
+        if self.state in (STATE_INIT, STATE_SAFE):
+            self.state = STATE_OK
+
+    def integrity_failed(self) -> None:
+        """The output integrity check failed: ``SAFE`` until the next published estimate."""
+        self.state = STATE_SAFE
+
+    # ---------------------------------------------------------------- queries
+    def sensor_ages_s(self, now_ns: int) -> dict[str, float]:
+        """sensor -> age of its last accepted stamp at ``now_ns`` [s] (inf before the first)."""
+        return {s: (now_ns - t) * 1e-9 if t is not None else float('inf') for s, t in self.last_seen_ns.items()}
+
+    def stale_sensors(self, now_ns: int, expected_markers: Iterable[int]) -> dict[str, str]:
+        """sensor -> why it is stale ('timeout' by stamp age, 'deadline' by QoS event), stale ones only."""
+        out = {s: 'timeout' for s, t in self.last_seen_ns.items()
+               if t is None or now_ns - t > self.timeout_ns}
+        expected = {f'led{j + 1}' for j in expected_markers}
+        if expected and expected <= self.silent:
+            out.setdefault('camera', 'deadline')
+        if 'laser' in self.silent:
+            out.setdefault('laser', 'deadline')
+        return out
+
+    def coasting(self, now_ns: int, initialised: bool, last_fused_ns: int) -> bool:
+        """No set fused and no sensor message for ``coast_after_s`` (after the first update)."""
+        return (initialised and now_ns - last_fused_ns > self.coast_ns
+                and (self.last_arrival_ns is None or now_ns - self.last_arrival_ns > self.coast_ns))
+
+    def update(self, now_ns: int, initialised: bool, last_fused_ns: int,
+               expected_markers: Iterable[int]) -> bool:
+        """Re-evaluate OK / DEGRADED / COASTING at ``now_ns`` (INITIALISING and SAFE hold); True if it changed."""
+        if self.state in (STATE_INIT, STATE_SAFE):
+            return False
+        if self.coasting(now_ns, initialised, last_fused_ns):
+            new = STATE_COASTING
+        else:
+            new = STATE_DEGRADED if self.stale_sensors(now_ns, expected_markers) else STATE_OK
+        changed = new != self.state
+        self.state = new
+        return changed

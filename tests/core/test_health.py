@@ -1,0 +1,86 @@
+"""The estimator's health state machine (core.health) on a fake clock: every transition, no DDS."""
+
+import pytest
+
+from insar_metrology.core.health import (STATE_COASTING, STATE_DEGRADED, STATE_INIT, STATE_OK, STATE_SAFE,
+                                         HealthMonitor)
+
+S = 1_000_000_000          # one second [ns]
+ALL = (0, 1, 2)            # the expected markers
+
+
+def _ok(t=1 * S) -> HealthMonitor:
+    """A monitor that has published once at ``t`` with both sensors fresh."""
+    h = HealthMonitor(sensor_timeout_s=0.25, coast_after_s=0.5)
+    for topic in ('led1', 'led2', 'led3', 'laser'):
+        h.arrived(topic, t)
+    h.accepted('camera', t)
+    h.accepted('laser', t)
+    h.published()
+    assert not h.update(t, True, t, ALL) and h.state == STATE_OK
+    return h
+
+
+def test_initialising_holds_until_the_first_estimate():
+    h = HealthMonitor(0.25, 0.5)
+    assert h.state == STATE_INIT
+    assert not h.update(10 * S, False, -1, ALL)          # silence does not leave INITIALISING
+    assert h.state == STATE_INIT
+    h.published()
+    assert h.state == STATE_OK
+
+
+def test_a_stale_sensor_by_stamp_age_degrades_and_recovers():
+    h = _ok()
+    t = 1 * S + int(0.2 * S)
+    h.arrived('laser', t)
+    h.accepted('laser', t)
+    h.arrived('led1', t)                                     # camera messages arrive but none accepted
+    assert not h.update(t, True, t, ALL) and h.state == STATE_OK          # camera 0.2 s old: fresh
+    t2 = 1 * S + int(0.3 * S)
+    h.accepted('laser', t2)
+    h.arrived('laser', t2)
+    assert h.update(t2, True, t2, ALL) and h.state == STATE_DEGRADED      # camera 0.3 s old > 0.25 s
+    assert h.stale_sensors(t2, ALL) == {'camera': 'timeout'}
+    assert h.sensor_ages_s(t2)['camera'] == pytest.approx(0.3)
+    h.accepted('camera', t2)
+    assert h.update(t2, True, t2, ALL) and h.state == STATE_OK
+
+
+def test_a_missed_deadline_degrades_until_a_message_arrives():
+    h = _ok()
+    for topic in ('led1', 'led2'):
+        h.deadline_missed(topic)
+    assert h.stale_sensors(1 * S, ALL) == {}                  # one expected marker still heard
+    h.deadline_missed('led3')
+    assert h.stale_sensors(1 * S, ALL) == {'camera': 'deadline'}
+    assert h.stale_sensors(1 * S, (0, 1)) == {'camera': 'deadline'}   # only the expected markers count
+    assert h.update(1 * S, True, 1 * S, ALL) and h.state == STATE_DEGRADED
+    h.arrived('led3', 1 * S)
+    assert h.update(1 * S, True, 1 * S, ALL) and h.state == STATE_OK
+    h.deadline_missed('laser')
+    assert h.stale_sensors(1 * S, ALL) == {'laser': 'deadline'}
+
+
+def test_silence_coasts_and_a_message_ends_it():
+    h = _ok()
+    t = 1 * S + int(0.6 * S)                                  # 0.6 s: no set fused, no message
+    assert h.coasting(t, True, 1 * S)
+    assert h.update(t, True, 1 * S, ALL) and h.state == STATE_COASTING
+    assert not h.coasting(t, False, 1 * S)                    # never before the first update
+    h.arrived('laser', t)                                     # a message: no longer silent
+    assert h.update(t, True, 1 * S, ALL) and h.state == STATE_DEGRADED   # but its stamps are old
+
+
+def test_safe_holds_until_the_next_published_estimate():
+    h = _ok()
+    h.integrity_failed()
+    assert h.state == STATE_SAFE
+    assert not h.update(1 * S, True, 1 * S, ALL) and h.state == STATE_SAFE   # fresh sensors do not end SAFE
+    h.published()
+    assert h.state == STATE_OK
+
+
+def test_bad_parameters_are_refused():
+    with pytest.raises(ValueError, match='sensor_timeout_s and coast_after_s must be > 0'):
+        HealthMonitor(0.0, 0.5)
