@@ -647,10 +647,6 @@ estimator:
 # --------------------------------------------------------------------------------------------
 # CLI: insar-metrology study reading
 # --------------------------------------------------------------------------------------------
-def _reading_from_units(units: dict) -> Reading:
-    return Reading(**units)
-
-
 def _print_table(res: dict, top: int) -> None:
     p = res['paper']
     print(f"paper A unit reading: {res['family_size']} readings (declared product {res['declared_size']}), "
@@ -710,7 +706,7 @@ def _study_reading(args: argparse.Namespace) -> int:
     base = load_scenario(args.config) if args.config else _default_base()
     res = score_family(base, top=args.top)
     best = res['rows'][0]
-    best_reading = _reading_from_units(best['units'])
+    best_reading = Reading(**best['units'])
     if args.runs:
         confirm = [best['units']]
         alt = res['alternatives'][PRIMARY]['best_with_decrease']
@@ -718,7 +714,7 @@ def _study_reading(args: argparse.Namespace) -> int:
             confirm.append(alt['units'])
         if args.today and TODAY.as_dict() not in confirm:
             confirm.append(TODAY.as_dict())
-        res['monte_carlo'] = [monte_carlo(_reading_from_units(u), base, runs=args.runs, seed=args.seed)
+        res['monte_carlo'] = [monte_carlo(Reading(**u), base, runs=args.runs, seed=args.seed)
                               for u in confirm]
         if args.exact:
             res['exact_sensors'] = monte_carlo(best_reading, base, runs=args.runs, seed=args.seed,
@@ -732,7 +728,7 @@ def _study_reading(args: argparse.Namespace) -> int:
             raise ConfigError('--write-decreasing: no reading of the family shows the decrease')
         row = next(r for r in res['rows'] if r['units'] == alt['units'])
         Path(args.write_decreasing).write_text(reading_yaml(
-            _reading_from_units(alt['units']), row, base, verdict=_verdict(res), name='paper_a_decreasing',
+            Reading(**alt['units']), row, base, verdict=_verdict(res), name='paper_a_decreasing',
             which="ranks first among the readings whose Fig. 4 x error visibly decreases"))
         res['written_decreasing'] = args.write_decreasing
     if args.json:

@@ -45,8 +45,6 @@ def chain():
 def paper_chain():
     """The same geometry with eq. (10)'s printed DOFs: lambda in B, delta in T (parent axes)."""
     cfg = _axes(HAND_DERIVED, ('child', 'parent', 'parent'))
-    if not hasattr(cfg.side1.b_t, 'rotation_error_axes'):
-        pytest.skip('geometry has no rotation_error_axes')
     return Chain(cfg)
 
 

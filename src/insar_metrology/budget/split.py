@@ -61,7 +61,7 @@ __all__ = ['CONVENTIONS', 'GROUPS', 'SideSplit', 'side_split', 'split_jacobian',
 CONVENTIONS = ('child', 'paper')
 #: eq. (11)'s groups, plus the A'-A translation that eq. (10) leaves out
 GROUPS = ('dynamic', 'static', 'antenna')
-_LINK_OFFSET = {0: 0, 1: 6, 2: 12, 3: 18}       # DOF offset of each level inside a side's 21
+_LEVELS = ('S-B{i}', 'B{i}-T{i}', "T{i}-A{i}'", "A{i}'-A{i}")   # link names of each level, side i
 
 
 def group_of_dof(i: int) -> str:
@@ -118,17 +118,16 @@ def split_jacobian(chain: Chain, convention: str = 'child') -> dict[str, np.ndar
     for side in (1, 2):
         s = side_split(chain, side, convention)
         sign = 1.0 if side == 1 else -1.0
-        base = 0 if side == 1 else 21
 
-        def put(group: str, level: int, block: np.ndarray) -> None:
-            j = base + _LINK_OFFSET[level]
+        def put(group: str, level: int, block: np.ndarray, first: str = 'X') -> None:
+            j = dof_index(_LEVELS[level].format(i=side), first)     # geometry.DOFS: the one layout
             out[group][:, j: j + block.shape[1]] = sign * block
 
         put('dynamic', 1, s.D)                       # dT_BT, lambda
         put('static', 2, s.E[:, 0:3])                # dT_TA'
         put('static', 0, s.E[:, 3:6])                # dT_SB
-        out['static'][:, base + 15: base + 18] = sign * s.E[:, 6:9]     # delta (T-A' Jx..Jz)
-        out['static'][:, base + 3: base + 6] = sign * s.E[:, 9:12]      # mu (S-B Jx..Jz)
+        put('static', 2, s.E[:, 6:9], 'Jx')          # delta (T-A' Jx..Jz)
+        put('static', 0, s.E[:, 9:12], 'Jx')         # mu (S-B Jx..Jz)
         put('antenna', 3, s.A)
     return out
 
