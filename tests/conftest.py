@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def recorded_paper_a(tmp_path_factory):
     """One live 25 s paper_a graph run recorded to a bag: ``(GraphRun, bag path)``."""
     pytest.importorskip('rclpy')
-    from insar_metrology.graph_cli import run_graph
+    from insar_metrology.graph.launch import run_graph
 
     bag = tmp_path_factory.mktemp('recorded') / 'bag'
     run = run_graph(str(ROOT / 'config' / 'paper_a.yaml'), duration=25.0, bag=str(bag), timeout_s=120.0)

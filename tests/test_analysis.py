@@ -17,7 +17,7 @@ pytestmark = pytest.mark.ros
 
 pytest.importorskip('rclpy')
 
-from insar_metrology.analysis import (  # noqa: E402
+from insar_metrology.offline.analysis import (  # noqa: E402
     PLOT_FILES,
     REPORT_FILE,
     add_analysis_commands,
@@ -26,8 +26,8 @@ from insar_metrology.analysis import (  # noqa: E402
 )
 from insar_metrology.bag import SegmentedBagWriter, TypeResolver, read_messages  # noqa: E402
 from insar_metrology.bag.layout import TopicSpec, read_metadata  # noqa: E402
-from insar_metrology.graph_cli import graph_metrics  # noqa: E402
-from insar_metrology.replay import RecordingError, load_recording, recorded_config, replay  # noqa: E402
+from insar_metrology.metrics import graph_metrics  # noqa: E402
+from insar_metrology.offline.replay import RecordingError, load_recording, recorded_config, replay  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'paper_a.yaml'

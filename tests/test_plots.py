@@ -12,7 +12,7 @@ from insar_metrology.core.simulation import simulate
 
 pytest.importorskip('matplotlib')
 
-from insar_metrology.plots import plot_simulation, simulation_plot_data  # noqa: E402
+from insar_metrology.plots.simulation import plot_simulation, simulation_plot_data  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config' / 'paper_a.yaml'
 ARCSEC = np.pi / 180 / 3600

@@ -1,4 +1,4 @@
-"""Paper A's unit reading by search (insar_metrology.reading, issue #12 item 1)."""
+"""Paper A's unit reading by search (insar_metrology.offline.reading, issue #12 item 1)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from insar_metrology import reading as rd
+from insar_metrology.offline import reading as rd
 from insar_metrology.core import kalman
 from insar_metrology.core.config import load_scenario
 from insar_metrology.core.configtools import ConfigError

@@ -18,7 +18,7 @@ pytestmark = pytest.mark.ros
 pytest.importorskip('rclpy')
 
 from insar_metrology.core.config import ScenarioConfig  # noqa: E402
-from insar_metrology.replay import (  # noqa: E402
+from insar_metrology.offline.replay import (  # noqa: E402
     RecordingError,
     add_replay_command,
     compare_estimates,

@@ -9,7 +9,7 @@ import pytest
 
 from insar_metrology.core.config import load_scenario
 from insar_metrology.core.configtools import ConfigError, replace_path
-from insar_metrology.studies import (NONLINEAR_ROLL, MismatchCase, add_study_commands, along_mast_sigma,
+from insar_metrology.offline.studies import (NONLINEAR_ROLL, MismatchCase, add_study_commands, along_mast_sigma,
                                      bending_study, decay_peaks, find_inflation, mismatch_study,
                                      nees_band, roll_free_decay, zero_crossing_period)
 

@@ -118,7 +118,7 @@ def test_salvage_cli_json(tmp_path):
     bag = tmp_path / 'j'
     crash(bag, 'mcap', closed=0, flushed=12, pending=0)
     env = dict(os.environ)                  # children import the installed package, like the test
-    code = ('import sys, argparse; from insar_metrology.bag.cli import add_bag_commands\n'
+    code = ('import sys, argparse; from insar_metrology.cli.bag import add_bag_commands\n'
             'p = argparse.ArgumentParser(); add_bag_commands(p.add_subparsers())\n'
             'a = p.parse_args(sys.argv[1:]); sys.exit(a.func(a))')
     out = subprocess.run([sys.executable, '-c', code, 'bag', 'salvage', str(bag), '--json'],

@@ -240,7 +240,7 @@ def test_recorder_flushes_periodically(tmp_path, storage):
 def test_bag_cli_registers_salvage(tmp_path, capsys):
     parser = argparse.ArgumentParser(prog='insar-metrology')
     sub = parser.add_subparsers(dest='command', required=True)
-    from insar_metrology.bag.cli import add_bag_commands
+    from insar_metrology.cli.bag import add_bag_commands
     add_bag_commands(sub)
     bag = tmp_path / 'c'
     with SegmentedBagWriter(bag) as writer:

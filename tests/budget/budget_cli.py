@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from insar_metrology.budget.cli import add_bench_budget, add_budget_commands
+from insar_metrology.cli.budget import add_bench_budget, add_budget_commands
 
 
 def run(argv: list[str], capsys) -> tuple[int, object]:

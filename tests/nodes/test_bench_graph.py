@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from insar_metrology.bench_graph import add_bench_graph
+from insar_metrology.bench.graph import add_bench_graph
 
 
 def test_bench_graph_reports_every_figure(ros, capfd):      # fd capture: faulthandler needs a fileno

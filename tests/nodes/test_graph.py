@@ -1,5 +1,5 @@
 """
-The whole node graph on real DDS (``insar_metrology.graph_cli.run_graph``): it matches the topic
+The whole node graph on real DDS (``insar_metrology.graph.launch.run_graph``): it matches the topic
 contract ``msgs_spec/topics.yaml`` both ways, its estimate is consistent with its own covariance
 after convergence, and it reproduces the core simulation (``simulate``) to rounding.
 """
@@ -22,7 +22,8 @@ from rclpy.qos import DurabilityPolicy, ReliabilityPolicy  # noqa: E402
 from insar_metrology.core.config import load_scenario  # noqa: E402
 from insar_metrology.core.frames import dcm_from_rotvec  # noqa: E402
 from insar_metrology.core.simulation import simulate  # noqa: E402
-from insar_metrology.graph_cli import graph_metrics, run_graph  # noqa: E402
+from insar_metrology.graph.launch import run_graph
+from insar_metrology.metrics import graph_metrics  # noqa: E402
 
 DURATION_S = 25.0             # settle_s is 20 in both scenarios: 101 settled estimates
 GRAPH_NODES = ('mast_dynamics', 'camera', 'laser_rangefinder', 'estimator')

@@ -70,7 +70,7 @@ def test_tests_run_in_a_private_localhost_domain():
 
 # ------------------------------------------------------------------------------ case 18
 def test_security_request_is_refused_with_a_clear_message(monkeypatch, capsys):
-    from insar_metrology.graph_cli import run_graph
+    from insar_metrology.graph.launch import run_graph
     from insar_metrology.nodes.common import SecurityError, check_security, run_node
     from insar_metrology.nodes.estimator import EstimatorNode
 

@@ -201,7 +201,7 @@ def test_one_hour_soak_memory_is_flat():
 
 def test_repeated_graph_runs_leak_no_threads_or_handles():
     """Case 16: five create/shutdown cycles of run_graph in one process: threads, tasks, fds come back."""
-    from insar_metrology.graph_cli import run_graph
+    from insar_metrology.graph.launch import run_graph
 
     counts, rss = [], []
     for i in range(5):

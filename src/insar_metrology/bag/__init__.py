@@ -9,14 +9,14 @@ rosbag2 recording helpers, without ROS (rosbags + mcap only; the rclpy node is
 - :func:`read_messages`, :func:`topic_counts`, :func:`mcap_topic_counts`: read a bag back.
 """
 
-from .errors import BagError
-from .layout import SegmentInfo, TopicSpec
-from .qos import SubscriptionQos, adapt_to_publishers, qos_from_rmw
-from .read import BagMessage, mcap_topic_counts, read_messages, topic_counts
-from .recording import BagRecorder, RecorderConfig, RecordingSummary, TopicStats
-from .salvage import SalvageReport, salvage
-from .typeinfo import TypeDefinition, TypeResolver
-from .writer import SegmentedBagWriter
+from insar_metrology.bag.errors import BagError
+from insar_metrology.bag.layout import SegmentInfo, TopicSpec
+from insar_metrology.bag.qos import SubscriptionQos, adapt_to_publishers, qos_from_rmw
+from insar_metrology.bag.read import BagMessage, mcap_topic_counts, read_messages, topic_counts
+from insar_metrology.bag.recording import BagRecorder, RecorderConfig, RecordingSummary, TopicStats
+from insar_metrology.bag.salvage import SalvageReport, salvage
+from insar_metrology.bag.typeinfo import TypeDefinition, TypeResolver
+from insar_metrology.bag.writer import SegmentedBagWriter
 
 __all__ = ['BagError', 'SegmentInfo', 'TopicSpec', 'SubscriptionQos', 'adapt_to_publishers',
            'qos_from_rmw', 'BagMessage', 'mcap_topic_counts', 'read_messages', 'topic_counts',

@@ -36,7 +36,7 @@ import yaml
 from rosbags.interfaces import Qos
 from rosbags.rosbag2.metadata import dump_qos_v9
 
-from .errors import BagError
+from insar_metrology.bag.errors import BagError
 
 __all__ = ['METADATA_VERSION', 'STORAGE_EXTENSIONS', 'OPEN_DIR', 'LOCK_FILE', 'STATE_KEY',
            'DROPPED_KEY', 'TopicSpec', 'SegmentInfo', 'segment_name', 'segment_index',

@@ -12,8 +12,8 @@ from typing import Iterator
 
 from rosbags.rosbag2 import Reader
 
-from .errors import BagError
-from .layout import read_metadata
+from insar_metrology.bag.errors import BagError
+from insar_metrology.bag.layout import read_metadata
 
 __all__ = ['BagMessage', 'read_messages', 'topic_counts', 'mcap_messages', 'mcap_topic_counts',
            'segment_files']

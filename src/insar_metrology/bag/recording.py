@@ -24,9 +24,9 @@ from typing import Callable
 
 from insar_metrology.core.configtools import spec
 
-from .errors import BagError
-from .layout import DROPPED_KEY, SegmentInfo, TopicSpec
-from .writer import SegmentedBagWriter
+from insar_metrology.bag.errors import BagError
+from insar_metrology.bag.layout import DROPPED_KEY, SegmentInfo, TopicSpec
+from insar_metrology.bag.writer import SegmentedBagWriter
 
 __all__ = ['RecorderConfig', 'BagRecorder', 'TopicStats', 'RecordingSummary']
 

@@ -32,8 +32,8 @@ from rosbags.rosbag2.metadata import parse_qos
 from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 
-from .errors import BagError
-from .layout import (
+from insar_metrology.bag.errors import BagError
+from insar_metrology.bag.layout import (
     LOCK_FILE,
     METADATA_VERSION,
     OPEN_DIR,
@@ -46,7 +46,7 @@ from .layout import (
     segment_index,
     write_metadata,
 )
-from .typeinfo import definition_from_msgdef
+from insar_metrology.bag.typeinfo import definition_from_msgdef
 
 __all__ = ['salvage', 'SalvageReport', 'RecoveredSegment']
 

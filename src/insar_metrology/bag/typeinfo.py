@@ -23,7 +23,7 @@ from typing import Iterable, Sequence
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from .errors import BagError
+from insar_metrology.bag.errors import BagError
 
 __all__ = ['TypeDefinition', 'TypeResolver', 'definition_from_msgdef']
 

@@ -23,8 +23,8 @@ from rosbags.interfaces import Connection
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.errors import WriterError
 
-from .errors import BagError
-from .layout import (
+from insar_metrology.bag.errors import BagError
+from insar_metrology.bag.layout import (
     LOCK_FILE,
     METADATA_VERSION,
     OPEN_DIR,

@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .allocation import DEFAULT_RULE, SOURCES, Allocation, allocation_from_sigma, sigma_by_source
-from .chain import Chain
-from .geometry import DOFS, LINKS, N_DOF
-from .sensitivity import ARCSEC, UM
+from insar_metrology.budget.allocation import DEFAULT_RULE, SOURCES, Allocation, allocation_from_sigma, sigma_by_source
+from insar_metrology.budget.chain import Chain
+from insar_metrology.budget.geometry import DOFS, LINKS, N_DOF
+from insar_metrology.budget.sensitivity import ARCSEC, UM
 
 __all__ = ['InversionResult', 'invert_allocation', 'InfeasibleError', 'IterationRow', 'IterationResult',
            'iterate_allocation']
@@ -170,8 +170,8 @@ def iterate_allocation(chain: Chain, length_req_mm: float, angle_req_arcsec: flo
 
     :raises InfeasibleError: when the adjusted terms contribute nothing (scaling cannot help).
     """
-    from .allocation import error_inputs, scale_sources
-    from .montecarlo import linear_budget, run_rule_montecarlo
+    from insar_metrology.budget.allocation import error_inputs, scale_sources
+    from insar_metrology.budget.montecarlo import linear_budget, run_rule_montecarlo
 
     if not 0 < margin <= 1 or not 0 < tol < 1 or max_iter < 1:
         raise ValueError('need 0 < margin <= 1, 0 < tol < 1 and max_iter >= 1')

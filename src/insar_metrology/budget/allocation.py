@@ -33,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.configtools import ConfigError, load_dataclass, spec, to_mapping
-from .geometry import DOFS, LINKS, N_DOF
-from .sensitivity import ARCSEC, UM
+from insar_metrology.core.configtools import ConfigError, load_dataclass, spec, to_mapping
+from insar_metrology.budget.geometry import DOFS, LINKS, N_DOF
+from insar_metrology.budget.sensitivity import ARCSEC, UM
 
 __all__ = ['SOURCES', 'LINK_KEYS', 'Sigma3', 'Sigma3Position', 'SourcesFull', 'SourcesPosition',
            'LinksAllocation', 'Allocation', 'load_allocation', 'sigma_by_source', 'sigma_total',
@@ -243,7 +243,7 @@ def dump_allocation(alloc: Allocation, path: str | Path, header: str = '') -> No
 
 def paper_b_allocation() -> Allocation:
     """Paper B Table 5 (B1-T1, 3-sigma) applied to both B-T links, every other link zero."""
-    from .paper import TABLE5_B1_T1
+    from insar_metrology.budget.paper import TABLE5_B1_T1
 
     names = ('x_um', 'y_um', 'z_um', 'ax_arcsec', 'ay_arcsec', 'az_arcsec')
     bt = SourcesFull(**{s: Sigma3(**dict(zip(names, v))) for s, v in TABLE5_B1_T1.items()})

@@ -42,8 +42,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.frames import DEG, skew
-from .geometry import DOFS, N_DOF, DualSideConfig, SideConfig, dcm_from_angles_xyz
+from insar_metrology.core.frames import DEG, skew
+from insar_metrology.budget.geometry import DOFS, N_DOF, DualSideConfig, SideConfig, dcm_from_angles_xyz
 
 __all__ = ['Chain', 'output_errors_from_baseline_error', 'baseline_error_loop', 'output_errors_loop',
            'exact_outputs_naive']
@@ -362,7 +362,7 @@ def exact_outputs_naive(config: DualSideConfig, dx: np.ndarray) -> tuple[float, 
     ``(L [m], J [rad])`` of the chain rebuilt from scratch with perturbed DCMs (eq. 1 as printed):
     an independent textbook evaluation for tests.  ``dx`` shape (42,).
     """
-    from ..core.frames import dcm_from_rotvec
+    from insar_metrology.core.frames import dcm_from_rotvec
 
     def side(cfg: SideConfig, e: np.ndarray) -> np.ndarray:
         poses = (cfg.s_b, cfg.b_t, cfg.t_ap)

@@ -39,11 +39,11 @@ from typing import Callable
 
 import numpy as np
 
-from .chain import Chain
-from .geometry import (ROTATION_ERROR_AXES, TRANSLATION_ERROR_AXES, DualSideConfig, LinkPose, Offset, SideConfig,
+from insar_metrology.budget.chain import Chain
+from insar_metrology.budget.geometry import (ROTATION_ERROR_AXES, TRANSLATION_ERROR_AXES, DualSideConfig, LinkPose, Offset, SideConfig,
                        dof_index)
-from .paper import PAPER_SENSITIVITIES
-from .sensitivity import OUTPUTS, to_display
+from insar_metrology.budget.paper import PAPER_SENSITIVITIES
+from insar_metrology.budget.sensitivity import OUTPUTS, to_display
 
 __all__ = ['HAND_DERIVED', 'ZERO_BOUND', 'F_SCALE', 'N_REFINE', 'ANCHORS', 'ANCHOR_WEIGHT', 'weights', 'Entry',
            'ENTRIES', 'log_ratios', 'Score', 'score',
@@ -383,7 +383,7 @@ def bounds_ok(config: DualSideConfig) -> bool:
 # -- report ----------------------------------------------------------------------------------------
 def report(before: Score, after: Score, config: DualSideConfig) -> dict:
     """The fit's outcome as plain data (the CLI's ``--json``): RMS before/after, entries, outliers."""
-    from ..core.configtools import to_mapping
+    from insar_metrology.core.configtools import to_mapping
 
     entries = []
     for n, e in enumerate(ENTRIES):

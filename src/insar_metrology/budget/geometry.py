@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.configtools import ConfigError, load_dataclass, spec
-from ..core.frames import dcm_from_rotvec
+from insar_metrology.core.configtools import ConfigError, load_dataclass, spec
+from insar_metrology.core.frames import dcm_from_rotvec
 
 __all__ = ['LinkPose', 'Offset', 'SideConfig', 'DualSideConfig', 'load_dual_side', 'dump_dual_side',
            'dcm_from_angles_xyz', 'LINKS', 'LINK_LABELS', 'DOFS', 'N_DOF', 'Dof', 'dof_index', 'ConfigError',
@@ -166,7 +166,7 @@ def dump_dual_side(config: DualSideConfig, path: str | Path, header: str = '') -
     """Write ``config`` as YAML that :func:`load_dual_side` reads back equal; ``header`` becomes comments."""
     import yaml
 
-    from ..core.configtools import to_mapping
+    from insar_metrology.core.configtools import to_mapping
 
     text = ''.join(f'# {line}\n' for line in header.splitlines())
     text += yaml.safe_dump(to_mapping(config), sort_keys=False, default_flow_style=None)

@@ -23,10 +23,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .allocation import DEFAULT_RULE, SOURCES, Allocation, ErrorInputs, error_inputs
-from .chain import Chain, output_errors_loop
-from .geometry import DOFS, LINKS, N_DOF
-from .sensitivity import ARCSEC
+from insar_metrology.budget.allocation import DEFAULT_RULE, SOURCES, Allocation, ErrorInputs, error_inputs
+from insar_metrology.budget.chain import Chain, output_errors_loop
+from insar_metrology.budget.geometry import DOFS, LINKS, N_DOF
+from insar_metrology.budget.sensitivity import ARCSEC
 
 __all__ = ['MonteCarloResult', 'LinearBudget', 'run_montecarlo', 'run_montecarlo_loop', 'linear_budget',
            'draw_standard_normals', 'make_rng', 'DEFAULT_CHUNK', 'run_rule_montecarlo', 'RepeatedResult',

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.frames import ARCSEC
-from .geometry import DOFS, LINK_LABELS, N_DOF
+from insar_metrology.core.frames import ARCSEC
+from insar_metrology.budget.geometry import DOFS, LINK_LABELS, N_DOF
 
 __all__ = ['ARCSEC', 'UM', 'OUTPUTS', 'SensitivityRow', 'display_factors', 'to_display', 'rows',
            'format_tables', 'to_csv']

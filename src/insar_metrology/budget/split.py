@@ -50,9 +50,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.frames import skew
-from .chain import Chain
-from .geometry import DOFS, N_DOF, dof_index
+from insar_metrology.core.frames import skew
+from insar_metrology.budget.chain import Chain
+from insar_metrology.budget.geometry import DOFS, N_DOF, dof_index
 
 __all__ = ['CONVENTIONS', 'GROUPS', 'SideSplit', 'side_split', 'split_jacobian', 'split_sensitivities',
            'chain_groups', 'eq12_dynamic', 'eq12_printed', 'closed_form_sensitivities',

@@ -38,10 +38,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.frames import ARCSEC, DEG, dcm_from_rotvec
-from .chain import Chain
-from .geometry import DualSideConfig, dof_index
-from .sensitivity import UM, to_display
+from insar_metrology.core.frames import ARCSEC, DEG, dcm_from_rotvec
+from insar_metrology.budget.chain import Chain
+from insar_metrology.budget.geometry import DualSideConfig, dof_index
+from insar_metrology.budget.sensitivity import UM, to_display
 
 __all__ = ['SweepResult', 'sweep_install_angle', 'QUANTITIES', 'SIDES', 'with_install_angles',
            'install_rotation_axes', 'Extremum', 'local_extrema', 'CurveFeatures', 'curve_features',
@@ -356,7 +356,7 @@ def compare_with_paper(features: dict[tuple[str, str], CurveFeatures]) -> list[F
     'x', 'y', 'z') with the features the paper names for figures 5-6 (:data:`.paper.PAPER_FIG5_6`).
     A location matches within :data:`LOCATION_TOL_DEG`, a value within a factor :data:`VALUE_FACTOR`.
     """
-    from .paper import PAPER_FIG5_6 as P
+    from insar_metrology.budget.paper import PAPER_FIG5_6 as P
 
     L = {a: features[('length', a)] for a in 'xyz'}
     A = {a: features[('angle', a)] for a in 'xyz'}
@@ -525,7 +525,7 @@ def angle_budget_at(cfg: DualSideConfig, alloc, angles_deg, hold: str = 'chain',
     ``(angle k-sigma [rad], length k-sigma [m])``.  ``J`` holds all 84 sensitivities of that
     geometry (the swept sensitivities), ``Sigma`` the allocation's DOF variances.
     """
-    from .montecarlo import linear_budget
+    from insar_metrology.budget.montecarlo import linear_budget
 
     lin = linear_budget(Chain(with_install_angles(cfg, angles_deg, hold, sides)), alloc, confidence)
     return confidence * lin.std_angle_rad, confidence * lin.std_length_m
@@ -687,7 +687,7 @@ def format_features(reading: Reading, rows: list[FeatureRow], score: dict) -> st
 
 def format_readings(table: list[tuple[Reading, list[FeatureRow], dict]]) -> str:
     """All readings, best first: the named locations, the Y maximum, the checks and the score."""
-    from .paper import PAPER_FIG5_6 as P
+    from insar_metrology.budget.paper import PAPER_FIG5_6 as P
 
     head = (f'  {"reading":<34}{"Ymax um/deg":>12}{"Xmin":>7}{"Zmin":>7}{"Xpk":>7}{"Yval":>7}{"Zval":>7}'
             f'{"checks":>8}{"matched":>9}{"loc err":>9}')

@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from .configtools import ConfigError, from_mapping, load_yaml_mapping, spec
+from insar_metrology.core.configtools import ConfigError, from_mapping, load_yaml_mapping, spec
 
 Vec3 = tuple[float, float, float]
 

@@ -27,12 +27,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kalman
-from .config import ScenarioConfig
-from .frames import dcm_from_rotvec
-from .geometry import Geometry
-from .mast import MastModel
-from .measurement import CAMERA_ROWS, LASER_ROWS, MeasurementModel, jacobian_batch
+from insar_metrology.core import kalman
+from insar_metrology.core.config import ScenarioConfig
+from insar_metrology.core.frames import dcm_from_rotvec
+from insar_metrology.core.geometry import Geometry
+from insar_metrology.core.mast import MastModel
+from insar_metrology.core.measurement import CAMERA_ROWS, LASER_ROWS, MeasurementModel, jacobian_batch
 
 __all__ = ['FilterModel', 'BaselineOutput', 'BaselineEstimator', 'length_angle', 'length_angle_gradients',
            'SENSORS']

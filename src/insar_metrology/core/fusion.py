@@ -28,10 +28,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _potrf
 
-from . import kalman
-from .assembler import MeasurementAssembler
-from .config import ScenarioConfig, sensor_decimation
-from .estimator import BaselineEstimator, BaselineOutput, FilterModel
+from insar_metrology.core import kalman
+from insar_metrology.core.assembler import MeasurementAssembler
+from insar_metrology.core.config import ScenarioConfig, sensor_decimation
+from insar_metrology.core.estimator import BaselineEstimator, BaselineOutput, FilterModel
 
 __all__ = ['FusionEvent', 'FusionEngine', 'positive_definite', 'variance_ceilings']
 

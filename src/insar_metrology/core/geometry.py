@@ -33,8 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import GeometryConfig
-from .frames import dcm_from_rotvec, skew
+from insar_metrology.core.config import GeometryConfig
+from insar_metrology.core.frames import dcm_from_rotvec, skew
 
 __all__ = ['Geometry', 'baseline_vector', 'baseline_attitude', 'camera_view', 'laser_vector',
            'error_map_full', 'error_map_S', 'error_map_S_inv']

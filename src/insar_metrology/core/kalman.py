@@ -31,7 +31,7 @@ import scipy.linalg.lapack
 import scipy.stats
 
 # paper A's state layout (eq. 7), re-exported: its one home is core.state
-from .state import (BIAS, BIAS_ATT, BIAS_POS, MODE_AMPLITUDES, MODE_RATES, MODES, N_BIAS, N_MODES, N_STATE,
+from insar_metrology.core.state import (BIAS, BIAS_ATT, BIAS_POS, MODE_AMPLITUDES, MODE_RATES, MODES, N_BIAS, N_MODES, N_STATE,
                     mode_amplitude, mode_rate)
 
 __all__ = [

@@ -65,9 +65,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from .config import MastConfig
-from .frames import skew
-from .state import BIAS, MODE_AMPLITUDES, MODE_RATES, MODES, N_BIAS, N_MODES, N_STATE, mode_block
+from insar_metrology.core.config import MastConfig
+from insar_metrology.core.frames import skew
+from insar_metrology.core.state import BIAS, MODE_AMPLITUDES, MODE_RATES, MODES, N_BIAS, N_MODES, N_STATE, mode_block
 
 __all__ = ['N_STATE', 'N_MODES', 'cantilever_tip_slope', 'mode_matrix', 'state_map',
            'modal_F', 'continuous_F', 'transition', 'van_loan', 'noise_factor', 'MastModel']

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .frames import dcm_from_rotvec, right_jacobian, skew
-from .geometry import Geometry, error_map_S_inv
+from insar_metrology.core.frames import dcm_from_rotvec, right_jacobian, skew
+from insar_metrology.core.geometry import Geometry, error_map_S_inv
 
 __all__ = ['N_MEAS', 'CAMERA_ROWS', 'LASER_ROWS', 'project', 'in_field_of_view', 'pose_from_state',
            'view_from_pose', 'marker_points', 'camera_jacobian', 'laser_jacobian', 'MeasurementModel',

@@ -21,7 +21,7 @@ error the arcsecond level (about 3").")  The text says 角秒 (arcseconds); the 
 
 from __future__ import annotations
 
-from .frames import ARCSEC
+from insar_metrology.core.frames import ARCSEC
 
 __all__ = ['FIG4_X_ERROR_M', 'FIG5_LENGTH_ERROR_M', 'FIG6_POINTING_ERROR_RAD']
 

@@ -43,15 +43,15 @@ from typing import Callable
 
 import numpy as np
 
-from . import kalman
-from .config import ScenarioConfig, sensor_decimation
-from .configtools import ConfigError
-from .estimator import FilterModel, length_angle, SENSORS
-from .frames import ARCSEC, dcm_from_rotvec
-from .mast import MastModel
-from .measurement import CAMERA_ROWS, LASER_ROWS, Camera, Laser, jacobian_batch
-from .state import BIAS
-from .truth import MastTruth, SensorTruth, draw_structural, stream
+from insar_metrology.core import kalman
+from insar_metrology.core.config import ScenarioConfig, sensor_decimation
+from insar_metrology.core.configtools import ConfigError
+from insar_metrology.core.estimator import FilterModel, length_angle, SENSORS
+from insar_metrology.core.frames import ARCSEC, dcm_from_rotvec
+from insar_metrology.core.mast import MastModel
+from insar_metrology.core.measurement import CAMERA_ROWS, LASER_ROWS, Camera, Laser, jacobian_batch
+from insar_metrology.core.state import BIAS
+from insar_metrology.core.truth import MastTruth, SensorTruth, draw_structural, stream
 
 __all__ = ['SimResult', 'simulate', 'TruthModel']
 
@@ -322,7 +322,7 @@ def compute_metrics(r: SimResult) -> dict:
     rmse_L = float(np.sqrt(np.mean(dL ** 2)))
     rmse_J = float(np.sqrt(np.mean(dJ ** 2)))
     # bound of the length/angle: gradients at the nominal baseline (first order)
-    from .estimator import length_angle_gradients
+    from insar_metrology.core.estimator import length_angle_gradients
     C_L, C_J = length_angle_gradients(fm.geom.m)
     Tp = fm.mast.T[:3]
     aL = C_L @ Tp

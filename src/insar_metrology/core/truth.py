@@ -23,12 +23,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ScenarioConfig
-from .frames import dcm_from_rotvec, rotvec_from_dcm
-from .geometry import Geometry, error_map_full
-from .mast import MastModel, noise_factor
-from .measurement import CAMERA_ROWS, LASER_ROWS, Camera, Laser, MeasurementModel
-from .state import mode_amplitude, mode_rate
+from insar_metrology.core.config import ScenarioConfig
+from insar_metrology.core.frames import dcm_from_rotvec, rotvec_from_dcm
+from insar_metrology.core.geometry import Geometry, error_map_full
+from insar_metrology.core.mast import MastModel, noise_factor
+from insar_metrology.core.measurement import CAMERA_ROWS, LASER_ROWS, Camera, Laser, MeasurementModel
+from insar_metrology.core.state import mode_amplitude, mode_rate
 
 __all__ = ['STREAMS', 'stream', 'nonlinear_roll', 'StructuralErrors', 'draw_structural', 'pose_error', 'SensorTruth',
            'MastTruth']

@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 from geometry_msgs.msg import PointStamped
 
-from .common import LED_TOPICS, run_node, sensor_qos
-from .convert import FRAME_ATT, point_cdr
-from .sensor_base import SensorNode
+from insar_metrology.nodes.common import LED_TOPICS, run_node, sensor_qos
+from insar_metrology.nodes.convert import FRAME_ATT, point_cdr
+from insar_metrology.nodes.sensor_base import SensorNode
 
 __all__ = ['CameraNode', 'main']
 

@@ -23,8 +23,8 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ..core.configtools import ConfigError
-from .topics import topic_names
+from insar_metrology.core.configtools import ConfigError
+from insar_metrology.nodes.topics import topic_names
 
 __all__ = ['TOPICS', 'LED_TOPICS', 'reliable_qos', 'sensor_deadline_s', 'sensor_qos', 'check_security',
            'SecurityError', 'run_node']

@@ -27,8 +27,8 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped, PoseStamped, PoseWithCovarianceStamped
 
-from ..core.frames import dcm_from_quat, quat_from_dcm
-from . import cdr
+from insar_metrology.core.frames import dcm_from_quat, quat_from_dcm
+from insar_metrology.nodes import cdr
 
 __all__ = ['MeasurementError', 'image_point', 'stamp_ns', 'time_msg', 'pose_to_msg', 'msg_to_pose', 'point_to_array',
            'point_msg', 'baseline_to_msg', 'baseline_covariance', 'msg_to_baseline', 'cdr_to_pose',

@@ -47,14 +47,14 @@ from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 
-from ..core import kalman
-from ..core.assembler import Overrun, PartRejected
-from ..core.fusion import FusionEngine
-from ..core.health import STATE_COASTING, STATE_DEGRADED, STATE_INIT, STATE_OK, STATE_SAFE, HealthMonitor
-from .common import LED_TOPICS, TOPICS, reliable_qos, run_node, sensor_deadline_s, sensor_qos
-from .convert import (FRAME_ATT, FRAME_EDM, MeasurementError, baseline_cdr, baseline_covariance,
+from insar_metrology.core import kalman
+from insar_metrology.core.assembler import Overrun, PartRejected
+from insar_metrology.core.fusion import FusionEngine
+from insar_metrology.core.health import STATE_COASTING, STATE_DEGRADED, STATE_INIT, STATE_OK, STATE_SAFE, HealthMonitor
+from insar_metrology.nodes.common import LED_TOPICS, TOPICS, reliable_qos, run_node, sensor_deadline_s, sensor_qos
+from insar_metrology.nodes.convert import (FRAME_ATT, FRAME_EDM, MeasurementError, baseline_cdr, baseline_covariance,
                       cdr_to_point, image_point, time_msg)
-from .params import add_runtime_validation, declare_scenario
+from insar_metrology.nodes.params import add_runtime_validation, declare_scenario
 
 __all__ = ['EstimatorNode', 'main']
 

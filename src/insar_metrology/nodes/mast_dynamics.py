@@ -25,14 +25,14 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from ..core.estimator import initial_covariance
-from ..core.frames import dcm_from_rotvec
-from ..core.geometry import Geometry
-from ..core.mast import MastModel
-from ..core.truth import MastTruth, stream
-from .common import TOPICS, reliable_qos, run_node
-from .convert import pose_cdr, time_msg
-from .params import declare_scenario
+from insar_metrology.core.estimator import initial_covariance
+from insar_metrology.core.frames import dcm_from_rotvec
+from insar_metrology.core.geometry import Geometry
+from insar_metrology.core.mast import MastModel
+from insar_metrology.core.truth import MastTruth, stream
+from insar_metrology.nodes.common import TOPICS, reliable_qos, run_node
+from insar_metrology.nodes.convert import pose_cdr, time_msg
+from insar_metrology.nodes.params import declare_scenario
 
 __all__ = ['MastDynamicsNode', 'main']
 

@@ -21,8 +21,8 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 
-from ..core.config import ScenarioConfig
-from ..core.configtools import ConfigError, field_specs, from_mapping, replace_path
+from insar_metrology.core.config import ScenarioConfig
+from insar_metrology.core.configtools import ConfigError, field_specs, from_mapping, replace_path
 
 __all__ = ['RUNTIME_TUNABLE', 'declare_scenario', 'ParameterError']
 

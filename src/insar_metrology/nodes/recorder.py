@@ -123,7 +123,7 @@ class RecorderNode(Node):
         self._skipped: dict[str, str] = {}     # topic -> why it cannot be recorded (logged once)
         topics = cfg.topics
         if tuple(topics) == ('contract',):
-            from .topics import load_contract       # the topic contract, relative names
+            from insar_metrology.nodes.topics import load_contract       # the topic contract, relative names
             topics = tuple(t['name'] for t in load_contract())
         self._wanted = [self.resolve_topic_name(t) for t in topics]
         self._closed: RecordingSummary | None = None

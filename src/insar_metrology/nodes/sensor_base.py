@@ -12,12 +12,12 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 
-from ..core.config import sensor_decimation
-from ..core.geometry import Geometry
-from ..core.truth import SensorTruth, draw_structural, pose_error, stream
-from .common import TOPICS, reliable_qos
-from .convert import MeasurementError, cdr_to_pose
-from .params import declare_scenario
+from insar_metrology.core.config import sensor_decimation
+from insar_metrology.core.geometry import Geometry
+from insar_metrology.core.truth import SensorTruth, draw_structural, pose_error, stream
+from insar_metrology.nodes.common import TOPICS, reliable_qos
+from insar_metrology.nodes.convert import MeasurementError, cdr_to_pose
+from insar_metrology.nodes.params import declare_scenario
 
 
 class SensorNode(Node):

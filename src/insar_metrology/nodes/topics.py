@@ -7,8 +7,8 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-from ..core.configtools import load_yaml_mapping
-from ..resources import spec_path
+from insar_metrology.core.configtools import load_yaml_mapping
+from insar_metrology.core.resources import spec_path
 
 
 def load_contract() -> list[dict]:

@@ -82,11 +82,11 @@ from typing import Sequence
 
 import numpy as np
 
-from .core import kalman, paper_a
-from .core.config import ScenarioConfig, load_scenario
-from .core.configtools import ConfigError, replace_path
-from .core.estimator import FilterModel, initial_covariance
-from .core.frames import ARCSEC
+from insar_metrology.core import kalman, paper_a
+from insar_metrology.core.config import ScenarioConfig, load_scenario
+from insar_metrology.core.configtools import ConfigError, replace_path
+from insar_metrology.core.estimator import FilterModel, initial_covariance
+from insar_metrology.core.frames import ARCSEC
 
 __all__ = ['PRINTED', 'PAPER_TARGETS', 'LENGTH_UNITS', 'ANGLE_UNITS', 'MODAL_PREFIXES', 'Q_BASES',
            'IMAGE_UNITS', 'PIXEL_PITCH_M', 'FOCAL_LENGTHS_M', 'GROUPS', 'FAMILY_SIZE', 'Reading',
@@ -205,7 +205,7 @@ TODAY = Reading(p0_pos='m', p0_att='rad', p0_modal='1', thr_pos='m', thr_att='ra
 
 
 def _default_base() -> ScenarioConfig:
-    from .resources import config_path
+    from insar_metrology.core.resources import config_path
 
     return load_scenario(config_path('paper_a.yaml'))
 
@@ -533,7 +533,7 @@ def monte_carlo(reading: Reading, base: ScenarioConfig | None = None, runs: int 
     steps ``t >= settled_from_s`` of each component of ``[dm; mu]`` (eq. 8), beside the filter's
     own 1-sigma over the same steps (the covariance recursion along the same runs).
     """
-    from .core.simulation import simulate
+    from insar_metrology.core.simulation import simulate
 
     base = _default_base() if base is None else base
     cfg = replace_path(reading.to_config(base), 'simulation.measurement_model', measurement_model,

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .resources import config_path
+from insar_metrology.core.resources import config_path
 
 _LOADGEN = textwrap.dedent('''
     import sys, time
@@ -95,8 +95,8 @@ def _idle_penalty(repeats: int = 40) -> dict:
 
 
 def _rtf(executor: str, duration: float) -> dict:
-    from .graph_cli import run_graph
-    from .core.config import load_scenario
+    from insar_metrology.graph.launch import run_graph
+    from insar_metrology.core.config import load_scenario
     path = str(config_path('paper_a.yaml'))
     settle = load_scenario(path).simulation.settle_s
     extra = [] if duration > settle else ['-p', f'simulation.settle_s:={0.5 * duration!r}']
@@ -106,7 +106,7 @@ def _rtf(executor: str, duration: float) -> dict:
 
 
 def _latency(duration: float) -> dict:
-    from .graph_cli import run_graph
+    from insar_metrology.graph.launch import run_graph
     run = run_graph(str(config_path('paper_a.yaml')), duration=duration, realtime=True,
                     extra_args=['-p', 'simulation.settle_s:=1.0'])      # the real-time default executor
     lat = np.array(run.latencies_ns) * 1e-6
@@ -123,7 +123,7 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
     """Estimator in this process, load generator in a child process, at ``rate_hz``."""
     import rclpy
 
-    from .nodes.estimator import EstimatorNode
+    from insar_metrology.nodes.estimator import EstimatorNode
 
     dt = 1.0 / rate_hz
     params = workdir / f'rate_{int(rate_hz)}.yaml'
@@ -139,7 +139,7 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
     context = rclpy.Context()
     rclpy.init(args=['--ros-args', '--params-file', str(params)], context=context)
     est = EstimatorNode(context=context)
-    from .graph_cli import default_executor, make_executor
+    from insar_metrology.graph.launch import default_executor, make_executor
     ex = make_executor(default_executor(realtime=True), context)     # real time: sensor deadlines
     ex.add_node(est)
     child = subprocess.Popen([sys.executable, '-c', _LOADGEN, str(params), str(rate_hz), str(duration)],

@@ -15,11 +15,11 @@ import time
 
 import numpy as np
 
-from .core.config import ScenarioConfig, load_scenario
-from .core.configtools import replace_path
-from .core.estimator import BaselineEstimator, FilterModel
-from .core.mast import noise_factor
-from .core.simulation import TruthModel, simulate
+from insar_metrology.core.config import ScenarioConfig, load_scenario
+from insar_metrology.core.configtools import replace_path
+from insar_metrology.core.estimator import BaselineEstimator, FilterModel
+from insar_metrology.core.mast import noise_factor
+from insar_metrology.core.simulation import TruthModel, simulate
 
 
 def simulate_loop(cfg: ScenarioConfig, runs: int, steps: int, seed: int = 0) -> np.ndarray:
@@ -107,5 +107,5 @@ def bench_filter(args) -> int:
 
 
 def _default_config() -> str:
-    from .resources import config_path
+    from insar_metrology.core.resources import config_path
     return str(config_path('paper_a.yaml'))

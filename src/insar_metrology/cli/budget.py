@@ -14,21 +14,21 @@ import time
 
 import numpy as np
 
-from ..core.configtools import ConfigError
-from ..core.frames import ARCSEC
+from insar_metrology.core.configtools import ConfigError
+from insar_metrology.core.frames import ARCSEC
 
 __all__ = ['add_budget_commands', 'add_bench_budget']
 
 
 def _load_chain(path):
-    from .chain import Chain
-    from .geometry import DualSideConfig, load_dual_side
+    from insar_metrology.budget.chain import Chain
+    from insar_metrology.budget.geometry import DualSideConfig, load_dual_side
 
     return Chain(load_dual_side(path) if path else DualSideConfig())
 
 
 def _load_alloc(path):
-    from .allocation import load_allocation, paper_b_allocation
+    from insar_metrology.budget.allocation import load_allocation, paper_b_allocation
 
     return load_allocation(path) if path else paper_b_allocation()
 
@@ -45,8 +45,8 @@ def _err(msg: str) -> int:
 
 # -- sensitivity -----------------------------------------------------------------------------------
 def _cmd_sensitivity(args) -> int:
-    from .paper import PAPER_SENSITIVITIES
-    from .sensitivity import format_tables, rows, to_csv, to_display
+    from insar_metrology.budget.paper import PAPER_SENSITIVITIES
+    from insar_metrology.budget.sensitivity import format_tables, rows, to_csv, to_display
 
     try:
         chain = _load_chain(args.config)
@@ -66,7 +66,7 @@ def _cmd_sensitivity(args) -> int:
             with open(args.csv, 'w', encoding='utf-8') as f:
                 f.write(text)
     if args.plot:
-        from .plots import plot_sensitivities
+        from insar_metrology.plots.budget import plot_sensitivities
 
         plot_sensitivities(to_display(sens), args.plot)
     if args.json:
@@ -82,7 +82,7 @@ def _cmd_sensitivity(args) -> int:
 
 # -- sweep -----------------------------------------------------------------------------------------
 def _cmd_sweep(args) -> int:
-    from . import sweep as sw
+    from insar_metrology.budget import sweep as sw
 
     try:
         chain = _load_chain(args.config)
@@ -121,7 +121,7 @@ def _cmd_sweep(args) -> int:
     except ValueError as e:
         return _err(str(e))
     plot = args.plot or 'budget_sweep_features.png'
-    from .plots import plot_sweep_features
+    from insar_metrology.plots.budget import plot_sweep_features
 
     plot_sweep_features(sweeps, reading.quantity, plot, reading.label)
     if args.json:
@@ -146,7 +146,7 @@ def _sweep_one_axis(args, chain, reading, sw) -> int:
                                  sides=sw.SIDES[reading.sides])
     ext = res.extrema()
     plot = args.plot or f'budget_sweep_{args.axis}.png'
-    from .plots import plot_sweep
+    from insar_metrology.plots.budget import plot_sweep
 
     plot_sweep(res, plot)
     f = {o: sw.curve_features(res.angles_deg, res.quantity_per_deg(reading.quantity, o)) for o in ('length', 'angle')}
@@ -174,7 +174,7 @@ def _sweep_one_axis(args, chain, reading, sw) -> int:
 
 # -- montecarlo / covariance -----------------------------------------------------------------------
 def _cmd_montecarlo(args) -> int:
-    from .montecarlo import linear_budget, repeat_montecarlo, run_rule_montecarlo
+    from insar_metrology.budget.montecarlo import linear_budget, repeat_montecarlo, run_rule_montecarlo
 
     try:
         chain = _load_chain(args.config)
@@ -209,7 +209,7 @@ def _cmd_montecarlo(args) -> int:
                angle_k_sigma_se_arcsec=args.confidence * se_j / ARCSEC,
                allocation=alloc.description)
     if args.plot:
-        from .plots import plot_histograms
+        from insar_metrology.plots.budget import plot_histograms
 
         plot_histograms(res.kept_length_m, res.kept_angle_rad, res.std_length_m, res.std_angle_rad,
                         args.confidence, args.plot)
@@ -242,7 +242,7 @@ def _cmd_montecarlo(args) -> int:
 
 
 def _cmd_covariance(args) -> int:
-    from .montecarlo import linear_budget
+    from insar_metrology.budget.montecarlo import linear_budget
 
     try:
         chain = _load_chain(args.config)
@@ -272,9 +272,9 @@ def _cmd_covariance(args) -> int:
 
 # -- allocate --------------------------------------------------------------------------------------
 def _cmd_allocate(args) -> int:
-    from .allocate import InfeasibleError, invert_allocation
-    from .allocation import DEFAULT_RULE, dump_allocation, load_allocation, sigma_total
-    from .montecarlo import run_montecarlo
+    from insar_metrology.budget.allocate import InfeasibleError, invert_allocation
+    from insar_metrology.budget.allocation import DEFAULT_RULE, dump_allocation, load_allocation, sigma_total
+    from insar_metrology.budget.montecarlo import run_montecarlo
 
     if args.iterate:
         return _cmd_allocate_iterate(args)
@@ -317,9 +317,9 @@ def _cmd_allocate(args) -> int:
 
 
 def _cmd_allocate_iterate(args) -> int:
-    from .allocate import InfeasibleError, iterate_allocation
-    from .allocation import dump_allocation, load_allocation
-    from .montecarlo import run_rule_montecarlo
+    from insar_metrology.budget.allocate import InfeasibleError, iterate_allocation
+    from insar_metrology.budget.allocation import dump_allocation, load_allocation
+    from insar_metrology.budget.montecarlo import run_rule_montecarlo
 
     try:
         chain = _load_chain(args.config)
@@ -349,9 +349,9 @@ def _cmd_allocate_iterate(args) -> int:
     res = run_rule_montecarlo(chain, back, args.verify_samples, rule=it.rule, confidence=args.confidence,
                               seed=args.seed)
     ok = res.length_k_sigma_mm <= args.length_req_mm and res.angle_k_sigma_arcsec <= args.angle_req_arcsec
-    from .allocation import sigma_by_source
-    from .geometry import DOFS
-    from .sensitivity import UM
+    from insar_metrology.budget.allocation import sigma_by_source
+    from insar_metrology.budget.geometry import DOFS
+    from insar_metrology.budget.sensitivity import UM
 
     def meas(alloc):                         # the adjusted terms of the first adjusted link, display units
         by = sigma_by_source(alloc)
@@ -390,8 +390,8 @@ def _cmd_allocate_iterate(args) -> int:
 
 # -- fit (issue #12 item 4: Tables 3-4 by a fitted chain) ------------------------------------------
 def _cmd_fit(args) -> int:
-    from .fit import HAND_DERIVED, fit, format_report, report, score
-    from .geometry import dump_dual_side
+    from insar_metrology.budget.fit import HAND_DERIVED, fit, format_report, report, score
+    from insar_metrology.budget.geometry import dump_dual_side
 
     try:
         chain = _load_chain(args.config)
@@ -424,7 +424,7 @@ def _cmd_fit(args) -> int:
 
 
 def _add_fit_parser(sub) -> None:
-    from .fit import ANCHOR_WEIGHT
+    from insar_metrology.budget.fit import ANCHOR_WEIGHT
 
     p = sub.add_parser('fit', help='fit geometry and error-axes conventions to Tables 3-4')
     _common(p)
@@ -441,8 +441,8 @@ def _add_fit_parser(sub) -> None:
 
 # -- bench -----------------------------------------------------------------------------------------
 def _cmd_bench(args) -> int:
-    from .allocation import sigma_total
-    from .bench import bench_budget, format_bench
+    from insar_metrology.budget.allocation import sigma_total
+    from insar_metrology.bench.budget import bench_budget, format_bench
 
     try:
         chain = _load_chain(args.config)
@@ -456,7 +456,7 @@ def _cmd_bench(args) -> int:
 
 def add_budget_commands(subparsers) -> None:
     """Register ``budget`` with its sub-commands on an argparse ``subparsers`` object."""
-    from .allocation import DEFAULT_RULE, RULES
+    from insar_metrology.budget.allocation import DEFAULT_RULE, RULES
 
     budget = subparsers.add_parser('budget', help='paper-B error budget (sensitivities, MC, allocation)',
                                    description='Paper-B error budget of the dual-side baseline measurement.')

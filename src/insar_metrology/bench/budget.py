@@ -6,9 +6,9 @@ import time
 
 import numpy as np
 
-from .chain import Chain
-from .geometry import N_DOF
-from .montecarlo import DEFAULT_CHUNK, draw_standard_normals, make_rng, run_montecarlo, run_montecarlo_loop
+from insar_metrology.budget.chain import Chain
+from insar_metrology.budget.geometry import N_DOF
+from insar_metrology.budget.montecarlo import DEFAULT_CHUNK, draw_standard_normals, make_rng, run_montecarlo, run_montecarlo_loop
 
 __all__ = ['bench_budget', 'format_bench']
 

@@ -41,8 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.configtools import ConfigError
-from .nodes.topics import topic_names
+from insar_metrology.core.configtools import ConfigError
+from insar_metrology.nodes.topics import topic_names
 
 __all__ = ['RecordingError', 'Recording', 'ReplayResult', 'OfflineEstimator', 'load_recording',
            'recorded_config', 'replay', 'compare_estimates', 'replay_config', 'CONFIG_KEY',
@@ -152,9 +152,9 @@ def load_recording(path: str | Path, namespace: str | None = None) -> Recording:
     """
     from rclpy.serialization import deserialize_message
 
-    from .bag import BagError, read_messages
-    from .bag.layout import read_metadata
-    from .nodes.convert import MeasurementError, msg_to_baseline, msg_to_pose
+    from insar_metrology.bag import BagError, read_messages
+    from insar_metrology.bag.layout import read_metadata
+    from insar_metrology.nodes.convert import MeasurementError, msg_to_baseline, msg_to_pose
 
     path = Path(path)
     if not path.is_dir():
@@ -215,8 +215,8 @@ def recorded_config(rec: Recording, fallback: str | Path | None = None):
     """
     import yaml
 
-    from .core.config import ScenarioConfig, load_scenario
-    from .core.configtools import from_mapping
+    from insar_metrology.core.config import ScenarioConfig, load_scenario
+    from insar_metrology.core.configtools import from_mapping
 
     text = rec.custom_data.get(CONFIG_KEY)
     if text:
@@ -239,8 +239,8 @@ def replay_config(rec: Recording, config: str | Path | None = None, overrides=()
     ``simulation`` section (dt, seed, settle time describe the recorded data, not the filter),
     then ``overrides`` (``'filter.process_noise_scale=4'``, validated like a file).
     """
-    from .core.config import load_scenario
-    from .core.configtools import apply_overrides
+    from insar_metrology.core.config import load_scenario
+    from insar_metrology.core.configtools import apply_overrides
 
     recorded = base if base is not None else recorded_config(rec, fallback=config)
     cfg = recorded
@@ -261,7 +261,7 @@ class OfflineEstimator:
     """
 
     def __init__(self, cfg) -> None:
-        from .core.fusion import FusionEngine
+        from insar_metrology.core.fusion import FusionEngine
 
         self.cfg = cfg
         self.engine = FusionEngine(cfg, part_names=LEDS + (LASER,))
@@ -270,8 +270,8 @@ class OfflineEstimator:
 
     def add_marker(self, j: int, msg, now_ns: int) -> None:
         """Marker ``j`` (0..2) of a ``PointStamped`` in frame ``att``; bad input is counted."""
-        from .core.assembler import PartRejected
-        from .nodes.convert import FRAME_ATT, MeasurementError, image_point, point_to_array
+        from insar_metrology.core.assembler import PartRejected
+        from insar_metrology.nodes.convert import FRAME_ATT, MeasurementError, image_point, point_to_array
 
         what = LEDS[j]
         try:
@@ -282,8 +282,8 @@ class OfflineEstimator:
 
     def add_laser(self, msg, now_ns: int) -> None:
         """The laser vector of a ``PointStamped`` in frame ``edm``; bad input is counted."""
-        from .core.assembler import PartRejected
-        from .nodes.convert import FRAME_EDM, MeasurementError, point_to_array
+        from insar_metrology.core.assembler import PartRejected
+        from insar_metrology.nodes.convert import FRAME_EDM, MeasurementError, point_to_array
 
         try:
             t_ns, v = point_to_array(msg, FRAME_EDM, LASER)
@@ -292,7 +292,7 @@ class OfflineEstimator:
             self.result.rejected['laser'] += 1
 
     def release(self, now_ns: int, flush: bool = False) -> None:
-        from .nodes.convert import baseline_to_msg, msg_to_baseline
+        from insar_metrology.nodes.convert import baseline_to_msg, msg_to_baseline
 
         for event in self.engine.release(now_ns, flush=flush):
             self.result.fused += 1
@@ -312,7 +312,7 @@ def replay(rec: Recording, cfg, now: str = 'stamp') -> ReplayResult:
         (the recorder's receive time).
     :raises RecordingError: the bag has no sensor messages.
     """
-    from .nodes.convert import stamp_ns
+    from insar_metrology.nodes.convert import stamp_ns
 
     if now not in ('receive', 'stamp'):
         raise ValueError(f"now must be 'receive' or 'stamp', got {now!r}")
@@ -340,7 +340,7 @@ def compare_estimates(reference: dict, other: dict) -> dict:
         ``max_attitude_rad`` (angle of ``M_a M_b^T``), ``max_covariance`` (absolute, per entry)
         and ``max_covariance_rel`` (divided by the largest |entry| of the reference).
     """
-    from .core.frames import rotvec_from_dcm
+    from insar_metrology.core.frames import rotvec_from_dcm
 
     common = sorted(set(reference) & set(other))
     dp = da = dc = dcr = 0.0
@@ -359,7 +359,7 @@ def compare_estimates(reference: dict, other: dict) -> dict:
 
 def replay_metrics(rec: Recording, result: ReplayResult) -> dict:
     """``graph_metrics`` of the replayed estimates against the recorded truth."""
-    from .graph_cli import GraphRun, graph_metrics
+    from insar_metrology.metrics import GraphRun, graph_metrics
 
     return graph_metrics(GraphRun(cfg=result.cfg, truth=rec.truth, estimates=result.estimates,
                                   nis=result.nis))
@@ -392,7 +392,7 @@ def run_replay(bag: str | Path, config: str | Path | None = None, overrides=(),
                             and cmp['max_position_m'] <= REPRODUCE_TOL
                             and cmp['max_covariance_rel'] <= REPRODUCE_TOL),
     })
-    from .graph_cli import GraphRun, graph_metrics
+    from insar_metrology.metrics import GraphRun, graph_metrics
     live = graph_metrics(GraphRun(cfg=recorded, truth=rec.truth, estimates=rec.estimates))
     out['recorded_length_rmse_mm'] = live.get('length_rmse_mm')
     out['recorded_baseline_angle_rmse_arcsec'] = live.get('baseline_angle_rmse_arcsec')
@@ -430,7 +430,7 @@ def format_replay(m: dict) -> str:
 
 
 def _replay_cmd(args: argparse.Namespace) -> int:
-    from .bag import BagError
+    from insar_metrology.bag import BagError
 
     try:
         m = run_replay(args.bag, args.config, args.set or (), args.now, args.namespace)

@@ -19,41 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.frames import ARCSEC
+from insar_metrology.core.frames import ARCSEC
+from insar_metrology.plots.figure import band_axis, consistency_bands, pyplot, save_figure
 
-__all__ = ['simulation_plot_data', 'plot_simulation', 'plot_paper_a_figures', 'band_axis',
-           'consistency_bands', 'PAPER_A_FIGURES', 'pyplot', 'save_figure']
+__all__ = ['simulation_plot_data', 'plot_simulation', 'plot_paper_a_figures', 'PAPER_A_FIGURES']
 
 _AXES = ('x', 'y', 'z')
-
-
-def pyplot():
-    """matplotlib.pyplot on the Agg backend (imported on first use: the core never needs it)."""
-    import matplotlib
-
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def consistency_bands(values: np.ndarray, dof: np.ndarray, p: float = 0.95) -> dict:
-    """
-    Run-averaged statistic and its two-sided ``p`` chi^2 band, per step.
-
-    :param values: NEES or NIS per step and run, shape (K, N).
-    :param dof: degrees of freedom per step and run, shape (K, N) or a scalar.
-    :return: ``avg`` (K,) = mean over runs; ``lo``, ``hi`` (K,) =
-        ``chi2.ppf((1 -/+ p)/2, sum of dof) / N`` (NaN where a step has no dof).
-    """
-    from .core.kalman import chi2_band_total
-
-    values = np.asarray(values, dtype=float)
-    N = values.shape[1]
-    dof_sum = np.broadcast_to(np.asarray(dof, dtype=float), values.shape).sum(axis=1)
-    lo, hi = chi2_band_total(dof_sum, N, p)
-    avg = np.where(dof_sum > 0, values.sum(axis=1) / N, np.nan)
-    return {'avg': avg, 'lo': lo, 'hi': hi}
 
 
 def simulation_plot_data(result, run: int = 0) -> dict:
@@ -76,7 +47,7 @@ def simulation_plot_data(result, run: int = 0) -> dict:
         - ``nees`` / ``nis``: :func:`consistency_bands` of NEES (16 dof) and NIS (summed dof of the
           step's camera and laser updates), steps 1..K (``t_stat`` their times).
     """
-    from .core.estimator import length_angle, length_angle_gradients
+    from insar_metrology.core.estimator import length_angle, length_angle_gradients
 
     n_keep = result.kept_P.shape[1]
     if not 0 <= run < n_keep:
@@ -120,46 +91,6 @@ def _title(result, what: str, run: int | None = 0) -> str:
             f'{result.fm.kind}), seed {result.seed}{who}')
 
 
-def save_figure(fig, path: str | Path, dpi: int = 90) -> Path:
-    """Lay out, write and close ``fig``; the path written."""
-    path = Path(path)
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    pyplot().close(fig)
-    return path
-
-
-def band_axis(ax, t, err, sig, label, unit, color, settle_s=None, sigma_label='±3σ (filter)',
-              paper=None, whole_band=False):
-    """
-    An error curve with its ±3σ band on ``ax``.
-
-    :param settle_s: draws the start of the settled part [s] (None: not drawn).
-    :param paper: ``(value, label)`` in the plotted unit: the paper's stated magnitude, drawn as
-        ±value (dotted red), so a figure shows ours against the paper's.
-    :param whole_band: scale the y axis to the whole band after the first step (the convergence
-        shows), not only its settled part.
-    """
-    ax.plot(t, err, color=color, lw=0.8, label=f'{label} error')
-    ax.plot(t, sig, 'k--', lw=0.7, label=sigma_label)
-    ax.plot(t, -sig, 'k--', lw=0.7)
-    if settle_s is not None:
-        ax.axvline(settle_s, color='0.6', lw=0.6, ls=':')
-    lim = np.nanpercentile(np.abs(np.concatenate([err[1:], sig[len(sig) // 10:]])), 99.5) * 1.3
-    if whole_band and len(sig) > 1:
-        lim = max(lim, 1.1 * float(np.nanmax(sig[1:])))
-    if paper is not None:
-        value, text = paper
-        ax.axhline(value, color='C3', lw=0.9, ls=':', label=text)
-        ax.axhline(-value, color='C3', lw=0.9, ls=':')
-        lim = max(lim, 1.3 * value) if np.isfinite(lim) else 1.3 * value
-    if np.isfinite(lim) and lim > 0:
-        ax.set_ylim(-lim, lim)
-    ax.set_ylabel(f'{label} [{unit}]')
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc='upper right', fontsize=7)
-
-
 #: File names of paper A's figures 3-6 and the extra baseline length / angle figure, in order.
 PAPER_A_FIGURES = ('fig3_x_error_before.png', 'fig4_x_error_after.png', 'fig5_length_error.png',
                    'fig6_pointing_error.png', 'length_angle_error.png')
@@ -179,10 +110,10 @@ def plot_paper_a_figures(d: dict, outdir: Path, title: str, settle_s: float | No
     :param d: plot data with ``t``, ``before_mm``, ``after_mm``, ``after_3sigma_mm``,
         ``pointing_arcsec``, ``pointing_3sigma_arcsec``, ``length_mm``, ``length_3sigma_mm``,
         ``angle_arcsec``, ``angle_3sigma_arcsec`` (:func:`simulation_plot_data`,
-        :func:`insar_metrology.analysis.bag_plot_data`).
+        :func:`insar_metrology.offline.analysis.bag_plot_data`).
     :return: the paths written, in the order of :data:`PAPER_A_FIGURES`.
     """
-    from .core import paper_a
+    from insar_metrology.core import paper_a
 
     plt = pyplot()
     outdir = Path(outdir)

@@ -6,13 +6,13 @@ import argparse
 import json
 import sys
 
-from .errors import BagError
+from insar_metrology.bag.errors import BagError
 
 __all__ = ['add_bag_commands']
 
 
 def _salvage(args: argparse.Namespace) -> int:
-    from .salvage import salvage
+    from insar_metrology.bag.salvage import salvage
 
     try:
         report = salvage(args.dir, force=args.force)

@@ -39,10 +39,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .core.configtools import ConfigError, replace_path
-from .core.frames import ARCSEC
-from .core.state import BIAS_ATT, BIAS_POS, N_MODES, mode_block
-from .plots import pyplot, save_figure
+from insar_metrology.core.configtools import ConfigError, replace_path
+from insar_metrology.core.frames import ARCSEC
+from insar_metrology.core.state import BIAS_ATT, BIAS_POS, N_MODES, mode_block
+from insar_metrology.plots.figure import pyplot, save_figure
 
 __all__ = ['ARCSEC', 'MismatchCase', 'default_mismatch_cases', 'consistency_summary', 'nees_band',
            'find_inflation', 'mismatch_study', 'bending_config', 'bending_study', 'along_mast_sigma',
@@ -70,7 +70,7 @@ _BANDS_P = 0.95
 # --------------------------------------------------------------------------------------------
 def nees_band(runs: int, dof: int = 16, p: float = _BANDS_P) -> tuple[float, float]:
     """Two-sided ``p`` band of a run-averaged chi^2(dof) statistic over ``runs`` runs (:func:`kalman.chi2_band`)."""
-    from .core.kalman import chi2_band
+    from insar_metrology.core.kalman import chi2_band
 
     return chi2_band(dof, runs, p)
 
@@ -129,7 +129,7 @@ def consistency_summary(result) -> dict:
 
 
 def _run(cfg, runs: int, seed: int, duration_s: float | None) -> dict:
-    from .core.simulation import simulate
+    from insar_metrology.core.simulation import simulate
 
     r = simulate(cfg, runs=runs, seed=seed, duration_s=duration_s, keep_runs=runs)
     return consistency_summary(r)
@@ -391,7 +391,7 @@ def roll_free_decay(a0_m: float, duration_s: float = 60.0, dt_s: float = 0.05,
 
     :return: ``t`` (K+1,) [s], ``a`` (K+1,) tip amplitude [m].
     """
-    from .core.truth import nonlinear_roll
+    from insar_metrology.core.truth import nonlinear_roll
 
     nl = NONLINEAR_ROLL
     xi = nl['damping_roll1'] if damping is None else damping
@@ -521,7 +521,7 @@ def _log(args) -> Callable[[str], None] | None:
 
 
 def _load(args):
-    from .core.config import load_scenario
+    from insar_metrology.core.config import load_scenario
 
     if args.runs < 2:
         raise ConfigError(f'--runs: must be >= 2, got {args.runs}')
@@ -630,5 +630,5 @@ def add_study_commands(subparsers) -> None:
                    help="along-mast (y) position sigma: 'foreshortening' 2 A^2 / (3 L) (pure "
                         "bending, default) or 'same' A (the scalar initial.bias_pos_var_m2)")
     p.set_defaults(func=_study_nonlinear)
-    from .reading import add_reading_command    # study reading: paper A's unit reading (issue #12)
+    from insar_metrology.offline.reading import add_reading_command    # study reading: paper A's unit reading (issue #12)
     add_reading_command(ssub)

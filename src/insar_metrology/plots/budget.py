@@ -6,14 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..plots import pyplot, save_figure
+from insar_metrology.plots.figure import pyplot, save_figure
 
 __all__ = ['plot_sensitivities', 'plot_sweep', 'plot_histograms']
 
 
 def plot_sensitivities(sens_display: np.ndarray, path: str | Path) -> Path:
     """Bar chart of the 84 sensitivities |value| (display units, log scale), one panel per table."""
-    from .geometry import DOFS
+    from insar_metrology.budget.geometry import DOFS
 
     plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(14, 9))
@@ -63,7 +63,7 @@ def plot_sweep(result, path: str | Path) -> Path:
 def plot_histograms(dl_m: np.ndarray, dj_rad: np.ndarray, std_l_m: float, std_j_rad: float, k: float,
                     path: str | Path) -> Path:
     """Histograms of the MC length [um] and angle [arcsec] errors with their +-k sigma lines (figure 7)."""
-    from .sensitivity import ARCSEC
+    from insar_metrology.budget.sensitivity import ARCSEC
 
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
@@ -84,7 +84,7 @@ def plot_sweep_features(sweeps: dict, quantity: str, path: str | Path, title: st
     [arcsec/deg] against the install angle of each axis (``sweeps[axis]`` a ``SweepResult``), log
     scale, with the paper's named feature locations as dashed lines in the axis colour.
     """
-    from .paper import PAPER_FIG5_6 as P
+    from insar_metrology.budget.paper import PAPER_FIG5_6 as P
 
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))

@@ -2,15 +2,15 @@
 ``insar-metrology analyze BAG [--out DIR] [--config FILE] [--json]``: metrics, plots and a report
 of a recording (``insar-metrology run --bag DIR``).
 
-It reads the bag (:func:`insar_metrology.replay.load_recording`), aligns the live estimates
+It reads the bag (:func:`insar_metrology.offline.replay.load_recording`), aligns the live estimates
 (``baseline``) with the truth (``truth/outboard_pose``) by stamp (integer ns, exact) and computes
-the metrics of ``run`` with the same function (:func:`insar_metrology.graph_cli.graph_metrics`):
+the metrics of ``run`` with the same function (:func:`insar_metrology.metrics.graph_metrics`):
 length and pointing RMSE on ``t >= simulation.settle_s``, 6-dof NEES of the published pose with
 the published covariance, NIS fraction in its 95 % chi^2 band.
 
 NIS.  The estimator publishes its NIS only in the 1 Hz diagnostics, so the NIS is *recomputed by
 replaying* the recorded sensor topics through the estimator core with the recorded config
-(:mod:`insar_metrology.replay`): every fused stamp, the same numbers as live.  The replay is
+(:mod:`insar_metrology.offline.replay`): every fused stamp, the same numbers as live.  The replay is
 checked against the recorded estimates first; only if it does not reproduce them (to 1e-9) or the
 bag has no sensor topics, the NIS falls back to the 1 Hz diagnostics.  ``nis_source`` says which.
 
@@ -33,10 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.configtools import ConfigError
-from .core.frames import ARCSEC
-from .plots import PAPER_A_FIGURES
-from .replay import (
+from insar_metrology.core.configtools import ConfigError
+from insar_metrology.core.frames import ARCSEC
+from insar_metrology.plots.simulation import PAPER_A_FIGURES
+from insar_metrology.offline.replay import (
     CONFIG_KEY,
     REPRODUCE_TOL,
     RecordingError,
@@ -90,10 +90,10 @@ def bag_plot_data(cfg, truth: dict, estimates: dict, nis: dict) -> dict:
         ``C_J`` at the nominal baseline; ``nees`` (K,) 6-dof NEES with ``nees_lo``, ``nees_hi``
         (95 % band); ``t_nis``, ``nis``, ``nis_lo``, ``nis_hi`` per stamp with dof > 0.
     """
-    from .core.estimator import FilterModel, length_angle, length_angle_gradients
-    from .core.frames import rotvec_from_dcm
-    from .core.kalman import chi2_band, chi2_band_total
-    from .core.kalman import nees as kalman_nees
+    from insar_metrology.core.estimator import FilterModel, length_angle, length_angle_gradients
+    from insar_metrology.core.frames import rotvec_from_dcm
+    from insar_metrology.core.kalman import chi2_band, chi2_band_total
+    from insar_metrology.core.kalman import nees as kalman_nees
 
     fm = FilterModel.from_config(cfg)
     stamps = sorted(t for t in estimates if t in truth)
@@ -141,7 +141,8 @@ def plot_bag(d: dict, outdir: str | Path, title: str, nis_source: str = 'replay'
     Write the figures of :func:`bag_plot_data` ``d`` as PNGs into ``outdir`` (created if needed);
     the names are :data:`PLOT_FILES`.  ``title`` goes under every figure title.
     """
-    from .plots import plot_paper_a_figures, pyplot, save_figure
+    from insar_metrology.plots.figure import pyplot, save_figure
+    from insar_metrology.plots.simulation import plot_paper_a_figures
 
     plt = pyplot()
     outdir = Path(outdir)
@@ -241,9 +242,9 @@ def analyze_bag(bag: str | Path, out: str | Path | None = None, *, config: str |
     """
     import yaml
 
-    from .core.configtools import to_mapping
-    from .graph_cli import GraphRun, graph_metrics
-    from .replay import TRUTH
+    from insar_metrology.core.configtools import to_mapping
+    from insar_metrology.metrics import GraphRun, graph_metrics
+    from insar_metrology.offline.replay import TRUTH
 
     rec = load_recording(bag, namespace)
     if not rec.truth:
@@ -313,7 +314,7 @@ def format_metrics(m: dict) -> str:
 
 
 def _analyze_cmd(args: argparse.Namespace) -> int:
-    from .bag import BagError
+    from insar_metrology.bag import BagError
 
     try:
         m = analyze_bag(args.bag, args.out, config=args.config, namespace=args.namespace)

@@ -1,51 +1,20 @@
 """
-``insar-metrology run``: the whole node graph in one process, one executor.
-
-    insar-metrology run --config FILE --duration S [--realtime] [--bag DIR] [--seed K] [--json]
-                        [--executor events|single]
+The whole node graph in one process, one executor (``insar-metrology run``, graph/cli.py).
 
 The four nodes (and the recorder with ``--bag``) spin in one executor (rclpy's EventsExecutor
 when accelerated, the SingleThreadedExecutor in real time: :func:`default_executor`) with a
-monitor node that collects the truth, the estimates and the diagnostics.  At the end it prints
-the metrics of ``simulate`` (estimate against truth, one run), message counts, drops, wall time
-and the real-time factor.  SIGINT/SIGTERM stop it cleanly (exit 0).
+monitor node that collects the truth, the estimates and the diagnostics.  It returns a
+:class:`~insar_metrology.metrics.GraphRun` (truth, estimates, counts, drops, wall time).
 """
 
 from __future__ import annotations
 
-import argparse
 import gc
-import json
 import os
-import signal
-import sys
 import threading
 import time
-from dataclasses import dataclass, field
 
-import numpy as np
-
-
-@dataclass
-class GraphRun:
-    """What a graph run produced (for the summary and the tests)."""
-
-    cfg: object
-    stamps_ns: list = field(default_factory=list)
-    truth: dict = field(default_factory=dict)          # stamp -> (m, M)
-    estimates: dict = field(default_factory=dict)      # stamp -> (m, M, cov6)
-    nis: dict = field(default_factory=dict)            # stamp -> (nis sum, dof sum)
-    counts: dict = field(default_factory=dict)
-    drops: dict = field(default_factory=dict)
-    wall_s: float = 0.0
-    sim_s: float = 0.0
-    interrupted: bool = False
-    diagnostics: dict = field(default_factory=dict)
-    latencies_ns: list = field(default_factory=list)
-    processing_ns: list = field(default_factory=list)  # estimator: last part taken -> publication
-    computed_ahead: int = 0                            # real time: poses the mast computed ahead
-    bag: str | None = None
-    recording: object = None
+from insar_metrology.metrics import GraphRun
 
 
 def graph_args(config: str, seed: int | None, duration: float | None, realtime: bool,
@@ -106,12 +75,12 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
     from rclpy.parameter import Parameter
     from rclpy.task import Future
 
-    from .core.config import allowed_inflight_steps, load_scenario
-    from .nodes.camera import CameraNode
-    from .nodes.common import LED_TOPICS, TOPICS, check_security, reliable_qos
-    from .nodes.estimator import EstimatorNode
-    from .nodes.laser_rangefinder import LaserRangefinderNode
-    from .nodes.mast_dynamics import MastDynamicsNode
+    from insar_metrology.core.config import allowed_inflight_steps, load_scenario
+    from insar_metrology.nodes.camera import CameraNode
+    from insar_metrology.nodes.common import LED_TOPICS, TOPICS, check_security, reliable_qos
+    from insar_metrology.nodes.estimator import EstimatorNode
+    from insar_metrology.nodes.laser_rangefinder import LaserRangefinderNode
+    from insar_metrology.nodes.mast_dynamics import MastDynamicsNode
 
     check_security()
     cfg = load_scenario(config)                      # validate the file with file/key messages
@@ -145,9 +114,9 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
         nodes.append(monitor)
         recorder = None
         if bag:
-            from .bag import RecorderConfig
-            from .nodes.recorder import RecorderNode
-            from .nodes.topics import contract_topics
+            from insar_metrology.bag import RecorderConfig
+            from insar_metrology.nodes.recorder import RecorderNode
+            from insar_metrology.nodes.topics import contract_topics
             recorder = RecorderNode(RecorderConfig(output=str(bag), topics=tuple(contract_topics())),
                                     context=context, node_name='recorder',
                                     custom_data=scenario_custom_data(estimator.cfg))
@@ -244,145 +213,8 @@ def scenario_custom_data(cfg) -> dict[str, str]:
     """
     import yaml
 
-    from .core.configtools import to_mapping
+    from insar_metrology.core.configtools import to_mapping
 
     return {'insar_metrology.config': yaml.safe_dump(to_mapping(cfg), sort_keys=False),
             'insar_metrology.seed': str(cfg.simulation.seed),
             'insar_metrology.scenario': cfg.name}
-
-
-def graph_metrics(run: GraphRun) -> dict:
-    """The ``simulate`` metrics of one graph run (estimate against truth, settled part)."""
-    from .core import kalman
-    from .core.kalman import chi2_band, chi2_band_total
-
-    from .core.estimator import FilterModel, length_angle, length_angle_gradients
-    from .core.frames import ARCSEC
-    from .core.frames import rotvec_from_dcm
-
-    cfg = run.cfg
-    fm = FilterModel.from_config(cfg)
-    stamps = sorted(t for t in run.estimates if t in run.truth)
-    if not stamps:
-        return {'error': 'no estimate could be aligned with the truth'}
-    t0 = min(run.truth) - int(round(cfg.simulation.dt_s * 1e9))
-    ts = np.array([(t - t0) * 1e-9 for t in stamps])
-    settled = ts >= cfg.simulation.settle_s
-    if not settled.any():
-        settled = np.ones_like(ts, dtype=bool)
-    m_est = np.array([run.estimates[t][0] for t in stamps])
-    m_true = np.array([run.truth[t][0] for t in stamps])
-    L_e, J_e = length_angle(m_est)
-    L_t, J_t = length_angle(m_true)
-    dL, dJ = (L_e - L_t)[settled], (J_e - J_t)[settled]
-    # NEES of the published 6-dof pose error with the published covariance (ICS axes)
-    nees, mu = [], []
-    for t in stamps:
-        m, M, C = run.estimates[t]
-        mt, Mt = run.truth[t]
-        rot = rotvec_from_dcm(M.T @ Mt)            # OCS turn estimate -> truth, in ICS axes
-        e = np.concatenate([m - mt, -rot])         # the axes of the published covariance
-        nees.append(kalman.nees(e, C))
-        # pointing error mu_hat - mu (paper A eq. 4) in OCS axes: M_hat M^T = R(mu_hat - mu)
-        mu.append(rotvec_from_dcm(M @ Mt.T))
-    nees = np.array(nees)
-    mu_xyz = np.sqrt(np.mean(np.array(mu)[settled] ** 2, axis=0))
-    lo, hi = chi2_band(6, 1, 0.95)
-    nis_pairs = np.array([run.nis[t] for t in stamps if t in run.nis and run.nis[t][1] > 0]).reshape(-1, 2)
-    nis_lo, nis_hi = chi2_band_total(nis_pairs[:, 1], 1, 0.95)
-    nis_in = (nis_lo <= nis_pairs[:, 0]) & (nis_pairs[:, 0] <= nis_hi)
-    C_L, C_J = length_angle_gradients(fm.geom.m)
-    var_L = np.mean([C_L @ run.estimates[t][2][:3, :3] @ C_L for t in np.array(stamps)[settled]])
-    var_J = np.mean([C_J @ run.estimates[t][2][:3, :3] @ C_J for t in np.array(stamps)[settled]])
-    rms = lambda a: float(np.sqrt(np.mean(a ** 2)))  # noqa: E731
-    return {
-        'scenario': cfg.name, 'measurement_model': cfg.simulation.measurement_model,
-        'filter': cfg.filter.kind,
-        'length_rmse_mm': rms(dL) * 1e3, 'baseline_angle_rmse_arcsec': rms(dJ) / ARCSEC,
-        'pointing_rmse_arcsec': float(np.sqrt(np.mean(mu_xyz ** 2))) / ARCSEC,
-        'pointing_rmse_arcsec_xyz': [float(v) / ARCSEC for v in mu_xyz],
-        'nees_fraction_in_band': float(np.mean((nees >= lo) & (nees <= hi))),
-        'nis_fraction_in_band': float(np.mean(nis_in)) if nis_in.size else float('nan'),
-        'nees_mean_6dof': float(nees.mean()),
-        # one run: the bound is the filter's own covariance (the Riccati covariance for the
-        # linear model); see simulate for the Monte Carlo PCRLB
-        'crlb_ratio_length': rms(dL) / float(np.sqrt(var_L)),
-        'crlb_ratio_baseline_angle': rms(dJ) / float(np.sqrt(var_J)),
-        'runs': 1, 'steps': len(stamps), 'settled_from_s': cfg.simulation.settle_s,
-        'seed': cfg.simulation.seed,
-    }
-
-
-def _run(args: argparse.Namespace) -> int:
-    stop = threading.Event()
-
-    def on_signal(signum, frame):  # noqa: ARG001
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    tty = sys.stderr.isatty()
-
-    def progress(k, K, wall):
-        if args.json and not tty:
-            return
-        sim = k * run_dt
-        rtf = sim / wall if wall > 0 else 0.0
-        print(f'\r[run] step {k}/{K}  sim {sim:7.2f} s  wall {wall:6.2f} s  x{rtf:7.1f}', end='',
-              file=sys.stderr, flush=True)
-
-    from .core.config import load_scenario
-    run_dt = load_scenario(args.config).simulation.dt_s
-    try:
-        run = run_graph(args.config, seed=args.seed, duration=args.duration, realtime=args.realtime,
-                        bag=args.bag, progress=progress, stop=stop, executor_kind=args.executor)
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-    print('', file=sys.stderr)
-    m = graph_metrics(run)
-    m.update({'messages': run.counts, 'drops': run.drops, 'wall_s': run.wall_s, 'sim_s': run.sim_s,
-              'real_time_factor': run.sim_s / run.wall_s if run.wall_s > 0 else 0.0,
-              'interrupted': run.interrupted, 'clock': 'realtime' if args.realtime else 'accelerated',
-              'final_state': run.diagnostics.get('state')})
-    if run.latencies_ns:
-        lat = np.array(run.latencies_ns) * 1e-6
-        m['latency_ms_p50'] = float(np.percentile(lat, 50))
-        m['latency_ms_p99'] = float(np.percentile(lat, 99))
-    if run.bag:
-        m['bag'] = run.bag
-    if args.json:
-        print(json.dumps(m, indent=2))
-        return 0
-    print(f"run {m['scenario']} ({m['measurement_model']} model, {m['filter']}), seed {m['seed']}, "
-          f"{m['clock']} clock{' (interrupted)' if run.interrupted else ''}")
-    if 'error' in m:
-        print(f"  {m['error']}")
-    else:
-        print(f"  length RMSE        {m['length_rmse_mm']:.4f} mm")
-        print(f"  baseline angle RMSE {m['baseline_angle_rmse_arcsec']:.4f} arcsec (paper B's J)")
-        print(f"  pointing RMSE      {m['pointing_rmse_arcsec']:.4f} arcsec per axis (paper A's mu; x y z "
-              f"{' '.join(f'{v:.3f}' for v in m['pointing_rmse_arcsec_xyz'])})")
-        print(f"  NEES (6 dof) in band {m['nees_fraction_in_band']:.3f} of {m['steps']} estimates; "
-              f"NIS in band {m['nis_fraction_in_band']:.3f}")
-    print(f"  messages           {', '.join(f'{k} {v}' for k, v in run.counts.items())}")
-    print(f"  drops              {', '.join(f'{k} {v}' for k, v in run.drops.items())}")
-    print(f"  wall {run.wall_s:.2f} s for {run.sim_s:.2f} s simulated: real-time factor "
-          f"{m['real_time_factor']:.1f}")
-    if 'latency_ms_p50' in m:
-        print(f"  latency stamp -> estimate: p50 {m['latency_ms_p50']:.3f} ms, p99 {m['latency_ms_p99']:.3f} ms")
-    return 0
-
-
-def add_graph_commands(subparsers) -> None:
-    p = subparsers.add_parser('run', help='the whole ROS 2 graph in one process')
-    p.add_argument('--config', required=True, help='scenario / parameters file (config/*.yaml)')
-    p.add_argument('--duration', type=float, help='simulated time [s]')
-    p.add_argument('--realtime', action='store_true', help='wall-clock timers instead of sim time')
-    p.add_argument('--bag', metavar='DIR', help='record the contract topics to this rosbag2 directory')
-    p.add_argument('--seed', type=int)
-    p.add_argument('--json', action='store_true')
-    p.add_argument('--executor', choices=('events', 'single'), default=None,
-                   help="rclpy executor: 'events' (EventsExecutor; the default when accelerated) or "
-                        "'single' (SingleThreadedExecutor; the default with --realtime, see "
-                        "graph_cli.default_executor)")
-    p.set_defaults(func=_run)

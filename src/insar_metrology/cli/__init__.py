@@ -20,7 +20,7 @@ import json
 import sys
 from pathlib import Path
 
-from .core.configtools import ConfigError
+from insar_metrology.core.configtools import ConfigError
 
 
 def _fmt_table(rows: list[tuple[str, str]]) -> str:
@@ -29,8 +29,8 @@ def _fmt_table(rows: list[tuple[str, str]]) -> str:
 
 
 def _load_with_overrides(args: argparse.Namespace):
-    from .core.config import load_scenario
-    from .core.configtools import apply_overrides, replace_path
+    from insar_metrology.core.config import load_scenario
+    from insar_metrology.core.configtools import apply_overrides, replace_path
 
     cfg = load_scenario(args.config)
     if getattr(args, 'seed', None) is not None:
@@ -41,7 +41,7 @@ def _load_with_overrides(args: argparse.Namespace):
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from .core.simulation import simulate
+    from insar_metrology.core.simulation import simulate
 
     cfg = _load_with_overrides(args)
     if args.runs < 1:
@@ -55,13 +55,13 @@ def _simulate(args: argparse.Namespace) -> int:
     result = simulate(cfg, runs=args.runs, progress=progress)
     m = dict(result.metrics)
     if args.smooth or args.plots:
-        from .core.simulation import smooth_kept_runs, smoother_metrics
+        from insar_metrology.core.simulation import smooth_kept_runs, smoother_metrics
         m.update(smoother_metrics(result, smooth_kept_runs(result)))
     if args.dump:
-        from .core.simulation import dump_run0
+        from insar_metrology.core.simulation import dump_run0
         dump_run0(result, args.dump)
     if args.plots:
-        from .plots import plot_simulation
+        from insar_metrology.plots.simulation import plot_simulation
         m['plots'] = [str(p) for p in plot_simulation(result, Path(args.plots))]
     if args.json:
         print(json.dumps(m, indent=2))
@@ -93,7 +93,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _bench_filter(args: argparse.Namespace) -> int:
-    from .bench import bench_filter
+    from insar_metrology.bench.filter import bench_filter
 
     return bench_filter(args)
 
@@ -127,12 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_bench_filter)
 
     # every sub-command of the tool, registered explicitly (a module that fails to import fails here)
-    from .analysis import add_analysis_commands
-    from .bag.cli import add_bag_commands
-    from .bench_graph import add_bench_graph
-    from .budget.cli import add_bench_budget, add_budget_commands
-    from .graph_cli import add_graph_commands
-    from .studies import add_study_commands
+    from insar_metrology.offline.analysis import add_analysis_commands
+    from insar_metrology.cli.bag import add_bag_commands
+    from insar_metrology.bench.graph import add_bench_graph
+    from insar_metrology.cli.budget import add_bench_budget, add_budget_commands
+    from insar_metrology.graph.cli import add_graph_commands
+    from insar_metrology.offline.studies import add_study_commands
 
     add_bench_graph(bsub)
     add_bench_budget(bsub)

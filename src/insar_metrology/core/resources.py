@@ -12,7 +12,7 @@ PACKAGE = 'insar_metrology'
 def share_dirs() -> list[Path]:
     """Candidate share directories: a source checkout, the ament index (AMENT_PREFIX_PATH), sys.prefix."""
     out = []
-    src = Path(__file__).resolve().parents[2]
+    src = Path(__file__).resolve().parents[3]
     if (src / 'setup.py').is_file() and (src / 'msgs_spec').is_dir():   # a source checkout first
         out.append(src)
     for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):

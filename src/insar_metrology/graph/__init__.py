@@ -1,0 +1,1 @@
+"""Launching and running the node graph in one process (rclpy): the launcher and ``run``."""

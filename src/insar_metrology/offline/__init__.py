@@ -1,0 +1,1 @@
+"""Offline work on recordings and scenarios, without ROS: replay, analysis, studies, paper A's reading."""

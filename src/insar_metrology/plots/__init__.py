@@ -1,0 +1,1 @@
+"""Figures (matplotlib, Agg): the simulation, paper A's figures and the budget's."""
