@@ -12,6 +12,7 @@ setup(
     version='0.1.0',
     package_dir={'': 'src'},
     packages=find_packages('src'),
+    package_data={PACKAGE: ['py.typed']},   # PEP 561: the package ships its annotations
     python_requires='>=3.10',
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),

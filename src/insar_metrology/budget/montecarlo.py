@@ -17,6 +17,8 @@ standard deviations (the paper's "std", confidence coefficient ``k`` = 1.6).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import math
 import time
 from dataclasses import dataclass, field
@@ -115,7 +117,7 @@ def draw_standard_normals(rng: np.random.Generator, n: int, out: np.ndarray | No
 
 def run_montecarlo(chain: Chain, sigma_si: np.ndarray, samples: int, *, confidence: float = 1.6,
                    seed: int | None = 0, chunk: int = DEFAULT_CHUNK, keep: int = 0,
-                   progress=None, offset_si: np.ndarray | None = None) -> MonteCarloResult:
+                   progress: Callable[[int, int], None] | None = None, offset_si: np.ndarray | None = None) -> MonteCarloResult:
     """
     Vectorised Monte Carlo of the exact chain.
 
@@ -178,7 +180,7 @@ def systematic_offset(inputs: ErrorInputs, seed: int | None) -> np.ndarray | Non
 
 def run_rule_montecarlo(chain: Chain, alloc: Allocation, samples: int, *, rule: str = DEFAULT_RULE,
                         confidence: float = 1.6, seed: int | None = 0, chunk: int = DEFAULT_CHUNK,
-                        keep: int = 0, progress=None) -> MonteCarloResult:
+                        keep: int = 0, progress: Callable[[int, int], None] | None = None) -> MonteCarloResult:
     """:func:`run_montecarlo` of ``alloc`` under ``rule`` (:func:`.allocation.error_inputs`)."""
     inputs = error_inputs(alloc, rule)
     return run_montecarlo(chain, inputs.sigma_si, samples, confidence=confidence, seed=seed, chunk=chunk,

@@ -32,6 +32,8 @@ the unit of the paper's figure 5 ("0.044 um/(deg)").
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -39,6 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from insar_metrology.core.frames import ARCSEC, DEG, dcm_from_rotvec
+from insar_metrology.budget.allocation import Allocation
 from insar_metrology.budget.chain import Chain
 from insar_metrology.budget.geometry import DualSideConfig, dof_index
 from insar_metrology.budget.sensitivity import UM, to_display
@@ -114,7 +117,7 @@ def _with_install_angle(cfg: DualSideConfig, axis: int, value_deg: float, hold: 
     return new
 
 
-def with_install_angles(cfg: DualSideConfig, angles_deg, hold: str = 'chain',
+def with_install_angles(cfg: DualSideConfig, angles_deg: np.ndarray | Sequence[float], hold: str = 'chain',
                         sides: tuple[int, ...] = (1, 2)) -> DualSideConfig:
     """
     ``cfg`` with the B-to-S install angles ``(ax, ay, az)`` [deg] on ``sides`` (see ``hold``); an
@@ -138,7 +141,7 @@ def _angles_xyz_deg(dcm_child_from_parent: np.ndarray) -> tuple[float, float, fl
     return (math.degrees(ax), math.degrees(ay), math.degrees(az))
 
 
-def install_rotation_axes(angles_xyz_deg) -> np.ndarray:
+def install_rotation_axes(angles_xyz_deg: np.ndarray | Sequence[float]) -> np.ndarray:
     """
     Rows ``u_x, u_y, u_z`` (3, 3): the child-axis rotation-error vectors equivalent to a unit
     increase of each intrinsic x-y-z install angle (``d C / d a_k = -[u_k x] C``).
@@ -518,7 +521,7 @@ def parse_bounds(text: str | None) -> tuple[tuple[float, float], ...]:
     return tuple(pairs)
 
 
-def angle_budget_at(cfg: DualSideConfig, alloc, angles_deg, hold: str = 'chain', sides: tuple[int, ...] = (1, 2),
+def angle_budget_at(cfg: DualSideConfig, alloc: Allocation, angles_deg: np.ndarray | Sequence[float], hold: str = 'chain', sides: tuple[int, ...] = (1, 2),
                     confidence: float = 1.6) -> tuple[float, float]:
     """
     Linear budget ``J Sigma J^T`` of ``alloc`` with the B-to-S install angles ``angles_deg`` [deg]:
@@ -578,7 +581,8 @@ def _grid(lo: float, hi: float, step: float) -> np.ndarray:
     return g if g[-1] >= hi - 1e-9 else np.append(g, hi)
 
 
-def synthesise_install_angles(cfg: DualSideConfig, alloc, bounds_deg=DEFAULT_BOUNDS_DEG, hold: str = 'chain',
+def synthesise_install_angles(cfg: DualSideConfig, alloc: Allocation,
+                              bounds_deg: Sequence[tuple[float, float]] = DEFAULT_BOUNDS_DEG, hold: str = 'chain',
                               sides: tuple[int, ...] = (1, 2), confidence: float = 1.6,
                               axis_step_deg: float = 0.1, grid_step_deg: float | None = None,
                               xtol_deg: float = 1e-4) -> SynthesisResult:

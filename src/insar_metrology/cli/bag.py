@@ -7,6 +7,7 @@ import json
 import sys
 
 from insar_metrology.bag.errors import BagError
+from insar_metrology.core.configtools import SubParsers
 
 __all__ = ['add_bag_commands']
 
@@ -34,7 +35,7 @@ def _salvage(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_bag_commands(subparsers: argparse._SubParsersAction) -> None:
+def add_bag_commands(subparsers: SubParsers) -> None:
     """Register ``bag`` and its sub-commands on the top-level parser's ``subparsers``."""
     bag = subparsers.add_parser('bag', help='rosbag2 recordings: salvage',
                                 description='Work with the recorder\'s rosbag2 bags.')

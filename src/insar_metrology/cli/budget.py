@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from insar_metrology.core.configtools import ConfigError
+from insar_metrology.core.configtools import ConfigError, SubParsers
 from insar_metrology.core.frames import ARCSEC
 
 __all__ = ['add_budget_commands', 'add_bench_budget']
@@ -454,14 +454,7 @@ def _cmd_bench(args) -> int:
     return 0
 
 
-def add_budget_commands(subparsers) -> None:
-    """Register ``budget`` with its sub-commands on an argparse ``subparsers`` object."""
-    from insar_metrology.budget.allocation import DEFAULT_RULE, RULES
-
-    budget = subparsers.add_parser('budget', help='paper-B error budget (sensitivities, MC, allocation)',
-                                   description='Paper-B error budget of the dual-side baseline measurement.')
-    sub = budget.add_subparsers(dest='budget_command', required=True)
-
+def _add_sensitivity_parser(sub) -> None:
     p = sub.add_parser('sensitivity', help='the 84 sensitivities (Tables 3-4)')
     _common(p)
     p.add_argument('--json', action='store_true', help='list of {output, link, parameter, value, unit}')
@@ -471,6 +464,8 @@ def add_budget_commands(subparsers) -> None:
     p.add_argument('--plot', metavar='PNG', help='bar chart of the sensitivities')
     p.set_defaults(func=_cmd_sensitivity)
 
+
+def _add_sweep_parser(sub) -> None:
     p = sub.add_parser('sweep', help='install-angle sweep (figures 5-6)')
     _common(p)
     p.add_argument('--axis', choices=('x', 'y', 'z'),
@@ -500,6 +495,11 @@ def add_budget_commands(subparsers) -> None:
     p.add_argument('--json', action='store_true')
     p.set_defaults(func=_cmd_sweep)
 
+
+def _add_synthesis_parsers(sub) -> None:
+    """``montecarlo`` and ``covariance``: the same inputs, sampled or linear."""
+    from insar_metrology.budget.allocation import DEFAULT_RULE, RULES
+
     for name, func, helptext in (('montecarlo', _cmd_montecarlo, 'Monte Carlo synthesis (Table 5, fig. 7)'),
                                  ('covariance', _cmd_covariance, 'linear J Sigma J^T budget')):
         p = sub.add_parser(name, help=helptext)
@@ -522,6 +522,10 @@ def add_budget_commands(subparsers) -> None:
             p.add_argument('--chunk', type=int, default=16384, help='samples per chunk (memory bound)')
             p.add_argument('--plot', metavar='PNG', help='histograms with the k-sigma lines')
         p.set_defaults(func=func)
+
+
+def _add_allocate_parser(sub) -> None:
+    from insar_metrology.budget.allocation import DEFAULT_RULE, RULES
 
     p = sub.add_parser('allocate', help='invert requirements into an allocation (equal contribution)')
     _common(p)
@@ -550,10 +554,20 @@ def add_budget_commands(subparsers) -> None:
     p.add_argument('--max-iter', type=int, default=20, help='--iterate: maximum adjustments')
     p.set_defaults(func=_cmd_allocate)
 
+
+def add_budget_commands(subparsers: SubParsers) -> None:
+    """Register ``budget`` with its sub-commands on an argparse ``subparsers`` object."""
+    budget = subparsers.add_parser('budget', help='paper-B error budget (sensitivities, MC, allocation)',
+                                   description='Paper-B error budget of the dual-side baseline measurement.')
+    sub = budget.add_subparsers(dest='budget_command', required=True)
+    _add_sensitivity_parser(sub)
+    _add_sweep_parser(sub)
+    _add_synthesis_parsers(sub)
+    _add_allocate_parser(sub)
     _add_fit_parser(sub)
 
 
-def add_bench_budget(bench_subparsers) -> None:
+def add_bench_budget(bench_subparsers: SubParsers) -> None:
     """Register ``budget`` on the ``bench`` sub-parsers: ``insar-metrology bench budget``."""
     p = bench_subparsers.add_parser('budget', help='Monte Carlo throughput: vectorised vs loop vs drawing alone')
     _common(p)

@@ -141,7 +141,7 @@ class MeasurementAssembler:
             self.first_ns[sensor] = t_ns
         self.watermark[sensor] = max(self.watermark[sensor], t_ns)
 
-    def add_marker(self, j: int, t_ns: int, xy, now_ns: int) -> None:
+    def add_marker(self, j: int, t_ns: int, xy: np.ndarray, now_ns: int) -> None:
         """Add marker ``j``'s image ``(x, y)`` [m] at ``t_ns``; raises :class:`PartRejected`."""
         what = self.part_names[j]
         self._check(t_ns, now_ns, what, 'camera')
@@ -153,7 +153,7 @@ class MeasurementAssembler:
         self.last_part_ns[f'led{j + 1}'] = t_ns
         self._seen('camera', t_ns)
 
-    def add_laser(self, t_ns: int, v, now_ns: int) -> None:
+    def add_laser(self, t_ns: int, v: np.ndarray, now_ns: int) -> None:
         """Add the laser vector ``v`` [m] at ``t_ns``; raises :class:`PartRejected`."""
         what = self.part_names[3]
         self._check(t_ns, now_ns, what, 'laser')

@@ -20,14 +20,21 @@ YAML is read with ``yaml.safe_load`` only, so tags such as ``!!python/object/app
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 import typing
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Protocol
 
 __all__ = ['ConfigError', 'spec', 'from_mapping', 'to_mapping', 'load_yaml_mapping', 'load_dataclass',
            'replace_path', 'apply_overrides', 'field_specs']
+
+
+class SubParsers(Protocol):
+    """What ``ArgumentParser.add_subparsers()`` returns, as the commands' registry functions use it."""
+
+    def add_parser(self, name: str, **kwargs: Any) -> 'argparse.ArgumentParser': ...
 
 
 class ConfigError(ValueError):
@@ -208,7 +215,7 @@ def replace_path(obj: Any, dotted: str, value: Any, *, source: str = '<override>
         raise ConfigError(f'{source}: {dotted}: {err}') from None
 
 
-def apply_overrides(obj: Any, items, *, source: str = '--set') -> Any:
+def apply_overrides(obj: Any, items: typing.Iterable[str] | None, *, source: str = '--set') -> Any:
     """
     Apply ``KEY=VALUE`` overrides (``'filter.kind=ekf'``; the value is read as YAML) with
     :func:`replace_path`, so they are validated by the same rules as a file.

@@ -40,7 +40,7 @@ __all__ = ['Geometry', 'baseline_vector', 'baseline_attitude', 'camera_view', 'l
            'error_map_full', 'error_map_S', 'error_map_S_inv']
 
 
-def baseline_vector(a, A, l, L, D, d):
+def baseline_vector(a: np.ndarray, A: np.ndarray, l: np.ndarray, L: np.ndarray, D: np.ndarray, d: np.ndarray) -> np.ndarray:
     """
     Baseline vector ``m = a + A^-1 (l - L^-1 D d)`` (paper A eq. 1).
 
@@ -55,12 +55,12 @@ def baseline_vector(a, A, l, L, D, d):
     return a + A.T @ (l - L.T @ (D @ d))
 
 
-def baseline_attitude(A, L, D):
+def baseline_attitude(A: np.ndarray, L: np.ndarray, D: np.ndarray) -> np.ndarray:
     """Baseline attitude ``M = D^-1 L A`` = dcm_ocs_from_ics (paper A eq. 2)."""
     return D.T @ L @ A
 
 
-def camera_view(m, M, a, A, d, D):
+def camera_view(m: np.ndarray, M: np.ndarray, a: np.ndarray, A: np.ndarray, d: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     What the camera sees, ``(l, L)``, for an outboard pose ``(m, M)``: eqs (1)-(2) inverted,
     ``L = D M A^-1`` and ``l = A (m - a) + L^-1 D d``.
@@ -72,12 +72,12 @@ def camera_view(m, M, a, A, d, D):
     return l, L
 
 
-def laser_vector(q, l, L, u):
+def laser_vector(q: np.ndarray, l: np.ndarray, L: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Laser vector ``v = -q + l + L^-1 u`` (paper A eq. 6): EDM -> OCC, ATT axes [m]."""
     return -q + l + L.T @ u
 
 
-def error_map_full(a, A, l, L, D, d):
+def error_map_full(a: np.ndarray, A: np.ndarray, l: np.ndarray, L: np.ndarray, D: np.ndarray, d: np.ndarray) -> dict[str, np.ndarray]:
     """
     First-order error maps (3) and (4) with respect to every error source.
 
@@ -104,7 +104,7 @@ def error_map_full(a, A, l, L, D, d):
     return blocks
 
 
-def error_map_S(A, L, D, d):
+def error_map_S(A: np.ndarray, L: np.ndarray, D: np.ndarray, d: np.ndarray) -> np.ndarray:
     """
     ``S`` of eq. (5): ``[dm; mu] = S [dl; lambda]`` with the structural errors set to zero,
     ``S = [[A^-1, A^-1 L^-1 (D d)x], [0, D^-1]]``, shape (6, 6).
@@ -116,7 +116,7 @@ def error_map_S(A, L, D, d):
     return S
 
 
-def error_map_S_inv(A, L, D, d):
+def error_map_S_inv(A: np.ndarray, L: np.ndarray, D: np.ndarray, d: np.ndarray) -> np.ndarray:
     """``S^-1 = [[A, -L^-1 (D d)x D], [0, D]]`` (paper A, below eq. 17), shape (6, 6)."""
     Si = np.zeros((6, 6))
     Si[:3, :3] = A
@@ -159,7 +159,7 @@ class Geometry:
                    u=np.array(cfg.u_led_m, dtype=float),
                    markers=np.array(cfg.markers_led_m, dtype=float).reshape(3, 3), m=m, M=M, l=l, L=L)
 
-    def perturbed(self, da, alpha, dd, delta) -> 'Geometry':
+    def perturbed(self, da: np.ndarray, alpha: np.ndarray, dd: np.ndarray, delta: np.ndarray) -> 'Geometry':
         """
         The geometry with structural errors applied (the truth): ``a + da``, ``(I - alpha x) A``
         made exact as ``dcm_from_rotvec(alpha) A``, ``d + dd``, ``dcm_from_rotvec(delta) D``.

@@ -58,6 +58,8 @@ Process noise (eq. 11, ``Q = blkdiag(Thr, rho)``) has two readings, chosen by
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import math
 
 from dataclasses import dataclass
@@ -123,7 +125,7 @@ def state_map(C: np.ndarray) -> np.ndarray:
     return T
 
 
-def modal_F(frequencies_hz, damping) -> np.ndarray:
+def modal_F(frequencies_hz: Sequence[float], damping: Sequence[float]) -> np.ndarray:
     """``F = blkdiag(F_1..F_5)``, ``F_i = [[0, 1], [-w^2, -2 xi w]]``, ``w = 2 pi f`` (10 x 10)."""
     n = len(frequencies_hz)
     F = np.zeros((2 * n, 2 * n))
@@ -135,7 +137,7 @@ def modal_F(frequencies_hz, damping) -> np.ndarray:
     return F
 
 
-def continuous_F(frequencies_hz, damping) -> np.ndarray:
+def continuous_F(frequencies_hz: Sequence[float], damping: Sequence[float]) -> np.ndarray:
     """The 16 x 16 continuous-time system matrix ``blkdiag(0_6, F)``."""
     Ff = np.zeros((N_STATE, N_STATE))
     Ff[MODES, MODES] = modal_F(frequencies_hz, damping)

@@ -170,7 +170,8 @@ class Camera:
     sigma_m: float
     half_angle_rad: float
 
-    def measure(self, l, L, markers_led, rng: np.random.Generator | None):
+    def measure(self, l: np.ndarray, L: np.ndarray, markers_led: np.ndarray, rng: np.random.Generator | None
+                ) -> tuple[np.ndarray, np.ndarray]:
         """
         :param l: (..., 3) ATT [m]. :param L: (..., 3, 3). :param rng: noise source (None: none).
         :return: ``(xy, visible)``: image coordinates (..., 3, 2) [m], and (..., 3) bool.  A marker
@@ -191,7 +192,7 @@ class Laser:
 
     sigma_m: float
 
-    def measure(self, l, L, geom: Geometry, rng: np.random.Generator | None) -> np.ndarray:
+    def measure(self, l: np.ndarray, L: np.ndarray, geom: Geometry, rng: np.random.Generator | None) -> np.ndarray:
         v = _laser(l, L, geom)
         if rng is not None:
             v = v + self.sigma_m * rng.standard_normal(v.shape)

@@ -109,7 +109,7 @@ class SensorTruth:
         l = np.einsum('nij,nj->ni', self.A, m - self.a) + np.einsum('nji,nj->ni', L, Dd)
         return l, L
 
-    def measure(self, sensor: str, e: np.ndarray, view, rng: np.random.Generator
+    def measure(self, sensor: str, e: np.ndarray, view: tuple[np.ndarray, np.ndarray], rng: np.random.Generator
                 ) -> tuple[np.ndarray, np.ndarray]:
         """
         One measurement of ``sensor`` for each run.
@@ -134,7 +134,8 @@ class SensorTruth:
         return v, np.ones((N, 3), dtype=bool)
 
 
-def nonlinear_roll(x, v, w, xi, dt, k_stiff, c_fric, substeps=8):
+def nonlinear_roll(x: np.ndarray, v: np.ndarray, w: float, xi: float, dt: float, k_stiff: float, c_fric: float,
+                   substeps: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """
     RK4 of the SRTM-like nonlinear first roll mode over ``dt``:
     ``a'' = -2 xi w a' - w^2 (1 + k a^2) a - c tanh(a' / 1e-4)`` (amplitude-dependent frequency,

@@ -15,7 +15,7 @@ import os
 import signal
 import sys
 import threading
-from typing import Callable
+from typing import TYPE_CHECKING, Callable, Mapping
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -25,6 +25,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from insar_metrology.core.configtools import ConfigError
 from insar_metrology.nodes.topics import topic_names
+
+if TYPE_CHECKING:
+    from insar_metrology.core.config import ScenarioConfig
 
 __all__ = ['TOPICS', 'LED_TOPICS', 'reliable_qos', 'sensor_deadline_s', 'sensor_qos', 'check_security',
            'SecurityError', 'run_node']
@@ -40,7 +43,7 @@ def reliable_qos(depth: int) -> QoSProfile:
                       history=HistoryPolicy.KEEP_LAST, depth=depth)
 
 
-def sensor_deadline_s(cfg, sensor: str) -> float:
+def sensor_deadline_s(cfg: ScenarioConfig, sensor: str) -> float:
     """
     QoS deadline of ``sensor``'s topics ('camera' or 'laser'): ``graph.deadline_periods`` sample
     periods of the sensor [s, wall time]; 0 means none.
@@ -57,7 +60,7 @@ def sensor_deadline_s(cfg, sensor: str) -> float:
     return cfg.graph.deadline_periods / rate
 
 
-def sensor_qos(cfg, sensor: str) -> QoSProfile:
+def sensor_qos(cfg: ScenarioConfig, sensor: str) -> QoSProfile:
     """
     The QoS of ``sensor``'s measurement topics: :func:`reliable_qos` with the deadline of
     :func:`sensor_deadline_s` when it is > 0.  The estimator requests it and the sensor nodes must
@@ -76,7 +79,7 @@ class SecurityError(RuntimeError):
     """Security was requested but cannot be enforced here."""
 
 
-def check_security(environ=os.environ) -> None:
+def check_security(environ: Mapping[str, str] = os.environ) -> None:
     """
     Refuse to run unsecured when security is asked for: the pip Fast DDS here is built without
     DDS-Security, so ``ROS_SECURITY_ENABLE=true`` cannot be honoured.

@@ -106,7 +106,8 @@ def declare_scenario(node: Node) -> ScenarioConfig:
         raise ParameterError(str(err)) from None
 
 
-def add_runtime_validation(node: Node, get_cfg, apply) -> None:
+def add_runtime_validation(node: Node, get_cfg: typing.Callable[[], ScenarioConfig],
+                           apply: typing.Callable[[ScenarioConfig], None]) -> None:
     """
     Validate run-time parameter changes by the same rules as files: ``replace_path`` on the
     current config; ``apply(new_cfg)`` is called only if every change is valid.

@@ -84,7 +84,7 @@ import numpy as np
 
 from insar_metrology.core import kalman, paper_a
 from insar_metrology.core.config import ScenarioConfig, load_scenario
-from insar_metrology.core.configtools import ConfigError, replace_path
+from insar_metrology.core.configtools import ConfigError, SubParsers, replace_path
 from insar_metrology.core.estimator import FilterModel, initial_covariance
 from insar_metrology.core.frames import ARCSEC
 
@@ -335,7 +335,8 @@ def _compose(m1, m2):
     return A, G, W
 
 
-def riccati_power(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray, k: int):
+def riccati_power(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray, k: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The k-step Riccati map of the prior covariance, by doubling (batched over a leading axis)."""
     G = kalman.symmetrise(_t(H) @ np.linalg.solve(R, H))
     base, out = (Phi, G, Q), None
@@ -430,33 +431,22 @@ def _summary(row: dict, target: str) -> dict:
             'decrease': row['decrease']}
 
 
-def score_family(base: ScenarioConfig | None = None, readings: Sequence[Reading] | None = None,
-                 top: int = 15, extra: Sequence[Reading] = (TODAY,), chunk: int = 128) -> dict:
-    """
-    Score a family of readings (default: all of :func:`family`).
-
-    :return: dict with ``rows`` (the exactly recomputed readings, ranked: matching readings first,
-        then by primary score), ``screened`` (count), ``family_size``, ``alternatives`` (per
-        target reading: count of matches and best row), ``screen_check`` (largest relative
-        deviation of the screen from the exact recursion on the recomputed rows).
-    """
-    base = _default_base() if base is None else base
+def _check_rates(base: ScenarioConfig) -> None:
     for sensor in ('camera', 'laser'):            # the recursion updates both sensors every step
         rate = getattr(base, sensor).rate_hz
         if abs(rate * PRINTED['dt_s'] - 1.0) > 1e-9:
             raise ConfigError(f'{sensor}.rate_hz: the reading study runs paper A\'s filter with every sensor '
                               f'at 1 / dt = {1 / PRINTED["dt_s"]:g} Hz, got {rate:g} Hz')
-    readings = family() if readings is None else list(readings)
-    steps = int(round(PRINTED['duration_s'] / PRINTED['dt_s']))
-    si, pi, stack, p0s, T = _systems(readings, base)
-    sig_screen, sigx_first = _screen(si, pi, stack, p0s, T, steps)
-    scores_screen = {t: score(figures(sig_screen, t)) for t in TARGET_READINGS}
-    # recomputed exactly: every reading that may match under some target reading (screened
-    # score within the factor, with a 10 % margin), the `top` best by the primary score, the `top`
-    # best of those that may show Fig. 4's decrease (first-update / end ratio >= DECREASE_RATIO,
-    # necessary for it), the 3 best of each target reading, and today's reading
-    with np.errstate(divide='ignore', invalid='ignore'):
-        may_decrease = sigx_first / sig_screen[:, 0] >= DECREASE_RATIO * (1 - 0.1)
+
+
+def _pick(readings: Sequence[Reading], scores_screen: dict, may_decrease: np.ndarray, top: int,
+          extra: Sequence[Reading]) -> np.ndarray:
+    """
+    The readings recomputed exactly: every reading that may match under some target reading
+    (screened score within the factor, with a 10 % margin), the `top` best by the primary score,
+    the `top` best of those that may show Fig. 4's decrease (first-update / end ratio >=
+    DECREASE_RATIO, necessary for it), the 3 best of each target reading, and ``extra``.
+    """
     pick = set()
     for t, sc in scores_screen.items():
         pick |= set(np.nonzero((sc <= math.log(MATCH_FACTOR * 1.1)) & may_decrease)[0].tolist())
@@ -468,43 +458,42 @@ def score_family(base: ScenarioConfig | None = None, readings: Sequence[Reading]
     pick |= set(order[may_decrease[order]][:top].tolist())
     index = {r: j for j, r in enumerate(readings)}
     pick |= {index[r] for r in extra if r in index}
-    pick = np.array(sorted(pick))
-    # exact recursion of the picked readings
+    return np.array(sorted(pick))
+
+
+def _exact_history(si: np.ndarray, pi: np.ndarray, stack: tuple, p0s: np.ndarray, T: np.ndarray,
+                   pick: np.ndarray, steps: int, chunk: int) -> np.ndarray:
+    """The exact Riccati sigma history (steps, picked, 6) of the picked readings, in chunks."""
     Phi, Q, H, R = stack
-    rows_T = T
     sig_hist = np.zeros((steps, pick.size, 6))
-    P_end = np.zeros((pick.size, 16, 16))
     for c in range(0, pick.size, chunk):
         sel = pick[c:c + chunk]
         s = si[sel]
-        h, Pe = riccati_history(Phi[s], Q[s], H[s], R[s], p0s[pi[sel]], steps, rows_T)
-        sig_hist[:, c:c + chunk], P_end[c:c + chunk] = h, Pe
-    dt = PRINTED['dt_s']
-    rows = []
-    for j, idx in enumerate(pick):
-        sig6 = sig_hist[-1, j]
-        dec = decrease_visible(sig_hist[:, j, 0], dt)
-        row = {'reading': readings[idx].name, 'units': readings[idx].as_dict(), 'index': int(idx),
-               'sigma_dm_mm': [float(v) for v in sig6[:3] * 1e3],
-               'sigma_mu_arcsec': [float(v) for v in sig6[3:] / ARCSEC],
-               'decrease': dec, 'today': readings[idx] == TODAY}
-        for t in TARGET_READINGS:
-            fig = figures(sig6, t)
-            sc = float(score(fig))
-            row[t] = {'x_mm': float(fig[0]), 'length_mm': float(fig[1]), 'mu_arcsec': float(fig[2]),
-                      'score': sc, 'closeness': float(closeness(fig)),
-                      'match': bool(sc <= math.log(MATCH_FACTOR) and dec['visible'])}
-        row['score'] = row[PRIMARY]['score']
-        row['match'] = row[PRIMARY]['match']
-        row['closeness'] = row[PRIMARY]['closeness']
-        rows.append(row)
-    rows.sort(key=lambda r: _rank_key(r, PRIMARY))
-    screened = np.sort(scores_screen[PRIMARY])
-    for rank, r in enumerate(rows, 1):
-        r['rank'] = rank
-        # position in the whole family by the screened primary score (ties share the best rank)
-        r['family_rank'] = int(np.searchsorted(screened, r['score'] - 1e-6) + 1)
-    dev = np.abs(sig_screen[pick] / sig_hist[-1] - 1.0)
+        sig_hist[:, c:c + chunk], _ = riccati_history(Phi[s], Q[s], H[s], R[s], p0s[pi[sel]], steps, T)
+    return sig_hist
+
+
+def _row(reading: Reading, idx: int, sig_x_hist: np.ndarray, sig6: np.ndarray) -> dict:
+    """One ranked row: the reading's end-of-run figures under every target reading."""
+    dec = decrease_visible(sig_x_hist, PRINTED['dt_s'])
+    row = {'reading': reading.name, 'units': reading.as_dict(), 'index': int(idx),
+           'sigma_dm_mm': [float(v) for v in sig6[:3] * 1e3],
+           'sigma_mu_arcsec': [float(v) for v in sig6[3:] / ARCSEC],
+           'decrease': dec, 'today': reading == TODAY}
+    for t in TARGET_READINGS:
+        fig = figures(sig6, t)
+        sc = float(score(fig))
+        row[t] = {'x_mm': float(fig[0]), 'length_mm': float(fig[1]), 'mu_arcsec': float(fig[2]),
+                  'score': sc, 'closeness': float(closeness(fig)),
+                  'match': bool(sc <= math.log(MATCH_FACTOR) and dec['visible'])}
+    row['score'] = row[PRIMARY]['score']
+    row['match'] = row[PRIMARY]['match']
+    row['closeness'] = row[PRIMARY]['closeness']
+    return row
+
+
+def _alternatives(rows: list[dict], scores_screen: dict) -> dict:
+    """Per target reading: matches, figures within the factor over the family, the best rows."""
     alternatives = {}
     for t in TARGET_READINGS:
         ranked = sorted(rows, key=lambda r: _rank_key(r, t))
@@ -515,10 +504,42 @@ def score_family(base: ScenarioConfig | None = None, readings: Sequence[Reading]
             'figures_within': int(np.sum(scores_screen[t] <= math.log(MATCH_FACTOR))),
             'best': _summary(ranked[0], t),
             'best_with_decrease': _summary(with_decrease[0], t) if with_decrease else None}
+    return alternatives
+
+
+def score_family(base: ScenarioConfig | None = None, readings: Sequence[Reading] | None = None,
+                 top: int = 15, extra: Sequence[Reading] = (TODAY,), chunk: int = 128) -> dict:
+    """
+    Score a family of readings (default: all of :func:`family`).
+
+    :return: dict with ``rows`` (the exactly recomputed readings, ranked: matching readings first,
+        then by primary score), ``screened`` (count), ``family_size``, ``alternatives`` (per
+        target reading: count of matches and best row), ``screen_check`` (largest relative
+        deviation of the screen from the exact recursion on the recomputed rows).
+    """
+    base = _default_base() if base is None else base
+    _check_rates(base)
+    readings = family() if readings is None else list(readings)
+    steps = int(round(PRINTED['duration_s'] / PRINTED['dt_s']))
+    si, pi, stack, p0s, T = _systems(readings, base)
+    sig_screen, sigx_first = _screen(si, pi, stack, p0s, T, steps)
+    scores_screen = {t: score(figures(sig_screen, t)) for t in TARGET_READINGS}
+    with np.errstate(divide='ignore', invalid='ignore'):
+        may_decrease = sigx_first / sig_screen[:, 0] >= DECREASE_RATIO * (1 - 0.1)
+    pick = _pick(readings, scores_screen, may_decrease, top, extra)
+    sig_hist = _exact_history(si, pi, stack, p0s, T, pick, steps, chunk)
+    rows = [_row(readings[idx], idx, sig_hist[:, j, 0], sig_hist[-1, j]) for j, idx in enumerate(pick)]
+    rows.sort(key=lambda r: _rank_key(r, PRIMARY))
+    screened = np.sort(scores_screen[PRIMARY])
+    for rank, r in enumerate(rows, 1):
+        r['rank'] = rank
+        # position in the whole family by the screened primary score (ties share the best rank)
+        r['family_rank'] = int(np.searchsorted(screened, r['score'] - 1e-6) + 1)
+    dev = np.abs(sig_screen[pick] / sig_hist[-1] - 1.0)
     return {'family_size': len(readings), 'declared_size': FAMILY_SIZE, 'systems': len(stack[0]),
-            'recomputed': int(pick.size), 'rows': rows, 'alternatives': alternatives,
+            'recomputed': int(pick.size), 'rows': rows, 'alternatives': _alternatives(rows, scores_screen),
             'primary': PRIMARY, 'paper': dict(PAPER_TARGETS), 'match_factor': MATCH_FACTOR,
-            'screen_check': float(np.nanmax(dev)), 'steps': steps, 'dt_s': dt,
+            'screen_check': float(np.nanmax(dev)), 'steps': steps, 'dt_s': PRINTED['dt_s'],
             'sigma_x_history_best_mm': [float(v) for v in
                                         sig_hist[:, list(pick).index(rows[0]['index']), 0] * 1e3]}
 
@@ -750,7 +771,7 @@ def _study_reading(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_reading_command(study_subparsers) -> None:
+def add_reading_command(study_subparsers: SubParsers) -> None:
     """Register ``study reading`` on the ``study`` sub-parsers."""
     p = study_subparsers.add_parser('reading', help="search paper A's unit readings against its "
                                                     'stated results (ranked table)')

@@ -35,14 +35,18 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
-from insar_metrology.core.configtools import ConfigError, replace_path
+from insar_metrology.core.configtools import ConfigError, SubParsers, replace_path
 from insar_metrology.core.frames import ARCSEC
 from insar_metrology.core.state import BIAS_ATT, BIAS_POS, N_MODES, mode_block
 from insar_metrology.plots.figure import pyplot, save_figure
+
+if TYPE_CHECKING:
+    from insar_metrology.core.config import ScenarioConfig
+    from insar_metrology.core.simulation import SimResult
 
 __all__ = ['ARCSEC', 'MismatchCase', 'default_mismatch_cases', 'consistency_summary', 'nees_band',
            'find_inflation', 'mismatch_study', 'bending_config', 'bending_study', 'along_mast_sigma',
@@ -83,7 +87,7 @@ def _mahalanobis(e: np.ndarray, P: np.ndarray) -> np.ndarray:
     return np.einsum('...i,...i->...', e, np.linalg.solve(P, e[..., None])[..., 0])
 
 
-def consistency_summary(result) -> dict:
+def consistency_summary(result: SimResult) -> dict:
     """
     NEES, RMSE and rejections of one :class:`SimResult` over its settled steps.
 
@@ -153,7 +157,7 @@ def _passes(res: dict, criterion: str) -> bool:
     return res['blocks_consistent']
 
 
-def find_inflation(cfg, runs: int, seed: int, duration_s: float | None = None, factor: float = 4.0,
+def find_inflation(cfg: ScenarioConfig, runs: int, seed: int, duration_s: float | None = None, factor: float = 4.0,
                    max_scale: float = 1e6, refine: int = 3, at_one: dict | None = None,
                    criterion: str = 'mean', log: Callable[[str], None] | None = None) -> dict:
     """
@@ -228,7 +232,7 @@ class MismatchCase:
     mismatch: tuple[tuple[str, object], ...]
 
 
-def default_mismatch_cases(base_cfg) -> list[MismatchCase]:
+def default_mismatch_cases(base_cfg: ScenarioConfig) -> list[MismatchCase]:
     """The four cases of the study (a: nonlinear roll, b: frequency +5 %, c: damping x1.5, x0.5)."""
     nl = NONLINEAR_ROLL
     damping = (nl['damping_roll1'],) + tuple(base_cfg.mast.damping[1:])
@@ -249,7 +253,7 @@ def default_mismatch_cases(base_cfg) -> list[MismatchCase]:
     ]
 
 
-def mismatch_study(base_cfg, runs: int = 30, seed: int | None = None, duration_s: float | None = 40.0,
+def mismatch_study(base_cfg: ScenarioConfig, runs: int = 30, seed: int | None = None, duration_s: float | None = 40.0,
                    cases: Sequence[MismatchCase] | None = None, factor: float = 4.0,
                    max_scale: float = 1e6, refine: int = 3, criterion: str = 'mean',
                    log: Callable[[str], None] | None = None) -> list[dict]:
@@ -317,7 +321,7 @@ def along_mast_sigma(amplitude_m: float, length_m: float, along_mast: str = 'for
     raise ConfigError(f'along_mast: expected one of {ALONG_MAST}, got {along_mast!r}')
 
 
-def bending_config(base_cfg, amplitude_m: float, kind: str):
+def bending_config(base_cfg: ScenarioConfig, amplitude_m: float, kind: str) -> ScenarioConfig:
     """
     ``base_cfg`` with a static bending prior of tip deflection sigma ``A`` (``bias_pos_var_m2 =
     A^2``) and tip slope sigma ``2 A / L`` on the attitude axes (uniform curvature ``kappa = 2 A /
@@ -340,7 +344,7 @@ def _run_bending(cfg, A: float, along_mast: str, runs: int, seed: int, duration_
     return _run(cfg, runs, seed, duration_s)
 
 
-def bending_study(base_cfg, amplitudes_m: Sequence[float] = (0.01, 0.05, 0.2, 0.5, 1.0, 2.0),
+def bending_study(base_cfg: ScenarioConfig, amplitudes_m: Sequence[float] = (0.01, 0.05, 0.2, 0.5, 1.0, 2.0),
                   runs: int = 30, seed: int | None = None, duration_s: float | None = 40.0,
                   along_mast: str = 'foreshortening',
                   log: Callable[[str], None] | None = None) -> list[dict]:
@@ -598,7 +602,7 @@ def _study_nonlinear(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_study_commands(subparsers) -> None:
+def add_study_commands(subparsers: SubParsers) -> None:
     """Register ``study mismatch`` and ``study nonlinear`` on the top-level sub-parsers."""
     study = subparsers.add_parser('study', help='model studies: mismatch, KF vs EKF under bending')
     ssub = study.add_subparsers(dest='study', required=True)

@@ -34,7 +34,7 @@ def plot_sensitivities(sens_display: np.ndarray, path: str | Path) -> Path:
     return save_figure(fig, path, dpi=110)
 
 
-def plot_sweep(result, path: str | Path) -> Path:
+def plot_sweep(result: dict, path: str | Path) -> Path:
     """Sensitivity vs install angle (figures 5-6), with min/max marked."""
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))

@@ -6,13 +6,19 @@ curve with its 3-sigma band, and chi-square consistency bands.
 from __future__ import annotations
 
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 __all__ = ['pyplot', 'save_figure', 'band_axis', 'consistency_bands']
 
 
-def pyplot():
+def pyplot() -> ModuleType:
     """matplotlib.pyplot on the Agg backend (imported on first use: the core never needs it)."""
     import matplotlib
 
@@ -22,7 +28,7 @@ def pyplot():
     return plt
 
 
-def save_figure(fig, path: str | Path, dpi: int = 90) -> Path:
+def save_figure(fig: Figure, path: str | Path, dpi: int = 90) -> Path:
     """Lay out, write and close ``fig``; the path written."""
     path = Path(path)
     fig.tight_layout()
@@ -31,8 +37,9 @@ def save_figure(fig, path: str | Path, dpi: int = 90) -> Path:
     return path
 
 
-def band_axis(ax, t, err, sig, label, unit, color, settle_s=None, sigma_label='±3σ (filter)',
-              paper=None, whole_band=False):
+def band_axis(ax: Axes, t: np.ndarray, err: np.ndarray, sig: np.ndarray, label: str, unit: str, color: str,
+              settle_s: float | None = None, sigma_label: str = '±3σ (filter)',
+              paper: tuple[float, str] | None = None, whole_band: bool = False) -> None:
     """
     An error curve with its ±3σ band on ``ax``.
 

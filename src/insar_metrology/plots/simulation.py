@@ -16,18 +16,22 @@ covariance of the plotted run, ``T P T^T`` (``SimResult.kept_P``); displayed in 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from insar_metrology.core.frames import ARCSEC
 from insar_metrology.plots.figure import band_axis, consistency_bands, pyplot, save_figure
 
+if TYPE_CHECKING:
+    from insar_metrology.core.simulation import SimResult
+
 __all__ = ['simulation_plot_data', 'plot_simulation', 'plot_paper_a_figures', 'PAPER_A_FIGURES']
 
 _AXES = ('x', 'y', 'z')
 
 
-def simulation_plot_data(result, run: int = 0) -> dict:
+def simulation_plot_data(result: SimResult, run: int = 0) -> dict:
     """
     Every array that :func:`plot_simulation` draws.
 
@@ -164,7 +168,7 @@ def plot_paper_a_figures(d: dict, outdir: Path, title: str, settle_s: float | No
     return paths
 
 
-def plot_simulation(result, outdir: Path, run: int = 0) -> list[Path]:
+def plot_simulation(result: SimResult, outdir: Path, run: int = 0) -> list[Path]:
     """
     Write the figures of ``result`` as PNGs into ``outdir`` (created if needed).
 
