@@ -6,7 +6,8 @@
 2. Real-time latency: the graph on wall-clock timers; for every estimate, the time from the
    measurements' stamp (their acquisition time, set by mast_dynamics) to the estimate's
    publication, p50 and p99, and the estimator's own share of it (from the start of the
-   callback that took the set's last part to the publication).
+   callback that took the set's last part to the publication); then, in the same process, the
+   bare relay chain (:mod:`.relay`) measured the same way, and the ratios graph / chain.
 3. Highest sensor rate held with zero drops: the estimator node in this process, a sensor load
    generator (3 LED markers + laser per stamp, realistic values) in a second process publishing
    at rate R on wall time; a rate is held when every message is received and fused and the
@@ -181,12 +182,29 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
         rclpy.try_shutdown(context=context)
 
 
+def _vs_chain(duration: float, lat: dict) -> tuple[dict, dict]:
+    """
+    The bare relay chain (:mod:`.relay`: the graph's hops, types, QoS, rate, executor and process
+    layout, no computation) run for ``duration`` [s] right after the graph's real-time run, and
+    the graph's latency ``lat`` against it: ratios graph / chain of the stamp -> estimate p50
+    and p99, and issue #13's goals (p99 ratio <= 1.3, the estimator's own share p99 <= 1 ms).
+    """
+    from insar_metrology.bench.relay import chain_latency
+    chain = chain_latency(str(config_path('paper_a.yaml')), duration)
+    p99_ratio = lat['p99_ms'] / chain['p99_ms']
+    return chain, {'p50_ratio': lat['p50_ms'] / chain['p50_ms'], 'p99_ratio': p99_ratio,
+                   'p99_ratio_goal': 1.3, 'p99_ratio_goal_met': p99_ratio <= 1.3,
+                   'estimator_share_p99_ms': lat['processing_p99_ms'], 'estimator_share_goal_ms': 1.0,
+                   'estimator_share_goal_met': lat['processing_p99_ms'] <= 1.0}
+
+
 def bench_graph(args) -> int:
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     res = {'rtf': [], 'latency': None, 'rates': []}
     for ex in ('events', 'single'):
         res['rtf'].append(_rtf(ex, args.duration))
     res['latency'] = _latency(args.latency_duration)
+    res['chain'], res['vs_chain'] = _vs_chain(args.latency_duration, res['latency'])
     res['idle_penalty'] = _idle_penalty()
     with tempfile.TemporaryDirectory() as tmp:
         for rate in [float(r) for r in args.rates.split(',')]:
@@ -206,6 +224,15 @@ def bench_graph(args) -> int:
           f"{lat['p99_steady_ms']:.3f} ms), max {lat['max_ms']:.3f} ms; of which the estimator "
           f"(last part taken -> publication) p50 {lat['processing_p50_ms']:.3f} ms, "
           f"p99 {lat['processing_p99_ms']:.3f} ms")
+    ch, vs = res['chain'], res['vs_chain']
+    print(f"  bare relay chain (same hops, types, QoS, rate, executor, process; no computation) over "
+          f"{ch['estimates']} steps: stamp -> estimate p50 {ch['p50_ms']:.3f} ms, p99 {ch['p99_ms']:.3f} ms "
+          f"(receipt at the end p50 {ch['receipt_p50_ms']:.3f}, p99 {ch['receipt_p99_ms']:.3f} ms; "
+          f"estimator hop p99 {ch['processing_p99_ms']:.3f} ms; drops {ch['drops']})")
+    print(f"  graph / bare chain: p50 x{vs['p50_ratio']:.2f}, p99 x{vs['p99_ratio']:.2f} (goal <= "
+          f"x{vs['p99_ratio_goal']}: {'met' if vs['p99_ratio_goal_met'] else 'NOT met'}); estimator's "
+          f"own share p99 {vs['estimator_share_p99_ms']:.3f} ms (goal <= {vs['estimator_share_goal_ms']} ms: "
+          f"{'met' if vs['estimator_share_goal_met'] else 'NOT met'})")
     pen = res['idle_penalty']
     print(f"  this machine: a 16x16 matmul takes {pen['warm_us']:.1f} us back to back, "
           f"{pen['after_50ms_sleep_us']:.1f} us right after a 50 ms sleep (caches cold after idle)")

@@ -13,7 +13,7 @@ from insar_metrology.offline.studies import (NONLINEAR_ROLL, MismatchCase, add_s
                                      bending_study, decay_peaks, find_inflation, mismatch_study,
                                      nees_band, roll_free_decay, zero_crossing_period)
 
-CONFIG = Path(__file__).resolve().parents[1] / 'config'
+CONFIG = Path(__file__).resolve().parents[2] / 'config'
 
 
 @pytest.fixture(scope='module')

@@ -14,7 +14,7 @@ pytest.importorskip('matplotlib')
 
 from insar_metrology.plots.simulation import plot_simulation, simulation_plot_data  # noqa: E402
 
-CONFIG = Path(__file__).resolve().parents[1] / 'config' / 'paper_a.yaml'
+CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'paper_a.yaml'
 ARCSEC = np.pi / 180 / 3600
 PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
 

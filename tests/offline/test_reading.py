@@ -17,7 +17,7 @@ from insar_metrology.core.configtools import ConfigError
 from insar_metrology.core.estimator import FilterModel
 from insar_metrology.core.frames import ARCSEC
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BASE = load_scenario(ROOT / 'config' / 'paper_a.yaml')
 
 
