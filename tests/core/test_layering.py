@@ -38,7 +38,7 @@ LOOSE = {'metrics'}
 ROS = {'rclpy', 'geometry_msgs', 'std_msgs', 'builtin_interfaces', 'rosidl_runtime_py',
        'diagnostic_msgs', 'rosgraph_msgs', 'rcl_interfaces'}
 #: The parts that never import ROS, not even lazily.
-ROS_FREE = ('core', 'budget', 'bag', 'metrics', 'plots')
+ROS_FREE = ('core', 'budget', 'bag', 'metrics', 'plots', 'offline')
 
 
 def _modules() -> dict[str, Path]:

@@ -3,7 +3,7 @@ Fixtures of the robustness tests (issue #7): a private DDS domain and localhost-
 set at import, i.e. before any test module calls ``rclpy.init``:
 
 - ``ROS_DOMAIN_ID = 1 + pid % 101``: concurrent test runs on one machine do not see each other
-  (the same number as ``tests/nodes/conftest.py`` and ``tests/test_replay.py`` compute);
+  (the same number as ``tests/nodes/conftest.py`` and ``tests/offline/test_replay.py`` compute);
 - ``ROS_AUTOMATIC_DISCOVERY_RANGE = LOCALHOST``: no discovery traffic leaves the machine.
 
 The test rig (an ``EstimatorNode`` fed by a test publisher over real DDS) is in

@@ -2,11 +2,12 @@
 ``insar-metrology analyze BAG [--out DIR] [--config FILE] [--json]``: metrics, plots and a report
 of a recording (``insar-metrology run --bag DIR``).
 
-It reads the bag (:func:`insar_metrology.offline.replay.load_recording`), aligns the live estimates
-(``baseline``) with the truth (``truth/outboard_pose``) by stamp (integer ns, exact) and computes
-the metrics of ``run`` with the same function (:func:`insar_metrology.metrics.graph_metrics`):
-length and pointing RMSE on ``t >= simulation.settle_s``, 6-dof NEES of the published pose with
-the published covariance, NIS fraction in its 95 % chi^2 band.
+It reads the bag (:func:`insar_metrology.offline.replay.load_recording`: rosbags, no ROS), aligns
+the live estimates (``baseline``) with the truth (``truth/outboard_pose``) by stamp (integer ns,
+exact) and computes the metrics of ``run`` with the same function
+(:func:`insar_metrology.metrics.graph_metrics`): length and pointing RMSE on
+``t >= simulation.settle_s``, 6-dof NEES of the published pose with the published covariance, NIS
+fraction in its 95 % chi^2 band.
 
 NIS.  The estimator publishes its NIS only in the 1 Hz diagnostics, so the NIS is *recomputed by
 replaying* the recorded sensor topics through the estimator core with the recorded config
@@ -19,7 +20,7 @@ recorded run (``fig3_x_error_before.png``, ``fig4_x_error_after.png``, ``fig5_le
 ``fig6_pointing_error.png``), ``length_angle_error.png`` (paper B's L and J) and ``nees_nis.png``,
 errors with +-3 sigma of the *published* covariance; and ``report.html`` (one page: the plots, a
 metrics table, the seed and the scenario).  Pointing errors are in ICS axes, as the published
-covariance (``nodes/convert.py``).
+covariance (:mod:`insar_metrology.core.messages`).
 """
 
 from __future__ import annotations

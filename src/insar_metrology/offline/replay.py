@@ -25,24 +25,32 @@ published covariance) to round-off; with ``--config`` / ``--set`` it re-runs oth
 on the same data and prints the metrics against the recorded truth.  What the replay cannot see:
 run-time parameter changes made during the recording (they are not in the bag).
 
-Frames and units follow :mod:`insar_metrology.nodes.convert`: ``m`` [m] in ICS, ``M`` =
+Frames and units follow :mod:`insar_metrology.core.messages`: ``m`` [m] in ICS, ``M`` =
 dcm_ocs_from_ics, covariance 6 x 6 (x, y, z, rot x, rot y, rot z) in ICS axes [m^2, m rad, rad^2].
+
+Without ROS.  The messages are decoded by rosbags' type store (:mod:`insar_metrology.bag.decode`)
+and checked and converted by :mod:`insar_metrology.core.messages`, the functions the nodes use
+through ``nodes.convert``; neither this module nor ``analyze`` imports rclpy or a ROS message
+package, so both run where ROS is not installed (``tests/offline/test_no_ros.py``).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from insar_metrology.core.configtools import ConfigError
-from insar_metrology.nodes.topics import topic_names
+from insar_metrology.nodes.topics import load_contract, topic_names
+
+if TYPE_CHECKING:
+    from insar_metrology.core.config import ScenarioConfig
 
 __all__ = ['RecordingError', 'Recording', 'ReplayResult', 'OfflineEstimator', 'load_recording',
            'recorded_config', 'replay', 'compare_estimates', 'replay_config', 'CONFIG_KEY',
@@ -73,7 +81,8 @@ class Recording:
     :ivar custom_data: the bag's ``custom_data`` (str -> str).
     :ivar counts: messages per (absolute) topic.
     :ivar sensors: sensor messages in bag order: ``(kind, j, receive_ns, msg)`` with kind
-        ``'led'`` (j = marker 0..2) or ``'laser'`` (j = 0); ``msg`` a ``PointStamped``.
+        ``'led'`` (j = marker 0..2) or ``'laser'`` (j = 0); ``msg`` a ``PointStamped`` as rosbags
+        decodes it (:func:`insar_metrology.bag.decode.decode_message`).
     :ivar truth: stamp [ns] -> ``(m, M)``.
     :ivar estimates: stamp [ns] -> ``(m, M, cov6)``, the live ``baseline``.
     :ivar diagnostics: ``(receive_ns, {key: value})`` of every ``DiagnosticStatus``, in order.
@@ -119,9 +128,13 @@ class ReplayResult:
 
 
 # ---------------------------------------------------------------------------- reading
-def _message_class(msgtype: str) -> type:
-    pkg, _, name = msgtype.partition('/msg/')
-    return getattr(importlib.import_module(f'{pkg}.msg'), name)
+def _check_types(path: Path, topics: dict, ns: str) -> None:
+    """The recorded type of every contract topic of the mast is the contract's (``msgs_spec/topics.yaml``)."""
+    for t in load_contract():
+        name = t['name'] if t['name'].startswith('/') else f'{ns}/{t["name"]}'
+        if name in topics and topics[name] != t['type']:
+            raise RecordingError(f'{path}: {name} was recorded as {topics[name]}, the contract '
+                                 f'(msgs_spec/topics.yaml) says {t["type"]}')
 
 
 def _find_namespace(path: Path, topics: dict, namespace: str | None) -> str:
@@ -144,17 +157,14 @@ def _find_namespace(path: Path, topics: dict, namespace: str | None) -> str:
 
 def load_recording(path: str | Path, namespace: str | None = None) -> Recording:
     """
-    Read and decode a recording.
+    Read and decode a recording, with rosbags (no ROS needed).
 
     :param namespace: the mast's namespace; by default the one of the only ``.../baseline`` topic.
-    :raises RecordingError: not a bag, unreadable, or no ``baseline`` topic (naming the path or
-        the topic).
+    :raises RecordingError: not a bag, unreadable, no ``baseline`` topic, a contract topic of
+        another type, or a message that does not decode (naming the path and the topic).
     """
-    from rclpy.serialization import deserialize_message
-
-    from insar_metrology.bag import BagError, read_messages
+    from insar_metrology.bag import BagError
     from insar_metrology.bag.layout import read_metadata
-    from insar_metrology.nodes.convert import MeasurementError, msg_to_baseline, msg_to_pose
 
     path = Path(path)
     if not path.is_dir():
@@ -169,44 +179,62 @@ def load_recording(path: str | Path, namespace: str | None = None) -> Recording:
     topics = {e['topic_metadata']['name']: e['topic_metadata']['type']
               for e in info.get('topics_with_message_count') or []}
     ns = _find_namespace(path, topics, namespace)
-    kinds = {f'{ns}/{t}': ('led', j) for j, t in enumerate(LEDS)}
-    kinds[f'{ns}/{LASER}'] = ('laser', 0)
+    _check_types(path, topics, ns)
     rec = Recording(path=path, namespace=ns, custom_data=dict(info.get('custom_data') or {}),
                     counts={})
-    classes: dict[str, type] = {}
-    wanted = set(kinds) | {f'{ns}/{TRUTH}', f'{ns}/{BASELINE}', f'{ns}/{DIAGNOSTICS}'}
-    try:
-        for bm in read_messages(path):
-            rec.counts[bm.topic] = rec.counts.get(bm.topic, 0) + 1
-            if bm.topic not in wanted:
-                continue
-            cls = classes.get(bm.msgtype) or classes.setdefault(bm.msgtype, _message_class(bm.msgtype))
-            msg = deserialize_message(bm.data, cls)
-            rel = bm.topic[len(ns) + 1:]
-            try:
-                if bm.topic in kinds:
-                    rec.sensors.append((*kinds[bm.topic], bm.stamp_ns, msg))
-                elif rel == TRUTH:
-                    t, m, M = msg_to_pose(msg, bm.topic)
-                    rec.truth[t] = (m, M)
-                elif rel == BASELINE:
-                    t, m, M, C = msg_to_baseline(msg)
-                    rec.estimates[t] = (m, M, C)
-                else:
-                    for st in msg.status:
-                        rec.diagnostics.append((bm.stamp_ns, {kv.key: kv.value for kv in st.values}))
-            except MeasurementError:
-                rec.rejected[bm.topic] = rec.rejected.get(bm.topic, 0) + 1
-    except BagError as err:
-        raise RecordingError(str(err)) from None
-    except Exception as err:  # noqa: BLE001  (rosbags / CDR errors: say which bag)
-        raise RecordingError(f'{path}: cannot read the bag: {type(err).__name__}: {err}') from None
+    _read_into(rec)
     if not rec.estimates:
         raise RecordingError(f'{path}: no {rec.topic(BASELINE)} messages (the estimates) in the bag')
     return rec
 
 
-def recorded_config(rec: Recording, fallback: str | Path | None = None):
+def _read_into(rec: Recording) -> None:
+    """Decode the bag's messages of the mast's topics into ``rec`` (see :class:`Recording`)."""
+    from insar_metrology.bag import BagError, read_messages
+    from insar_metrology.bag.decode import decode_message
+
+    kinds = {rec.topic(t): ('led', j) for j, t in enumerate(LEDS)}
+    kinds[rec.topic(LASER)] = ('laser', 0)
+    wanted = set(kinds) | {rec.topic(TRUTH), rec.topic(BASELINE), rec.topic(DIAGNOSTICS)}
+    try:
+        for bm in read_messages(rec.path):
+            rec.counts[bm.topic] = rec.counts.get(bm.topic, 0) + 1
+            if bm.topic not in wanted:
+                continue
+            try:
+                msg = decode_message(bm)
+            except BagError as err:
+                raise RecordingError(f'{rec.path}: {err}') from None
+            _file_message(rec, kinds, bm.topic, bm.stamp_ns, msg)
+    except RecordingError:
+        raise
+    except BagError as err:
+        raise RecordingError(str(err)) from None
+    except Exception as err:  # noqa: BLE001  (rosbags reader errors: say which bag)
+        raise RecordingError(f'{rec.path}: cannot read the bag: {type(err).__name__}: {err}') from None
+
+
+def _file_message(rec: Recording, kinds: dict, topic: str, receive_ns: int, msg: object) -> None:
+    """One decoded message into ``rec``; one that fails the conversion checks is counted."""
+    from insar_metrology.core.messages import MeasurementError, msg_to_baseline, msg_to_pose
+
+    try:
+        if topic in kinds:
+            rec.sensors.append((*kinds[topic], receive_ns, msg))
+        elif topic == rec.topic(TRUTH):
+            t, m, M = msg_to_pose(msg, topic)
+            rec.truth[t] = (m, M)
+        elif topic == rec.topic(BASELINE):
+            t, m, M, C = msg_to_baseline(msg)
+            rec.estimates[t] = (m, M, C)
+        else:
+            for st in msg.status:
+                rec.diagnostics.append((receive_ns, {kv.key: kv.value for kv in st.values}))
+    except MeasurementError:
+        rec.rejected[topic] = rec.rejected.get(topic, 0) + 1
+
+
+def recorded_config(rec: Recording, fallback: str | Path | None = None) -> ScenarioConfig:
     """
     The scenario stored in the bag (``custom_data['insar_metrology.config']``), validated; or,
     if the bag has none, the one of ``fallback`` (a config file).
@@ -233,7 +261,7 @@ def recorded_config(rec: Recording, fallback: str | Path | None = None):
 
 
 def replay_config(rec: Recording, config: str | Path | None = None, overrides=(),
-                  base=None):
+                  base: ScenarioConfig | None = None) -> ScenarioConfig:
     """
     The scenario of a replay: the recorded one, or ``config`` (a file) with the recording's
     ``simulation`` section (dt, seed, settle time describe the recorded data, not the filter),
@@ -271,7 +299,7 @@ class OfflineEstimator:
     def add_marker(self, j: int, msg, now_ns: int) -> None:
         """Marker ``j`` (0..2) of a ``PointStamped`` in frame ``att``; bad input is counted."""
         from insar_metrology.core.assembler import PartRejected
-        from insar_metrology.nodes.convert import FRAME_ATT, MeasurementError, image_point, point_to_array
+        from insar_metrology.core.messages import FRAME_ATT, MeasurementError, image_point, point_to_array
 
         what = LEDS[j]
         try:
@@ -283,7 +311,7 @@ class OfflineEstimator:
     def add_laser(self, msg, now_ns: int) -> None:
         """The laser vector of a ``PointStamped`` in frame ``edm``; bad input is counted."""
         from insar_metrology.core.assembler import PartRejected
-        from insar_metrology.nodes.convert import FRAME_EDM, MeasurementError, point_to_array
+        from insar_metrology.core.messages import FRAME_EDM, MeasurementError, point_to_array
 
         try:
             t_ns, v = point_to_array(msg, FRAME_EDM, LASER)
@@ -292,14 +320,16 @@ class OfflineEstimator:
             self.result.rejected['laser'] += 1
 
     def release(self, now_ns: int, flush: bool = False) -> None:
-        from insar_metrology.nodes.convert import baseline_to_msg, msg_to_baseline
+        from insar_metrology.core.messages import baseline_covariance, baseline_from_values, baseline_values
 
         for event in self.engine.release(now_ns, flush=flush):
             self.result.fused += 1
             self.result.nis[event.t_ns] = event.nis_total
             if event.output is not None:
-                # through the message conversion, so the numbers are those a subscriber receives
-                _, m, M, C = msg_to_baseline(baseline_to_msg(event.output, event.t_ns))
+                # the float64 the node publishes (nodes.convert.baseline_cdr packs these values),
+                # read back as a subscriber does: the numbers a subscriber receives
+                out = event.output
+                _, m, M, C = baseline_from_values(event.t_ns, baseline_values(out, baseline_covariance(out)))
                 self.result.estimates[event.t_ns] = (m, M, C)
         self.result.safe_entries = self.engine.safe_entries
 
@@ -312,7 +342,7 @@ def replay(rec: Recording, cfg, now: str = 'stamp') -> ReplayResult:
         (the recorder's receive time).
     :raises RecordingError: the bag has no sensor messages.
     """
-    from insar_metrology.nodes.convert import stamp_ns
+    from insar_metrology.core.messages import stamp_ns
 
     if now not in ('receive', 'stamp'):
         raise ValueError(f"now must be 'receive' or 'stamp', got {now!r}")

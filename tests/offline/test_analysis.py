@@ -29,7 +29,7 @@ from insar_metrology.bag.layout import TopicSpec, read_metadata  # noqa: E402
 from insar_metrology.metrics import graph_metrics  # noqa: E402
 from insar_metrology.offline.replay import RecordingError, load_recording, recorded_config, replay  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / 'config' / 'paper_a.yaml'
 PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
 

@@ -29,7 +29,7 @@ from insar_metrology.offline.replay import (  # noqa: E402
     run_replay,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / 'config' / 'paper_a.yaml'
 TOL = 1e-9
 
