@@ -37,7 +37,23 @@ setup(
             'ros-jazzy-rclpy[fastrtps]>=7.1,<8',
             'ros-jazzy-common-interfaces>=5.3,<6',
         ],
-        'test': ['pytest>=8,<10'],
+        'test': [
+            'pytest>=8,<10',
+            # executing examples/quickstart.ipynb in tests/test_notebook.py (imported there only)
+            'nbclient>=0.10,<0.12',
+            'nbformat>=5.9,<6',
+            'ipykernel>=6.29,<8',
+        ],
+        # `colcon build` from the venv (README "In a ROS 2 workspace"; tests/nodes/test_colcon.py)
+        'colcon': [
+            'colcon-core>=0.21,<0.22',          # the `colcon` command, the Python build task
+            'colcon-ros>=0.5,<0.6',             # package.xml, build_type ament_python
+            'colcon-python-setup-py>=0.2.9,<0.3',  # reads setup.py's metadata
+            'colcon-bash>=0.5,<0.6',            # install/setup.bash
+            # `setup.py develop --editable` (--symlink-install) is gone in setuptools 80: with it
+            # colcon silently copies instead of linking
+            'setuptools>=64,<80',
+        ],
     },
     entry_points={
         'console_scripts': [

@@ -11,7 +11,7 @@ topics:
     publisher: mast_dynamics
     subscribers: [camera, laser_rangefinder]
     frame_id: ics
-    units: {position: m, orientation: unit quaternion (x, y, z, w)}
+    units: {position: m, orientation: "unit quaternion (x, y, z, w)"}
     rate: simulation.dt_s (20 Hz)
     qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
     description: >-
@@ -73,7 +73,7 @@ topics:
     publisher: estimator
     subscribers: [mast_dynamics]
     frame_id: ics
-    units: {position: m, orientation: unit quaternion, covariance: m^2, m rad, rad^2}
+    units: {position: m, orientation: unit quaternion, covariance: "m^2, m rad, rad^2"}
     rate: one per fused measurement set (20 Hz)
     qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
     description: >-

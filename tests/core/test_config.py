@@ -72,7 +72,8 @@ def test_round_trip_through_mapping():
      '    laser: {sigma_m: 0.002}\n', r'bad\.yaml: laser\.sigma_m: estimator sets 0\.002'),
     ('/**:\n  ros__parameters:\n    lazer: {sigma_m: 0.001}\n', r'bad\.yaml: lazer: unknown key'),
     ('/**:\n  ros__parameters: {}\n  extra: 1\n', r'bad\.yaml: /\*\*\.extra: unknown key'),
-    ('laser:\n  sigma_m: 1e-3\n', r'bad\.yaml: laser\.sigma_m: expected float, got str'),
+    # 1e-3 is a float (YAML 1.2, ROS 2; tests/core/test_yaml12.py); quoted, it is a string
+    ('laser:\n  sigma_m: "1e-3"\n', r"bad\.yaml: laser\.sigma_m: expected float, got str '1e-3'"),
     ('filter:\n  gate_enabled: 1\n', r'bad\.yaml: filter\.gate_enabled: expected bool, got int'),
     ('laser: 3\n', r'bad\.yaml: laser: expected a mapping'),
     ('- 1\n- 2\n', r'bad\.yaml: top level must be a mapping'),

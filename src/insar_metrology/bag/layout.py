@@ -37,6 +37,7 @@ from rosbags.interfaces import Qos
 from rosbags.rosbag2.metadata import dump_qos_v9
 
 from insar_metrology.bag.errors import BagError
+from insar_metrology.core.configtools import parse_yaml
 
 __all__ = ['METADATA_VERSION', 'STORAGE_EXTENSIONS', 'OPEN_DIR', 'LOCK_FILE', 'STATE_KEY',
            'DROPPED_KEY', 'TopicSpec', 'SegmentInfo', 'segment_name', 'segment_index',
@@ -150,7 +151,7 @@ def read_metadata(bag_dir: Path) -> dict | None:
     if not path.exists():
         return None
     try:
-        data = yaml.safe_load(path.read_text(encoding='utf-8'))
+        data = parse_yaml(path.read_text(encoding='utf-8'))
         info = data['rosbag2_bagfile_information']
     except (OSError, yaml.YAMLError, KeyError, TypeError) as err:
         raise BagError(f'{path}: unreadable rosbag2 metadata: {err}') from None

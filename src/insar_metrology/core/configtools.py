@@ -15,20 +15,38 @@ Supported field types: ``float``, ``int``, ``bool``, ``str``, ``tuple[float, ...
 ``tuple[tuple[float, ...], ...]`` and nested config dataclasses.
 
 Every error is a :class:`ConfigError` whose message starts with ``<file>: <dotted.key>:``.
-YAML is read with ``yaml.safe_load`` only, so tags such as ``!!python/object/apply`` are refused.
+
+Every YAML text of the package is read by :func:`parse_yaml`, PyYAML's safe loader (so tags such
+as ``!!python/object/apply`` are refused) with the scalars typed as ROS 2 reads them, because
+each scenario file is also a ROS 2 parameters file (``rcl_yaml_param_parser``, Jazzy).  PyYAML
+alone follows YAML 1.1, where ``1e-6`` is a string; YAML 1.2 and ROS read it as a float:
+
+- **floats**: YAML 1.2 core forms with a point or an exponent: ``1e-6``, ``1E6``, ``.5``, ``1.``,
+  ``-2.5e+3``, and ``.inf``, ``-.Inf``, ``.nan`` (refused later as non-finite);
+- **ints**: ``-3``, ``+7``, ``0``, ``0x1A``;
+- **bools**: rcl's words, a superset of YAML 1.2's ``true``/``false``: ``y Y yes Yes YES true True
+  TRUE on On ON`` and ``n N no No NO false False FALSE off Off OFF`` (so a file means the same to
+  the CLI and to the nodes);
+- **null**: ``~``, ``null``, ``Null``, ``NULL`` and the empty value (refused by every typed field);
+- everything else, and every quoted scalar (``'1e-6'``, ``"yes"``), is a **string**.  That
+  includes the forms on which YAML 1.2 and rcl disagree, so that a number field refuses them,
+  naming the key, instead of silently taking one reading: ``017`` (rcl: octal 15, YAML 1.2: 17),
+  ``0o17``, ``inf``, ``nan``, ``0x1p3``, and YAML 1.1's ``1_000``, ``1:30`` and dates.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
+import re
 import typing
 from pathlib import Path
 from typing import Any, Mapping, Protocol
 
-__all__ = ['ConfigError', 'spec', 'from_mapping', 'to_mapping', 'load_yaml_mapping', 'load_dataclass',
-           'replace_path', 'apply_overrides', 'field_specs']
+__all__ = ['ConfigError', 'spec', 'from_mapping', 'to_mapping', 'parse_yaml', 'load_yaml_mapping',
+           'load_dataclass', 'replace_path', 'apply_overrides', 'field_specs']
 
 
 class SubParsers(Protocol):
@@ -159,8 +177,75 @@ def to_mapping(obj: Any) -> dict:
     return conv(obj)
 
 
+# ---------------------------------------------------------------- YAML scalars as ROS reads them
+_ROS_TRUE = frozenset(('y', 'Y', 'yes', 'Yes', 'YES', 'true', 'True', 'TRUE', 'on', 'On', 'ON'))
+_ROS_FALSE = frozenset(('n', 'N', 'no', 'No', 'NO', 'false', 'False', 'FALSE', 'off', 'Off', 'OFF'))
+_INT_RE = re.compile(r'(?:[-+]?(?:0|[1-9][0-9]*)|0x[0-9a-fA-F]+)\Z')
+_FLOAT_RE = re.compile(r'(?:[-+]?(?:\.[0-9]+|[0-9]+\.[0-9]*)(?:[eE][-+]?[0-9]+)?'
+                       r'|[-+]?[0-9]+[eE][-+]?[0-9]+|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))\Z')
+_BOOL_RE = re.compile('(?:' + '|'.join(sorted(_ROS_TRUE | _ROS_FALSE)) + r')\Z')
+# PyYAML's (YAML 1.1) implicit types that the loader replaces or drops
+_RETYPED = frozenset(f'tag:yaml.org,2002:{t}' for t in ('bool', 'int', 'float', 'timestamp', 'value'))
+
+
+@functools.lru_cache(maxsize=1)
+def _ros_yaml_loader() -> type:
+    """The safe loader with the implicit scalar types of the module docstring (built on first use)."""
+    import yaml
+
+    def bad(node: 'yaml.Node', kind: str) -> 'yaml.MarkedYAMLError':
+        return yaml.MarkedYAMLError(problem=f'{node.value!r} is not {kind} (as YAML 1.2 and ROS 2 '
+                                    f'read it)', problem_mark=node.start_mark)
+
+    def construct_bool(loader: 'yaml.SafeLoader', node: 'yaml.ScalarNode') -> bool:
+        value = loader.construct_scalar(node)
+        if value in _ROS_TRUE or value in _ROS_FALSE:
+            return value in _ROS_TRUE
+        raise bad(node, 'a bool')
+
+    def construct_int(loader: 'yaml.SafeLoader', node: 'yaml.ScalarNode') -> int:
+        value = loader.construct_scalar(node)
+        if not _INT_RE.match(value):
+            raise bad(node, 'an int')
+        return int(value, 0)
+
+    def construct_float(loader: 'yaml.SafeLoader', node: 'yaml.ScalarNode') -> float:
+        value = loader.construct_scalar(node)
+        if not (_FLOAT_RE.match(value) or _INT_RE.match(value)):         # !!float 3 is 3.0
+            raise bad(node, 'a float')
+        if value.lstrip('+-').lower() in ('.inf', '.nan'):
+            return float(value.replace('.', '', 1))                    # float('-inf'), float('nan')
+        return float(int(value, 0)) if _INT_RE.match(value) else float(value)
+
+    class RosYamlLoader(yaml.SafeLoader):
+        yaml_implicit_resolvers = {
+            first: [(tag, rx) for tag, rx in resolvers if tag not in _RETYPED]
+            for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+
+    RosYamlLoader.add_implicit_resolver('tag:yaml.org,2002:bool', _BOOL_RE, list('yYnNtTfFoO'))
+    RosYamlLoader.add_implicit_resolver('tag:yaml.org,2002:int', _INT_RE, list('-+0123456789'))
+    RosYamlLoader.add_implicit_resolver('tag:yaml.org,2002:float', _FLOAT_RE, list('-+0123456789.'))
+    RosYamlLoader.add_constructor('tag:yaml.org,2002:bool', construct_bool)
+    RosYamlLoader.add_constructor('tag:yaml.org,2002:int', construct_int)
+    RosYamlLoader.add_constructor('tag:yaml.org,2002:float', construct_float)
+    return RosYamlLoader
+
+
+def parse_yaml(text: str) -> Any:
+    """
+    The one YAML reader of the package: one document, safe loading, scalars typed as ROS 2 reads
+    them (module docstring: ``1e-6`` is a float, ``'1e-6'`` a string).
+
+    :raises yaml.YAMLError: malformed YAML, a refused tag, or an explicit tag on a scalar that is
+        not of its type (``!!int 017``).
+    """
+    import yaml
+
+    return yaml.load(text, Loader=_ros_yaml_loader())  # noqa: S506 (a SafeLoader subclass)
+
+
 def load_yaml_mapping(path: str | Path) -> dict:
-    """Read a YAML file with the safe loader; every failure is a :class:`ConfigError` naming it."""
+    """Read a YAML file with :func:`parse_yaml`; every failure is a :class:`ConfigError` naming it."""
     import yaml
 
     path = Path(path)
@@ -169,7 +254,7 @@ def load_yaml_mapping(path: str | Path) -> dict:
     except OSError as err:
         raise ConfigError(f'{path}: cannot read config file: {err.strerror}') from None
     try:
-        data = yaml.safe_load(text)
+        data = parse_yaml(text)
     except yaml.constructor.ConstructorError as err:
         raise ConfigError(f'{path}: refused YAML construct (safe loading only): '
                           f'{err.problem}') from None
@@ -217,8 +302,9 @@ def replace_path(obj: Any, dotted: str, value: Any, *, source: str = '<override>
 
 def apply_overrides(obj: Any, items: typing.Iterable[str] | None, *, source: str = '--set') -> Any:
     """
-    Apply ``KEY=VALUE`` overrides (``'filter.kind=ekf'``; the value is read as YAML) with
-    :func:`replace_path`, so they are validated by the same rules as a file.
+    Apply ``KEY=VALUE`` overrides (``'filter.kind=ekf'``, ``'mast.thermal_var=[1e-6, ...]'``; the
+    value is read by :func:`parse_yaml`, as in a file) with :func:`replace_path`, so they are
+    validated by the same rules as a file.
     """
     import yaml
 
@@ -227,7 +313,7 @@ def apply_overrides(obj: Any, items: typing.Iterable[str] | None, *, source: str
         if not sep:
             raise ConfigError(f'{source} {item!r}: expected KEY=VALUE')
         try:
-            value = yaml.safe_load(text)
+            value = parse_yaml(text)
         except yaml.YAMLError:
             raise ConfigError(f'{source} {item!r}: the value is not valid YAML') from None
         obj = replace_path(obj, key.strip(), value, source=source)

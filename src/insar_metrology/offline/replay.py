@@ -244,13 +244,13 @@ def recorded_config(rec: Recording, fallback: str | Path | None = None) -> Scena
     import yaml
 
     from insar_metrology.core.config import ScenarioConfig, load_scenario
-    from insar_metrology.core.configtools import from_mapping
+    from insar_metrology.core.configtools import from_mapping, parse_yaml
 
     text = rec.custom_data.get(CONFIG_KEY)
     if text:
         source = f'{rec.path}/metadata.yaml custom_data {CONFIG_KEY}'
         try:
-            data = yaml.safe_load(text)
+            data = parse_yaml(text)
         except yaml.YAMLError as err:
             raise ConfigError(f'{source}: malformed YAML: {err}') from None
         return from_mapping(ScenarioConfig, data, source=source)
