@@ -19,7 +19,7 @@ import yaml
 
 from insar_metrology.cli import main
 from insar_metrology.core.config import ScenarioConfig, load_scenario
-from insar_metrology.core.configtools import (ConfigError, apply_overrides, from_mapping, parse_yaml,
+from insar_metrology.core.configtools import (ConfigError, apply_overrides, from_mapping, parse_yaml, replace_path,
                                               to_mapping)
 
 REPO = Path(__file__).resolve().parents[2]
@@ -263,3 +263,23 @@ def test_ros_params_file_reads_the_same(tmp_path):
             assert _same(parse_yaml(text), ros)
         else:                                         # numbers: a string, refused by a number field
             assert _same(parse_yaml(text), text)
+
+
+@pytest.mark.parametrize('text', ['y', 'n', 'on', 'off', 'yes', 'No', 'TRUE', '1e-6', '1E6', '.5', '-3',
+                                  '017', '0o17', '0x1A', '1_000', '2026-12-16', '1:30', 'inf', '.nan',
+                                  '~', 'null', '', 'plain text', '[1, 2]'])
+def test_dump_yaml_quotes_every_string_that_would_read_back_as_another_type(text):
+    """The writer and the reader agree, and a YAML 1.1 reader (PyYAML's) reads the same string."""
+    from insar_metrology.core.configtools import dump_yaml
+
+    out = dump_yaml({'name': text, 'values': [text, 1e-6, 2, True]})
+    assert parse_yaml(out) == {'name': text, 'values': [text, 1e-6, 2, True]}
+    assert yaml.safe_load(out)['name'] == text
+
+
+def test_a_scenario_named_like_a_number_survives_the_bag_round_trip():
+    from insar_metrology.core.configtools import dump_yaml
+
+    cfg = replace_path(load_scenario(REPO / 'config' / 'paper_a.yaml'), 'name', '1e-6')
+    back = from_mapping(type(cfg), parse_yaml(dump_yaml(to_mapping(cfg))), source='<dump>')
+    assert back == cfg and back.name == '1e-6'

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from insar_metrology.core.configtools import ConfigError, load_dataclass, spec, to_mapping
+from insar_metrology.core.configtools import ConfigError, dump_yaml, load_dataclass, spec, to_mapping
 from insar_metrology.budget.geometry import DOFS, LINKS, N_DOF
 from insar_metrology.budget.sensitivity import ARCSEC, UM
 
@@ -226,16 +226,13 @@ def allocation_from_sigma(sigma3_by_source: dict[str, np.ndarray], description: 
 
 def dump_allocation(alloc: Allocation, path: str | Path, header: str = '') -> None:
     """Write ``alloc`` as YAML that :func:`load_allocation` reads back (zero links/sources omitted)."""
-    import yaml
-
     data = to_mapping(alloc)
     links = {}
     for key, srcs in data['links'].items():
         kept = {s: {k: v for k, v in vals.items()} for s, vals in srcs.items() if any(vals.values())}
         if kept:
             links[key] = kept
-    text = yaml.safe_dump({'description': data['description'], 'links': links}, sort_keys=False,
-                          default_flow_style=None, width=120)
+    text = dump_yaml({'description': data['description'], 'links': links}, default_flow_style=None, width=120)
     if header:
         text = ''.join(f'# {line}\n' if line else '#\n' for line in header.splitlines()) + text
     Path(path).write_text(text, encoding='utf-8')

@@ -164,12 +164,10 @@ def load_dual_side(path: str | Path) -> DualSideConfig:
 
 def dump_dual_side(config: DualSideConfig, path: str | Path, header: str = '') -> None:
     """Write ``config`` as YAML that :func:`load_dual_side` reads back equal; ``header`` becomes comments."""
-    import yaml
-
-    from insar_metrology.core.configtools import to_mapping
+    from insar_metrology.core.configtools import dump_yaml, to_mapping
 
     text = ''.join(f'# {line}\n' for line in header.splitlines())
-    text += yaml.safe_dump(to_mapping(config), sort_keys=False, default_flow_style=None)
+    text += dump_yaml(to_mapping(config), default_flow_style=None)
     Path(path).write_text(text, encoding='utf-8')
 
 

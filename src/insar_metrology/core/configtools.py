@@ -45,7 +45,7 @@ import typing
 from pathlib import Path
 from typing import Any, Mapping, Protocol
 
-__all__ = ['ConfigError', 'spec', 'from_mapping', 'to_mapping', 'parse_yaml', 'load_yaml_mapping',
+__all__ = ['ConfigError', 'spec', 'from_mapping', 'to_mapping', 'parse_yaml', 'dump_yaml', 'load_yaml_mapping',
            'load_dataclass', 'replace_path', 'apply_overrides', 'field_specs']
 
 
@@ -242,6 +242,35 @@ def parse_yaml(text: str) -> Any:
     import yaml
 
     return yaml.load(text, Loader=_ros_yaml_loader())  # noqa: S506 (a SafeLoader subclass)
+
+
+@functools.lru_cache(maxsize=1)
+def _ros_yaml_dumper() -> type:
+    """
+    The safe dumper that quotes every string that would not read back as a string: by
+    :func:`parse_yaml` (``'1e-6'``, ``'y'``, ``'on'``) or by a YAML 1.1 reader (``'017'``,
+    ``'2026-01-01'``, ``'1_000'``), so the text means the same to every reader.
+    """
+    import yaml
+
+    class RosYamlDumper(yaml.SafeDumper):
+        yaml_implicit_resolvers = {k: list(v) for k, v in yaml.SafeDumper.yaml_implicit_resolvers.items()}
+
+    for first, resolvers in _ros_yaml_loader().yaml_implicit_resolvers.items():
+        known = RosYamlDumper.yaml_implicit_resolvers.setdefault(first, [])
+        known.extend(r for r in resolvers if r not in known)
+    return RosYamlDumper
+
+
+def dump_yaml(data: Any, **kwargs: Any) -> str:
+    """
+    The one YAML writer of the package's configuration texts (``yaml.dump`` keyword arguments):
+    ``parse_yaml(dump_yaml(x)) == x`` for every mapping of strings, numbers, bools and lists.
+    """
+    import yaml
+
+    kwargs.setdefault('sort_keys', False)
+    return yaml.dump(data, Dumper=_ros_yaml_dumper(), **kwargs)
 
 
 def load_yaml_mapping(path: str | Path) -> dict:

@@ -241,9 +241,7 @@ def analyze_bag(bag: str | Path, out: str | Path | None = None, *, config: str |
     :raises RecordingError: not a bag, no ``baseline`` or no truth, nothing to align (message
         names the path or the topic).
     """
-    import yaml
-
-    from insar_metrology.core.configtools import to_mapping
+    from insar_metrology.core.configtools import dump_yaml, to_mapping
     from insar_metrology.metrics import GraphRun, graph_metrics
     from insar_metrology.offline.replay import TRUTH
 
@@ -288,7 +286,7 @@ def analyze_bag(bag: str | Path, out: str | Path | None = None, *, config: str |
                  f'seed {cfg.simulation.seed}, {rec.path.name}')
         paths = plot_bag(d, outdir, title, nis_source=source.split(' (')[0])
         m['plots'] = [str(p) for p in paths]
-        config_text = rec.custom_data.get(CONFIG_KEY) or yaml.safe_dump(to_mapping(cfg), sort_keys=False)
+        config_text = rec.custom_data.get(CONFIG_KEY) or dump_yaml(to_mapping(cfg))
         m['report'] = str(write_report(outdir / REPORT_FILE, m, paths, config_text))
     return m
 
