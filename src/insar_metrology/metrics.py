@@ -12,24 +12,46 @@ import numpy as np
 
 @dataclass
 class GraphRun:
-    """What a graph run produced (for the summary and the tests)."""
+    """
+    What a graph run produced (for the summary and the tests), or the same read from a bag.  A
+    live run fills it from the messages on the topics (:mod:`insar_metrology.graph.monitor`):
+    the truth and the estimates by stamp [ns], the NIS and the real-time latencies from the
+    estimator's ``diagnostics`` (``fused_sets``); the lists of latencies [ns, wall clock] are in
+    the order of the estimates' stamps.
+    """
 
     cfg: object
-    stamps_ns: list = field(default_factory=list)
     truth: dict = field(default_factory=dict)          # stamp -> (m, M)
     estimates: dict = field(default_factory=dict)      # stamp -> (m, M, cov6)
     nis: dict = field(default_factory=dict)            # stamp -> (nis sum, dof sum)
-    counts: dict = field(default_factory=dict)
-    drops: dict = field(default_factory=dict)
+    counts: dict = field(default_factory=dict)         # topic -> messages
+    drops: dict = field(default_factory=dict)          # 'topic->subscriber' -> messages lost
     wall_s: float = 0.0
     sim_s: float = 0.0
     interrupted: bool = False
-    diagnostics: dict = field(default_factory=dict)
-    latencies_ns: list = field(default_factory=list)
+    diagnostics: dict = field(default_factory=dict)    # the last diagnostics message's values
+    latencies_ns: list = field(default_factory=list)   # real time: stamp -> publication (estimator)
     processing_ns: list = field(default_factory=list)  # estimator: last part taken -> publication
+    receipt_ns: list = field(default_factory=list)     # real time: stamp -> receipt by the monitor
     computed_ahead: int = 0                            # real time: poses the mast computed ahead
     bag: str | None = None
     recording: object = None
+
+
+def latency_metrics(run: GraphRun) -> dict:
+    """
+    p50 and p99 [ms] of the real-time latencies of ``run`` (empty when there are none):
+    ``latency_ms_*`` stamp -> publication, ``receipt_latency_ms_*`` stamp -> receipt by the run's
+    monitor, ``processing_ms_*`` the estimator's own share.
+    """
+    out = {}
+    for name, values in (('latency_ms', run.latencies_ns), ('receipt_latency_ms', run.receipt_ns),
+                         ('processing_ms', run.processing_ns)):
+        if len(values):
+            ms = np.asarray(values, dtype=float) * 1e-6
+            out[f'{name}_p50'] = float(np.percentile(ms, 50))
+            out[f'{name}_p99'] = float(np.percentile(ms, 99))
+    return out
 
 
 

@@ -27,6 +27,12 @@ def _att_var(C: np.ndarray) -> float:
     return float(np.trace(C[3:, 3:]))
 
 
+def _estimates(r) -> list:
+    """Every estimate the rig's subscriber received, once it has all the node published."""
+    assert r.spin_until(lambda: len(r.baseline) >= r.est.published, 5.0), (len(r.baseline), r.est.published)
+    return r.baseline
+
+
 def _errors_inside(traj, entries) -> np.ndarray:
     """Per published estimate (rows) and component (columns): |estimate - truth| <= 3 sigma."""
     M0 = Geometry.from_config(traj.cfg.geometry).M
@@ -53,10 +59,10 @@ def test_camera_silences_degrade_predict_and_reconverge(rig):
     report = []
     for gap in gaps_s:
         n = int(round(gap / r.cfg.simulation.dt_s))
-        before = list(r.est.output_history)[-1]
+        before = _estimates(r)[-1]
         r.run(traj, range(k, k + n), camera=False)
         k += n
-        during = [e for e in r.est.output_history if before[0] < e[0] <= int(traj.t_ns[k - 1])]
+        during = [e for e in _estimates(r) if before[0] < e[0] <= int(traj.t_ns[k - 1])]
         r.spin_until(lambda: r.last_state() == 'DEGRADED', 2.0)
         degraded = [d for d in r.diagnostics if d['state'] == 'DEGRADED']
         assert degraded and 'camera:' in degraded[-1]['stale'], r.diagnostics[-1]
@@ -74,7 +80,7 @@ def test_camera_silences_degrade_predict_and_reconverge(rig):
         # the first frame re-converges it
         r.run(traj, range(k, k + 100))
         k += 100
-        after = [e for e in r.est.output_history if e[0] > int(traj.t_ns[k - 100]) - 1]
+        after = [e for e in _estimates(r) if e[0] > int(traj.t_ns[k - 100]) - 1]
         assert _att_var(after[0][3]) < 0.5 * _att_var(during[-1][3])
         assert _att_var(after[-1][3]) < 2.0 * _att_var(before[3])
         assert np.all(_errors_inside(traj, after).mean(axis=0) >= 0.95)
@@ -174,7 +180,7 @@ def test_both_sensors_silent_coasts_honestly(rig):
     r.run(traj, range(1, 201))
     last_fused = r.est.last_fused_ns
     r.run(traj, range(201, 401), camera=False, laser=False)      # the clock goes on
-    coast = list(r.est.coast_history)
+    coast = [b for b in _estimates(r) if b[0] > last_fused]      # what subscribers got
     expected = (200 - r.cfg.graph.coast_after_s / r.cfg.simulation.dt_s)
     assert abs(len(coast) - expected) <= 3, (len(coast), expected)
     stamps = [c[0] for c in coast]
@@ -185,16 +191,14 @@ def test_both_sensors_silent_coasts_honestly(rig):
     assert all(b > a for a, b in zip(var, var[1:]))                # covariance grows
     assert all(positive_definite(c[3]) and np.all(np.isfinite(c[1])) for c in coast)
     assert np.all(_errors_inside(traj, coast).mean(axis=0) >= 0.95)
-    r.spin_until(lambda: len(r.baseline) >= r.est.published and 'COASTING' in r.states_seen(), 5.0)
-    received = [b for b in r.baseline if b[0] > last_fused]
-    assert [b[0] for b in received] == stamps                       # what subscribers got
+    r.spin_until(lambda: 'COASTING' in r.states_seen(), 5.0)
     assert r.est.engine.last_fused_ns == last_fused                 # coasting fused nothing
     coasting = [d for d in r.diagnostics if d['state'] == 'COASTING']
     assert coasting and float(coasting[-1]['age_estimate_s']) >= r.cfg.graph.coast_after_s
     # measurements again: fused, OK, re-converged
     r.run(traj, range(401, 500))
     assert r.spin_until(lambda: r.last_state() == 'OK', 2.0), r.states_seen()
-    assert _att_var(r.est.output_history[-1][3]) < 0.01 * var[-1]
+    assert _att_var(_estimates(r)[-1][3]) < 0.01 * var[-1]
     assert r.values()['coasted'] == len(coast) and r.values()['callback_errors'] == 0
     print(f'\n[case 11] {len(coast)} coasted estimates over 10 s; attitude variance '
           f'{var[0]:.2e} -> {var[-1]:.2e} rad^2')
@@ -216,12 +220,13 @@ def test_a_killed_sensor_process_restarts_without_restarting_the_estimator(tmp_p
     process is fused again, by the same estimator (never restarted, never re-initialised).
     """
     import rclpy
-    from geometry_msgs.msg import PoseStamped
+    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
     from insar_metrology.nodes.common import TOPICS, reliable_qos
+    from insar_metrology.nodes.convert import msg_to_baseline, msg_to_pose
     from insar_metrology.nodes.estimator import EstimatorNode
     from insar_metrology.nodes.laser_rangefinder import LaserRangefinderNode
     from insar_metrology.nodes.mast_dynamics import MastDynamicsNode
@@ -250,6 +255,15 @@ def test_a_killed_sensor_process_restarts_without_restarting_the_estimator(tmp_p
 
         # the camera process is up and subscribed before the truth starts
         assert spin_until(lambda: probe_pub.get_subscription_count() >= 2, 30.0), 'camera process not up'
+        estimates, truth = [], {}                # what the graph publishes (the nodes keep no history)
+
+        def keep_truth(msg) -> None:
+            t, m, M = msg_to_pose(msg)
+            truth[t] = (m, M)
+
+        probe.create_subscription(PoseWithCovarianceStamped, TOPICS['baseline'],
+                                  lambda msg: estimates.append(msg_to_baseline(msg)), reliable_qos(1000))
+        probe.create_subscription(PoseStamped, TOPICS['truth_pose'], keep_truth, reliable_qos(1000))
         mast = MastDynamicsNode(context=ctx)
         nodes.append(mast)
         ex.add_node(mast)
@@ -273,13 +287,13 @@ def test_a_killed_sensor_process_restarts_without_restarting_the_estimator(tmp_p
                           40.0), est.diagnostics_values()
         v = est.diagnostics_values()
         assert v['safe_entries'] == 0 and v['callback_errors'] == 0
-        assert est.engine.origin_ns is not None and est.last_fused_ns >= mast.history[-1][0] - 10 * int(dt * 1e9)
+        assert est.engine.origin_ns is not None and est.last_fused_ns >= mast.last_stamp_ns - 10 * int(dt * 1e9)
+        assert spin_until(lambda: len(estimates) >= est.published and len(truth) >= mast.published, 10.0)
         # one estimate per step throughout, and consistent at the end
-        stamps = [o[0] for o in est.output_history]
+        stamps = [o[0] for o in estimates]
         assert len(stamps) == len(set(stamps)) and stamps == sorted(stamps)
         assert len(stamps) >= 0.98 * (mast.k - 5)
-        truth = {t: (m, M) for t, m, M in mast.history}
-        tail = [o for o in list(est.output_history)[-100:] if o[0] in truth]
+        tail = [o for o in estimates[-100:] if o[0] in truth]
         M0 = Geometry.from_config(est.cfg.geometry).M
         inside = np.mean([within_3_sigma(pose_error(m, M, *truth[t], M0), C) for t, m, M, C in tail], axis=0)
         assert np.all(inside >= 0.95), inside

@@ -145,7 +145,7 @@ def _soak(seconds: float):
 
     ctx = rclpy.Context()
     rclpy.init(args=['--ros-args', '--params-file', str(PAPER_A), '-p', f'simulation.duration_s:={seconds}',
-                     '-p', 'graph.max_inflight_steps:=2', '-p', 'graph.history_length:=1000'],
+                     '-p', 'graph.max_inflight_steps:=2'],
                context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     ex = EventsExecutor(context=ctx)
     nodes = []
@@ -164,9 +164,6 @@ def _soak(seconds: float):
         while ctx.ok() and not (mast.done and est.last_fused_ns >= last_ns):
             ex.spin_once(timeout_sec=0.05)
             if mast.k >= next_sample:
-                # mast_dynamics keeps every pose for in-process runners (up to 2e6); a runner
-                # that has read them drops them, as this one does
-                mast.history.clear()
                 samples.append((mast.k * mast.dt_ns * 1e-9, rss_mb(), time.monotonic() - t0))
                 next_sample += 2000
             if time.monotonic() - t0 > seconds / 10:           # >= 10x real time or fail
@@ -221,7 +218,12 @@ def test_repeated_graph_runs_leak_no_threads_or_handles():
 
 
 def test_a_standalone_estimator_keeps_no_history(monkeypatch):
-    """Case 16: ``main()`` (``ros2 run``) builds the node without in-process histories, so its memory is flat by construction."""
+    """
+    Case 16: ``main()`` (``ros2 run``) builds the same node as ``run_graph``: no history at all
+    (none of the old in-process histories exists; its only batch, the fused sets since the last
+    diagnostics message, is empty at the start and bounded by ``FUSED_SETS_MAX``).  That the
+    containers stay bounded over a run: tests/graph/test_monitor.py.
+    """
     import rclpy
 
     import insar_metrology.nodes.estimator as mod
@@ -241,8 +243,10 @@ def test_a_standalone_estimator_keeps_no_history(monkeypatch):
 
             monkeypatch.setattr(Node, '__init__', with_context)
             node = make_node()
-            made.append({k: getattr(node, k).maxlen for k in
-                         ('output_history', 'nis_history', 'coast_history', 'latencies_ns', 'processing_ns')})
+            made.append({'name': name, 'histories': [k for k in ('output_history', 'nis_history', 'coast_history',
+                                                                 'latencies_ns', 'processing_ns', 'history')
+                                                     if hasattr(node, k)],
+                         'fused_sets': list(node.fused_sets)})
             node.destroy_node()
         finally:
             rclpy.try_shutdown(context=ctx)
@@ -250,5 +254,5 @@ def test_a_standalone_estimator_keeps_no_history(monkeypatch):
 
     monkeypatch.setattr(mod, 'run_node', fake_run_node)
     assert mod.main([]) == 0
-    assert made == [{'output_history': 0, 'nis_history': 0, 'coast_history': 0, 'latencies_ns': 0,
-                     'processing_ns': 0}]
+    assert made == [{'name': 'estimator', 'histories': [], 'fused_sets': []}]
+    assert mod.FUSED_SETS_MAX == 256

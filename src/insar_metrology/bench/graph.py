@@ -124,6 +124,7 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
     """Estimator in this process, load generator in a child process, at ``rate_hz``."""
     import rclpy
 
+    from insar_metrology.graph.monitor import RunMonitor
     from insar_metrology.nodes.estimator import EstimatorNode
 
     dt = 1.0 / rate_hz
@@ -140,9 +141,11 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
     context = rclpy.Context()
     rclpy.init(args=['--ros-args', '--params-file', str(params)], context=context)
     est = EstimatorNode(context=context)
+    mon = RunMonitor(est.cfg.graph.qos_depth, streams=('diagnostics',), context=context)  # fused_sets
     from insar_metrology.graph.launch import default_executor, make_executor
     ex = make_executor(default_executor(realtime=True), context)     # real time: sensor deadlines
     ex.add_node(est)
+    ex.add_node(mon)
     child = subprocess.Popen([sys.executable, '-c', _LOADGEN, str(params), str(rate_hz), str(duration)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -152,15 +155,19 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
         quiet = time.time() + 1.0
         while time.time() < quiet:
             ex.spin_once(timeout_sec=0.01)
+        est.flush_diagnostics()
+        while mon.diagnostics_received < est.diagnostics_published and time.time() < quiet + 2.0:
+            ex.spin_once(timeout_sec=0.01)
+        rec = mon.recorded()
         out, err = child.communicate(timeout=10)
         sent = int(out.split()[0]) if out.split() else 0
         expected = {'camera': 3 * sent, 'laser': sent}
-        lat = np.array(est.latencies_ns) * 1e-6
-        proc = np.array(est.processing_ns) * 1e-6
+        lat = np.array([rec.latency_ns[t] for t in sorted(rec.latency_ns)]) * 1e-6
+        proc = np.array([rec.processing_ns[t] for t in sorted(rec.processing_ns)]) * 1e-6
         res = {
             'rate_hz': rate_hz, 'sets_sent': sent,
             'received_camera': est.received['camera'], 'received_laser': est.received['laser'],
-            'fused': len(est.nis_history), 'invalid': sum(est.invalid.values()),
+            'fused': len(rec.nis), 'invalid': sum(est.invalid.values()),
             'drops': (expected['camera'] - est.received['camera']) + (expected['laser'] - est.received['laser']),
             'backlog': len(est.engine.assembler.pending),
             'latency_p50_ms': float(np.percentile(lat, 50)) if lat.size else float('nan'),
@@ -178,6 +185,7 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
         if child.poll() is None:
             child.kill()
         est.destroy_node()
+        mon.destroy_node()
         ex.shutdown(timeout_sec=1.0)
         rclpy.try_shutdown(context=context)
 

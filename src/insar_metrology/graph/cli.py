@@ -11,10 +11,8 @@ import signal
 import sys
 import threading
 
-import numpy as np
-
 from insar_metrology.graph.launch import run_graph
-from insar_metrology.metrics import graph_metrics
+from insar_metrology.metrics import GraphRun, graph_metrics, latency_metrics
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -26,16 +24,13 @@ def _run(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     tty = sys.stderr.isatty()
 
-    def progress(k, K, wall):
+    def progress(k: int, K: int, sim: float, wall: float) -> None:
         if args.json and not tty:
             return
-        sim = k * run_dt
         rtf = sim / wall if wall > 0 else 0.0
         print(f'\r[run] step {k}/{K}  sim {sim:7.2f} s  wall {wall:6.2f} s  x{rtf:7.1f}', end='',
               file=sys.stderr, flush=True)
 
-    from insar_metrology.core.config import load_scenario
-    run_dt = load_scenario(args.config).simulation.dt_s
     try:
         run = run_graph(args.config, seed=args.seed, duration=args.duration, realtime=args.realtime,
                         bag=args.bag, progress=progress, stop=stop, executor_kind=args.executor)
@@ -43,38 +38,50 @@ def _run(args: argparse.Namespace) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     print('', file=sys.stderr)
-    m = graph_metrics(run)
-    m.update({'messages': run.counts, 'drops': run.drops, 'wall_s': run.wall_s, 'sim_s': run.sim_s,
-              'real_time_factor': run.sim_s / run.wall_s if run.wall_s > 0 else 0.0,
-              'interrupted': run.interrupted, 'clock': 'realtime' if args.realtime else 'accelerated',
-              'final_state': run.diagnostics.get('state')})
-    if run.latencies_ns:
-        lat = np.array(run.latencies_ns) * 1e-6
-        m['latency_ms_p50'] = float(np.percentile(lat, 50))
-        m['latency_ms_p99'] = float(np.percentile(lat, 99))
-    if run.bag:
-        m['bag'] = run.bag
+    m = summary(run)
     if args.json:
         print(json.dumps(m, indent=2))
         return 0
-    print(f"run {m['scenario']} ({m['measurement_model']} model, {m['filter']}), seed {m['seed']}, "
-          f"{m['clock']} clock{' (interrupted)' if run.interrupted else ''}")
-    if 'error' in m:
-        print(f"  {m['error']}")
-    else:
-        print(f"  length RMSE        {m['length_rmse_mm']:.4f} mm")
-        print(f"  baseline angle RMSE {m['baseline_angle_rmse_arcsec']:.4f} arcsec (paper B's J)")
-        print(f"  pointing RMSE      {m['pointing_rmse_arcsec']:.4f} arcsec per axis (paper A's mu; x y z "
-              f"{' '.join(f'{v:.3f}' for v in m['pointing_rmse_arcsec_xyz'])})")
-        print(f"  NEES (6 dof) in band {m['nees_fraction_in_band']:.3f} of {m['steps']} estimates; "
-              f"NIS in band {m['nis_fraction_in_band']:.3f}")
-    print(f"  messages           {', '.join(f'{k} {v}' for k, v in run.counts.items())}")
-    print(f"  drops              {', '.join(f'{k} {v}' for k, v in run.drops.items())}")
-    print(f"  wall {run.wall_s:.2f} s for {run.sim_s:.2f} s simulated: real-time factor "
-          f"{m['real_time_factor']:.1f}")
-    if 'latency_ms_p50' in m:
-        print(f"  latency stamp -> estimate: p50 {m['latency_ms_p50']:.3f} ms, p99 {m['latency_ms_p99']:.3f} ms")
+    print('\n'.join(summary_lines(m)))
     return 0
+
+
+def summary(run: GraphRun) -> dict:
+    """The ``run`` summary: :func:`graph_metrics`, the messages, drops, times and latencies."""
+    m = graph_metrics(run)
+    m.update({'messages': run.counts, 'drops': run.drops, 'wall_s': run.wall_s, 'sim_s': run.sim_s,
+              'real_time_factor': run.sim_s / run.wall_s if run.wall_s > 0 else 0.0,
+              'interrupted': run.interrupted, 'clock': run.cfg.graph.clock,
+              'final_state': run.diagnostics.get('state')})
+    m.update(latency_metrics(run))
+    if run.bag:
+        m['bag'] = run.bag
+    return m
+
+
+def summary_lines(m: dict) -> list[str]:
+    """The printed lines of a :func:`summary`."""
+    out = [f"run {m['scenario']} ({m['measurement_model']} model, {m['filter']}), seed {m['seed']}, "
+           f"{m['clock']} clock{' (interrupted)' if m['interrupted'] else ''}"]
+    if 'error' in m:
+        out.append(f"  {m['error']}")
+    else:
+        out += [f"  length RMSE        {m['length_rmse_mm']:.4f} mm",
+                f"  baseline angle RMSE {m['baseline_angle_rmse_arcsec']:.4f} arcsec (paper B's J)",
+                f"  pointing RMSE      {m['pointing_rmse_arcsec']:.4f} arcsec per axis (paper A's mu; x y z "
+                f"{' '.join(f'{v:.3f}' for v in m['pointing_rmse_arcsec_xyz'])})",
+                f"  NEES (6 dof) in band {m['nees_fraction_in_band']:.3f} of {m['steps']} estimates; "
+                f"NIS in band {m['nis_fraction_in_band']:.3f}"]
+    out += [f"  messages           {', '.join(f'{k} {v}' for k, v in m['messages'].items())}",
+            f"  drops              {', '.join(f'{k} {v}' for k, v in m['drops'].items())}",
+            f"  wall {m['wall_s']:.2f} s for {m['sim_s']:.2f} s simulated: real-time factor "
+            f"{m['real_time_factor']:.1f}"]
+    for key, what in (('latency_ms', 'latency stamp -> estimate published'),
+                      ('receipt_latency_ms', 'latency stamp -> estimate received by the monitor'),
+                      ('processing_ms', "the estimator's own share (last part taken -> published)")):
+        if f'{key}_p50' in m:
+            out.append(f"  {what}: p50 {m[f'{key}_p50']:.3f} ms, p99 {m[f'{key}_p99']:.3f} ms")
+    return out
 
 
 def add_graph_commands(subparsers) -> None:

@@ -1,10 +1,14 @@
 """
 The whole node graph in one process, one executor (``insar-metrology run``, graph/cli.py).
 
-The four nodes (and the recorder with ``--bag``) spin in one executor (rclpy's EventsExecutor
-when accelerated, the SingleThreadedExecutor in real time: :func:`default_executor`) with a
-monitor node that collects the truth, the estimates and the diagnostics.  It returns a
-:class:`~insar_metrology.metrics.GraphRun` (truth, estimates, counts, drops, wall time).
+The scenario file is loaded once (:func:`run_config`: the file, then the typed overrides) and
+given to every node as typed rclpy parameters (:func:`scenario_parameters`, ``parameter_overrides``;
+``ros2 run`` keeps its ``--ros-args --params-file``).  The four nodes (and the recorder with
+``--bag``) spin in one executor (rclpy's EventsExecutor when accelerated, the
+SingleThreadedExecutor in real time: :func:`default_executor`) with the run monitor
+(:mod:`.monitor`), a subscriber that records what the graph publishes.  The run's
+:class:`~insar_metrology.metrics.GraphRun` (truth, estimates, NIS, latencies) comes from those
+messages; the nodes keep no history, only counters (the message counts and drops).
 """
 
 from __future__ import annotations
@@ -13,24 +17,109 @@ import gc
 import os
 import threading
 import time
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 from insar_metrology.metrics import GraphRun
 
+if TYPE_CHECKING:
+    from rclpy.context import Context
+    from rclpy.executors import Executor
+    from rclpy.parameter import Parameter
 
-def graph_args(config: str, seed: int | None, duration: float | None, realtime: bool,
-               extra: list[str] | None = None) -> list[str]:
+    from insar_metrology.core.config import ScenarioConfig
+
+__all__ = ['Graph', 'default_executor', 'make_executor', 'run_config', 'run_graph', 'scenario_custom_data',
+           'scenario_parameters', 'split_param_args']
+
+_DRAIN_S = 2.0                 # [s, wall] at most, for the last messages to reach the monitor
+
+
+def split_param_args(args: list[str] | None) -> tuple[dict[str, Any], list[str]]:
     """
-    The ``--ros-args`` of every node of a run (parameters file plus overrides).  With the
-    accelerated clock the estimator runs on sim time (``use_sim_time``, set by :func:`run_graph`);
-    the sensors are event-driven (they stamp with the truth's stamp) and need no clock.
+    ``-p KEY:=VALUE`` / ``--param KEY:=VALUE`` pairs of ROS arguments -> ``({KEY: value}, the other
+    arguments)``; the value is read as YAML (as rcl reads it).  ``--ros-args`` is dropped.
     """
-    args = ['--ros-args', '--params-file', str(config)]
+    from insar_metrology.core.configtools import parse_yaml
+
+    params, rest = {}, []
+    it = iter(args or ())
+    for arg in it:
+        if arg in ('-p', '--param'):
+            item = next(it, '')
+            key, sep, text = item.partition(':=')
+            if not sep or not key:
+                raise ValueError(f'{arg} {item!r}: expected KEY:=VALUE')
+            params[key] = parse_yaml(text)
+        elif arg != '--ros-args':
+            rest.append(arg)
+    return params, rest
+
+
+def run_config(config: str, *, seed: int | None = None, duration: float | None = None,
+               realtime: bool = False, max_inflight_steps: int | None = None,
+               params: Mapping[str, Any] | None = None) -> ScenarioConfig:
+    """
+    The scenario of a run: ``config`` loaded once and validated, then ``seed``, ``duration``,
+    the clock, ``params`` (dotted keys, typed values) and the flow-control window applied together
+    and validated by the same rules as the file (errors name the file, or the overrides and the key).
+
+    :param max_inflight_steps: accelerated flow control (``graph.max_inflight_steps``, unless
+        ``params`` sets it); None: the largest window the estimator allows
+        (:func:`~insar_metrology.core.config.allowed_inflight_steps`, 2 steps for paper_a and
+        srtm), 0: off.  Real time: the file's value.
+    """
+    from insar_metrology.core.config import ScenarioConfig, allowed_inflight_steps, load_scenario
+    from insar_metrology.core.configtools import ConfigError, from_mapping, to_mapping
+
+    base = load_scenario(config)
+    typed: dict[str, Any] = {'graph.clock': 'realtime' if realtime else 'accelerated'}
     if seed is not None:
-        args += ['-p', f'simulation.seed:={int(seed)}']
+        typed['simulation.seed'] = int(seed)
     if duration is not None:
-        args += ['-p', f'simulation.duration_s:={float(duration)}']
-    args += ['-p', f"graph.clock:={'realtime' if realtime else 'accelerated'}"]
-    return args + list(extra or [])
+        typed['simulation.duration_s'] = float(duration)
+    typed.update(params or {})
+
+    def with_overrides(extra: Mapping[str, Any]) -> ScenarioConfig:
+        data = to_mapping(base)
+        for key, value in {**typed, **extra}.items():
+            *path, last = key.split('.')
+            d = data
+            for part in path:
+                if not isinstance(d.get(part, {}), dict):
+                    raise ConfigError(f'{config} (overrides): {key}: unknown key')
+                d = d.setdefault(part, {})
+            d[last] = value
+        return from_mapping(ScenarioConfig, data, source=f'{config} (overrides)')
+
+    cfg = with_overrides({})
+    if not realtime and 'graph.max_inflight_steps' not in typed:
+        window = allowed_inflight_steps(cfg) if max_inflight_steps is None else int(max_inflight_steps)
+        cfg = with_overrides({'graph.max_inflight_steps': window})
+    return cfg
+
+
+def scenario_parameters(cfg: ScenarioConfig) -> list[Parameter]:
+    """
+    Every scenario key of ``cfg`` as a typed rclpy ``Parameter`` (the types the nodes declare,
+    :mod:`insar_metrology.nodes.params`: tuples as double arrays), for ``parameter_overrides``.
+    """
+    from rclpy.parameter import Parameter
+
+    from insar_metrology.core.config import ScenarioConfig
+    from insar_metrology.core.configtools import field_specs
+
+    kinds = {bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER, float: Parameter.Type.DOUBLE,
+             str: Parameter.Type.STRING}
+    out = []
+    for name, tp, _, _ in field_specs(ScenarioConfig):
+        value = cfg
+        for part in name.split('.'):
+            value = getattr(value, part)
+        if tp in kinds:
+            out.append(Parameter(name, kinds[tp], value))
+        else:                                   # tuple[float, ...]
+            out.append(Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in value]))
+    return out
 
 
 def default_executor(realtime: bool) -> str:
@@ -45,7 +134,7 @@ def default_executor(realtime: bool) -> str:
     return 'single' if realtime else 'events'
 
 
-def make_executor(kind: str, context):
+def make_executor(kind: str, context: Context) -> Executor:
     """``'events'``: rclpy's EventsExecutor; ``'single'``: the SingleThreadedExecutor."""
     if kind == 'events':
         from rclpy.experimental import EventsExecutor
@@ -54,161 +143,238 @@ def make_executor(kind: str, context):
     return SingleThreadedExecutor(context=context)
 
 
-def run_graph(config: str, *, seed: int | None = None, duration: float | None = None,
-              realtime: bool = False, bag: str | None = None, progress=None,
-              stop: threading.Event | None = None, extra_args: list[str] | None = None,
-              max_inflight_steps: int | None = None, timeout_s: float | None = None,
-              executor_kind: str | None = None) -> GraphRun:
+class Graph:
     """
-    Run the graph until the estimator has fused the last step (or ``stop`` is set).
+    The nodes of one run, in their own context and executor (a context manager: ``with
+    Graph(cfg) as g: run = g.run()``; leaving it destroys the nodes and shuts the context down).
 
-    :param max_inflight_steps: accelerated flow control (``graph.max_inflight_steps``); None:
-        the largest window the estimator allows (:func:`~insar_metrology.core.config.allowed_inflight_steps`,
-        2 steps for paper_a and srtm), 0: off.
-    :param executor_kind: ``'events'`` (rclpy's EventsExecutor, C++, about twice as fast) or
-        ``'single'`` (the SingleThreadedExecutor); None: :func:`default_executor`.
+    :param cfg: the scenario (:func:`run_config`).
+    :param ros_args: further ROS arguments for the context (no ``-p``: see :func:`split_param_args`).
     """
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.clock import Clock, ClockType
-    from rclpy.node import Node
-    from rclpy.parameter import Parameter
-    from rclpy.task import Future
 
-    from insar_metrology.core.config import allowed_inflight_steps, load_scenario
-    from insar_metrology.nodes.camera import CameraNode
-    from insar_metrology.nodes.common import LED_TOPICS, TOPICS, check_security, reliable_qos
-    from insar_metrology.nodes.estimator import EstimatorNode
-    from insar_metrology.nodes.laser_rangefinder import LaserRangefinderNode
-    from insar_metrology.nodes.mast_dynamics import MastDynamicsNode
+    def __init__(self, cfg: ScenarioConfig, *, bag: str | None = None, executor_kind: str | None = None,
+                 ros_args: list[str] | None = None) -> None:
+        import rclpy
 
-    check_security()
-    cfg = load_scenario(config)                      # validate the file with file/key messages
-    extra = list(extra_args or [])
-    if max_inflight_steps is None:
-        max_inflight_steps = allowed_inflight_steps(cfg)
-    if not realtime and max_inflight_steps:
-        extra += ['-p', f'graph.max_inflight_steps:={int(max_inflight_steps)}']
-    args = graph_args(config, seed, duration, realtime, extra)
-    context = rclpy.Context()
-    rclpy.init(args=args, context=context, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-    nodes = []
-    run = GraphRun(cfg=None)
-    executor = make_executor(executor_kind or default_executor(realtime), context)
-    try:
-        mast = MastDynamicsNode(context=context)
-        run.cfg = mast.cfg
-        sim_time = [] if realtime else [Parameter('use_sim_time', Parameter.Type.BOOL, True)]
-        nodes = [mast, CameraNode(context=context), LaserRangefinderNode(context=context),
-                 EstimatorNode(context=context, parameter_overrides=sim_time)]
-        estimator = nodes[3]
-        run.cfg = estimator.cfg      # /** plus the estimator: block (filter.kind)
-        monitor = Node('run_monitor', context=context, parameter_overrides=[])
-        qos = reliable_qos(run.cfg.graph.qos_depth)
+        from insar_metrology.nodes.common import check_security
 
-        def on_diag(msg):
-            for st in msg.status:
-                run.diagnostics = {kv.key: kv.value for kv in st.values}
+        check_security()
+        self.cfg = cfg
+        self.realtime = cfg.graph.clock == 'realtime'
+        self.bag = None if bag is None else str(bag)
+        self.context = rclpy.Context()
+        rclpy.init(args=['--ros-args', *(ros_args or [])], context=self.context,
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.nodes: list = []
+        self.recorder = None
+        self.executor = make_executor(executor_kind or default_executor(self.realtime), self.context)
+        try:
+            self._create_nodes()
+        except BaseException:
+            self.close()
+            raise
 
-        monitor.create_subscription(DiagnosticArray, TOPICS['diagnostics'], on_diag, qos)
-        nodes.append(monitor)
-        recorder = None
-        if bag:
+    def _create_nodes(self) -> None:
+        from rclpy.parameter import Parameter
+
+        from insar_metrology.graph.monitor import RunMonitor
+        from insar_metrology.nodes.camera import CameraNode
+        from insar_metrology.nodes.estimator import EstimatorNode
+        from insar_metrology.nodes.laser_rangefinder import LaserRangefinderNode
+        from insar_metrology.nodes.mast_dynamics import MastDynamicsNode
+
+        ctx, params = self.context, scenario_parameters(self.cfg)
+        sim_time = [] if self.realtime else [Parameter('use_sim_time', Parameter.Type.BOOL, True)]
+        self.mast = MastDynamicsNode(context=ctx, parameter_overrides=params)
+        self.nodes.append(self.mast)
+        self.camera = CameraNode(context=ctx, parameter_overrides=params)
+        self.nodes.append(self.camera)
+        self.laser = LaserRangefinderNode(context=ctx, parameter_overrides=params)
+        self.nodes.append(self.laser)
+        self.estimator = EstimatorNode(context=ctx, parameter_overrides=params + sim_time)
+        self.nodes.append(self.estimator)
+        self.monitor = RunMonitor(self.cfg.graph.qos_depth, receipt_times=self.realtime, context=ctx)
+        self.nodes.append(self.monitor)
+        if self.bag:
             from insar_metrology.bag import RecorderConfig
             from insar_metrology.nodes.recorder import RecorderNode
             from insar_metrology.nodes.topics import contract_topics
-            recorder = RecorderNode(RecorderConfig(output=str(bag), topics=tuple(contract_topics())),
-                                    context=context, node_name='recorder',
-                                    custom_data=scenario_custom_data(estimator.cfg))
-            nodes.append(recorder)
-            run.bag = str(bag)
-        for n in nodes:
-            executor.add_node(n)
+            self.recorder = RecorderNode(RecorderConfig(output=self.bag, topics=tuple(contract_topics())),
+                                         context=ctx, node_name='recorder',
+                                         custom_data=scenario_custom_data(self.cfg))
+            self.nodes.append(self.recorder)
+        for n in self.nodes:
+            self.executor.add_node(n)
+
+    @property
+    def graph_nodes(self) -> list:
+        """The four nodes of the graph (mast_dynamics, camera, laser_rangefinder, estimator)."""
+        return [self.mast, self.camera, self.laser, self.estimator]
+
+    def __enter__(self) -> 'Graph':
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Destroy the nodes, shut the executor and the context down (idempotent)."""
+        import rclpy
+
+        for n in self.nodes:
+            try:
+                n.destroy_node()
+            except Exception:  # noqa: BLE001
+                pass
+        self.nodes = []
+        self.executor.shutdown(timeout_sec=1.0)
+        rclpy.try_shutdown(context=self.context)
+
+    def run(self, *, progress: Callable[[int, int, float, float], None] | None = None,
+            stop: threading.Event | None = None, timeout_s: float | None = None) -> GraphRun:
+        """
+        Spin until the estimator has fused the last step (or ``stop`` is set), let the last
+        messages reach the monitor, and report from them (:meth:`report`).
+
+        :param progress: ``progress(step, steps, sim_s, wall_s)``, every 0.5 s of wall time and at the end.
+        :raises TimeoutError: not finished within ``timeout_s`` of wall time.
+        """
         # what exists now lives as long as the run: keep it out of the garbage collector's scans
         gc.collect()
         gc.freeze()
-        # The executor spins (in C++ for the EventsExecutor) until ``finished`` completes; a
-        # steady 5 ms timer of the monitor ends the run (done, stop requested, time-out) and
-        # reports progress, instead of a Python loop around every single event.
-        finished = Future()
-        last_ns = None
         t_wall = time.perf_counter()
+        outcome = self._spin(t_wall, progress, stop, timeout_s)
+        if outcome == 'timeout':
+            m = self.mast
+            raise TimeoutError(f'graph run did not finish within {timeout_s} s '
+                               f'(step {m.k}/{m.steps}, fused {self.estimator.last_fused_ns})')
+        self.estimator.flush_diagnostics()            # the last sets' fused_sets
+        self._drain()
+        wall_s = time.perf_counter() - t_wall
+        if progress is not None:
+            progress(self.mast.k, self.mast.steps, self.mast.k * self.mast.dt_ns * 1e-9, wall_s)
+        run = self.report(interrupted=outcome == 'stopped', wall_s=wall_s)
+        if self.recorder is not None:
+            self.recorder.drain(self.executor)
+            run.recording = self.recorder.close()
+            run.drops['recorder'] = getattr(run.recording, 'dropped', 0)
+        return run
+
+    def _spin(self, t_wall: float, progress: Callable[[int, int, float, float], None] | None,
+              stop: threading.Event | None, timeout_s: float | None) -> str:
+        """
+        Spin (in C++ for the EventsExecutor) until ``finished`` completes: a steady 5 ms timer of
+        the monitor ends the run ('done', 'stopped', 'timeout') and reports progress, instead of
+        a Python loop around every single event.
+        """
+        from rclpy.clock import Clock, ClockType
+        from rclpy.task import Future
+
+        finished = Future()
+        mast, estimator = self.mast, self.estimator
         next_progress = t_wall
         deadline = None if timeout_s is None else t_wall + timeout_s
 
         def check_done() -> None:
-            nonlocal last_ns, next_progress
+            nonlocal next_progress
             if finished.done():
                 return
-            if mast.done and last_ns is None and mast.history:
-                last_ns = mast.history[-1][0]             # the stamp of the last pose
             now = time.perf_counter()
             if progress is not None and now >= next_progress:
-                progress(mast.k, mast.steps, now - t_wall)
+                progress(mast.k, mast.steps, mast.k * mast.dt_ns * 1e-9, now - t_wall)
                 next_progress = now + 0.5
-            if last_ns is not None and estimator.last_fused_ns >= last_ns:
+            if mast.done and mast.last_stamp_ns >= 0 and estimator.last_fused_ns >= mast.last_stamp_ns:
                 finished.set_result('done')
             elif stop is not None and stop.is_set():
                 finished.set_result('stopped')
             elif deadline is not None and now > deadline:
                 finished.set_result('timeout')
 
-        monitor.create_timer(0.005, check_done, clock=Clock(clock_type=ClockType.STEADY_TIME))
-        while context.ok() and not finished.done():
-            executor.spin_until_future_complete(finished, timeout_sec=0.1)
-        if finished.done() and finished.result() == 'stopped':
-            run.interrupted = True
-        if finished.done() and finished.result() == 'timeout':
-            raise TimeoutError(f'graph run did not finish within {timeout_s} s '
-                               f'(step {mast.k}/{mast.steps}, fused {estimator.last_fused_ns})')
-        # let the last estimate and diagnostics reach the monitor
-        t_end = time.perf_counter() + 0.3
-        while time.perf_counter() < t_end and context.ok() and mast.received_estimates < estimator.published:
-            executor.spin_once(timeout_sec=0.02)
-        run.wall_s = time.perf_counter() - t_wall
-        run.sim_s = mast.k * mast.dt_ns * 1e-9
-        if progress is not None:
-            progress(mast.k, mast.steps, run.wall_s)
-        cam, las = nodes[1], nodes[2]
-        run.truth = {t: (m, M) for t, m, M in mast.history}
-        run.estimates = {t: (m, M, C) for t, m, M, C in estimator.output_history}
+        timer = self.monitor.create_timer(0.005, check_done, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        try:
+            while self.context.ok() and not finished.done():
+                self.executor.spin_until_future_complete(finished, timeout_sec=0.1)
+        finally:
+            self.monitor.destroy_timer(timer)
+        return finished.result() if finished.done() else 'stopped'
+
+    def _drain(self) -> None:
+        """Spin until the monitor has every message the nodes' counters say was published."""
+        mon, mast, est = self.monitor, self.mast, self.estimator
+        flow = self.cfg.graph.max_inflight_steps > 0 and not self.realtime
+
+        def complete() -> bool:
+            return (mon.truth_received >= mast.published and mon.estimates_received >= est.published
+                    and mon.diagnostics_received >= est.diagnostics_published
+                    and (not flow or mast.received_estimates >= est.published))
+
+        t_end = time.perf_counter() + _DRAIN_S
+        while not complete() and time.perf_counter() < t_end and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def report(self, *, interrupted: bool, wall_s: float) -> GraphRun:
+        """The :class:`GraphRun`: what the monitor received, and the nodes' message counters."""
+        from insar_metrology.nodes.common import LED_TOPICS, TOPICS
+
+        rec = self.monitor.recorded()
+        mast, cam, las, est = self.graph_nodes
         truth, leds = TOPICS['truth_pose'], os.path.commonprefix(LED_TOPICS) + '*'
         laser, baseline = TOPICS['laser'], TOPICS['baseline']
-        run.counts = {truth: mast.published, leds: cam.published, laser: las.published,
-                      baseline: estimator.published}
+        stamps = sorted(rec.estimates)
+        run = GraphRun(cfg=self.cfg, truth=rec.truth, estimates=rec.estimates, nis=rec.nis,
+                       wall_s=wall_s, sim_s=mast.k * mast.dt_ns * 1e-9, interrupted=interrupted,
+                       diagnostics=rec.diagnostics, computed_ahead=mast.computed_ahead, bag=self.bag,
+                       latencies_ns=[rec.latency_ns[t] for t in stamps if t in rec.latency_ns],
+                       processing_ns=[rec.processing_ns[t] for t in stamps if t in rec.processing_ns],
+                       receipt_ns=[rec.receipt_ns[t] for t in stamps if t in rec.receipt_ns])
+        # seen by the monitor (truth, baseline); the sensors' topics: their publishers' counters
+        run.counts = {truth: rec.counts[truth], leds: cam.published, laser: las.published,
+                      baseline: rec.counts[baseline]}
         # drops: published minus received, per topic and subscriber (0 when interrupted early)
-        run.drops = {} if run.interrupted else {
+        run.drops = {} if interrupted else {
             f'{truth}->camera': mast.published - cam.received - cam.rejected,
             f'{truth}->laser_rangefinder': mast.published - las.received - las.rejected,
-            f'{leds}->estimator': cam.published - estimator.received['camera'],
-            f'{laser}->estimator': las.published - estimator.received['laser'],
-            f'{baseline}->mast_dynamics': (estimator.published - mast.received_estimates
-                                           if run.cfg.graph.max_inflight_steps else 0),
+            f'{leds}->estimator': cam.published - est.received['camera'],
+            f'{laser}->estimator': las.published - est.received['laser'],
+            f'{baseline}->mast_dynamics': (est.published - mast.received_estimates
+                                           if self.cfg.graph.max_inflight_steps and not self.realtime else 0),
+            f'{truth}->run_monitor': mast.published - rec.counts[truth],
+            f'{baseline}->run_monitor': est.published - rec.counts[baseline],
         }
-        run.drops['estimator_invalid'] = estimator.invalid['camera'] + estimator.invalid['laser']
-        run.latencies_ns = list(estimator.latencies_ns)
-        run.processing_ns = list(estimator.processing_ns)
-        run.computed_ahead = mast.computed_ahead
-        run.nis = {t: (v, d) for t, v, d in estimator.nis_history}
-        if recorder is not None:
-            recorder.drain(executor)
-            run.recording = recorder.close()
-            run.drops['recorder'] = getattr(run.recording, 'dropped', 0)
-    finally:
-        for n in nodes:
-            try:
-                n.destroy_node()
-            except Exception:  # noqa: BLE001
-                pass
-        executor.shutdown(timeout_sec=1.0)
-        rclpy.try_shutdown(context=context)
-    return run
+        run.drops['estimator_invalid'] = est.invalid['camera'] + est.invalid['laser']
+        return run
 
 
-def scenario_custom_data(cfg) -> dict[str, str]:
+def run_graph(config: str, *, seed: int | None = None, duration: float | None = None,
+              realtime: bool = False, bag: str | None = None,
+              progress: Callable[[int, int, float, float], None] | None = None,
+              stop: threading.Event | None = None, extra_args: list[str] | None = None,
+              params: Mapping[str, Any] | None = None, max_inflight_steps: int | None = None,
+              timeout_s: float | None = None, executor_kind: str | None = None) -> GraphRun:
+    """
+    Run the graph of scenario file ``config`` until the estimator has fused the last step (or
+    ``stop`` is set): :func:`run_config`, then :class:`Graph` and :meth:`Graph.run`.
+
+    :param params: typed overrides by dotted key (``{'simulation.settle_s': 1.0}``).
+    :param extra_args: ROS arguments; their ``-p KEY:=VALUE`` are typed overrides like ``params``
+        (applied before them), the others go to the context.
+    :param executor_kind: ``'events'`` (rclpy's EventsExecutor, C++, about twice as fast) or
+        ``'single'`` (the SingleThreadedExecutor); None: :func:`default_executor`.
+    """
+    from insar_metrology.nodes.common import check_security
+
+    check_security()                          # before anything else: refuse to start unsecured
+    from_args, ros_args = split_param_args(extra_args)
+    cfg = run_config(config, seed=seed, duration=duration, realtime=realtime,
+                     max_inflight_steps=max_inflight_steps, params={**from_args, **(params or {})})
+    with Graph(cfg, bag=bag, executor_kind=executor_kind, ros_args=ros_args) as graph:
+        return graph.run(progress=progress, stop=stop, timeout_s=timeout_s)
+
+
+def scenario_custom_data(cfg: ScenarioConfig) -> dict[str, str]:
     """
     The bag ``custom_data`` that makes a recording reproducible: ``insar_metrology.config`` (the
-    estimator's validated scenario, YAML of ``to_mapping(cfg)``), ``insar_metrology.seed`` and
+    run's validated scenario, YAML of ``to_mapping(cfg)``), ``insar_metrology.seed`` and
     ``insar_metrology.scenario``.  ``analyze`` and ``replay`` read them back.
     """
     import yaml

@@ -4,7 +4,10 @@
 Subscribes ``camera/led1..3`` and ``laser/reflector`` (never the truth).  Publishes, after every
 fused measurement set (one stamp), ``baseline`` (``PoseWithCovarianceStamped``, frame ``ics``,
 stamp = the measurements' acquisition time), and ``diagnostics`` (``DiagnosticArray``) every
-second of its clock and at every change of state.
+second of its clock and at every change of state; each diagnostics message also carries, in
+``fused_sets``, every set fused since the previous one (stamp, NIS and dof; in real time also the
+stamp -> publication latency and this node's own share of it), so that a subscriber gets the NIS
+of every update from the topic (:func:`format_fused_sets`, :func:`parse_fused_sets`).
 
 Measurement sets.  The camera's three markers and the laser of one stamp arrive on four topics
 in any order.  A stamp is fused, camera first and laser second (the order of the core
@@ -31,8 +34,9 @@ estimate.
 
 Load.  Parts faster than the configured rate (``graph.min_sample_spacing``) are dropped and
 counted (``overruns_*``); at most ``graph.max_pending_stamps`` stamps wait for their set; DDS
-queues are keep-last ``graph.qos_depth``; the in-process histories keep ``graph.history_length``
-entries.  Every callback runs under :meth:`EstimatorNode._guard`: an exception is counted
+queues are keep-last ``graph.qos_depth``; the node keeps no history: counters, and the fused sets
+since the last diagnostics message (at most ``FUSED_SETS_MAX``; a full batch is published at
+once).  Every callback runs under :meth:`EstimatorNode._guard`: an exception is counted
 (``callback_errors``) and logged, never raised out of ``spin()``.
 """
 
@@ -56,27 +60,50 @@ from insar_metrology.nodes.convert import (FRAME_ATT, FRAME_EDM, MeasurementErro
                       cdr_to_point, image_point, time_msg)
 from insar_metrology.nodes.params import add_runtime_validation, declare_scenario
 
-__all__ = ['EstimatorNode', 'main']
+__all__ = ['EstimatorNode', 'FUSED_SETS_MAX', 'format_fused_sets', 'parse_fused_sets', 'main']
 
 _HOUSEKEEPING_S = 0.02            # [s] release of waiting sets, state update
 _LED_KEYS = tuple(f'led{j + 1}' for j in range(len(LED_TOPICS)))   # QoS event keys
 _LEVEL = {STATE_INIT: DiagnosticStatus.OK, STATE_OK: DiagnosticStatus.OK,
           STATE_DEGRADED: DiagnosticStatus.WARN, STATE_COASTING: DiagnosticStatus.WARN,
           STATE_SAFE: DiagnosticStatus.ERROR}
+FUSED_SETS_MAX = 256              # fused sets per diagnostics message (a full batch is sent at once)
+
+
+def format_fused_sets(entries: list[tuple]) -> str:
+    """
+    The diagnostics value ``fused_sets``: one ``stamp_ns:nis:dof`` per fused set (real time:
+    ``stamp_ns:nis:dof:latency_ns:processing_ns``), comma-separated; ``nis`` is the set's camera +
+    laser NIS and ``dof`` their dof, ``latency_ns`` stamp -> publication and ``processing_ns`` the
+    callback that took the set's last part -> publication [ns, wall clock].  Floats as ``repr``:
+    :func:`parse_fused_sets` gives back the same values.
+    """
+    return ','.join(':'.join(repr(v) if isinstance(v, float) else str(v) for v in e) for e in entries)
+
+
+def parse_fused_sets(text: str) -> list[tuple]:
+    """
+    The entries of a ``fused_sets`` value (:func:`format_fused_sets`): ``(stamp_ns, nis, dof)`` or
+    ``(stamp_ns, nis, dof, latency_ns, processing_ns)``; raises ``ValueError`` naming the entry.
+    """
+    out = []
+    for item in filter(None, text.split(',')):
+        f = item.split(':')
+        if len(f) not in (3, 5):
+            raise ValueError(f'fused_sets entry {item!r}: expected stamp_ns:nis:dof[:latency_ns:processing_ns]')
+        out.append((int(f[0]), float(f[1]), int(f[2]), *(int(v) for v in f[3:])))
+    return out
 
 
 class EstimatorNode(Node):
     """
     The onboard estimator; see the module docstring.
 
-    :param keep_history: keep the in-process histories (``output_history``, ``nis_history``,
-        ``coast_history``, ``latencies_ns``, ``processing_ns``; ``graph.history_length`` entries
-        each) that in-process runners read; ``main()`` (a node on its own) keeps none.
+    It keeps no history (in process or not): what a runner reads, it reads from the topics.
     """
 
-    def __init__(self, keep_history: bool = True, **kwargs) -> None:
+    def __init__(self, **kwargs) -> None:
         super().__init__('estimator', **kwargs)
-        self._keep_history = keep_history
         self.cfg = declare_scenario(self)
         self._build()
         add_runtime_validation(self, lambda: self.cfg, self._apply_runtime)
@@ -122,18 +149,9 @@ class EstimatorNode(Node):
         self.messages_lost = collections.Counter()
         self.incompatible_qos = 0
         self.callback_errors = 0
-        n = cfg.graph.history_length if self._keep_history else 0
-        # real time, per published estimate [ns, wall clock]: stamp -> publication (latencies_ns),
-        # and the callback that completed the set (its start, when the last part was taken) ->
-        # publication (processing_ns: this node's own share of the latency)
-        self.latencies_ns = collections.deque(maxlen=min(n, 100_000))
-        self.processing_ns = collections.deque(maxlen=min(n, 100_000))
-        # per fused stamp: (stamp_ns, NIS camera + laser, their dof), for in-process monitors
-        self.nis_history = collections.deque(maxlen=n)
-        # (stamp_ns, m, M, covariance as published) of every fused estimate, for in-process runners
-        self.output_history = collections.deque(maxlen=n)
-        # the same for the coasted predictions (stamped at the time they were made)
-        self.coast_history = collections.deque(maxlen=n)
+        # the sets fused since the last diagnostics message (format_fused_sets), at most FUSED_SETS_MAX
+        self.fused_sets: list[tuple] = []
+        self.diagnostics_published = 0
         self.last_event = None
         self._realtime = cfg.graph.clock == 'realtime'
 
@@ -270,7 +288,6 @@ class EstimatorNode(Node):
         self.pub.publish(baseline_cdr(event.output, now, cov))
         self.published += 1
         self.coasted += 1
-        self.coast_history.append((now, event.output.m, event.output.M, cov))
         self._update_state(now)
 
     # ------------------------------------------------------------------ fusion
@@ -278,11 +295,14 @@ class EstimatorNode(Node):
         """Fuse the complete sets; ``now``: the node's clock [ns] when the callback began."""
         for event in self.engine.release(now):
             self.last_event = event
-            self.nis_history.append((event.t_ns,) + event.nis_total)
+            entry = (event.t_ns,) + event.nis_total
             if event.safe_reason:
                 self._enter_safe(event)
             elif event.output is not None:
-                self._publish(event.t_ns, event.output, now)
+                entry += self._publish(event.t_ns, event.output, now)
+            self.fused_sets.append(entry)
+            if len(self.fused_sets) >= FUSED_SETS_MAX:
+                self._publish_diagnostics(self.last_fused_ns)
 
     def _enter_safe(self, event) -> None:
         self.health.integrity_failed()
@@ -290,21 +310,21 @@ class EstimatorNode(Node):
                                 'published; re-initialising from the next valid measurements')
         self._publish_diagnostics(event.t_ns)
 
-    def _publish(self, t_ns: int, out, now: int) -> None:
+    def _publish(self, t_ns: int, out, now: int) -> tuple[int, ...]:
+        """Publish an estimate; real time: ``(stamp -> publication, now -> publication)`` [ns], else ()."""
         cov = baseline_covariance(out)
         self.pub.publish(baseline_cdr(out, t_ns, cov))
+        timing = ()
         if self._realtime:
             published_ns = time.time_ns()
-            self.latencies_ns.append(published_ns - t_ns)
-            self.processing_ns.append(published_ns - now)
+            timing = (published_ns - t_ns, published_ns - now)
         self.published += 1
-        if self._keep_history:
-            self.output_history.append((t_ns, out.m, out.M, cov))
         before = self.state
         self.health.published()
         self._update_state(now)
         if self.state != before:
             self._publish_diagnostics(t_ns)
+        return timing
 
     # ------------------------------------------------------------------ health
     def sensor_ages_s(self, now: int | None = None) -> dict:
@@ -354,18 +374,24 @@ class EstimatorNode(Node):
             'pending_overflows': self.engine.assembler.overflows,
         }
 
+    def flush_diagnostics(self) -> None:
+        """Publish the diagnostics now (a runner ending a run: the last sets' ``fused_sets``)."""
+        self._publish_diagnostics(self.last_fused_ns)
+
     def _publish_diagnostics(self, t_ns: int) -> None:
         status = DiagnosticStatus(level=_LEVEL[self.state], name=f'{self.get_name()}: baseline estimator',
                                   message=self.state, hardware_id='insar_metrology')
         status.values = [KeyValue(key=k, value=str(v)) for k, v in self.diagnostics_values().items()]
+        status.values.append(KeyValue(key='fused_sets', value=format_fused_sets(self.fused_sets)))
+        self.fused_sets.clear()
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = time_msg(max(t_ns, 0))
         self.diag_pub.publish(msg)
+        self.diagnostics_published += 1
 
 
 def main(argv: list[str] | None = None) -> int:
-    # on its own, nobody in the process reads the histories: keep none (memory stays flat)
-    return run_node(lambda: EstimatorNode(keep_history=False), 'estimator', argv)
+    return run_node(EstimatorNode, 'estimator', argv)
 
 
 if __name__ == '__main__':

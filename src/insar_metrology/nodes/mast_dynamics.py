@@ -15,7 +15,6 @@ publishing after ``simulation.duration_s``.  Randomness: the ``truth`` stream of
 
 from __future__ import annotations
 
-import collections
 import struct
 import time
 
@@ -58,8 +57,7 @@ class MastDynamicsNode(Node):
         self.computed_ahead = 0          # real time: samples published as _prepare computed them
         self.received_estimates = 0
         self.done = False
-        # (stamp_ns, m, M) of every published pose, for in-process runners (bounded)
-        self.history = collections.deque(maxlen=cfg.graph.history_length)
+        self.last_stamp_ns = -1          # stamp of the last published pose (no history is kept)
         qos = reliable_qos(cfg.graph.qos_depth)
         self.pub = self.create_publisher(PoseStamped, TOPICS['truth_pose'], qos)
         self.estimate_stamp_ns = -1
@@ -200,7 +198,7 @@ class MastDynamicsNode(Node):
             self.clock_pub.publish(ClockMsg(clock=time_msg(t_ns)))
         self.pub.publish(data)
         self.published += 1
-        self.history.append((t_ns, m, M))
+        self.last_stamp_ns = t_ns
 
 
 def main(argv: list[str] | None = None) -> int:
