@@ -47,19 +47,42 @@ def test_a_stale_sensor_by_stamp_age_degrades_and_recovers():
     assert h.update(t2, True, t2, ALL) and h.state == STATE_OK
 
 
-def test_a_missed_deadline_degrades_until_a_message_arrives():
+def test_a_silent_topic_degrades_by_its_arrival_age_until_a_message_arrives():
+    """The deadline contract, read from the clock: no middleware event is involved."""
+    h = HealthMonitor(sensor_timeout_s=0.25, coast_after_s=0.5, silence_s={'camera': 0.125, 'laser': 0.125})
+    for topic in ('led1', 'led2', 'led3', 'laser'):
+        h.arrived(topic, 1 * S)
+    h.accepted('camera', 1 * S)
+    h.accepted('laser', 1 * S)
+    h.published()
+    t = 1 * S + int(0.1 * S)
+    for topic in ('led3', 'laser'):                           # led1, led2 go quiet
+        h.arrived(topic, t)
+    t2 = 1 * S + int(0.2 * S)                                 # 0.2 s: past 0.125 s, before 0.25 s
+    assert h.silent_topics(t2) == {'led1', 'led2'}
+    assert h.stale_sensors(t2, ALL) == {}                     # one expected marker still heard
+    assert h.stale_sensors(t2, (0, 1)) == {'camera': 'silent'}   # only the expected markers count
+    t3 = 1 * S + int(0.24 * S)                                # led3 and the laser quiet too
+    assert h.stale_sensors(t3, ALL) == {'camera': 'silent', 'laser': 'silent'}
+    assert h.update(t3, True, 1 * S, ALL) and h.state == STATE_DEGRADED
+    assert h.stale_events == {'camera': 1, 'laser': 1}
+    assert not h.update(t3, True, 1 * S, ALL) and h.stale_events == {'camera': 1, 'laser': 1}  # still the same
+    for topic in ('led1', 'led2', 'led3', 'laser'):
+        h.arrived(topic, t3)
+    assert h.update(t3, True, 1 * S, ALL) and h.state == STATE_OK
+    h.update(t3 + int(0.13 * S), True, 1 * S, ALL)                      # silent again: a second event
+    assert h.state == STATE_DEGRADED and h.stale_events == {'camera': 2, 'laser': 2}
+    assert h.stale_sensors(1 * S + int(0.3 * S), ALL) == {'camera': 'timeout', 'laser': 'timeout'}
+
+
+def test_no_silence_limit_without_a_deadline():
+    """Sim time (no deadline): only the stamp age counts, however long the arrival gap."""
     h = _ok()
-    for topic in ('led1', 'led2'):
-        h.deadline_missed(topic)
-    assert h.stale_sensors(1 * S, ALL) == {}                  # one expected marker still heard
-    h.deadline_missed('led3')
-    assert h.stale_sensors(1 * S, ALL) == {'camera': 'deadline'}
-    assert h.stale_sensors(1 * S, (0, 1)) == {'camera': 'deadline'}   # only the expected markers count
-    assert h.update(1 * S, True, 1 * S, ALL) and h.state == STATE_DEGRADED
-    h.arrived('led3', 1 * S)
-    assert h.update(1 * S, True, 1 * S, ALL) and h.state == STATE_OK
-    h.deadline_missed('laser')
-    assert h.stale_sensors(1 * S, ALL) == {'laser': 'deadline'}
+    t = 1 * S + int(0.2 * S)
+    h.accepted('camera', t)
+    h.accepted('laser', t)
+    assert h.silent_topics(t + 10 * S) == set()
+    assert h.stale_sensors(t, ALL) == {}
 
 
 def test_silence_coasts_and_a_message_ends_it():
@@ -84,3 +107,8 @@ def test_safe_holds_until_the_next_published_estimate():
 def test_bad_parameters_are_refused():
     with pytest.raises(ValueError, match='sensor_timeout_s and coast_after_s must be > 0'):
         HealthMonitor(0.0, 0.5)
+    with pytest.raises(ValueError, match=r"^silence_s: sensor -> limit >= 0 \[s\] for \('camera', 'laser'\), "
+                                         r"got \{'camera': -1.0\}$"):
+        HealthMonitor(0.25, 0.5, silence_s={'camera': -1.0})
+    with pytest.raises(ValueError, match=r'^silence_s: '):
+        HealthMonitor(0.25, 0.5, silence_s={'radar': 1.0})

@@ -107,18 +107,18 @@ class Rig:
     """
     :param params: ROS parameter overrides for every node (``{'graph.deadline_periods': 2.5}``).
     :param sim_time: run the estimator on ``/clock`` driven by the rig (else on the wall clock).
+    :param executor: ``'single'`` or ``'events'`` (:func:`insar_metrology.graph.launch.make_executor`).
     """
 
-    def __init__(self, params: dict | None = None, sim_time: bool = True) -> None:
+    def __init__(self, params: dict | None = None, sim_time: bool = True, executor: str = 'single') -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rclpy.parameter import Parameter
         from rosgraph_msgs.msg import Clock
 
-        from insar_metrology.nodes.common import LED_TOPICS, TOPICS, reliable_qos, sensor_qos
+        from insar_metrology.nodes.common import TOPICS, reliable_qos, sensor_qos
         from insar_metrology.nodes.convert import msg_to_baseline
 
         self._PointStamped, self._Clock = PointStamped, Clock
@@ -131,7 +131,8 @@ class Rig:
                    signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
         self.sim_time = sim_time
         self._sim = [Parameter('use_sim_time', Parameter.Type.BOOL, True)] if sim_time else []
-        self.executor = SingleThreadedExecutor(context=self.context)
+        from insar_metrology.graph.launch import make_executor
+        self.executor = make_executor(executor, self.context)
         self.nodes = []
         self.est = None
         self.start_estimator()
@@ -139,8 +140,8 @@ class Rig:
         self.feed = Node('robust_feed', context=self.context, parameter_overrides=[])
         self.nodes.append(self.feed)
         self.executor.add_node(self.feed)
-        self.led_pubs = [self.feed.create_publisher(PointStamped, t, sensor_qos(self.cfg, 'camera'))
-                         for t in LED_TOPICS]
+        self.led_pubs = []
+        self.start_camera()
         self.laser_pub = self.feed.create_publisher(PointStamped, TOPICS['laser'], sensor_qos(self.cfg, 'laser'))
         self.clock_pub = self.feed.create_publisher(Clock, '/clock', 10)
         self.baseline = []            # (stamp_ns, m, M, cov6) of every received estimate
@@ -169,6 +170,21 @@ class Rig:
         self.executor.add_node(self.est)
         self.sent = {'camera': 0, 'laser': 0}
         return self.est
+
+    def start_camera(self) -> None:
+        """Create (or re-create, after :meth:`stop_camera`) the camera's three publishers."""
+        from geometry_msgs.msg import PointStamped
+
+        from insar_metrology.nodes.common import LED_TOPICS, sensor_qos
+
+        self.led_pubs = [self.feed.create_publisher(PointStamped, t, sensor_qos(self.cfg, 'camera'))
+                         for t in LED_TOPICS]
+
+    def stop_camera(self) -> None:
+        """The camera goes away: its publishers are destroyed (DDS unmatches them)."""
+        for pub in self.led_pubs:
+            self.feed.destroy_publisher(pub)
+        self.led_pubs = []
 
     def stop_estimator(self) -> None:
         self.executor.remove_node(self.est)

@@ -6,6 +6,7 @@ injected exceptions, and the real graph with the camera as a separate process fo
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import signal
 import subprocess
@@ -87,10 +88,10 @@ def test_camera_silences_degrade_predict_and_reconverge(rig):
         assert r.spin_until(lambda: r.last_state() == 'OK', 2.0), r.states_seen()
         report.append((gap, round(grown, 1), round(float(inside.min()), 3)))
     v = r.values()
-    # sim time (graph.clock: accelerated): the silences were found by the stamp-age timeout in
-    # sim time; a wall-clock QoS deadline means nothing there, so none is requested even with
-    # graph.deadline_periods set (the wall-clock case: test_deadline_events_drive_the_detection)
-    assert v['deadline_missed_camera'] == 0 and v['deadline_missed_laser'] == 0, v
+    # sim time (graph.clock: accelerated): each silence was found by the stamp-age timeout in sim
+    # time, once; a wall-clock QoS deadline means nothing there, so none is requested even with
+    # graph.deadline_periods set (the wall-clock case: test_a_silent_camera_is_seen_by_its_arrival_age)
+    assert v['stale_events_camera'] == len(report) and v['stale_events_laser'] == 0, v
     from insar_metrology.nodes.common import sensor_deadline_s
     assert sensor_deadline_s(r.cfg, 'camera') == 0.0 and r.cfg.graph.deadline_periods == 2.5
     assert v['callback_errors'] == 0 and v['safe_entries'] == 0 and r.all_finite()
@@ -135,37 +136,81 @@ def test_camera_silence_is_consistent_over_runs():
           f'[{lo:.2f}, {hi:.2f}]')
 
 
-def test_deadline_events_drive_the_detection(rig):
-    """
-    Case 10, wall clock: with ``graph.deadline_periods = 2.5`` (0.125 s at 20 Hz) the estimator
-    reports the camera DEGRADED by its QoS deadline, before the 0.25 s stamp-age timeout could.
-    """
-    r = rig(params={'graph.deadline_periods': 2.5, 'graph.clock': 'realtime'}, sim_time=False)
-    traj = trajectory(r.cfg, 200, seed=1011)
+def _feed_realtime(r, traj, steps, next_t: float, camera: bool = True, watch=None) -> float:
+    """Send ``steps`` at the camera rate, stamped with the estimator's wall clock; ``watch()`` each spin."""
     period = 1.0 / r.cfg.camera.rate_hz
-    next_t = time.monotonic()
-    for k in range(1, 31):                               # 1.5 s of 20 Hz data, stamped now
+    for k in steps:
         t = r.est.get_clock().now().nanoseconds
-        r.send_camera(t, traj.zc[k])
+        if camera:
+            r.send_camera(t, traj.zc[k])
         r.send_laser(t, traj.zl[k])
-        next_t += period
-        r.spin_for(max(0.0, next_t - time.monotonic()))
-    assert r.est.state == 'OK', r.values()
-    t_silent = time.monotonic()
-    detected = None
-    for k in range(31, 60):                              # camera silent, laser on
-        r.send_laser(r.est.get_clock().now().nanoseconds, traj.zl[k])
         next_t += period
         while time.monotonic() < next_t:
             r.executor.spin_once(timeout_sec=0.002)
-            if detected is None and r.est.state == 'DEGRADED':
-                detected = time.monotonic() - t_silent
+            if watch is not None:
+                watch()
+    return next_t
+
+
+def test_a_silent_camera_is_seen_by_its_arrival_age(rig):
+    """
+    Case 10, wall clock: with ``graph.deadline_periods = 2.5`` (0.125 s at 20 Hz) the estimator
+    reports the camera DEGRADED ('silent'), before the 0.25 s stamp-age timeout could, from the
+    arrival times on its timer: it takes no middleware deadline event.
+    """
+    r = rig(params={'graph.deadline_periods': 2.5, 'graph.clock': 'realtime'}, sim_time=False)
+    traj = trajectory(r.cfg, 200, seed=1011)
+    next_t = _feed_realtime(r, traj, range(1, 31), time.monotonic())      # 1.5 s of 20 Hz data
+    assert r.est.state == 'OK', r.values()
+    t_silent, detected = time.monotonic(), []
+
+    def watch() -> None:
+        if not detected and r.est.state == 'DEGRADED':
+            detected.append(time.monotonic() - t_silent)
+
+    _feed_realtime(r, traj, range(31, 60), next_t, camera=False, watch=watch)   # camera silent
     v = r.values()
-    assert detected is not None and v['deadline_missed_camera'] >= 1, v
-    assert detected < r.cfg.graph.sensor_timeout_s, detected
+    assert detected and detected[0] < r.cfg.graph.sensor_timeout_s, (detected, v)
     assert v['stale'].startswith('camera:'), v['stale']
-    print(f'\n[case 10] camera silence detected after {detected * 1e3:.0f} ms (deadline 125 ms, '
+    assert v['stale_events_camera'] == 1 and v['stale_events_laser'] == 0, v
+    print(f'\n[case 10] camera silence detected after {detected[0] * 1e3:.0f} ms (deadline 125 ms, '
           f'timeout 250 ms)')
+
+
+@pytest.mark.parametrize('executor', ['events', 'single'])
+def test_a_camera_silenced_and_restarted_20_times_is_seen_every_time(rig, executor):
+    """
+    Case 10, wall clock, both executors: the camera goes away (its publishers destroyed) and comes
+    back 20 times in a row; every silence is reported (DEGRADED, camera silent) and every return
+    ends it (OK), the estimator keeps fusing the laser, and the executor never wedges (a watchdog
+    aborts with every thread's traceback instead of hanging).
+    """
+    faulthandler.dump_traceback_later(300, exit=True)
+    try:
+        r = rig(params={'graph.deadline_periods': 2.5, 'graph.clock': 'realtime'}, sim_time=False,
+                executor=executor)
+        traj = trajectory(r.cfg, 20 * 16 + 20, seed=1012)
+        next_t = _feed_realtime(r, traj, range(1, 11), time.monotonic())
+        assert r.est.state == 'OK', r.values()
+        seen = []
+        for cycle in range(20):
+            k = 11 + 16 * cycle
+            r.stop_camera()
+            next_t = _feed_realtime(r, traj, range(k, k + 8), next_t, camera=False)      # 0.4 s silent
+            seen.append(r.est.state)
+            r.start_camera()
+            assert r.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in r.led_pubs), 10.0)
+            next_t = _feed_realtime(r, traj, range(k + 8, k + 16), time.monotonic())      # 0.4 s back
+            seen.append(r.est.state)
+        v = r.values()
+    finally:
+        faulthandler.cancel_dump_traceback_later()
+    assert seen == ['DEGRADED', 'OK'] * 20, seen
+    assert v['stale_events_camera'] == 20 and v['callback_errors'] == 0 and v['safe_entries'] == 0, v
+    assert v['updates_laser'] >= 20 * 16 - 5, v                  # the laser was fused throughout
+    assert r.spin_until(lambda: len(r.baseline) >= r.est.published, 5.0) and r.all_finite()
+    print(f'\n[case 10] {executor} executor: 20 silences and restarts, all seen; '
+          f'{v["published"]} estimates')
 
 
 # ------------------------------------------------------------------------------ case 11

@@ -143,7 +143,7 @@ def _rate(rate_hz: float, duration: float, workdir: Path) -> dict:
     est = EstimatorNode(context=context)
     mon = RunMonitor(est.cfg.graph.qos_depth, streams=('diagnostics',), context=context)  # fused_sets
     from insar_metrology.graph.launch import default_executor, make_executor
-    ex = make_executor(default_executor(realtime=True), context)     # real time: sensor deadlines
+    ex = make_executor(default_executor(realtime=True), context)
     ex.add_node(est)
     ex.add_node(mon)
     child = subprocess.Popen([sys.executable, '-c', _LOADGEN, str(params), str(rate_hz), str(duration)],

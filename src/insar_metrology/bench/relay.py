@@ -33,7 +33,6 @@ import numpy as np
 import rclpy
 from geometry_msgs.msg import PointStamped, PoseStamped, PoseWithCovarianceStamped
 from rclpy.clock import Clock, ClockType
-from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.task import Future
 
@@ -63,8 +62,6 @@ class ChainRun:
     receipt_ns: list = field(default_factory=list)     # stamp -> receipt at the end of the chain
     incomplete: int = 0                              # steps whose parts did not all arrive
     skipped: int = 0                                 # periods missed by late timer calls
-    deadline_missed: int = 0                         # QoS deadline events at the estimator hop
-    messages_lost: int = 0                           # QoS message-lost events at the estimator hop
     wall_s: float = 0.0
 
     @property
@@ -143,22 +140,12 @@ class _Estimator(Node):
         self.pending: dict[int, int] = collections.defaultdict(int)
         self.received = collections.Counter()
         self.published, self.last_ns = 0, -1
-        self.deadline_missed = self.messages_lost = 0
         self.latencies_ns, self.processing_ns = [], []
         for topic, sensor in [(t, 'camera') for t in LED_TOPICS] + [(TOPICS['laser'], 'laser')]:
             self.create_subscription(PointStamped, topic, lambda data, s=sensor: self._on_part(data, s),
-                                     sensor_qos(cfg, sensor), raw=True, event_callbacks=self._events())
+                                     sensor_qos(cfg, sensor), raw=True)   # no status events taken, as the estimator
         self.pub = self.create_publisher(PoseWithCovarianceStamped, TOPICS['baseline'],
                                          reliable_qos(cfg.graph.qos_depth))
-
-    def _events(self) -> SubscriptionEventCallbacks:
-        def on_deadline(info) -> None:
-            self.deadline_missed += info.total_count_change
-
-        def on_lost(info) -> None:
-            self.messages_lost += info.total_count_change
-
-        return SubscriptionEventCallbacks(deadline=on_deadline, message_lost=on_lost)
 
     def _on_part(self, data: bytes, sensor: str) -> None:
         now = self.get_clock().now().nanoseconds        # the callback's start (the estimator's too)
@@ -209,7 +196,6 @@ def _collect(run: ChainRun, nodes: tuple, received: list) -> None:
                     'estimator_laser': estimator.received['laser']}
     run.latencies_ns, run.processing_ns = list(estimator.latencies_ns), list(estimator.processing_ns)
     run.receipt_ns, run.incomplete, run.skipped = list(received), len(estimator.pending), truth.skipped
-    run.deadline_missed, run.messages_lost = estimator.deadline_missed, estimator.messages_lost
 
 
 def run_chain(config: str, duration: float, *, executor_kind: str | None = None,

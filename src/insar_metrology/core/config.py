@@ -238,9 +238,6 @@ class GraphConfig:
     max_pending_stamps: int = spec(100, unit='1', range=(1, 1000000),
                                    doc='estimator: most stamps waiting for the rest of their set; '
                                        'beyond it the oldest is fused as it is (counted)')
-    history_length: int = spec(1000000, unit='1', range=(1, 100000000),
-                               doc='estimator: entries kept in its in-process histories (outputs, '
-                                   'NIS, latencies) that in-process runners read')
 
 
 @dataclass(frozen=True)

@@ -93,7 +93,7 @@ def add_graph_commands(subparsers) -> None:
     p.add_argument('--seed', type=int)
     p.add_argument('--json', action='store_true')
     p.add_argument('--executor', choices=('events', 'single'), default=None,
-                   help="rclpy executor: 'events' (EventsExecutor; the default when accelerated) or "
-                        "'single' (SingleThreadedExecutor; the default with --realtime, see "
-                        "graph.launch.default_executor)")
+                   help="rclpy executor: 'events' (EventsExecutor) or "
+                        "'single' (SingleThreadedExecutor); default: events, see "
+                        "graph.launch.default_executor")
     p.set_defaults(func=_run)

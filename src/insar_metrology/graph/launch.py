@@ -4,8 +4,8 @@ The whole node graph in one process, one executor (``insar-metrology run``, grap
 The scenario file is loaded once (:func:`run_config`: the file, then the typed overrides) and
 given to every node as typed rclpy parameters (:func:`scenario_parameters`, ``parameter_overrides``;
 ``ros2 run`` keeps its ``--ros-args --params-file``).  The four nodes (and the recorder with
-``--bag``) spin in one executor (rclpy's EventsExecutor when accelerated, the
-SingleThreadedExecutor in real time: :func:`default_executor`) with the run monitor
+``--bag``) spin in one executor (rclpy's EventsExecutor for both clocks:
+:func:`default_executor`) with the run monitor
 (:mod:`.monitor`), a subscriber that records what the graph publishes.  The run's
 :class:`~insar_metrology.metrics.GraphRun` (truth, estimates, NIS, latencies) comes from those
 messages; the nodes keep no history, only counters (the message counts and drops).
@@ -124,14 +124,19 @@ def scenario_parameters(cfg: ScenarioConfig) -> list[Parameter]:
 
 def default_executor(realtime: bool) -> str:
     """
-    ``'events'`` for the accelerated clock, ``'single'`` for real time.  The EventsExecutor of
-    these wheels can deadlock when a QoS status event (a missed deadline, a lost message) fires
-    while it takes another one: a Fast DDS thread and the executor take the reader's mutex and
-    rmw_fastrtps' event mutex in opposite orders (ros2/rmw_fastrtps#890, fixed upstream in
-    2026-06, not in the PyPI build).  Real-time runs have sensor deadlines (their missed-deadline
-    events are how a silent sensor is seen on the wall clock), accelerated runs have none.
+    ``'events'`` (rclpy's EventsExecutor) for both clocks.  The EventsExecutor of these wheels can
+    deadlock when it takes a QoS status event while Fast DDS reports one (a reader's mutex and
+    rmw_fastrtps' event mutex taken in opposite orders, ros2/rmw_fastrtps#890, fixed upstream in
+    2026-06, not in the PyPI build).  The graph's nodes take no deadline or message-lost events
+    (a silent sensor is seen from its arrival times, :mod:`insar_metrology.core.health`), so
+    nothing of the graph's takes that path; measured in real time (paper_a, 25 s, two runs each)
+    the EventsExecutor's stamp -> estimate latency is p50 1.8-2.2 ms, p99 4.2-8.2 ms, the
+    SingleThreadedExecutor's 3.1-3.8 ms and 12.1-13.1 ms; ``tests/robustness/test_faults.py``
+    silences and restarts the camera 20 times on each.  ``realtime`` is kept for callers that
+    choose by clock.
     """
-    return 'single' if realtime else 'events'
+    del realtime
+    return 'events'
 
 
 def make_executor(kind: str, context: Context) -> Executor:

@@ -22,11 +22,14 @@ definite; otherwise nothing is published, the filter re-initialises from the nex
 measurements (state ``SAFE``) and diagnostics say so.
 
 States (diagnostics ``message`` and ``state``; the state machine is :mod:`insar_metrology.core.health`,
-which this node feeds with arrivals, accepted stamps, QoS deadline events, publications and
-integrity failures, and asks on its housekeeping timer): ``INITIALISING`` until the first accepted update
-(nothing is published before it); ``OK``; ``DEGRADED`` while a sensor is stale (its last accepted
-stamp older than ``graph.sensor_timeout_s`` on the node's clock, or a QoS deadline missed on its
-topics, ``graph.deadline_periods``); ``COASTING`` while no set has been fused and no sensor message
+which this node feeds with arrivals, accepted stamps, publications and integrity failures, and
+asks on its housekeeping timer): ``INITIALISING`` until the first accepted update (nothing is
+published before it); ``OK``; ``DEGRADED`` while a sensor is stale (its last accepted stamp older
+than ``graph.sensor_timeout_s`` on the node's clock, or, on the wall clock, nothing on its topics
+for longer than their QoS deadline, ``graph.deadline_periods`` sample periods: read from the
+arrival times on the timer, not from the middleware's deadline events, which this node does not
+subscribe to: the deadline stays offered and requested as a contract, and an EventsExecutor
+cannot deadlock on a status event nobody takes); ``COASTING`` while no set has been fused and no sensor message
 has arrived for ``graph.coast_after_s``: the node then publishes, at the nominal sample rate, the
 prediction of the last estimate to now, stamped now, with its grown covariance (never the old
 estimate as if it were fresh); ``SAFE`` after a failed integrity check, until the next published
@@ -139,14 +142,13 @@ class EstimatorNode(Node):
         self.engine = FusionEngine(cfg, part_names=LED_TOPICS + (TOPICS['laser'],))
         self.f = cfg.camera.focal_length_m
         # the state machine (core.health): this node feeds it and publishes what it says
-        self.health = HealthMonitor(cfg.graph.sensor_timeout_s, cfg.graph.coast_after_s)
+        self.health = HealthMonitor(cfg.graph.sensor_timeout_s, cfg.graph.coast_after_s,
+                                    silence_s={s: sensor_deadline_s(cfg, s) for s in ('camera', 'laser')})
         self.published = 0                                      # every baseline message
         self.coasted = 0                                        # of which predictions (COASTING)
         self.invalid = collections.Counter()
         self.overruns = collections.Counter()
         self.received = collections.Counter()
-        self.deadline_missed = collections.Counter()
-        self.messages_lost = collections.Counter()
         self.incompatible_qos = 0
         self.callback_errors = 0
         # the sets fused since the last diagnostics message (format_fused_sets), at most FUSED_SETS_MAX
@@ -175,15 +177,10 @@ class EstimatorNode(Node):
         self.est.guard = kalman.LockoutGuard(f.lockout_count, f.lockout_action, f.lockout_widen)
 
     def _events(self, sensor: str, topic: str) -> SubscriptionEventCallbacks:
-        """QoS event callbacks of one sensor topic: deadline missed, messages lost, incompatible QoS."""
-        def on_deadline(info) -> None:
-            self.deadline_missed[sensor] += info.total_count_change
-            self.health.deadline_missed(topic)
-            self._update_state()
-
-        def on_lost(info) -> None:
-            self.messages_lost[sensor] += info.total_count_change
-
+        """
+        The one QoS event this node takes on a sensor topic: an incompatible QoS (no message would
+        ever arrive).  Missed deadlines and lost messages are not taken (module docstring).
+        """
         def on_incompatible(info) -> None:
             self.incompatible_qos += 1
             self.get_logger().error(
@@ -192,10 +189,7 @@ class EstimatorNode(Node):
                 f'{self.cfg.graph.deadline_periods} the sensors must offer a deadline of at most '
                 f'{sensor_deadline_s(self.cfg, sensor)} s (nodes.common.sensor_qos)')
 
-        return SubscriptionEventCallbacks(
-            deadline=lambda info: self._guard(on_deadline, info),
-            message_lost=lambda info: self._guard(on_lost, info),
-            incompatible_qos=lambda info: self._guard(on_incompatible, info))
+        return SubscriptionEventCallbacks(incompatible_qos=lambda info: self._guard(on_incompatible, info))
 
     def _guard(self, fn, *args) -> None:
         """Run a callback; an exception is counted and logged, never raised out of spin()."""
@@ -332,7 +326,7 @@ class EstimatorNode(Node):
         return self.health.sensor_ages_s(self._now_ns() if now is None else now)
 
     def stale_sensors(self, now: int | None = None) -> dict:
-        """sensor -> why it is stale ('timeout' by stamp age, 'deadline' by QoS event), stale ones only."""
+        """sensor -> why it is stale ('timeout' by stamp age, 'silent' by arrival age), stale ones only."""
         return self.health.stale_sensors(self._now_ns() if now is None else now,
                                          self.engine.assembler.expected_markers)
 
@@ -361,10 +355,8 @@ class EstimatorNode(Node):
                                else float('inf')),
             'stale': ','.join(f'{s}:{why}' for s, why in sorted(self.stale_sensors().items())),
             'overruns_camera': self.overruns['camera'], 'overruns_laser': self.overruns['laser'],
-            'deadline_missed_camera': self.deadline_missed['camera'],
-            'deadline_missed_laser': self.deadline_missed['laser'],
-            'messages_lost_camera': self.messages_lost['camera'],
-            'messages_lost_laser': self.messages_lost['laser'],
+            'stale_events_camera': self.health.stale_events['camera'],
+            'stale_events_laser': self.health.stale_events['laser'],
             'incompatible_qos': self.incompatible_qos,
             'reinits': e.reinits, 'safe_entries': self.engine.safe_entries,
             'ceiling_hits': e.ceiling_hits,
