@@ -54,6 +54,8 @@ setup(
             # colcon silently copies instead of linking
             'setuptools>=64,<80',
         ],
+        # `bench filter`: the comparison with filterpy's KalmanFilter (benchmark only)
+        'bench': ['filterpy>=1.4.5,<2'],
     },
     entry_points={
         'console_scripts': [

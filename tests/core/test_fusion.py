@@ -49,8 +49,7 @@ def test_the_engine_fuses_what_a_directly_driven_estimator_fuses(cfg):
     for t_ns, xy, v in _stream(eng, 60):
         (ev,) = _feed(eng, t_ns, xy, v)
         t = (t_ns - origin) * 1e-9
-        est.update_camera(t, xy, np.ones(3, dtype=bool))
-        est.update_laser(t, v)
+        est.update_set(t, (xy, np.ones(3, dtype=bool)), v)      # one set: camera, then laser
         ref = est.output()
         assert ev.t_ns == t_ns and ev.output is not None and ev.safe_reason == ''
         np.testing.assert_allclose(ev.output.m, ref.m, rtol=0, atol=1e-15)

@@ -305,6 +305,91 @@ def test_lockout_guard_recovers_a_filter_locked_out_by_a_step(action, P_init, q)
     assert abs(x_guard[0] - 1.0) < 0.1
 
 
+def _reference_guard(count, action, widen, base, outcomes):
+    """The lock-out rule written out for one run: (threshold used, reinit due) per outcome."""
+    n, out = 0, []
+    for accepted in outcomes:
+        thr = base * widen if action == 'widen' and n >= count else base
+        n = 0 if accepted else n + 1
+        due = action == 'reinit' and n >= count
+        if due:
+            n = 0
+        out.append((thr, due))
+    return out
+
+
+@pytest.mark.parametrize('action', ['widen', 'reinit'])
+def test_lockout_guard_over_runs_equals_the_rule_run_by_run(action):
+    rng = np.random.default_rng(17)
+    runs, steps, count, base = 9, 200, 3, 4.0
+    outcomes = rng.random((steps, runs)) < 0.45            # long rejection streaks happen
+    guard = LockoutGuard(count, action=action, widen=7.0, runs=runs)
+    got = []
+    for acc in outcomes:
+        thr = np.broadcast_to(guard.thresholds('camera', base), (runs,)).copy()
+        due = guard.record_runs('camera', acc)
+        got.append((thr, np.zeros(runs, bool) if due is None else due))
+    for i in range(runs):
+        ref = _reference_guard(count, action, 7.0, base, outcomes[:, i])
+        assert [g[0][i] for g in got] == [r[0] for r in ref]
+        assert [bool(g[1][i]) for g in got] == [r[1] for r in ref]
+    assert any(g[1].any() for g in got) == (action == 'reinit')
+    assert any((g[0] > base).any() for g in got) == (action == 'widen')
+    assert guard.idle == (not np.any(guard.counts('camera')))
+    with pytest.raises(ValueError, match='the one-run form, but the guard counts 9 runs'):
+        guard.record('camera', True)
+
+
+def test_update_blocks_equals_sequential_updates_and_gates_each_block():
+    rng = np.random.default_rng(23)
+    n, dims = 7, (4, 0, 3)
+    x, P = rng.standard_normal(n), random_spd(rng, n)
+    H = rng.standard_normal((7, n))
+    R = scipy.linalg.block_diag(random_spd(rng, 4, 0.3), random_spd(rng, 3, 0.3))
+    z = H @ x + rng.standard_normal(7)
+    x1, P1, nis1, ok = kf.update_blocks(x, P, z - H @ x, H, R, dims, [np.inf] * 3)
+    assert ok and len(nis1) == 3 and nis1[1] == 0.0
+    a = update(x, P, z[:4], H[:4], R[:4, :4])
+    b = update(a.x, a.P, z[4:], H[4:], R[4:, 4:])
+    assert _rel_max(x1, b.x) <= BATCH_TOL and _rel_max(P1, b.P) <= BATCH_TOL
+    assert nis1[0] == pytest.approx(a.nis, rel=1e-12) and nis1[2] == pytest.approx(b.nis, rel=1e-12)
+    assert np.array_equal(P1, P1.T)
+    # a block over its threshold: nothing changes (the prior itself is returned), NIS still told
+    x2, P2, nis2, ok2 = kf.update_blocks(x, P, z - H @ x, H, R, dims, [np.inf, np.inf, 0.5 * b.nis])
+    assert not ok2 and x2 is x and P2 is P and nis2 == pytest.approx(nis1, rel=1e-12)
+    with pytest.raises(np.linalg.LinAlgError, match='innovation covariance S = H P H\\^T \\+ R is not positive definite'):
+        kf.update_blocks(x, P, z - H @ x, H, -np.eye(7) * 1e3, (7,), [np.inf])
+
+
+def test_compose_steps_equals_repeated_predictions():
+    rng = np.random.default_rng(29)
+    Phi = np.eye(5) + 0.1 * rng.standard_normal((5, 5))
+    Q, P = random_spd(rng, 5, 0.01), random_spd(rng, 5)
+    for n_steps in (1, 2, 7, 64):
+        Phi_n, Q_n = kf.compose_steps(Phi, Q, n_steps)
+        x_ref, P_ref = np.ones(5), P
+        for _ in range(n_steps):
+            x_ref, P_ref = predict(x_ref, P_ref, Phi, Q)
+        assert _rel_max(Phi_n @ np.ones(5), x_ref) <= 1e-12
+        assert _rel_max(Phi_n @ P @ Phi_n.T + Q_n, P_ref) <= 1e-12
+    with pytest.raises(ValueError, match='number of steps must be an integer >= 1, got 0'):
+        kf.compose_steps(Phi, Q, 0)
+
+
+def test_cap_variances_on_a_stack_equals_one_by_one():
+    rng = np.random.default_rng(31)
+    stack = np.array([random_spd(rng, 6) for _ in range(4)])
+    ceiling = np.full(6, 0.4)
+    capped, hit = kf.cap_variances(stack, ceiling)
+    assert hit
+    for P, C in zip(stack, capped):
+        one, one_hit = kf.cap_variances(P, ceiling)
+        np.testing.assert_array_equal(C, one)
+        assert np.all(np.diag(C) <= ceiling * (1 + 1e-12)) and is_spd(C)
+    same, none = kf.cap_variances(stack, np.full(6, 1e9))
+    assert same is stack and not none
+
+
 # ---------------------------------------------------------------------------------------------
 # batched filter equals the single-run filter
 # ---------------------------------------------------------------------------------------------

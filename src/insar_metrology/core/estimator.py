@@ -1,10 +1,10 @@
 """
 The onboard baseline estimator (paper A section 4): one filter, fed sensor measurements at their
-own time stamps.  This is what the ROS ``estimator`` node and ``replay`` run; the batched
-Monte Carlo in :mod:`insar_metrology.core.simulation` runs the same algorithm over many runs and
-is tested equal to this one.
+own time stamps.  This is what the ROS ``estimator`` node and ``replay`` run.
 
-Algorithm, per measurement of one sensor at time ``t`` [s]:
+:class:`BaselineEstimator` is :class:`insar_metrology.core.driver.FilterDriver` with one run: the
+batched Monte Carlo (:mod:`insar_metrology.core.simulation`) runs the same driver over many runs
+(and is tested equal to this one).  Algorithm, per measurement set at time ``t`` [s]:
 
 1. predict from the last time to ``t`` (any ``dt >= 0``; ``Phi(dt)``, ``Q(dt)`` exact; with
    ``noise_spec: per_step`` a gap of two or more nominal steps is the composition of those steps,
@@ -12,13 +12,14 @@ Algorithm, per measurement of one sensor at time ``t`` [s]:
    ceilings if any;
 2. form the measurement: KF (paper A) ``Z = z - h(0)`` with the fixed ``H``; EKF
    ``z - h(x) + H(x) x`` with ``H(x)`` the Jacobian at the prediction;
-3. gate the innovation with the chi^2 quantile of its dimension; the lock-out guard widens the
-   gate or re-initialises P after ``lockout_count`` consecutive rejections of the sensor
-   (:class:`insar_metrology.core.kalman.LockoutGuard`);
+3. gate each sensor's innovation with the chi^2 quantile of its dimension; the lock-out guard
+   widens the gate or re-initialises P after ``lockout_count`` consecutive rejections of the
+   sensor (:class:`insar_metrology.core.kalman.LockoutGuard`);
 4. Joseph-form update.
 
-Camera and laser are separate, sequential updates.  Outputs (:class:`BaselineOutput`) follow
-eq. (8) and paper B's ``C_L``, ``C_J`` (eqs 6 and 9).
+Camera and laser are sequential updates, camera first (with the fixed ``H`` computed as one joint
+update when both pass their gates: the same result, see :func:`kalman.update_blocks`).  Outputs
+(:class:`BaselineOutput`) follow eq. (8) and paper B's ``C_L``, ``C_J`` (eqs 6 and 9).
 """
 
 from __future__ import annotations
@@ -29,16 +30,17 @@ import numpy as np
 
 from insar_metrology.core import kalman
 from insar_metrology.core.config import ScenarioConfig
+from insar_metrology.core.driver import SENSOR_ROWS, SENSORS, FilterDriver, SensorUpdate
 from insar_metrology.core.frames import dcm_from_rotvec
 from insar_metrology.core.geometry import Geometry
 from insar_metrology.core.mast import MastModel
-from insar_metrology.core.measurement import CAMERA_ROWS, LASER_ROWS, MeasurementModel, jacobian_batch
+from insar_metrology.core.measurement import MeasurementModel, jacobian_batch
 
 __all__ = ['FilterModel', 'BaselineOutput', 'BaselineEstimator', 'length_angle', 'length_angle_gradients',
-           'SENSORS']
+           'SENSORS', 'SensorUpdate']
 
-SENSORS = ('camera', 'laser')
-_ROWS = {'camera': CAMERA_ROWS, 'laser': LASER_ROWS}
+_ROWS = SENSOR_ROWS           # the name tests/robustness/test_bad_input.py imports (its home: core.driver)
+
 
 
 def length_angle(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +112,7 @@ class FilterModel:
             vector [m] (or batched (N, 6) / (N, 3)).
         :return: ``(z_lin, H)``.
         """
-        rows = _ROWS[sensor]
+        rows = SENSOR_ROWS[sensor]
         if self.kind == 'kf':
             return z - self.meas.z0[rows], self.meas.H0[rows]
         if np.ndim(x) == 1:
@@ -155,170 +157,129 @@ class BaselineOutput:
     sigma_angle_rad: float
 
 
-class BaselineEstimator:
+class BaselineEstimator(FilterDriver):
     """
-    Paper A's 16-state baseline filter, one run, measurements at arbitrary times.
+    Paper A's 16-state baseline filter, one run, measurements at arbitrary times: the
+    :class:`~insar_metrology.core.driver.FilterDriver` with ``runs = 1`` (its prediction,
+    ceilings, gate, lock-out guard and counters), in the units of one run.
 
     :param model: the :class:`FilterModel`.
     :param t0: time of the initial estimate ``x0 = 0``, ``P0`` [s].
     :param var_ceiling: optional covariance ceilings, shape (16,), in the squared units of each
-        state: after every prediction a state whose variance exceeds its ceiling has its row and
-        column of P scaled by ``sqrt(ceiling / variance)`` (a congruence ``S P S`` with a
-        positive diagonal ``S``: P stays symmetric positive definite, the variance lands on the
-        ceiling and the correlation coefficients are kept).  None: no ceilings.
+        state, applied after every prediction (:func:`kalman.cap_variances`: a state whose
+        variance exceeds its ceiling has its row and column of P scaled by
+        ``sqrt(ceiling / variance)``).  None: no ceilings.
     """
 
     def __init__(self, model: FilterModel, t0: float = 0.0,
                  var_ceiling: np.ndarray | None = None) -> None:
-        self.model = model
-        self.guard = kalman.LockoutGuard(model.lockout_count, model.lockout_action, model.lockout_widen)
-        self.var_ceiling = None if var_ceiling is None else np.asarray(var_ceiling, dtype=float)
-        self.ceiling_hits = 0            # predictions whose covariance was capped
-        self._multi_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        # counters of the whole life of the filter (a reset keeps them)
-        self.updates = {s: 0 for s in SENSORS}
-        self.rejections = {s: 0 for s in SENSORS}
-        self.reinits = 0
-        self.last_nis = {s: float('nan') for s in SENSORS}
-        self.reset(t0)
+        super().__init__(model, runs=1, t0=t0, var_ceiling=var_ceiling)
 
-    def reset(self, t0: float) -> None:
-        """Re-initialise: ``x = 0``, ``P = P0`` at ``t0`` [s]; counters kept."""
-        n = self.model.P0.shape[0]
-        self.x = np.zeros(n)
-        self.P = self.model.P0.copy()
-        self.t = float(t0)
-        self.guard.reset()
+    @property
+    def x(self) -> np.ndarray:
+        """The state estimate (16,), a view: writing into it writes the filter's state."""
+        return self.X[0]
 
-    def predict_to(self, t: float) -> None:
-        """Propagate to time ``t`` [s] (``t >= self.t``; a negative step raises ValueError)."""
-        dt = float(t) - self.t
-        if not dt >= 0.0:
-            raise ValueError(f'cannot predict backwards: t = {t!r} < current time {self.t!r}')
-        if dt > 0.0:
-            Phi, Q = self._transition(dt)
-            self.x, self.P = kalman.predict(self.x, self.P, Phi, Q)
-            if self.var_ceiling is not None:
-                self.P = self._cap(self.P)
-            self.t = float(t)
+    @x.setter
+    def x(self, value: np.ndarray) -> None:
+        self.X = np.array(value, dtype=float).reshape(1, self.X.shape[1])
 
-    def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """
-        ``(Phi, Q)`` over ``dt`` [s].  With ``per_step`` noise, ``Q`` is the covariance the truth
-        adds in one nominal step ``dt0``; over ``n >= 2`` whole steps the filter composes them
-        (``Phi_n = Phi^n``, ``Q_n = sum_i Phi^i Q Phi^iT``, by repeated squaring), then the
-        remainder ``dt - n dt0`` by ``discretise``.  A single ``discretise(dt)`` would add
-        ``Q dt / dt0`` at the end of the gap only: right for the bias random walk, but it leaves
-        the modal amplitudes without the noise their rates carried during the gap (an
-        over-confident P after an outage).  Below two steps, and for ``continuous`` noise (exact
-        for any dt), ``discretise(dt)`` as it is.
-        """
-        mast = self.model.mast
-        dt0 = mast.dt0
-        n = int(dt / dt0 + 1e-9)
-        if mast.noise_spec != 'per_step' or n < 2:
-            return self.model.discretise(dt)
-        Phi, Q = self._steps(n)
-        rest = dt - n * dt0
-        if rest > 1e-9 * dt0:
-            Phi_r, Q_r = self.model.discretise(rest)
-            Phi, Q = Phi_r @ Phi, kalman.symmetrise(Phi_r @ Q @ Phi_r.T + Q_r)
-        return Phi, Q
+    @property
+    def P(self) -> np.ndarray:
+        """Its covariance (16, 16), a view like :attr:`x`."""
+        return self.Pg[0]
 
-    def _steps(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(Phi, Q)`` of ``n`` nominal steps (cached, at most 64 gap lengths)."""
-        hit = self._multi_step.get(n)
-        if hit is not None:
-            return hit
-        base = self.model.discretise(self.model.mast.dt0)
-        out = None
-        k = n
-        while k:
-            if k & 1:
-                out = base if out is None else (base[0] @ out[0],
-                                                 kalman.symmetrise(base[0] @ out[1] @ base[0].T + base[1]))
-            k >>= 1
-            if k:
-                base = (base[0] @ base[0], kalman.symmetrise(base[0] @ base[1] @ base[0].T + base[1]))
-        if len(self._multi_step) < 64:
-            self._multi_step[n] = out
-        return out
+    @P.setter
+    def P(self, value: np.ndarray) -> None:
+        self.Pg = np.array(value, dtype=float).reshape(1, *self.Pg.shape[1:])
 
-    def _cap(self, P: np.ndarray) -> np.ndarray:
-        """Apply the covariance ceilings (see the class docstring) to P (16, 16)."""
-        var = np.diag(P)
-        over = var > self.var_ceiling
-        if not over.any():
-            return P
-        self.ceiling_hits += 1
-        s = np.ones(var.size)
-        s[over] = np.sqrt(self.var_ceiling[over] / var[over])
-        return kalman.symmetrise(s[:, None] * P * s[None, :])
+    def cap(self, P: np.ndarray) -> np.ndarray:
+        """P (16, 16) under the covariance ceilings (P itself if none applies or there are none)."""
+        return P if self.var_ceiling is None else kalman.cap_variances(P, self.var_ceiling)[0]
 
-    def predicted_output(self, t: float) -> BaselineOutput:
-        """
-        The output predicted to time ``t`` [s] (``t >= self.t``) without changing the filter:
-        its state, covariance and time stay those of the last update (coasting).
-        """
-        saved = (self.x, self.P, self.t, self.ceiling_hits)
-        try:
-            self.predict_to(t)
-            return self.output()
-        finally:
-            self.x, self.P, self.t, self.ceiling_hits = saved
+    # the names tests/robustness/test_numerics.py knows them by
+    _cap = cap
+    _transition = FilterDriver.transition
 
-    def update(self, sensor: str, t: float, z: np.ndarray, mask: np.ndarray | None = None
-               ) -> kalman.UpdateResult:
+    def update(self, sensor: str, t: float, z: np.ndarray, mask: np.ndarray | None = None) -> SensorUpdate:
         """
         Predict to ``t`` and fuse one measurement of ``sensor`` ('camera' or 'laser').
 
         :param z: raw measurement: camera (6,) ``[x1, y1, x2, y2, x3, y3]`` on the focal plane [m];
             laser (3,) ``v`` in ATT axes [m].
         :param mask: camera only: (6,) bool, rows present (markers in the field of view).
+        :return: its :class:`SensorUpdate` (NIS, accepted, dimension).
         """
-        self.predict_to(t)
-        model = self.model
-        rows = _ROWS[sensor]
+        if sensor not in SENSORS:
+            raise ValueError(f"sensor must be one of {SENSORS}, got {sensor!r}")
         z = np.asarray(z, dtype=float)
-        if mask is not None:
-            z = np.where(mask, z, 0.0)
-        z_lin, H = model.linearise(sensor, self.x, z)
-        R = model.R[rows, rows]
-        if model.gate is None:
-            threshold = np.inf
-        else:
-            dim = int(np.sum(mask)) if mask is not None else z.size
-            threshold = self.guard.threshold(sensor, model.gate.threshold(dim)) if dim else np.inf
-        res = kalman.update(self.x, self.P, z_lin, H, R, gate=threshold, mask=mask)
-        self.last_nis[sensor] = res.nis
-        if res.accepted:
-            self.x, self.P = res.x, res.P
-            self.updates[sensor] += 1
-        else:
-            self.rejections[sensor] += 1
-        if model.gate is not None and self.guard.record(sensor, res.accepted) == 'reinit':
-            self.P = model.P0.copy()
-            self.reinits += 1
-        return res
+        mask = None if mask is None else np.asarray(mask, dtype=bool)
+        return self.fuse(t, [(sensor, z, mask)])[0]
 
-    def update_camera(self, t: float, xy: np.ndarray, visible: np.ndarray) -> kalman.UpdateResult:
+    def update_camera(self, t: float, xy: np.ndarray, visible: np.ndarray) -> SensorUpdate:
         """Fuse a camera frame: ``xy`` (3, 2) focal-plane coordinates [m], ``visible`` (3,) bool."""
-        mask = np.repeat(np.asarray(visible, dtype=bool), 2)
-        return self.update('camera', t, np.asarray(xy, dtype=float).reshape(6), mask)
+        return self.fuse(t, [_camera_part(xy, visible)])[0]
 
-    def update_laser(self, t: float, v: np.ndarray) -> kalman.UpdateResult:
+    def update_laser(self, t: float, v: np.ndarray) -> SensorUpdate:
         """Fuse a laser vector ``v`` (3,) [m], ATT axes."""
-        return self.update('laser', t, v)
+        return self.fuse(t, [('laser', np.asarray(v, dtype=float).reshape(3), None)])[0]
+
+    def update_set(self, t: float, camera: tuple[np.ndarray, np.ndarray] | None = None,
+                   laser: np.ndarray | None = None) -> dict[str, SensorUpdate]:
+        """
+        Fuse the measurements of one stamp: the camera frame ``(xy (3, 2), visible (3,))``, then
+        the laser vector (3,), either may be None.  The same as :meth:`update_camera` then
+        :meth:`update_laser` at ``t``; nothing (not even the prediction) if both are None.
+
+        :return: sensor -> its :class:`SensorUpdate`, for the sensors given.
+        """
+        if laser is not None:
+            laser = ('laser', np.asarray(laser, dtype=float).reshape(3), None)
+        if camera is None:
+            return {} if laser is None else {'laser': self.fuse(t, [laser])[0]}
+        camera = _camera_part(camera[0], camera[1])
+        if laser is None:
+            return {'camera': self.fuse(t, [camera])[0]}
+        res_camera, res_laser = self.fuse(t, [camera, laser])
+        return {'camera': res_camera, 'laser': res_laser}
 
     def output(self) -> BaselineOutput:
         """Eq. (8) and the derived baseline, length and angle with their 1-sigma."""
+        return self._output(self.x, self.P, self.t)
+
+    def predicted_output(self, t: float) -> BaselineOutput:
+        """
+        The output predicted to time ``t`` [s] (``t >= self.t``) without changing the filter:
+        its state, covariance and time stay those of the last update (coasting).
+        """
+        X, Pg = self.predicted(t)
+        return self._output(X[0], Pg[0], float(t))
+
+    def _output(self, x: np.ndarray, P: np.ndarray, t: float) -> BaselineOutput:
         T = self.model.mast.T
-        e = T @ self.x
-        E = kalman.symmetrise(T @ self.P @ T.T)
+        e = T @ x
+        E = kalman.symmetrise(T @ P @ T.T)
         m = self.model.geom.m + e[:3]
         M = dcm_from_rotvec(e[3:]) @ self.model.geom.M
         C_L, C_J = length_angle_gradients(m)
         length, angle = length_angle(m)
-        return BaselineOutput(t=self.t, error=e, error_cov=E, m=m, M=M, length_m=float(length),
+        return BaselineOutput(t=t, error=e, error_cov=E, m=m, M=M, length_m=float(length),
                               sigma_length_m=float(np.sqrt(C_L @ E[:3, :3] @ C_L)),
                               angle_rad=float(angle), sigma_angle_rad=float(np.sqrt(C_J @ E[:3, :3] @ C_J)))
+
+
+# visible markers (3,) bool, as bytes -> the camera's component mask (6,), None if all are visible
+_CAMERA_MASKS = {np.array(v, dtype=bool).tobytes(): None if all(v) else np.repeat(np.array(v, dtype=bool), 2)
+                 for v in np.ndindex(2, 2, 2)}
+for _mask in _CAMERA_MASKS.values():
+    if _mask is not None:
+        _mask.flags.writeable = False             # shared by every frame with that pattern
+
+
+def _camera_part(xy: np.ndarray, visible: np.ndarray) -> tuple[str, np.ndarray, np.ndarray | None]:
+    """``('camera', z (6,), mask (6,) or None if every marker is visible)`` of a camera frame."""
+    visible = np.asarray(visible, dtype=bool)
+    mask = _CAMERA_MASKS.get(visible.tobytes(), False)
+    if mask is False:
+        raise ValueError(f'visible must be 3 flags (one per marker), got shape {visible.shape}')
+    return 'camera', np.asarray(xy, dtype=float).reshape(6), mask

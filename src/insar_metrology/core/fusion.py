@@ -28,28 +28,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _potrf
 
-from insar_metrology.core import kalman
 from insar_metrology.core.assembler import MeasurementAssembler
 from insar_metrology.core.config import ScenarioConfig, sensor_decimation
+from insar_metrology.core.driver import variance_ceilings   # its home; re-exported here
 from insar_metrology.core.estimator import BaselineEstimator, BaselineOutput, FilterModel
 
 __all__ = ['FusionEvent', 'FusionEngine', 'positive_definite', 'variance_ceilings']
 
 _NUMERICAL_FAILURES = (np.linalg.LinAlgError, FloatingPointError)
-
-
-def variance_ceilings(cfg: ScenarioConfig, P0: np.ndarray) -> np.ndarray:
-    """
-    Per-state covariance ceilings (16,): ``filter.max_position_var_m2`` [m^2] on x_p, y_p, z_p,
-    ``filter.max_attitude_var_rad2`` [rad^2] on x_a, y_a, z_a, ``filter.max_modal_var`` on the ten
-    modal states; each raised to the state's ``P0`` if that is larger (the prior is never cut).
-    """
-    f = cfg.filter
-    c = np.empty(kalman.N_STATE)
-    c[kalman.BIAS_POS] = f.max_position_var_m2
-    c[kalman.BIAS_ATT] = f.max_attitude_var_rad2
-    c[kalman.MODES] = f.max_modal_var
-    return np.maximum(c, np.diag(P0))
 
 
 def positive_definite(C: np.ndarray) -> bool:
@@ -145,14 +131,9 @@ class FusionEngine:
         dof = {'camera': 0, 'laser': 0}
         accepted = False
         try:
-            if mset.markers:
-                xy, visible = mset.camera_arrays()
-                res = self.est.update_camera(t, xy, visible)
-                nis['camera'], dof['camera'] = res.nis, res.dim
-                accepted |= res.accepted
-            if mset.laser is not None:
-                res = self.est.update_laser(t, mset.laser)
-                nis['laser'], dof['laser'] = res.nis, res.dim
+            results = self.est.update_set(t, mset.camera_arrays() if mset.markers else None, mset.laser)
+            for sensor, res in results.items():
+                nis[sensor], dof[sensor] = res.nis, res.dim
                 accepted |= res.accepted
         except _NUMERICAL_FAILURES as err:
             self._safe_state()

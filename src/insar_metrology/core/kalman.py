@@ -27,6 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.blas
 import scipy.linalg.lapack
 import scipy.stats
 
@@ -38,7 +39,8 @@ __all__ = [
     'N_BIAS', 'N_MODES', 'N_STATE', 'BIAS_POS', 'BIAS_ATT', 'BIAS', 'MODES', 'MODE_AMPLITUDES',
     'MODE_RATES', 'mode_amplitude', 'mode_rate',
     'symmetrise', 'is_spd', 'nees', 'nis', 'chi2_band', 'chi2_band_total',
-    'predict', 'update', 'update_standard', 'UpdateResult',
+    'predict', 'update', 'update_blocks', 'update_standard', 'UpdateResult', 'cap_variances',
+    'compose_steps',
     'ChiSquareGate', 'LockoutGuard', 'LOCKOUT_ACTIONS',
     'predict_batch', 'update_batch', 'BatchUpdateResult',
     'rts_smooth', 'rts_smooth_batch', 'SmootherResult',
@@ -46,6 +48,7 @@ __all__ = [
 ]
 
 _potrf, _potrs = scipy.linalg.lapack.dpotrf, scipy.linalg.lapack.dpotrs
+_posv, _trsv = scipy.linalg.lapack.dposv, scipy.linalg.blas.dtrsv
 
 # ---------------------------------------------------------------------------------------------
 # Small helpers
@@ -257,13 +260,15 @@ class ChiSquareGate:
 
     def threshold(self, dim: int) -> float:
         """NIS threshold for a ``dim``-dimensional innovation; ``inf`` for dim 0 (nothing to gate)."""
+        hit = self._cache.get(dim)                  # (the per-update path: one lookup)
+        if hit is not None:
+            return hit
         dim = int(dim)
         if dim < 0:
             raise ValueError(f'innovation dimension must be >= 0, got {dim}')
-        if dim not in self._cache:
-            self._cache[dim] = (np.inf if dim == 0
-                                else float(scipy.stats.chi2.ppf(self.probability, dim)))
-        return self._cache[dim]
+        value = np.inf if dim == 0 else float(scipy.stats.chi2.ppf(self.probability, dim))
+        self._cache[dim] = value
+        return value
 
     def thresholds(self, dims: np.ndarray) -> np.ndarray:
         """Thresholds for an integer array of dimensions, same shape."""
@@ -284,26 +289,29 @@ LOCKOUT_ACTIONS = ('widen', 'reinit')
 
 class LockoutGuard:
     """
-    Guard against a filter that has locked itself out of its measurements.
+    Guard against a filter that has locked itself out of its measurements, for one run or for
+    ``runs`` independent runs at once (the batched Monte Carlo).
 
     A filter whose covariance has become too small (model error, a missed manoeuvre) rejects every
     innovation, so the gate would never let it recover.  The guard counts *consecutive* gate
-    rejections per sensor name (``record``); any acceptance resets that sensor's count to zero.
-    Once a sensor has ``count`` consecutive rejections:
+    rejections per sensor name and per run; any acceptance resets that run's count to zero.
+    Once a run has ``count`` consecutive rejections of a sensor:
 
-    * ``action='widen'``: :meth:`threshold` returns ``base * widen`` instead of ``base`` for that
-      sensor's following updates, until one is accepted (the widening does not compound; a
-      rejection under the widened gate keeps it widened).  :meth:`record` returns ``'widen'``
-      while the sensor is in this state.
-    * ``action='reinit'``: :meth:`record` returns ``'reinit'`` on the ``count``-th consecutive
-      rejection; the caller resets the covariance to ``P0`` (the guard does not own P).  The
-      count then restarts from zero, so a filter that keeps failing is re-initialised every
-      ``count`` rejections.  :meth:`threshold` always returns ``base``.
+    * ``action='widen'``: the threshold of that sensor's following updates is ``base * widen``
+      instead of ``base`` in that run, until one is accepted (the widening does not compound; a
+      rejection under the widened gate keeps it widened).
+    * ``action='reinit'``: on the ``count``-th consecutive rejection the run is due for a reset
+      of its covariance to ``P0`` (the caller does it: the guard does not own P).  The count then
+      restarts from zero, so a filter that keeps failing is re-initialised every ``count``
+      rejections.  The threshold is always ``base``.
 
     Widening helps when P is still of the order of the truth's error (a step the gate is too
     tight for); a collapsed P (NIS far above ``widen`` times the gate, or a gain too small to
-    move the state) needs ``'reinit'``.  :meth:`record` returns ``None`` when no action is due.
-    Usage::
+    move the state) needs ``'reinit'``.
+
+    Two forms of the same counting: :meth:`thresholds` / :meth:`record_runs` take and return
+    arrays over the runs (any ``runs``); :meth:`threshold` / :meth:`record` are the one-run form
+    (``runs == 1``), with :meth:`record` naming the action due.  Usage, one run::
 
         thr = guard.threshold('camera', gate.threshold(z.size))
         res = update(x, P, z, H, R, gate=thr)
@@ -313,59 +321,115 @@ class LockoutGuard:
     :param count: consecutive rejections that trigger the action, >= 1.
     :param action: ``'widen'`` or ``'reinit'``.
     :param widen: gate widening factor for ``'widen'``, >= 1 [1].
+    :param runs: number of independent runs counted, >= 1.
     """
 
-    def __init__(self, count: int, action: str = 'widen', widen: float = 10.0) -> None:
+    def __init__(self, count: int, action: str = 'widen', widen: float = 10.0, runs: int = 1) -> None:
         if int(count) != count or count < 1:
             raise ValueError(f'lockout count must be an integer >= 1, got {count}')
         if action not in LOCKOUT_ACTIONS:
             raise ValueError(f"lockout action must be one of {LOCKOUT_ACTIONS}, got '{action}'")
         if not widen >= 1.0:
             raise ValueError(f'lockout widen factor must be >= 1, got {widen}')
+        if int(runs) != runs or runs < 1:
+            raise ValueError(f'lockout guard runs must be an integer >= 1, got {runs}')
         self.count = int(count)
         self.action = action
         self.widen = float(widen)
-        self._rejections: dict[str, int] = {}
+        self.runs = int(runs)
+        self._rejections: dict[str, np.ndarray] = {}    # sensor -> (runs,) consecutive rejections
+        self._peak: dict[str, int] = {}                 # sensor -> their maximum (> 0; else absent)
+        #: True while no run has a rejection to count (then every threshold is its base)
+        self.idle = True
+
+    def counts(self, sensor: str) -> np.ndarray:
+        """Consecutive rejections of ``sensor`` in each run, (runs,) int (a copy)."""
+        n = self._rejections.get(sensor)
+        return np.zeros(self.runs, dtype=int) if n is None else n.copy()
 
     def rejections(self, sensor: str) -> int:
-        """Current number of consecutive rejections of ``sensor``."""
-        return self._rejections.get(sensor, 0)
+        """Current number of consecutive rejections of ``sensor`` (one run; see :meth:`counts`)."""
+        self._one_run('rejections')
+        return int(self.counts(sensor)[0])
 
     def locked_out(self, sensor: str) -> bool:
-        """Whether ``sensor`` has reached ``count`` consecutive rejections."""
-        return self.rejections(sensor) >= self.count
+        """Whether ``sensor`` has reached ``count`` consecutive rejections in any run."""
+        return self._peak.get(sensor, 0) >= self.count
+
+    def thresholds(self, sensor: str, base: float | np.ndarray) -> float | np.ndarray:
+        """
+        Gate thresholds for ``sensor``'s next update: ``base`` (a number or (runs,)), widened by
+        ``widen`` in the runs that are locked out.  ``base`` itself is returned when no run is
+        (so a number stays a number); else a (runs,) array.
+        """
+        if self.action != 'widen' or self._peak.get(sensor, 0) < self.count:
+            return base
+        return np.where(self._rejections[sensor] >= self.count, np.multiply(base, self.widen), base)
+
+    def record_runs(self, sensor: str, accepted: bool | np.ndarray) -> np.ndarray | None:
+        """
+        Record the gate outcome of one update of ``sensor`` in every run.
+
+        :param accepted: bool, or (runs,) bool.
+        :return: (runs,) bool, the runs whose covariance is due for a reset to P0 now (action
+            ``'reinit'``); None if there are none.
+        """
+        if self._peak.get(sensor, 0) == 0 and (accepted is True or np.all(accepted)):
+            return None                                  # nothing counted, nothing to count
+        before = self._rejections.get(sensor)
+        if before is None:
+            before = np.zeros(self.runs, dtype=int)
+        n = np.where(accepted, 0, before + 1)
+        due = None
+        if self.action == 'reinit':
+            hit = n >= self.count
+            if hit.any():
+                due = hit
+                n = np.where(hit, 0, n)
+        peak = int(n.max())
+        if peak:
+            self._rejections[sensor], self._peak[sensor] = n, peak
+        else:
+            self._rejections.pop(sensor, None)
+            self._peak.pop(sensor, None)
+        self.idle = not self._peak
+        return due
 
     def threshold(self, sensor: str, base: float) -> float:
-        """Gate threshold to use for ``sensor``'s next update: ``base``, or ``base * widen``."""
-        if self.action == 'widen' and self.locked_out(sensor):
-            return base * self.widen
-        return base
+        """One run: the threshold for ``sensor``'s next update, ``base`` or ``base * widen``."""
+        self._one_run('threshold')
+        thr = self.thresholds(sensor, base)
+        return thr if thr is base else float(thr[0])
 
     def record(self, sensor: str, accepted: bool) -> str | None:
         """
-        Record the gate outcome of one update of ``sensor``.
+        One run: record the gate outcome of one update of ``sensor``.
 
         :return: ``'widen'`` (the next threshold is widened), ``'reinit'`` (reset P to P0 now) or
             ``None``.
         """
-        if accepted:
-            self._rejections[sensor] = 0
-            return None
-        n = self._rejections.get(sensor, 0) + 1
-        self._rejections[sensor] = n
-        if n < self.count:
-            return None
-        if self.action == 'reinit':
-            self._rejections[sensor] = 0
+        self._one_run('record')
+        accepted = bool(accepted)
+        if self.record_runs(sensor, accepted) is not None:
             return 'reinit'
-        return 'widen'
+        if not accepted and self.action == 'widen' and self.locked_out(sensor):
+            return 'widen'
+        return None
 
     def reset(self, sensor: str | None = None) -> None:
-        """Forget the count of ``sensor`` (or of every sensor)."""
+        """Forget the counts of ``sensor`` (or of every sensor), in every run."""
         if sensor is None:
             self._rejections.clear()
+            self._peak.clear()
         else:
             self._rejections.pop(sensor, None)
+            self._peak.pop(sensor, None)
+        self.idle = not self._peak
+
+    def _one_run(self, what: str) -> None:
+        if self.runs != 1:
+            raise ValueError(f'LockoutGuard.{what}: the one-run form, but the guard counts {self.runs} runs '
+                             f'(use counts / thresholds / record_runs)')
 
 
 def _gate_value(gate: float | ChiSquareGate | None, dim: int) -> float:
@@ -502,6 +566,145 @@ def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.nda
     I_KH = np.eye(n) - K @ H
     P_new = symmetrise(I_KH @ P @ I_KH.T + K @ R @ K.T)
     return UpdateResult(x_new, P_new, nu, S, nis_value, True, m, K)
+
+
+def update_blocks(x: np.ndarray, P: np.ndarray, nu: np.ndarray, H: np.ndarray, R: np.ndarray,
+                  dims: tuple[int, ...], thresholds, Ht: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, list[float], bool]:
+    """
+    One run, one Joseph-form update with the stacked innovations of independent measurement
+    blocks (``R`` block diagonal across blocks), each block gated on its own NIS: the fast path
+    of the single-run filter.
+
+    Updating with independent blocks one after the other is, in exact arithmetic, one update with
+    the blocks stacked.  And the Cholesky factor ``L`` of the stacked ``S = H P H^T + R`` holds
+    the sequential NIS: with ``w = L^-1 nu``, the NIS of block b's update after the blocks before
+    it is ``|w_b|^2`` (the Schur complements of ``S`` are the innovation covariances of the later
+    blocks).  So when every block passes its gate this is the sequential update; when one does
+    not, nothing is changed and the caller updates block by block (with one block the result is
+    final either way).
+
+    Numerics as in :func:`update`: ``K^T = S^-1 H P`` by one Cholesky factorisation and solve
+    (LAPACK ``dposv``), the NIS by a triangular solve, Joseph form, symmetrised.  No input array
+    is modified.
+
+    :param x: prior state, (n,).  :param P: prior covariance, (n, n).
+    :param nu: innovation ``z - H x``, (m,), the blocks one after the other.
+    :param H: (m, n).  :param R: (m, m).  :param dims: the blocks' sizes (summing to m; 0 allowed).
+    :param thresholds: one NIS threshold per block (``inf``: not gated); a block is rejected when
+        its NIS exceeds it.
+    :param Ht: ``H^T`` as a contiguous array, if the caller has it.
+    :return: ``(x, P, nis, accepted)``: the posterior if every block passed, else the prior
+        itself; ``nis`` a list, one float per block.
+    :raises np.linalg.LinAlgError: if ``S`` is not positive definite.
+    """
+    if nu.shape[0] == 0:
+        return x, P, [0.0] * len(dims), True
+    # (ndarray.dot throughout: for these small matrices np.dot's dispatch costs more than the product)
+    PHt = P.dot(H.T if Ht is None else Ht)           # (n, m): its transpose is H P, F-ordered
+    S = H.dot(PHt)
+    S += R
+    # S^T and (P H^T)^T are F-ordered views: LAPACK factors and solves in place, no copies
+    L, Kt, info = _posv(S.T, PHt.T, 1, 1, 1)        # lower, overwrite_a, overwrite_b
+    if info != 0:
+        if info > 0:
+            raise np.linalg.LinAlgError('innovation covariance S = H P H^T + R is not positive definite')
+        raise np.linalg.LinAlgError(f'LAPACK dposv failed (info {info})')   # pragma: no cover
+    w = _trsv(L, nu, 1, 0, 1)                        # L^-1 nu (incx, offx, lower)
+    sums = _BLOCK_SUMS.get(dims)                     # (the caches read inline: this is hot)
+    if sums is None:
+        sums = _block_sums(dims)
+    w *= w                                           # (w is ours: squared in place)
+    nis = sums.dot(w).tolist()                       # |w_b|^2 per block
+    accepted = True
+    for value, thr in zip(nis, thresholds):
+        if value > thr:
+            accepted = False
+    if not accepted:
+        return x, P, nis, False
+    K = Kt.T                                         # (n, m)
+    x_new = K.dot(nu)
+    x_new += x
+    # Joseph form: (I - K H) P (I - K H)^T + K R K^T, then symmetrised
+    eye = _IDENTITY.get(x.shape[0])
+    if eye is None:
+        eye = _identity(x.shape[0])
+    A = eye - K.dot(H)
+    P_new = A.dot(P).dot(A.T)
+    P_new += K.dot(R).dot(Kt)
+    P_new = P_new + P_new.T
+    P_new *= 0.5
+    return x_new, P_new, nis, True
+
+
+_BLOCK_SUMS: dict[tuple[int, ...], np.ndarray] = {}
+
+
+def _block_sums(dims: tuple[int, ...]) -> np.ndarray:
+    """(blocks, m) 0/1 matrix summing the components of each block (cached per ``dims``)."""
+    out = _BLOCK_SUMS.get(dims)
+    if out is None:
+        ends = np.cumsum(dims)
+        idx = np.arange(int(ends[-1]))
+        out = ((idx >= (ends - np.asarray(dims))[:, None]) & (idx < ends[:, None])).astype(float)
+        out.flags.writeable = False
+        if len(_BLOCK_SUMS) < 256:
+            _BLOCK_SUMS[dims] = out
+    return out
+
+
+_IDENTITY: dict[int, np.ndarray] = {}
+
+
+def _identity(n: int) -> np.ndarray:
+    """``I_n``, read-only and shared (np.eye allocates and fills on every call)."""
+    eye = _IDENTITY.get(n)
+    if eye is None:
+        eye = np.eye(n)
+        eye.flags.writeable = False
+        _IDENTITY[n] = eye
+    return eye
+
+
+def cap_variances(P: np.ndarray, ceiling: np.ndarray) -> tuple[np.ndarray, bool]:
+    """
+    Covariance ceilings: a state whose variance exceeds its ceiling has its row and column of P
+    scaled by ``sqrt(ceiling / variance)`` (a congruence ``S P S`` with a positive diagonal
+    ``S``: P stays symmetric positive definite, the variance lands on the ceiling and the
+    correlation coefficients are kept).
+
+    :param P: (n, n) or a stack (..., n, n).  :param ceiling: (n,), in the squared units of each state.
+    :return: ``(P, capped)``: P itself if no variance is over its ceiling (``capped`` False), else
+        the scaled, symmetrised copy.
+    """
+    var = P.diagonal(0, -2, -1)
+    over = np.greater(var, ceiling)
+    if not np.count_nonzero(over):                  # (count_nonzero: no reduction machinery)
+        return P, False
+    s = np.ones(var.shape)
+    s[over] = np.sqrt(np.broadcast_to(ceiling, var.shape)[over] / var[over])
+    return symmetrise(s[..., :, None] * P * s[..., None, :]), True
+
+
+def compose_steps(Phi: np.ndarray, Q: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """
+    ``(Phi_n, Q_n)`` of ``n >= 1`` identical steps ``(Phi, Q)``: ``Phi_n = Phi^n``,
+    ``Q_n = sum_{i<n} Phi^i Q Phi^iT`` (what ``n`` predictions add), by repeated squaring
+    (``O(log n)`` products); ``Q_n`` symmetrised.
+    """
+    if int(n) != n or n < 1:
+        raise ValueError(f'number of steps must be an integer >= 1, got {n}')
+    base = (np.asarray(Phi, dtype=float), np.asarray(Q, dtype=float))
+    out = None
+    k = int(n)
+    while k:
+        if k & 1:
+            out = base if out is None else (base[0] @ out[0],
+                                             symmetrise(base[0] @ out[1] @ base[0].T + base[1]))
+        k >>= 1
+        if k:
+            base = (base[0] @ base[0], symmetrise(base[0] @ base[1] @ base[0].T + base[1]))
+    return out
 
 
 def update_standard(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray,

@@ -1,16 +1,20 @@
 """
 Closed-loop Monte Carlo simulation of the metrology system and its estimator, batched over runs.
 
-Every array carries the run as its first (or second, after the step) axis; one Python loop runs
-over time steps, none over runs.  The estimator is :class:`insar_metrology.core.estimator`'s
-algorithm expressed on batches (tested equal to :class:`BaselineEstimator` to 1e-12).
+Every array carries the run as its first (or second, after the step) axis; Python loops run
+over time steps, none over runs.  Four parts, each a function of the one before:
 
-Per step ``k`` (time ``t_k = k dt``):
-
-1. truth: ``X_k = Phi X_{k-1} + w_k`` (+ thruster impulse; + the nonlinear roll mode if enabled);
-2. sensors that fire at ``k`` measure: ``linear`` model ``z = h(0) + H X + U``; ``exact`` model the
-   true nonlinear geometry (with the run's structural errors) through the camera and the laser;
-3. filter: predict to ``t_k``, then the camera update, then the laser update (sequential).
+1. truth (:func:`simulate_truth`): ``X_k = Phi X_{k-1} + w_k`` (+ thruster impulse; + the
+   nonlinear roll mode if enabled), ``t_k = k dt``;
+2. measurements (:func:`simulate_measurements`): the sensors that fire at ``k``; ``linear`` model
+   ``z = h(0) + H X + U``; ``exact`` model the true nonlinear geometry (with the run's structural
+   errors) through the camera and the laser;
+3. filter (:func:`run_filter`): the estimator's own driver
+   (:class:`insar_metrology.core.driver.FilterDriver`, the one :class:`BaselineEstimator` is)
+   over all runs: predict to ``t_k`` under the covariance ceilings, then the camera update, then
+   the laser update, each gated, with the lock-out guard (tested equal to the single-run
+   estimator to 1e-12, ceilings binding and lock-outs firing included);
+4. bound (:func:`posterior_bound`): the posterior CRLB along the true trajectories.
 
 Truth seen by the estimator.  Static structural errors are unobservable (paper A, below eq. 4):
 the best the estimator can do is the *apparent* state ``X_app = X - [s6; 0]`` with ``s6`` the
@@ -46,16 +50,17 @@ import numpy as np
 from insar_metrology.core import kalman
 from insar_metrology.core.config import ScenarioConfig, sensor_decimation
 from insar_metrology.core.configtools import ConfigError
-from insar_metrology.core.estimator import FilterModel, length_angle, SENSORS
+from insar_metrology.core.driver import SENSOR_ROWS, SENSORS, FilterDriver, variance_ceilings
+from insar_metrology.core.estimator import FilterModel, length_angle
 from insar_metrology.core.frames import ARCSEC, dcm_from_rotvec
 from insar_metrology.core.mast import MastModel
-from insar_metrology.core.measurement import CAMERA_ROWS, LASER_ROWS, Camera, Laser, jacobian_batch
+from insar_metrology.core.measurement import Camera, Laser, jacobian_batch
 from insar_metrology.core.state import BIAS
-from insar_metrology.core.truth import MastTruth, SensorTruth, draw_structural, stream
+from insar_metrology.core.truth import MastTruth, SensorTruth, StructuralErrors, draw_structural, stream
 
-__all__ = ['SimResult', 'simulate', 'TruthModel']
+__all__ = ['SimResult', 'simulate', 'TruthModel', 'Truth', 'SensorStream', 'FilterHistory', 'simulate_truth',
+           'simulate_measurements', 'run_filter', 'posterior_bound']
 
-_ROWS = {'camera': CAMERA_ROWS, 'laser': LASER_ROWS}
 
 
 @dataclass
@@ -86,7 +91,7 @@ class SimResult:
     seed: int
     t: np.ndarray                  # (K+1,) [s]
     x_true: np.ndarray             # (K+1, N, 16) apparent true state X_app
-    x_filt: np.ndarray             # (K+1, N, 16)
+    x_filt: np.ndarray             # (K+1, N, 16) estimate (a step without measurements: the prediction)
     nees: np.ndarray               # (K+1, N)
     nis: np.ndarray                # (K+1, N) camera + laser NIS of the step
     nis_dof: np.ndarray            # (K+1, N)
@@ -94,7 +99,7 @@ class SimResult:
     P_diag: np.ndarray             # (K+1, N, 16) filter variances
     kept_P: np.ndarray             # (K+1, n_keep, 16, 16) full P of the first runs
     kept_x_pred: np.ndarray        # (K+1, n_keep, 16)
-    kept_P_pred: np.ndarray        # (K+1, n_keep, 16, 16)
+    kept_P_pred: np.ndarray        # (K+1, n_keep, 16, 16) prediction, under the covariance ceilings
     structural: np.ndarray         # (N, 6) s6 per run (structural offset of [dm; mu])
     accepted: dict                 # sensor -> (K+1, N) bool (True where no measurement)
     raw_run0: dict                 # sensor -> (z (K+1, m), mask (K+1, m), fired (K+1,))
@@ -118,11 +123,182 @@ def _information_update(P_prior: np.ndarray, info: np.ndarray) -> np.ndarray:
     return res.P
 
 
+@dataclass
+class Truth:
+    """
+    The true trajectories of the runs.
+
+    :ivar X: true states, (K+1, N, 16), step 0 = t0.
+    :ivar offset: ``[s6; 0]`` per run, (N, 16): the apparent state is ``X - offset``.
+    :ivar structural: the runs' structural errors.
+    """
+
+    X: np.ndarray
+    offset: np.ndarray
+    structural: StructuralErrors
+
+
+@dataclass
+class SensorStream:
+    """
+    One sensor's measurements of every run.
+
+    :ivar fired: (K+1,) bool, the steps at which it measured.
+    :ivar z: (K+1, N, m) raw measurements (NaN where it did not fire or a marker was out of view).
+    :ivar mask: (K+1, N, m) bool, the components present.
+    """
+
+    fired: np.ndarray
+    z: np.ndarray
+    mask: np.ndarray
+
+
+@dataclass
+class FilterHistory:
+    """What :func:`run_filter` records per step (see :class:`SimResult` for the shapes)."""
+
+    x_filt: np.ndarray
+    nees: np.ndarray
+    nis: np.ndarray
+    nis_dof: np.ndarray
+    P_diag: np.ndarray
+    kept_P: np.ndarray
+    kept_x_pred: np.ndarray
+    kept_P_pred: np.ndarray
+    accepted: dict
+
+
+def simulate_truth(cfg: ScenarioConfig, fm: FilterModel, truth: TruthModel, runs: int, steps: int,
+                   seed: int) -> Truth:
+    """
+    The truth: per-run structural errors (eqs 3-4, first order), the initial state and ``steps``
+    steps of the mast (random streams ``'structural'`` and ``'truth'`` of ``seed``).
+    """
+    structural = draw_structural(cfg, fm.geom, stream(seed, 'structural'), runs)
+    n = fm.P0.shape[0]
+    offset = np.zeros((runs, n))
+    offset[:, BIAS] = structural.s6
+    rng = stream(seed, 'truth')
+    mast = MastTruth(cfg, truth.mast)
+    X = np.empty((steps + 1, runs, n))
+    X[0] = mast.initial(rng, runs, fm.P0)
+    for k in range(1, steps + 1):
+        X[k] = mast.step(X[k - 1], k, rng)
+    return Truth(X, offset, structural)
+
+
+def simulate_measurements(cfg: ScenarioConfig, fm: FilterModel, truth: Truth, seed: int
+                          ) -> dict[str, SensorStream]:
+    """
+    Every sensor at its rate (:func:`sensor_decimation`), from the true outboard pose as the ROS
+    sensor nodes measure it: ``linear`` model ``z = h(0) + H X + U``; ``exact`` model the true
+    nonlinear geometry (with the run's structural errors) through the camera and the laser
+    (random streams ``'camera'`` and ``'laser'`` of ``seed``).
+    """
+    sensors = SensorTruth(cfg, truth.structural)
+    every = sensor_decimation(cfg)
+    exact = cfg.simulation.measurement_model == 'exact'
+    rng = {s: stream(seed, s) for s in SENSORS}
+    K1, N, _ = truth.X.shape
+    width = {s: SENSOR_ROWS[s].stop - SENSOR_ROWS[s].start for s in SENSORS}
+    out = {s: SensorStream(np.zeros(K1, dtype=bool), np.full((K1, N, width[s]), np.nan),
+                           np.zeros((K1, N, width[s]), dtype=bool)) for s in SENSORS}
+    geom = fm.geom
+    for k in range(1, K1):
+        fired = [s for s in SENSORS if k % every[s] == 0]
+        if not fired:
+            continue
+        e_pose = truth.X[k] @ fm.mast.T.T                       # [dm; mu] = T X (eq. 8)
+        view = None
+        if exact:
+            view = sensors.view(geom.m + e_pose[:, :3], dcm_from_rotvec(e_pose[:, 3:]) @ geom.M)
+        for s in fired:
+            st = out[s]
+            st.z[k], st.mask[k] = sensors.measure(s, e_pose, view, rng[s])
+            st.fired[k] = True
+    return out
+
+
+def run_filter(cfg: ScenarioConfig, fm: FilterModel, x_app: np.ndarray, streams: dict[str, SensorStream],
+               t: np.ndarray, keep_runs: int, progress: Callable[[int, int], None] | None = None
+               ) -> FilterHistory:
+    """
+    The estimator on every run: one :class:`FilterDriver` over the runs, fed each stamp's
+    measurements (camera, then laser) as the node is, under the configured covariance ceilings.
+    At a step without measurements the stored estimate is the prediction from the last update
+    (the node's coasting); the filter itself moves on at the next measurement.  With the fixed
+    ``H`` of the linear model, runs share covariance groups (exact, and much cheaper).
+    """
+    K1, N, n = x_app.shape
+    n_keep = min(keep_runs, N)
+    exact = cfg.simulation.measurement_model == 'exact'
+    drv = FilterDriver(fm, runs=N, var_ceiling=variance_ceilings(cfg, fm.P0),
+                       shared_covariance=fm.kind == 'kf' and not exact)
+    h = FilterHistory(x_filt=np.zeros((K1, N, n)), nees=np.zeros((K1, N)), nis=np.zeros((K1, N)),
+                      nis_dof=np.zeros((K1, N), dtype=int), P_diag=np.zeros((K1, N, n)),
+                      kept_P=np.zeros((K1, n_keep, n, n)), kept_x_pred=np.zeros((K1, n_keep, n)),
+                      kept_P_pred=np.zeros((K1, n_keep, n, n)),
+                      accepted={s: np.ones((K1, N), dtype=bool) for s in SENSORS})
+    X, Pg = drv.X, drv.Pg
+    h.kept_P_pred[0] = Pg[drv.gid[:n_keep]]
+    for k in range(K1):
+        parts = [(s, st.z[k], st.mask[k]) for s, st in streams.items() if k and st.fired[k]]
+        if parts:
+            drv.predict_to(t[k])
+            h.kept_x_pred[k], h.kept_P_pred[k] = drv.X[:n_keep], drv.Pg[drv.gid[:n_keep]]
+            for (s, _, _), res in zip(parts, drv.fuse(t[k], parts)):
+                h.nis[k] += res.nis
+                h.nis_dof[k] += res.dim
+                h.accepted[s][k] = res.accepted
+            X, Pg = drv.X, drv.Pg
+        elif k:
+            X, Pg = drv.predicted(t[k])
+            h.kept_x_pred[k], h.kept_P_pred[k] = X[:n_keep], Pg[drv.gid[:n_keep]]
+        h.x_filt[k] = X
+        h.P_diag[k] = np.diagonal(Pg, axis1=1, axis2=2)[drv.gid]
+        h.kept_P[k] = Pg[drv.gid[:n_keep]]
+        h.nees[k] = kalman.nees_grouped(x_app[k] - X, drv.gid, Pg)
+        if progress is not None and k and (k % 100 == 0 or k == K1 - 1):
+            progress(k, K1 - 1)
+    return h
+
+
+def posterior_bound(fm: FilterModel, truth: TruthModel, x_app: np.ndarray, streams: dict[str, SensorStream],
+                    exact: bool) -> np.ndarray:
+    """
+    The posterior Cramer-Rao bound (K+1, 16, 16) by Tichavsky's recursion in covariance form
+    along the true (apparent) trajectories: ``P_k^-1 = (Phi P_{k-1} Phi' + Q)^-1 + E[H_k' R^-1 H_k]``
+    with the truth's ``Phi``, ``Q`` and the measurements' masks (the Fisher information of the
+    exact model at each run's state, averaged over runs).
+    """
+    K1, N, n = x_app.shape
+    Phi, Q = truth.mast.discretise(truth.cfg.simulation.dt_s)
+    Rinv = {s: np.linalg.inv(fm.R[SENSOR_ROWS[s], SENSOR_ROWS[s]]) for s in SENSORS}
+    info_linear = {s: fm.meas.H0[SENSOR_ROWS[s]].T @ Rinv[s] @ fm.meas.H0[SENSOR_ROWS[s]] for s in SENSORS}
+    crlb = np.zeros((K1, n, n))
+    C = crlb[0] = fm.P0
+    for k in range(1, K1):
+        info = np.zeros((n, n))
+        for s, st in streams.items():
+            if not st.fired[k]:
+                continue
+            mask = st.mask[k]
+            if exact:
+                Hm = jacobian_batch(fm.meas, x_app[k])[:, SENSOR_ROWS[s]] * mask[:, :, None]
+                info += Hm.reshape(-1, n).T @ (Rinv[s] @ Hm).reshape(-1, n) / N
+            elif mask.all():
+                info += info_linear[s]
+        C = crlb[k] = _information_update(Phi @ C @ Phi.T + Q, info)
+    return crlb
+
+
 def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
              duration_s: float | None = None, keep_runs: int = 10,
              progress: Callable[[int, int], None] | None = None) -> SimResult:
     """
-    Run ``runs`` Monte Carlo runs of the closed loop, batched.
+    Run ``runs`` Monte Carlo runs of the closed loop, batched: the truth
+    (:func:`simulate_truth`), the measurements (:func:`simulate_measurements`), the filter
+    (:func:`run_filter`) and the bound (:func:`posterior_bound`), then the metrics.
 
     :param cfg: the scenario.
     :param runs: number of runs N >= 1.
@@ -130,7 +306,7 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
     :param duration_s: overrides ``cfg.simulation.duration_s`` [s].
     :param keep_runs: full covariances (and predictions, for the smoother) are kept for this many
         runs (memory: 16 kB per step and run).
-    :param progress: called as ``progress(k, K)`` every 100 steps.
+    :param progress: called as ``progress(k, K)`` every 100 steps of the filter.
     """
     if runs < 1:
         raise ValueError(f'runs must be >= 1, got {runs}')
@@ -138,158 +314,21 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
     sim = cfg.simulation
     seed = sim.seed if seed is None else int(seed)
     duration = sim.duration_s if duration_s is None else float(duration_s)
-    dt = sim.dt_s
-    K = int(round(duration / dt))
-    N = int(runs)
-    n_keep = min(keep_runs, N)
-    rng = stream(seed, 'truth')
-    rng_sensor = {'camera': stream(seed, 'camera'), 'laser': stream(seed, 'laser')}
-
+    K = int(round(duration / sim.dt_s))
+    t = np.arange(K + 1) * sim.dt_s
     fm = FilterModel.from_config(cfg)
-    truth = TruthModel.from_config(cfg, fm)
-    geom = fm.geom
-    n = 16
-    Phi_t, Q_t = truth.mast.discretise(dt)
-    Phi_f, Q_f = fm.discretise(dt)
-    exact = sim.measurement_model == 'exact'
-    every = sensor_decimation(cfg)
-
-    # --- per-run structural errors and the apparent-state offset s6 (eqs 3-4, first order)
-    structural = draw_structural(cfg, geom, stream(seed, 'structural'), N)
-    s6 = structural.s6
-    offset = np.zeros((N, n))
-    offset[:, BIAS] = s6
-    sensors = SensorTruth(cfg, structural)
-
-    # --- initial truth and filter
-    P0 = fm.P0
-    mast_truth = MastTruth(cfg, truth.mast)
-    X = mast_truth.initial(rng, N, P0)
-    Xf = np.zeros((N, n))
-    # Covariances: per run (N, n, n), or -- with a fixed H (KF on the linear model) -- shared by
-    # the runs of a covariance group (gid -> Pg), which is exact and much cheaper (update_grouped).
-    grouped = fm.kind == 'kf' and not exact
-    if grouped:
-        gid = np.zeros(N, dtype=int)
-        P = P0[None].copy()
-    else:
-        gid = np.arange(N)
-        P = np.broadcast_to(P0, (N, n, n)).copy()
-    reject_count = {s: np.zeros(N, dtype=int) for s in SENSORS}
-
-    # --- storage
-    x_true = np.zeros((K + 1, N, n))
-    x_filt = np.zeros((K + 1, N, n))
-    nees_h = np.zeros((K + 1, N))
-    nis_h = np.zeros((K + 1, N))
-    dof_h = np.zeros((K + 1, N), dtype=int)
-    Pdiag = np.zeros((K + 1, N, n))
-    kept_P = np.zeros((K + 1, n_keep, n, n))
-    kept_xp = np.zeros((K + 1, n_keep, n))
-    kept_Pp = np.zeros((K + 1, n_keep, n, n))
-    crlb = np.zeros((K + 1, n, n))
-    acc_h = {s: np.ones((K + 1, N), dtype=bool) for s in SENSORS}
-    width = {'camera': 6, 'laser': 3}
-    raw0 = {s: (np.full((K + 1, width[s]), np.nan), np.zeros((K + 1, width[s]), dtype=bool),
-                np.zeros(K + 1, dtype=bool)) for s in SENSORS}
-    x_true[0] = X - offset
-    x_filt[0] = Xf
-    Pdiag[0] = np.diagonal(P, axis1=1, axis2=2)[gid]
-    kept_P[0] = P[gid[:n_keep]]
-    kept_xp[0] = Xf[:n_keep]
-    kept_Pp[0] = P[gid[:n_keep]]
-    nees_h[0] = kalman.nees_grouped(x_true[0] - Xf, gid, P)
-    crlb[0] = P0
-    C_crlb = P0.copy()
-    Rinv = {s: np.linalg.inv(fm.R[_ROWS[s], _ROWS[s]]) for s in SENSORS}
-    info_linear = {s: fm.meas.H0[_ROWS[s]].T @ Rinv[s] @ fm.meas.H0[_ROWS[s]] for s in SENSORS}
-    base_thr = fm.gate
-
-    for k in range(1, K + 1):
-        # 1. truth
-        X = mast_truth.step(X, k, rng)
-        X_app = X - offset
-
-        # 2. sensors (from the true outboard pose, as the ROS sensor nodes do)
-        meas = {}
-        e_pose = X @ fm.mast.T.T                               # [dm; mu] = T X (eq. 8)
-        view = None
-        if exact:
-            view = sensors.view(geom.m + e_pose[:, :3], dcm_from_rotvec(e_pose[:, 3:]) @ geom.M)
-        for s in SENSORS:
-            if k % every[s] == 0:
-                meas[s] = sensors.measure(s, e_pose, view, rng_sensor[s])
-
-        # 3. filter: predict, then sequential updates
-        Xf, P = kalman.predict_batch(Xf, P, Phi_f, Q_f)
-        kept_xp[k] = Xf[:n_keep]
-        kept_Pp[k] = P[gid[:n_keep]]
-        C_prior = Phi_t @ C_crlb @ Phi_t.T + Q_t
-        info = np.zeros((n, n))
-        for s in SENSORS:
-            if s not in meas:
-                continue
-            z, mask = meas[s]
-            full = bool(mask.all())
-            z0 = z if full else np.where(mask, z, 0.0)
-            z_lin, H = fm.linearise(s, Xf, z0)
-            dof = mask.sum(axis=1)
-            if base_thr is None:
-                thr = np.full(N, np.inf)
-            else:
-                thr = base_thr.thresholds(dof)
-                if fm.lockout_action == 'widen':
-                    thr = np.where(reject_count[s] >= fm.lockout_count, thr * fm.lockout_widen, thr)
-            if grouped:
-                res = kalman.update_grouped(Xf, gid, P, z_lin, H, fm.R[_ROWS[s], _ROWS[s]],
-                                            gate_threshold=thr)
-                Xf, gid, P = res.X, res.gid, res.Pg
-                res_dof = np.full(N, z_lin.shape[1])
-            else:
-                res = kalman.update_batch(Xf, P, z_lin, H, fm.R[_ROWS[s], _ROWS[s]],
-                                          mask=None if full else mask, gate_threshold=thr)
-                Xf, P = res.X, res.P
-                res_dof = res.dof
-            nis_h[k] += res.nis
-            dof_h[k] += res_dof
-            acc_h[s][k] = res.accepted
-            if base_thr is not None:
-                reject_count[s] = np.where(res.accepted, 0, reject_count[s] + 1)
-                if fm.lockout_action == 'reinit':
-                    hit = reject_count[s] >= fm.lockout_count
-                    if hit.any():
-                        if grouped:          # re-initialised runs form a new group with P0
-                            P = np.concatenate([P, P0[None]])
-                            used, gid = np.unique(np.where(hit, P.shape[0] - 1, gid), return_inverse=True)
-                            P = P[used]
-                        else:
-                            P = np.where(hit[:, None, None], P0, P)
-                        reject_count[s] = np.where(hit, 0, reject_count[s])
-            # CRLB information of this sensor along the true trajectories
-            if exact:
-                Hm = jacobian_batch(fm.meas, X_app)[:, _ROWS[s]] * mask[:, :, None]
-                info += Hm.reshape(-1, n).T @ (Rinv[s] @ Hm).reshape(-1, n) / N
-            elif mask.all():
-                info += info_linear[s]
-            r0 = raw0[s]
-            r0[0][k] = z[0]
-            r0[1][k] = mask[0]
-            r0[2][k] = True
-        C_crlb = _information_update(C_prior, info)
-        crlb[k] = C_crlb
-
-        x_true[k] = X_app
-        x_filt[k] = Xf
-        Pdiag[k] = np.diagonal(P, axis1=1, axis2=2)[gid]
-        kept_P[k] = P[gid[:n_keep]]
-        nees_h[k] = kalman.nees_grouped(X_app - Xf, gid, P)
-        if progress is not None and (k % 100 == 0 or k == K):
-            progress(k, K)
-
-    result = SimResult(cfg=cfg, runs=N, steps=K, seed=seed, t=np.arange(K + 1) * dt, x_true=x_true,
-                       x_filt=x_filt, nees=nees_h, nis=nis_h, nis_dof=dof_h, crlb=crlb, P_diag=Pdiag,
-                       kept_P=kept_P, kept_x_pred=kept_xp, kept_P_pred=kept_Pp, structural=s6,
-                       accepted=acc_h, raw_run0=raw0, wall_s=0.0, fm=fm)
+    truth_model = TruthModel.from_config(cfg, fm)
+    truth = simulate_truth(cfg, fm, truth_model, int(runs), K, seed)
+    streams = simulate_measurements(cfg, fm, truth, seed)
+    x_app = truth.X - truth.offset
+    del truth.X                                           # only the apparent state is kept
+    h = run_filter(cfg, fm, x_app, streams, t, keep_runs, progress)
+    crlb = posterior_bound(fm, truth_model, x_app, streams, sim.measurement_model == 'exact')
+    raw0 = {s: (st.z[:, 0], st.mask[:, 0], st.fired) for s, st in streams.items()}
+    result = SimResult(cfg=cfg, runs=int(runs), steps=K, seed=seed, t=t, x_true=x_app, x_filt=h.x_filt,
+                       nees=h.nees, nis=h.nis, nis_dof=h.nis_dof, crlb=crlb, P_diag=h.P_diag,
+                       kept_P=h.kept_P, kept_x_pred=h.kept_x_pred, kept_P_pred=h.kept_P_pred,
+                       structural=truth.structural.s6, accepted=h.accepted, raw_run0=raw0, wall_s=0.0, fm=fm)
     result.wall_s = time.perf_counter() - wall0
     result.metrics = compute_metrics(result)
     return result
