@@ -195,7 +195,7 @@ def _run_with_outliers(fraction: float, seed: int, sigma: str = 'innovation', dr
     sensor's own noise sigma (R).  ``drop``: the outlier samples are not sent at all (what a
     perfect outlier rejection would give: the reference for "no divergence").
     """
-    from insar_metrology.core.estimator import _ROWS
+    from insar_metrology.core.driver import SENSOR_ROWS
 
     cfg = scenario()
     traj = trajectory(cfg, steps, seed=seed)
@@ -212,7 +212,7 @@ def _run_with_outliers(fraction: float, seed: int, sigma: str = 'innovation', dr
         for s in z:
             if not out[s][k]:
                 continue
-            rows = _ROWS[s]
+            rows = SENSOR_ROWS[s]
             if sigma == 'noise':
                 sd = np.sqrt(np.diag(model.R[rows, rows]))
             else:

@@ -114,7 +114,7 @@ def test_dt_zero_tiny_and_huge_stay_finite_and_under_the_ceilings():
         assert math.isfinite(res.nis)
     # the 1e4 s outage hit the attitude ceiling (paper A: 1e-4 rad^2 per step would give 20 rad^2)
     assert est.ceiling_hits >= 1
-    Phi, Q = est._transition(1e4)              # 2e5 nominal steps, composed
+    Phi, Q = est.transition(1e4)              # 2e5 nominal steps, composed
     assert Q[3, 3] == pytest.approx(20.0)
     assert np.linalg.eigvalsh(Q)[0] > 0.0       # the modal amplitudes got their rates' noise
     out = est.output()
@@ -133,7 +133,7 @@ def test_the_ceiling_keeps_P_spd_and_its_correlations():
     rng = np.random.default_rng(8)
     A = rng.normal(size=(16, 16))
     P = A @ A.T * 1e-2 + np.eye(16) * 1e-6            # SPD, strongly correlated, over the ceilings
-    capped = est._cap(P)
+    capped = est.cap(P)
     d0, d1 = np.sqrt(np.diag(P)), np.sqrt(np.diag(capped))
     np.testing.assert_allclose(capped / np.outer(d1, d1), P / np.outer(d0, d0), rtol=1e-12, atol=1e-15)
     assert np.all(np.diag(capped) <= est.var_ceiling * (1 + 1e-12))

@@ -30,7 +30,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import yaml
 from rosbags.interfaces import Qos
@@ -40,7 +40,7 @@ from insar_metrology.bag.errors import BagError
 from insar_metrology.core.configtools import parse_yaml
 
 __all__ = ['METADATA_VERSION', 'STORAGE_EXTENSIONS', 'OPEN_DIR', 'LOCK_FILE', 'STATE_KEY',
-           'DROPPED_KEY', 'TopicSpec', 'SegmentInfo', 'segment_name', 'segment_index',
+           'DROPPED_KEY', 'CONFIG_KEY', 'SEED_KEY', 'SCENARIO_KEY', 'scenario_custom_data', 'TopicSpec', 'SegmentInfo', 'segment_name', 'segment_index',
            'metadata_dict', 'write_metadata', 'read_metadata']
 
 METADATA_VERSION = 9          # rosbag2 metadata version written by Jazzy (QoS as a YAML list)
@@ -49,7 +49,22 @@ OPEN_DIR = '_open'
 LOCK_FILE = 'LOCK'
 STATE_KEY = 'insar_metrology.state'
 DROPPED_KEY = 'insar_metrology.dropped'
+# the custom_data that makes a recording reproducible (scenario_custom_data; replay reads them)
+CONFIG_KEY = 'insar_metrology.config'        # the run's validated scenario, YAML
+SEED_KEY = 'insar_metrology.seed'
+SCENARIO_KEY = 'insar_metrology.scenario'
 _SEGMENT_RE = re.compile(r'^(?P<name>.+)_(?P<index>\d+)$')
+
+
+def scenario_custom_data(cfg: Any) -> dict[str, str]:
+    """
+    The bag ``custom_data`` of a recorded run (``cfg``: its :class:`ScenarioConfig`):
+    :data:`CONFIG_KEY` (YAML of ``to_mapping(cfg)``, :func:`~insar_metrology.core.configtools.dump_yaml`),
+    :data:`SEED_KEY` and :data:`SCENARIO_KEY`.  ``analyze`` and ``replay`` read them back.
+    """
+    from insar_metrology.core.configtools import dump_yaml, to_mapping
+
+    return {CONFIG_KEY: dump_yaml(to_mapping(cfg)), SEED_KEY: str(cfg.simulation.seed), SCENARIO_KEY: cfg.name}
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ are what to compare across machines).
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 from typing import Callable
@@ -133,7 +134,7 @@ def single_step_figures(cfg: ScenarioConfig, blocks: int = _BLOCKS, block_steps:
     return out
 
 
-def bench_filter(args) -> int:
+def bench_filter(args: argparse.Namespace) -> int:
     cfg = load_scenario(getattr(args, 'config', None) or _default_config())
     cfg = replace_path(cfg, 'simulation.settle_s', 0.0)
     dt = cfg.simulation.dt_s

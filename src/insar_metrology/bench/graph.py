@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from insar_metrology.core.configtools import SubParsers
 from insar_metrology.core.resources import config_path
 
 _LOADGEN = textwrap.dedent('''
@@ -206,7 +208,7 @@ def _vs_chain(duration: float, lat: dict) -> tuple[dict, dict]:
                    'estimator_share_goal_met': lat['processing_p99_ms'] <= 1.0}
 
 
-def bench_graph(args) -> int:
+def bench_graph(args: argparse.Namespace) -> int:
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     res = {'rtf': [], 'latency': None, 'rates': []}
     for ex in ('events', 'single'):
@@ -255,7 +257,7 @@ def bench_graph(args) -> int:
     return 0
 
 
-def add_bench_graph(bench_subparsers) -> None:
+def add_bench_graph(bench_subparsers: SubParsers) -> None:
     b = bench_subparsers.add_parser('graph', help='ROS graph: real-time factor, latency, max rate')
     b.add_argument('--duration', type=float, default=100.0, help='accelerated run [s of sim time]')
     b.add_argument('--latency-duration', type=float, default=10.0, help='real-time run [s]')

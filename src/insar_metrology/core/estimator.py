@@ -39,7 +39,6 @@ from insar_metrology.core.measurement import MeasurementModel, jacobian_batch
 __all__ = ['FilterModel', 'BaselineOutput', 'BaselineEstimator', 'length_angle', 'length_angle_gradients',
            'SENSORS', 'SensorUpdate']
 
-_ROWS = SENSOR_ROWS           # the name tests/robustness/test_bad_input.py imports (its home: core.driver)
 
 
 
@@ -196,10 +195,6 @@ class BaselineEstimator(FilterDriver):
     def cap(self, P: np.ndarray) -> np.ndarray:
         """P (16, 16) under the covariance ceilings (P itself if none applies or there are none)."""
         return P if self.var_ceiling is None else kalman.cap_variances(P, self.var_ceiling)[0]
-
-    # the names tests/robustness/test_numerics.py knows them by
-    _cap = cap
-    _transition = FilterDriver.transition
 
     def update(self, sensor: str, t: float, z: np.ndarray, mask: np.ndarray | None = None) -> SensorUpdate:
         """

@@ -108,11 +108,11 @@ class FusionEngine:
             for dim in range(1, 10):
                 self.model.gate.threshold(dim)
 
-    def add_marker(self, j: int, t_ns: int, xy, now_ns: int) -> None:
+    def add_marker(self, j: int, t_ns: int, xy: np.ndarray, now_ns: int) -> None:
         """Marker ``j``'s image ``(x, y)`` [m]; raises ``PartRejected``."""
         self.assembler.add_marker(j, t_ns, xy, now_ns)
 
-    def add_laser(self, t_ns: int, v, now_ns: int) -> None:
+    def add_laser(self, t_ns: int, v: np.ndarray, now_ns: int) -> None:
         """The laser vector ``v`` [m]; raises ``PartRejected``."""
         self.assembler.add_laser(t_ns, v, now_ns)
 

@@ -23,7 +23,7 @@ Conventions
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import scipy.linalg
@@ -216,7 +216,7 @@ def chi2_band(dof: int, n_runs: int, probability: float = 0.95) -> tuple[float, 
     return float(lo), float(hi)
 
 
-def chi2_band_total(total_dof, n_runs: int, probability: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+def chi2_band_total(total_dof: int | np.ndarray, n_runs: int, probability: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
     """
     The band of :func:`chi2_band` from the total degrees of freedom of the averaged sum, for
     statistics whose dof vary (per step, per stamp): ``chi2.ppf((1 -/+ p)/2, total_dof) / n_runs``.
@@ -569,7 +569,7 @@ def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.nda
 
 
 def update_blocks(x: np.ndarray, P: np.ndarray, nu: np.ndarray, H: np.ndarray, R: np.ndarray,
-                  dims: tuple[int, ...], thresholds, Ht: np.ndarray | None = None
+                  dims: tuple[int, ...], thresholds: Sequence[float], Ht: np.ndarray | None = None
                   ) -> tuple[np.ndarray, np.ndarray, list[float], bool]:
     """
     One run, one Joseph-form update with the stacked innovations of independent measurement

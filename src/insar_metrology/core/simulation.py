@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -442,7 +443,7 @@ def smoother_metrics(r: SimResult, x_smooth: np.ndarray) -> dict:
     }
 
 
-def dump_run0(r: SimResult, path) -> None:
+def dump_run0(r: SimResult, path: str | Path) -> None:
     """
     Write run 0 as an npz for independent checking (``--dump``).  Linear model only, where the
     filter input is exactly ``Z = H X_app + U``.

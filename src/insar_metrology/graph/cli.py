@@ -11,6 +11,7 @@ import signal
 import sys
 import threading
 
+from insar_metrology.core.configtools import SubParsers
 from insar_metrology.graph.launch import run_graph
 from insar_metrology.metrics import GraphRun, graph_metrics, latency_metrics
 
@@ -84,7 +85,7 @@ def summary_lines(m: dict) -> list[str]:
     return out
 
 
-def add_graph_commands(subparsers) -> None:
+def add_graph_commands(subparsers: SubParsers) -> None:
     p = subparsers.add_parser('run', help='the whole ROS 2 graph in one process')
     p.add_argument('--config', required=True, help='scenario / parameters file (config/*.yaml)')
     p.add_argument('--duration', type=float, help='simulated time [s]')

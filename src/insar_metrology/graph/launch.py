@@ -28,7 +28,7 @@ if TYPE_CHECKING:
 
     from insar_metrology.core.config import ScenarioConfig
 
-__all__ = ['Graph', 'default_executor', 'make_executor', 'run_config', 'run_graph', 'scenario_custom_data',
+__all__ = ['Graph', 'default_executor', 'make_executor', 'run_config', 'run_graph',
            'scenario_parameters', 'split_param_args']
 
 _DRAIN_S = 2.0                 # [s, wall] at most, for the last messages to reach the monitor
@@ -202,6 +202,7 @@ class Graph:
         self.nodes.append(self.monitor)
         if self.bag:
             from insar_metrology.bag import RecorderConfig
+            from insar_metrology.bag.layout import scenario_custom_data
             from insar_metrology.nodes.recorder import RecorderNode
             from insar_metrology.nodes.topics import contract_topics
             self.recorder = RecorderNode(RecorderConfig(output=self.bag, topics=tuple(contract_topics())),
@@ -374,18 +375,3 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
                      max_inflight_steps=max_inflight_steps, params={**from_args, **(params or {})})
     with Graph(cfg, bag=bag, executor_kind=executor_kind, ros_args=ros_args) as graph:
         return graph.run(progress=progress, stop=stop, timeout_s=timeout_s)
-
-
-def scenario_custom_data(cfg: ScenarioConfig) -> dict[str, str]:
-    """
-    The bag ``custom_data`` that makes a recording reproducible: ``insar_metrology.config`` (the
-    run's validated scenario, YAML of ``to_mapping(cfg)``), ``insar_metrology.seed`` and
-    ``insar_metrology.scenario``.  ``analyze`` and ``replay`` read them back.
-    """
-    import yaml
-
-    from insar_metrology.core.configtools import to_mapping
-
-    return {'insar_metrology.config': yaml.safe_dump(to_mapping(cfg), sort_keys=False),
-            'insar_metrology.seed': str(cfg.simulation.seed),
-            'insar_metrology.scenario': cfg.name}

@@ -9,6 +9,8 @@ measurement).  Randomness: the ``camera`` stream of ``simulation.seed``.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from geometry_msgs.msg import PointStamped
 
@@ -22,7 +24,7 @@ __all__ = ['CameraNode', 'main']
 class CameraNode(SensorNode):
     sensor = 'camera'
 
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, **kwargs: Any) -> None:
         super().__init__('camera', **kwargs)
         qos = sensor_qos(self.cfg, 'camera')                 # offers the estimator's deadline
         self.pubs = [self.create_publisher(PointStamped, t, qos) for t in LED_TOPICS]

@@ -30,6 +30,7 @@ check every byte against ``serialize_message``.
 from __future__ import annotations
 
 import struct
+from collections.abc import Sequence
 
 __all__ = ['CdrError', 'Layout', 'POINT_STAMPED', 'POSE_STAMPED', 'POSE_WITH_COVARIANCE_STAMPED']
 
@@ -62,7 +63,7 @@ class Layout:
         self._values = {o: struct.Struct(f'{o}{n}d') for o in '<>'}
         self._encoders: dict[str, tuple[struct.Struct, bytes]] = {}
 
-    def encode(self, t_ns: int, frame_id: str, values) -> bytes:
+    def encode(self, t_ns: int, frame_id: str, values: Sequence[float]) -> bytes:
         """
         The little-endian CDR payload of a message stamped ``t_ns`` [ns] in ``frame_id`` with
         ``values`` (``n`` floats); raises :class:`CdrError` if the stamp's seconds do not fit
@@ -82,7 +83,7 @@ class Layout:
                 raise CdrError(f'{self.type_name}: header.stamp.sec {sec} does not fit int32') from None
             raise CdrError(f'{self.type_name}: {err} (expected {self.n} float values)') from None
 
-    def decode(self, data) -> tuple[int, str, tuple[float, ...]] | None:
+    def decode(self, data: bytes | memoryview) -> tuple[int, str, tuple[float, ...]] | None:
         """
         ``(t_ns, frame_id, values)`` of a CDR payload, or None if its encapsulation is not plain
         CDR (the caller then deserialises it with rclpy); raises :class:`CdrError` if it is

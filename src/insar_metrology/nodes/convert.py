@@ -12,19 +12,24 @@ everything else (tests, replay, probes).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped, PoseStamped, PoseWithCovarianceStamped
 
+from insar_metrology.core.estimator import BaselineOutput
 from insar_metrology.core.frames import quat_from_dcm
 from insar_metrology.core.messages import (  # noqa: F401  (re-exported: the ROS-free half)
-    FRAME_ATT, FRAME_EDM, FRAME_ICS, MeasurementError, baseline_covariance, baseline_values, check_header, image_point,
-    msg_to_baseline, msg_to_pose, point_from_values, point_to_array, pose_from_values, stamp_ns)
+    FRAME_ATT, FRAME_EDM, FRAME_ICS, MeasurementError, baseline_covariance, baseline_from_values, baseline_values,
+    check_header, image_point, msg_to_baseline, msg_to_pose, point_from_values, point_to_array, pose_from_values,
+    stamp_ns)
 from insar_metrology.nodes import cdr
 
 __all__ = ['MeasurementError', 'image_point', 'stamp_ns', 'time_msg', 'pose_to_msg', 'msg_to_pose', 'point_to_array',
            'point_msg', 'baseline_to_msg', 'baseline_covariance', 'msg_to_baseline', 'cdr_to_pose',
-           'cdr_to_point', 'point_cdr', 'pose_cdr', 'baseline_cdr', 'FRAME_ICS', 'FRAME_ATT', 'FRAME_EDM']
+           'cdr_to_point', 'cdr_to_baseline', 'point_cdr', 'pose_cdr', 'baseline_cdr', 'FRAME_ICS', 'FRAME_ATT',
+           'FRAME_EDM']
 
 
 def time_msg(t_ns: int) -> Time:
@@ -71,6 +76,9 @@ def _decode(layout: cdr.Layout, msg_type, data: bytes, what: str):
                                f'encapsulation): {err}') from None
     if msg_type is PointStamped:
         values = (msg.point.x, msg.point.y, msg.point.z)
+    elif msg_type is PoseWithCovarianceStamped:
+        p, o = msg.pose.pose.position, msg.pose.pose.orientation
+        values = (p.x, p.y, p.z, o.x, o.y, o.z, o.w, *msg.pose.covariance)
     else:
         p, o = msg.pose.position, msg.pose.orientation
         values = (p.x, p.y, p.z, o.x, o.y, o.z, o.w)
@@ -88,7 +96,13 @@ def cdr_to_point(data: bytes, frame: str, what: str) -> tuple[int, np.ndarray]:
     return point_from_values(t_ns, frame_id, v, frame, what)
 
 
-def point_cdr(xyz, t_ns: int, frame_id: str) -> bytes:
+def cdr_to_baseline(data: bytes, what: str = 'baseline') -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """Serialized ``PoseWithCovarianceStamped`` -> ``(t_ns, m, M, cov6)``: :func:`msg_to_baseline` on the bytes."""
+    t_ns, _, values = _decode(cdr.POSE_WITH_COVARIANCE_STAMPED, PoseWithCovarianceStamped, data, what)
+    return baseline_from_values(t_ns, values)
+
+
+def point_cdr(xyz: Sequence[float] | np.ndarray, t_ns: int, frame_id: str) -> bytes:
     """The serialized ``PointStamped`` of :func:`point_msg` (for ``publish``)."""
     return cdr.POINT_STAMPED.encode(t_ns, frame_id, xyz)
 
@@ -98,7 +112,7 @@ def pose_cdr(m: np.ndarray, M: np.ndarray, t_ns: int, frame_id: str = FRAME_ICS)
     return cdr.POSE_STAMPED.encode(t_ns, frame_id, (*m, *quat_from_dcm(np.asarray(M).T)))
 
 
-def point_msg(xyz, t_ns: int, frame_id: str, out: PointStamped | None = None) -> PointStamped:
+def point_msg(xyz: Sequence[float] | np.ndarray, t_ns: int, frame_id: str, out: PointStamped | None = None) -> PointStamped:
     """``PointStamped`` of ``xyz`` [m] in ``frame_id`` (``out``: fill this message in place)."""
     msg = PointStamped() if out is None else out
     _set_stamp(msg.header, t_ns)
@@ -107,7 +121,7 @@ def point_msg(xyz, t_ns: int, frame_id: str, out: PointStamped | None = None) ->
     return msg
 
 
-def baseline_to_msg(out, t_ns: int, msg: PoseWithCovarianceStamped | None = None
+def baseline_to_msg(out: BaselineOutput, t_ns: int, msg: PoseWithCovarianceStamped | None = None
                     ) -> PoseWithCovarianceStamped:
     """
     :class:`insar_metrology.core.estimator.BaselineOutput` -> ``PoseWithCovarianceStamped``:
@@ -125,6 +139,6 @@ def baseline_to_msg(out, t_ns: int, msg: PoseWithCovarianceStamped | None = None
     return msg
 
 
-def baseline_cdr(out, t_ns: int, cov: np.ndarray) -> bytes:
+def baseline_cdr(out: BaselineOutput, t_ns: int, cov: np.ndarray) -> bytes:
     """The serialized :func:`baseline_to_msg` with ``cov`` = :func:`baseline_covariance` of ``out``."""
     return cdr.POSE_WITH_COVARIANCE_STAMPED.encode(t_ns, FRAME_ICS, baseline_values(out, cov))

@@ -48,6 +48,7 @@ from __future__ import annotations
 import collections
 import math
 import time
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
@@ -56,6 +57,7 @@ from rclpy.node import Node
 
 from insar_metrology.core import kalman
 from insar_metrology.core.assembler import Overrun, PartRejected
+from insar_metrology.core.estimator import BaselineEstimator
 from insar_metrology.core.fusion import FusionEngine
 from insar_metrology.core.health import STATE_COASTING, STATE_DEGRADED, STATE_INIT, STATE_OK, STATE_SAFE, HealthMonitor
 from insar_metrology.nodes.common import LED_TOPICS, TOPICS, reliable_qos, run_node, sensor_deadline_s, sensor_qos
@@ -105,7 +107,7 @@ class EstimatorNode(Node):
     It keeps no history (in process or not): what a runner reads, it reads from the topics.
     """
 
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, **kwargs: Any) -> None:
         super().__init__('estimator', **kwargs)
         self.cfg = declare_scenario(self)
         self._build()
@@ -158,7 +160,7 @@ class EstimatorNode(Node):
         self._realtime = cfg.graph.clock == 'realtime'
 
     @property
-    def est(self):
+    def est(self) -> BaselineEstimator:
         """The filter (:class:`BaselineEstimator`) inside the fusion engine."""
         return self.engine.est
 

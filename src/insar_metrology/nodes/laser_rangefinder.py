@@ -8,6 +8,8 @@ Randomness: the ``laser`` stream of ``simulation.seed``.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from geometry_msgs.msg import PointStamped
 
@@ -21,7 +23,7 @@ __all__ = ['LaserRangefinderNode', 'main']
 class LaserRangefinderNode(SensorNode):
     sensor = 'laser'
 
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, **kwargs: Any) -> None:
         super().__init__('laser_rangefinder', **kwargs)
         self.pub = self.create_publisher(PointStamped, TOPICS['laser'], sensor_qos(self.cfg, 'laser'))
         self.get_logger().info(f'scenario {self.cfg.name}: laser at {self.cfg.laser.rate_hz} Hz, '

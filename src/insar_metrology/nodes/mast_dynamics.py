@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import struct
 import time
+from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped, PoseStamped
@@ -39,7 +40,7 @@ __all__ = ['MastDynamicsNode', 'main']
 class MastDynamicsNode(Node):
     """The truth of one mast; see the module docstring."""
 
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, **kwargs: Any) -> None:
         super().__init__('mast_dynamics', **kwargs)
         cfg = self.cfg = declare_scenario(self)
         self.geom = Geometry.from_config(cfg.geometry)

@@ -8,6 +8,8 @@ units (``msgs_spec/topics.md``); the estimator never sees the truth.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
@@ -25,7 +27,7 @@ class SensorNode(Node):
 
     sensor = ''
 
-    def __init__(self, name: str, **kwargs) -> None:
+    def __init__(self, name: str, **kwargs: Any) -> None:
         super().__init__(name, **kwargs)
         cfg = self.cfg = declare_scenario(self)
         geom = Geometry.from_config(cfg.geometry)

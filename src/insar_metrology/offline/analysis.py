@@ -34,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from insar_metrology.core.configtools import ConfigError
+from insar_metrology.core.config import ScenarioConfig
+from insar_metrology.core.configtools import ConfigError, SubParsers
 from insar_metrology.core.frames import ARCSEC
 from insar_metrology.plots.simulation import PAPER_A_FIGURES
 from insar_metrology.offline.replay import (
@@ -75,7 +76,7 @@ def diagnostics_nis(diagnostics: list) -> dict:
 
 
 # ---------------------------------------------------------------------------- plot data
-def bag_plot_data(cfg, truth: dict, estimates: dict, nis: dict) -> dict:
+def bag_plot_data(cfg: ScenarioConfig, truth: dict, estimates: dict, nis: dict) -> dict:
     """
     Every array the figures draw, for the stamps with both an estimate and the truth.
 
@@ -324,7 +325,7 @@ def _analyze_cmd(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_analysis_commands(subparsers) -> None:
+def add_analysis_commands(subparsers: SubParsers) -> None:
     """Register ``analyze`` and ``replay`` on the top-level parser's ``subparsers``."""
     p = subparsers.add_parser(
         'analyze', help='metrics, plots and an HTML report of a recorded bag',

@@ -42,11 +42,13 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from insar_metrology.core.configtools import ConfigError
+from insar_metrology.bag.layout import CONFIG_KEY, SCENARIO_KEY, SEED_KEY
+from insar_metrology.core.configtools import ConfigError, SubParsers
 from insar_metrology.nodes.topics import load_contract, topic_names
 
 if TYPE_CHECKING:
@@ -56,9 +58,6 @@ __all__ = ['RecordingError', 'Recording', 'ReplayResult', 'OfflineEstimator', 'l
            'recorded_config', 'replay', 'compare_estimates', 'replay_config', 'CONFIG_KEY',
            'SEED_KEY', 'SCENARIO_KEY']
 
-CONFIG_KEY = 'insar_metrology.config'
-SEED_KEY = 'insar_metrology.seed'
-SCENARIO_KEY = 'insar_metrology.scenario'
 
 # contract topics, relative to the mast's namespace (msgs_spec/topics.yaml)
 _TOPICS = topic_names()
@@ -260,7 +259,7 @@ def recorded_config(rec: Recording, fallback: str | Path | None = None) -> Scena
                          'an older version?); pass the scenario with --config FILE')
 
 
-def replay_config(rec: Recording, config: str | Path | None = None, overrides=(),
+def replay_config(rec: Recording, config: str | Path | None = None, overrides: Sequence[str] = (),
                   base: ScenarioConfig | None = None) -> ScenarioConfig:
     """
     The scenario of a replay: the recorded one, or ``config`` (a file) with the recording's
@@ -288,7 +287,7 @@ class OfflineEstimator:
     :param cfg: the scenario (:class:`~insar_metrology.core.config.ScenarioConfig`).
     """
 
-    def __init__(self, cfg) -> None:
+    def __init__(self, cfg: ScenarioConfig) -> None:
         from insar_metrology.core.fusion import FusionEngine
 
         self.cfg = cfg
@@ -296,7 +295,7 @@ class OfflineEstimator:
         self.f = cfg.camera.focal_length_m
         self.result = ReplayResult(cfg=cfg)
 
-    def add_marker(self, j: int, msg, now_ns: int) -> None:
+    def add_marker(self, j: int, msg: Any, now_ns: int) -> None:
         """Marker ``j`` (0..2) of a ``PointStamped`` in frame ``att``; bad input is counted."""
         from insar_metrology.core.assembler import PartRejected
         from insar_metrology.core.messages import FRAME_ATT, MeasurementError, image_point, point_to_array
@@ -308,7 +307,7 @@ class OfflineEstimator:
         except (MeasurementError, PartRejected):
             self.result.rejected['camera'] += 1
 
-    def add_laser(self, msg, now_ns: int) -> None:
+    def add_laser(self, msg: Any, now_ns: int) -> None:
         """The laser vector of a ``PointStamped`` in frame ``edm``; bad input is counted."""
         from insar_metrology.core.assembler import PartRejected
         from insar_metrology.core.messages import FRAME_EDM, MeasurementError, point_to_array
@@ -334,7 +333,7 @@ class OfflineEstimator:
         self.result.safe_entries = self.engine.safe_entries
 
 
-def replay(rec: Recording, cfg, now: str = 'stamp') -> ReplayResult:
+def replay(rec: Recording, cfg: ScenarioConfig, now: str = 'stamp') -> ReplayResult:
     """
     Run :class:`OfflineEstimator` on the sensor messages of ``rec``, in bag order.
 
@@ -399,7 +398,7 @@ def replay_metrics(rec: Recording, result: ReplayResult) -> dict:
 REPRODUCE_TOL = 1e-9
 
 
-def run_replay(bag: str | Path, config: str | Path | None = None, overrides=(),
+def run_replay(bag: str | Path, config: str | Path | None = None, overrides: Sequence[str] = (),
                now: str = 'stamp', namespace: str | None = None) -> dict:
     """Everything ``replay`` prints, as a dict (see :func:`add_replay_command`)."""
     rec = load_recording(bag, namespace)
@@ -471,7 +470,7 @@ def _replay_cmd(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_replay_command(subparsers) -> None:
+def add_replay_command(subparsers: SubParsers) -> None:
     p = subparsers.add_parser(
         'replay', help='re-run the estimator offline on a recorded bag',
         description='Re-run the estimator core on the recorded sensor topics (bag order, '
