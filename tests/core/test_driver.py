@@ -59,7 +59,7 @@ def _replay_run0(res, cfg):
     K1 = res.steps + 1
     out = {'x': np.zeros((K1, 16)), 'P': np.zeros((K1, 16, 16)), 'widened': {'camera': 0, 'laser': 0},
            'accepted': {s: np.ones(K1, dtype=bool) for s in ('camera', 'laser')},
-           'nis': np.zeros(K1), 'accepted_widened': 0}
+           'nis': np.zeros(K1), 'accepted_widened': 0, 'accepted_beyond_gate': 0}
     out['P'][0] = est.P
     for k in range(1, K1):
         t = res.t[k]
@@ -71,6 +71,9 @@ def _replay_run0(res, cfg):
             out['nis'][k] += r.nis
             out['widened'][s] += widened[s]
             out['accepted_widened'] += widened[s] and r.accepted
+            # let in by the widened gate only: beyond the normal gate of its dimension
+            out['accepted_beyond_gate'] += bool(widened[s] and r.accepted and fm.gate is not None
+                                                and r.nis > fm.gate.threshold(r.dim))
         if results:
             out['x'][k], out['P'][k] = est.x, est.P
         else:
@@ -103,7 +106,7 @@ def test_simulation_equals_the_node_estimator_where_the_guards_act(case):
         if cfg.filter.lockout_action == 'reinit':
             assert est.reinits > 0
         else:
-            assert single['accepted_widened'] > 0         # the widened gate let measurements in
+            assert single['accepted_beyond_gate'] > 0     # the widened gate let in what the normal one refuses
     mc, fc = res.raw_run0['camera'][1], res.raw_run0['camera'][2]
     if 'masks' in case:                                   # markers out of view in some frames
         assert cfg.simulation.measurement_model == 'exact'

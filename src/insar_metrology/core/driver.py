@@ -11,7 +11,7 @@ The one filter driver: paper A's 16-state filter for ``B`` independent runs at o
   (:class:`kalman.LockoutGuard`: widen the gate, or re-initialise P to P0, after
   ``lockout_count`` consecutive rejections of a sensor);
 * the measurement form of the filter kind (KF: the fixed ``H``; EKF: relinearised at the
-  prediction) and masks (markers out of view).
+  current state, so the laser of a set at the camera-updated one) and masks (markers out of view).
 
 The single-run estimator (:class:`insar_metrology.core.estimator.BaselineEstimator`) is this
 driver with ``B = 1``; the batched Monte Carlo (:func:`insar_metrology.core.simulation.simulate`)

@@ -11,7 +11,8 @@ batched Monte Carlo (:mod:`insar_metrology.core.simulation`) runs the same drive
    as the truth adds its noise once per step, then the remainder), and bound P by the covariance
    ceilings if any;
 2. form the measurement: KF (paper A) ``Z = z - h(0)`` with the fixed ``H``; EKF
-   ``z - h(x) + H(x) x`` with ``H(x)`` the Jacobian at the prediction;
+   ``z - h(x) + H(x) x`` with ``H(x)`` the Jacobian at the current state (the prediction for
+   the camera, the camera-updated state for the laser of the same set);
 3. gate each sensor's innovation with the chi^2 quantile of its dimension; the lock-out guard
    widens the gate or re-initialises P after ``lockout_count`` consecutive rejections of the
    sensor (:class:`insar_metrology.core.kalman.LockoutGuard`);

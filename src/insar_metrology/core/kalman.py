@@ -599,7 +599,7 @@ def update_blocks(x: np.ndarray, P: np.ndarray, nu: np.ndarray, H: np.ndarray, R
     :raises np.linalg.LinAlgError: if ``S`` is not positive definite.
     """
     if nu.shape[0] == 0:
-        return x, P, [0.0] * len(dims), True
+        return x, symmetrise(P), [0.0] * len(dims), True    # (the caller defers symmetrising to here)
     # (ndarray.dot throughout: for these small matrices np.dot's dispatch costs more than the product)
     PHt = P.dot(H.T if Ht is None else Ht)           # (n, m): its transpose is H P, F-ordered
     S = H.dot(PHt)

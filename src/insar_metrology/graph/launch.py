@@ -128,8 +128,10 @@ def default_executor(realtime: bool) -> str:
     deadlock when it takes a QoS status event while Fast DDS reports one (a reader's mutex and
     rmw_fastrtps' event mutex taken in opposite orders, ros2/rmw_fastrtps#890, fixed upstream in
     2026-06, not in the PyPI build).  The graph's nodes take no deadline or message-lost events
-    (a silent sensor is seen from its arrival times, :mod:`insar_metrology.core.health`), so
-    nothing of the graph's takes that path; measured in real time (paper_a, 25 s, two runs each)
+    (a silent sensor is seen from its arrival times, :mod:`insar_metrology.core.health`); the
+    one status event left is rclpy's incompatible-QoS handler on every endpoint (the
+    estimator's own on its sensor topics), which fires only when an incompatible endpoint
+    matches, not in a running graph; measured in real time (paper_a, 25 s, two runs each)
     the EventsExecutor's stamp -> estimate latency is p50 1.8-2.2 ms, p99 4.2-8.2 ms, the
     SingleThreadedExecutor's 3.1-3.8 ms and 12.1-13.1 ms; ``tests/robustness/test_faults.py``
     silences and restarts the camera 20 times on each.  ``realtime`` is kept for callers that
@@ -346,6 +348,8 @@ class Graph:
                                            if self.cfg.graph.max_inflight_steps and not self.realtime else 0),
             f'{truth}->run_monitor': mast.published - rec.counts[truth],
             f'{baseline}->run_monitor': est.published - rec.counts[baseline],
+            # a lost diagnostics message loses its batch of fused_sets (every set's NIS)
+            f"{TOPICS['diagnostics']}->run_monitor": est.diagnostics_published - self.monitor.diagnostics_received,
         }
         run.drops['estimator_invalid'] = est.invalid['camera'] + est.invalid['laser']
         return run
