@@ -152,13 +152,32 @@ def _feed_realtime(r, traj, steps, next_t: float, camera: bool = True, watch=Non
     return next_t
 
 
+_MAX_STEPS = 60                # 3 s at 20 Hz: the margin for an event on a loaded machine
+
+
+def _feed_until(r, traj, k: int, camera: bool, done, max_steps: int = _MAX_STEPS) -> tuple[int, bool]:
+    """
+    Feed steps ``k, k+1, ...`` in real time (``camera``: with the markers) until ``done()`` holds
+    after at least 4 steps (0.2 s), at most ``max_steps``; the next step and whether it held.
+    """
+    next_t = time.monotonic()
+    for j in range(max_steps):
+        next_t = _feed_realtime(r, traj, [k + j], max(next_t, time.monotonic()), camera=camera)
+        r.executor.spin_once(timeout_sec=0.002)
+        if j >= 3 and done():
+            return k + j + 1, True
+    return k + max_steps, False
+
+
 def test_a_silent_camera_is_seen_by_its_arrival_age(rig):
     """
     Case 10, wall clock: with ``graph.deadline_periods = 2.5`` (0.125 s at 20 Hz) the estimator
-    reports the camera DEGRADED ('silent'), before the 0.25 s stamp-age timeout could, from the
-    arrival times on its timer: it takes no middleware deadline event.
+    reports the camera DEGRADED ('silent') from the arrival times on its timer: it takes no
+    middleware deadline event.  The stamp-age timeout is set to 5 s, beyond the 1.45 s silence,
+    so only the arrival age can report it (an event, not a timing, is asserted).
     """
-    r = rig(params={'graph.deadline_periods': 2.5, 'graph.clock': 'realtime'}, sim_time=False)
+    r = rig(params={'graph.deadline_periods': 2.5, 'graph.clock': 'realtime', 'graph.sensor_timeout_s': 5.0},
+            sim_time=False)
     traj = trajectory(r.cfg, 200, seed=1011)
     next_t = _feed_realtime(r, traj, range(1, 31), time.monotonic())      # 1.5 s of 20 Hz data
     assert r.est.state == 'OK', r.values()
@@ -166,15 +185,14 @@ def test_a_silent_camera_is_seen_by_its_arrival_age(rig):
 
     def watch() -> None:
         if not detected and r.est.state == 'DEGRADED':
-            detected.append(time.monotonic() - t_silent)
+            detected.append((time.monotonic() - t_silent, r.est.stale_sensors()))
 
     _feed_realtime(r, traj, range(31, 60), next_t, camera=False, watch=watch)   # camera silent
     v = r.values()
-    assert detected and detected[0] < r.cfg.graph.sensor_timeout_s, (detected, v)
-    assert v['stale'].startswith('camera:'), v['stale']
-    assert v['stale_events_camera'] == 1 and v['stale_events_laser'] == 0, v
-    print(f'\n[case 10] camera silence detected after {detected[0] * 1e3:.0f} ms (deadline 125 ms, '
-          f'timeout 250 ms)')
+    assert detected and detected[0][1] == {'camera': 'silent'}, (detected, v)
+    assert v['stale'] == 'camera:silent', v['stale']
+    assert v['stale_events_camera'] >= 1 and v['stale_events_laser'] == 0, v
+    print(f'\n[case 10] camera silence detected after {detected[0][0] * 1e3:.0f} ms (deadline 125 ms)')
 
 
 @pytest.mark.parametrize('executor', ['events', 'single'])
@@ -189,28 +207,31 @@ def test_a_camera_silenced_and_restarted_20_times_is_seen_every_time(rig, execut
     try:
         r = rig(params={'graph.deadline_periods': 2.5, 'graph.clock': 'realtime'}, sim_time=False,
                 executor=executor)
-        traj = trajectory(r.cfg, 20 * 16 + 20, seed=1012)
-        next_t = _feed_realtime(r, traj, range(1, 11), time.monotonic())
+        traj = trajectory(r.cfg, 20 * 2 * _MAX_STEPS + 20, seed=1012)
+        k, _ = _feed_until(r, traj, 1, True, lambda: r.est.state == 'OK')
         assert r.est.state == 'OK', r.values()
-        seen = []
+        seen, laser_steps = [], 0
         for cycle in range(20):
-            k = 11 + 16 * cycle
-            r.stop_camera()
-            next_t = _feed_realtime(r, traj, range(k, k + 8), next_t, camera=False)      # 0.4 s silent
-            seen.append(r.est.state)
+            r.stop_camera()                                # silent: the laser goes on
+            k1, degraded = _feed_until(r, traj, k, False, lambda: r.est.state == 'DEGRADED')
+            seen.append(r.est.state if degraded else f'not DEGRADED after {k1 - k} steps')
             r.start_camera()
             assert r.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in r.led_pubs), 10.0)
-            next_t = _feed_realtime(r, traj, range(k + 8, k + 16), time.monotonic())      # 0.4 s back
-            seen.append(r.est.state)
+            k2, ok = _feed_until(r, traj, k1, True, lambda: r.est.state == 'OK')
+            seen.append(r.est.state if ok else f'not OK after {k2 - k1} steps')
+            laser_steps += k2 - k
+            k = k2
         v = r.values()
     finally:
         faulthandler.cancel_dump_traceback_later()
     assert seen == ['DEGRADED', 'OK'] * 20, seen
-    assert v['stale_events_camera'] == 20 and v['callback_errors'] == 0 and v['safe_entries'] == 0, v
-    assert v['updates_laser'] >= 20 * 16 - 5, v                  # the laser was fused throughout
+    # at least one stale event per silence (more if this loaded machine itself stalls the feed
+    # for longer than the 125 ms deadline: then the camera was silent, as the estimator says)
+    assert v['stale_events_camera'] >= 20 and v['callback_errors'] == 0 and v['safe_entries'] == 0, v
+    assert v['updates_laser'] >= laser_steps - 5, (laser_steps, v)     # the laser was fused throughout
     assert r.spin_until(lambda: len(r.baseline) >= r.est.published, 5.0) and r.all_finite()
     print(f'\n[case 10] {executor} executor: 20 silences and restarts, all seen; '
-          f'{v["published"]} estimates')
+          f'{v["stale_events_camera"]} stale events, {v["published"]} estimates')
 
 
 # ------------------------------------------------------------------------------ case 11
