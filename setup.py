@@ -5,7 +5,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = 'insar_metrology'
-NODES = ['mast_dynamics', 'camera', 'laser_rangefinder', 'estimator', 'recorder']
+NODES = ['mast_dynamics', 'camera', 'laser_rangefinder', 'estimator', 'recorder', 'visualizer']
 
 setup(
     name=PACKAGE,
@@ -43,7 +43,14 @@ setup(
             'nbclient>=0.10,<0.12',
             'nbformat>=5.9,<6',
             'ipykernel>=6.29,<8',
+            # the live view's tests (tests/view/fgws.py): a WebSocket client speaking Foxglove's
+            # protocol, and the protobuf runtime that decodes the SDK's messages by their schema
+            'websockets>=13,<18',
+            'protobuf>=5,<8',
         ],
+        # the live Foxglove view (visualizer node, run/replay --view); imported only by
+        # insar_metrology.view.server. A compiled wheel with no dependencies; 0.x: minor bumps break
+        'view': ['foxglove-sdk>=0.30,<0.31'],
         # `colcon build` from the venv (README "In a ROS 2 workspace"; tests/nodes/test_colcon.py)
         'colcon': [
             'colcon-core>=0.21,<0.22',          # the `colcon` command, the Python build task
@@ -56,6 +63,9 @@ setup(
         ],
         # `bench filter`: the comparison with filterpy's KalmanFilter (benchmark only)
         'bench': ['filterpy>=1.4.5,<2'],
+        # `campaign run/rerun` (Monte Carlo campaigns on Dask, Parquet archive); imported only by
+        # insar_metrology.campaign, the core works without them
+        'campaign': ['dask[distributed]>=2024.8,<2027', 'pyarrow>=15,<27'],
     },
     entry_points={
         'console_scripts': [

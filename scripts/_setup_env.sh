@@ -19,7 +19,7 @@ HASH="$(cd "$ROOT" && for p in setup.py package.xml resource src config msgs_spe
         | LC_ALL=C sort | xargs sha256sum | sha256sum | cut -c1-16)"
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$HASH" ]; then
     echo "[setup] installing insar_metrology and its dependencies into $VENV" >&2
-    "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check "$ROOT[ros,test,colcon,bench]" 2>&1 \
+    "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check "$ROOT[ros,test,colcon,bench,campaign,view]" 2>&1 \
         | { grep -v "^WARNING: Location" || true; } >&2
     # Reinstall the project itself even when its version did not change.
     "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps \

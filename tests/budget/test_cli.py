@@ -70,3 +70,17 @@ def test_bench_runs(capsys):
     rc, out = run(['bench', 'budget', '--samples', '20000', '--loop-samples', '50', '--json'], capsys)
     d = json.loads(out.out)
     assert rc == 0 and d['mc_samples_per_s'] > 0 and 'mc_speedup_over_loop' in d
+
+
+def test_usage_errors_name_the_program_and_command(capsys):
+    from insar_metrology.cli import main
+
+    assert main(['budget', 'montecarlo', '--samples', '0']) == 2
+    assert capsys.readouterr().err == ('insar-metrology budget montecarlo: error: --samples must '
+                                       'be >= 2\n')
+    rc, out = run(['budget', 'montecarlo', '--samples', '100', '--repeat', '1'], capsys)
+    assert rc == 2 and out.err == 'insar-metrology budget montecarlo: error: --repeat must be >= 2\n'
+    rc, out = run(['budget', 'allocate', '--length-req-mm', '1', '--angle-req-arcsec', '10',
+                   '--iterate', '--verify-samples', '1'], capsys)
+    assert rc == 2 and out.err == ('insar-metrology budget allocate: error: --verify-samples must '
+                                   'be >= 2\n')

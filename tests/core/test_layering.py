@@ -20,25 +20,28 @@ PKG = 'insar_metrology'
 SRC = Path(__file__).resolve().parents[2] / 'src' / PKG
 
 #: What each part of the package may import (besides itself).  Arrows run one way:
-#: cli -> (graph, offline, bench) -> (plots) -> (nodes, bag, budget, metrics) -> core.
+#: cli -> (graph, offline, bench) -> (plots) -> (nodes) -> (bag, budget, metrics, view) -> core.
+#: ``view`` (the live Foxglove view, no ROS) sits on core: the visualizer node and ``replay --view`` use it.
 ALLOWED = {
     'core': set(),
     'bag': {'core'},
     'budget': {'core'},
     'metrics': {'core'},
-    'nodes': {'core', 'bag'},
+    'view': {'core'},
+    'nodes': {'core', 'bag', 'view'},
     'plots': {'core', 'budget'},
-    'graph': {'core', 'bag', 'nodes', 'metrics'},
-    'offline': {'core', 'bag', 'budget', 'nodes', 'metrics', 'plots'},
-    'bench': {'core', 'budget', 'nodes', 'graph'},
-    'cli': {'core', 'bag', 'budget', 'metrics', 'nodes', 'plots', 'graph', 'offline', 'bench'},
+    'graph': {'core', 'bag', 'nodes', 'metrics', 'view'},
+    'offline': {'core', 'bag', 'budget', 'nodes', 'metrics', 'plots', 'view'},
+    'bench': {'core', 'budget', 'nodes', 'graph', 'view'},
+    'campaign': {'core', 'metrics', 'budget', 'plots'},
+    'cli': {'core', 'bag', 'budget', 'metrics', 'nodes', 'plots', 'graph', 'offline', 'bench', 'view', 'campaign'},
 }
 #: The only modules directly under the package (besides ``__init__``).
 LOOSE = {'metrics'}
 ROS = {'rclpy', 'geometry_msgs', 'std_msgs', 'builtin_interfaces', 'rosidl_runtime_py',
        'diagnostic_msgs', 'rosgraph_msgs', 'rcl_interfaces'}
 #: The parts that never import ROS, not even lazily.
-ROS_FREE = ('core', 'budget', 'bag', 'metrics', 'plots', 'offline')
+ROS_FREE = ('core', 'budget', 'bag', 'metrics', 'plots', 'offline', 'view', 'campaign')
 
 
 def _modules() -> dict[str, Path]:

@@ -75,8 +75,8 @@ def test_the_cli_registers_every_sub_command():
         return sub.choices
 
     top = choices(build_parser())
-    assert set(top) == {'simulate', 'bench', 'budget', 'bag', 'run', 'study', 'analyze', 'replay'}
-    assert set(choices(top['bench'])) == {'filter', 'graph', 'budget'}
+    assert set(top) == {'simulate', 'bench', 'budget', 'bag', 'run', 'study', 'analyze', 'replay', 'campaign'}
+    assert set(choices(top['bench'])) == {'filter', 'graph', 'budget', 'campaign'}
     assert {'reading', 'mismatch', 'nonlinear'} <= set(choices(top['study']))
     assert {'sensitivity', 'fit', 'sweep', 'montecarlo', 'covariance', 'allocate'} <= set(choices(top['budget']))
 

@@ -39,8 +39,8 @@ CONFIG_DIR = REPO / 'config'
 PAPER_A = CONFIG_DIR / 'paper_a.yaml'
 SRTM = CONFIG_DIR / 'srtm.yaml'
 CONTRACT = REPO / 'msgs_spec' / 'topics.yaml'
-# the five executables of `ros2 run insar_metrology <node>` (setup.py NODES)
-NODE_NAMES = ('mast_dynamics', 'camera', 'laser_rangefinder', 'estimator', 'recorder')
+# the six executables of `ros2 run insar_metrology <node>` (setup.py NODES)
+NODE_NAMES = ('mast_dynamics', 'camera', 'laser_rangefinder', 'estimator', 'recorder', 'visualizer')
 
 
 @pytest.fixture

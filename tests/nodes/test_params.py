@@ -122,10 +122,10 @@ def test_runtime_parameter_changes_are_validated(node_context):
         return res
 
     assert est.cfg.filter.gate_probability == 0.9999
-    # outside the ROS range [0.5, 1.0]: refused by rclpy, naming it
+    # outside the ROS range [0.5, 1.0 - 1 ulp]: refused by rclpy, naming it
     res = set_one('filter.gate_probability', 1.5)
     assert not res.successful and 'filter.gate_probability' in res.reason, res.reason
-    # inside the ROS range but on the dataclass's open bound: refused by the same rule as a file
+    # on the open bound (within rclpy's 1e-6 edge tolerance): refused by the same rule as a file
     res = set_one('filter.gate_probability', 1.0)
     assert not res.successful and 'filter.gate_probability' in res.reason and 'out of range' in res.reason, \
         res.reason
@@ -151,9 +151,11 @@ def test_runtime_parameter_changes_are_validated(node_context):
     # describe: unit in the description, the range, read-only flags (what `ros2 param describe` shows)
     names = ['camera.rate_hz', 'filter.gate_probability', 'filter.kind']
     rate, gate, kind = call(executor, client.describe_parameters(names)).descriptors
-    assert rate.description.endswith('[Hz]') and rate.read_only
-    assert (rate.floating_point_range[0].from_value, rate.floating_point_range[0].to_value) == (0.0, 10000.0)
-    assert not gate.read_only and gate.floating_point_range[0].to_value == 1.0
+    assert rate.description.endswith('[Hz]; range (0.0, 10000.0]') and rate.read_only
+    assert (rate.floating_point_range[0].from_value, rate.floating_point_range[0].to_value) == (
+        math.nextafter(0.0, 1.0), 10000.0)
+    assert not gate.read_only and gate.floating_point_range[0].to_value == math.nextafter(1.0, 0.0)
+    assert gate.description.endswith('; range [0.5, 1.0)')
     assert kind.read_only and "['kf', 'ekf']" in kind.additional_constraints
     executor.shutdown(timeout_sec=1.0)
 

@@ -31,10 +31,10 @@ from rclpy.node import Node  # noqa: E402
 
 PACKAGE = 'insar_metrology'
 # what each node logs once it is up (camera and laser_rangefinder log nothing at start: the probe
-# node's view of the graph is the readiness signal for all five)
+# node's view of the graph is the readiness signal for all six)
 START_LINES = {'mast_dynamics': 'scenario paper_a:', 'estimator': 'scenario paper_a:',
                'camera': 'scenario paper_a:', 'laser_rangefinder': 'scenario paper_a:',
-               'recorder': 'recording '}
+               'recorder': 'recording ', 'visualizer': 'scenario paper_a: Foxglove view at ws://127.0.0.1:'}
 
 
 @pytest.fixture(scope='module')
@@ -58,7 +58,7 @@ def test_package_is_in_the_ament_index(prefix):
 
 
 def test_ros2_run_executables(ros, prefix):
-    """``ros2 run`` lists the executable files of ``<prefix>/lib/<package>``: exactly the five nodes."""
+    """``ros2 run`` lists the executable files of ``<prefix>/lib/<package>``: exactly the six nodes."""
     lib = prefix / 'lib' / PACKAGE
     found = sorted(p.name for p in lib.iterdir() if p.is_file() and os.access(p, os.X_OK))
     assert found == sorted(ros.node_names)
@@ -83,7 +83,7 @@ def test_installed_data_match_the_repository(ros, prefix):
 # ------------------------------------------------------------------------- the launchers run
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
 def test_ros2_run_starts_every_node_and_signal_stops_it(ros, prefix, procs, tmp_path, sig):
-    """All five launchers at once (one params file, 25 s scenario); each joins the graph, then
+    """All six launchers at once (one params file, 25 s scenario); each joins the graph, then
     ``sig`` ends it with exit code 0 within 5 s and nothing on stderr that looks like a crash."""
     started = {}
     for name in ros.node_names:
@@ -91,6 +91,8 @@ def test_ros2_run_starts_every_node_and_signal_stops_it(ros, prefix, procs, tmp_
                 '-p', 'simulation.duration_s:=25.0']
         if name == 'recorder':
             args += ['-p', f'output:={tmp_path / "bag"}']
+        if name == 'visualizer':
+            args += ['-p', 'view.port:=0']            # any free port, never Foxglove's 8765 in a test
         started[name] = procs(args, name)
     ctx = ros.init_context()
     probe = Node('launcher_probe', context=ctx)

@@ -41,7 +41,8 @@ from insar_metrology.core.configtools import parse_yaml
 
 __all__ = ['METADATA_VERSION', 'STORAGE_EXTENSIONS', 'OPEN_DIR', 'LOCK_FILE', 'STATE_KEY',
            'DROPPED_KEY', 'CONFIG_KEY', 'SEED_KEY', 'SCENARIO_KEY', 'scenario_custom_data', 'TopicSpec', 'SegmentInfo', 'segment_name', 'segment_index',
-           'metadata_dict', 'write_metadata', 'read_metadata']
+           'metadata_dict', 'write_metadata', 'read_metadata', 'is_segment_stem', 'MCAP_MAGIC',
+           'MCAP_RECORD_HEAD', 'MCAP_OPCODES']
 
 METADATA_VERSION = 9          # rosbag2 metadata version written by Jazzy (QoS as a YAML list)
 STORAGE_EXTENSIONS = {'mcap': '.mcap', 'sqlite3': '.db3'}
@@ -54,6 +55,12 @@ CONFIG_KEY = 'insar_metrology.config'        # the run's validated scenario, YAM
 SEED_KEY = 'insar_metrology.seed'
 SCENARIO_KEY = 'insar_metrology.scenario'
 _SEGMENT_RE = re.compile(r'^(?P<name>.+)_(?P<index>\d+)$')
+# MCAP framing (the writer's CRC sealing and the verifier read it): the magic at both ends, each
+# record = opcode (1 B) + body length (u64) + body; the opcodes of the records we look at
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+MCAP_RECORD_HEAD = 9
+MCAP_OPCODES = {'footer': 0x02, 'schema': 0x03, 'channel': 0x04, 'message': 0x05, 'chunk': 0x06,
+                'message_index': 0x07, 'chunk_index': 0x08, 'statistics': 0x0B, 'data_end': 0x0F}
 
 
 def scenario_custom_data(cfg: Any) -> dict[str, str]:
@@ -105,6 +112,11 @@ def segment_index(stem: str) -> int:
     if match is None:
         raise BagError(f'{stem!r} is not a segment name of the form <name>_<index>')
     return int(match['index'])
+
+
+def is_segment_stem(stem: str) -> bool:
+    """True if ``stem`` has the form ``<name>_<index>`` of a segment (any ``<name>``)."""
+    return _SEGMENT_RE.match(stem) is not None
 
 
 def metadata_dict(storage: str, topics: Sequence[TopicSpec], segments: Sequence[SegmentInfo],
@@ -168,8 +180,10 @@ def read_metadata(bag_dir: Path) -> dict | None:
     try:
         data = parse_yaml(path.read_text(encoding='utf-8'))
         info = data['rosbag2_bagfile_information']
-    except (OSError, yaml.YAMLError, KeyError, TypeError) as err:
-        raise BagError(f'{path}: unreadable rosbag2 metadata: {err}') from None
+    except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError) as err:
+        # one line: PyYAML's messages span several (the mark and a caret)
+        raise BagError(f'{path}: unreadable rosbag2 metadata: {" ".join(str(err).split())}') \
+            from None
     if not isinstance(info, dict):
         raise BagError(f'{path}: rosbag2_bagfile_information is not a mapping')
     return info

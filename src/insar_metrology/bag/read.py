@@ -53,17 +53,24 @@ def segment_files(bag_dir: str | Path) -> list[Path]:
 
 
 def mcap_messages(bag_dir: str | Path) -> Iterator[BagMessage]:
-    """Every message of an MCAP bag, read with the ``mcap`` library (summary and indexes)."""
+    """
+    Every message of an MCAP bag, read with the ``mcap`` library (summary and indexes), which
+    checks the chunk CRCs (a mismatch raises :class:`BagError` naming the file).
+    """
     from mcap.reader import make_reader
+    from mcap.stream_reader import CRCValidationError
 
     for fpath in segment_files(bag_dir):
         if fpath.suffix != '.mcap':
             raise BagError(f'{fpath}: not an MCAP file')
         with open(fpath, 'rb') as stream:
-            reader = make_reader(stream)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                yield BagMessage(channel.topic, schema.name if schema else '',
-                                 message.log_time, message.data)
+            reader = make_reader(stream, validate_crcs=True)
+            try:
+                for schema, channel, message in reader.iter_messages(log_time_order=False):
+                    yield BagMessage(channel.topic, schema.name if schema else '',
+                                     message.log_time, message.data)
+            except CRCValidationError as err:
+                raise BagError(f'{fpath}: {err}') from None
 
 
 def mcap_topic_counts(bag_dir: str | Path) -> dict[str, int]:

@@ -11,11 +11,19 @@ rollback journal.  :func:`salvage`
    rewrites that readable prefix as a closed MCAP file through rosbags' Writer; for sqlite3, lets
    SQLite roll the journal back to the last committed flush; a segment that its writer had
    already closed is just moved;
-2. rebuilds ``metadata.yaml`` from the segment files themselves (topics, types, QoS, message
+2. checks every closed segment (:mod:`insar_metrology.bag.verify`: chunk, data-section and
+   summary CRCs, framing; sqlite3 ``integrity_check``); a damaged MCAP segment is rewritten from
+   its good chunks (the ones before and after the damage) and the original is kept in
+   ``_damaged/``; a damaged sqlite3 segment is an error;
+3. rebuilds ``metadata.yaml`` from the segment files themselves (topics, types, QoS, message
    counts, start and end times), keeping the old ``custom_data`` and setting
    ``insar_metrology.state: salvaged``.
 
-It refuses to touch a bag whose ``_open/LOCK`` names a live process, unless forced.
+Segments are the files ``<name>_<i>.mcap|.db3`` present in the directory, whatever ``<name>`` is
+(a bag copied under another name keeps its files' names).  Salvage never writes a
+``metadata.yaml`` that lists fewer readable messages than the old one let a reader read: it
+refuses, one line, and changes nothing listed.  It refuses to touch a bag whose ``_open/LOCK``
+names a live process, unless forced.
 """
 
 from __future__ import annotations
@@ -25,7 +33,7 @@ import shutil
 import sqlite3
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, Iterator
 
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.metadata import parse_qos
@@ -41,22 +49,28 @@ from insar_metrology.bag.layout import (
     STORAGE_EXTENSIONS,
     SegmentInfo,
     TopicSpec,
+    is_segment_stem,
     metadata_dict,
     read_metadata,
     segment_index,
     write_metadata,
 )
 from insar_metrology.bag.typeinfo import definition_from_msgdef
+from insar_metrology.bag.verify import FileCheck, good_chunk_records, verify_mcap_file, \
+    verify_sqlite3_file
+from insar_metrology.bag.writer import enable_mcap_crcs, seal_mcap_crcs
 
 __all__ = ['salvage', 'SalvageReport', 'RecoveredSegment']
 
 _SALVAGE_DIR = '_salvage'
+DAMAGED_DIR = '_damaged'        # where salvage keeps the originals of rewritten damaged segments
 
 
 @dataclass
 class RecoveredSegment:
     path: str                 # file name in the bag directory
     how: str                  # 'moved' (writer had closed it) | 'mcap-prefix' | 'sqlite3-rollback'
+    #                           | 'mcap-good-chunks' (a damaged closed segment, rewritten)
     message_count: int
     topic_counts: dict[str, int] = field(default_factory=dict)
     stopped_at: str = ''      # why reading stopped (MCAP): the first unreadable record
@@ -68,6 +82,7 @@ class SalvageReport:
     storage: str
     segments: list[SegmentInfo]
     recovered: list[RecoveredSegment]
+    notes: list[str] = field(default_factory=list)     # e.g. an unreadable old metadata.yaml
 
     @property
     def message_count(self) -> int:
@@ -80,10 +95,12 @@ class SalvageReport:
             rec = next((r for r in self.recovered if r.path == seg.path), None)
             note = f'  recovered ({rec.how})' if rec else ''
             if rec and rec.stopped_at:
-                note += f'; stopped at: {rec.stopped_at}'
+                label = 'damage' if rec.how == 'mcap-good-chunks' else 'stopped at'
+                note += f'; {label}: {rec.stopped_at}'
             lines.append(f'  {seg.path:<28} {seg.message_count:>9} msgs{note}')
         if not self.recovered:
             lines.append('  no open segment found: nothing to recover, metadata rebuilt')
+        lines += [f'  note: {n}' for n in self.notes]
         return '\n'.join(lines)
 
 
@@ -117,55 +134,87 @@ def _lock_owner(bag_dir: Path) -> int | None:
     return pid
 
 
-def _recover_mcap(src: Path, bag_dir: Path, stem: str,
-                  known_hashes: dict[tuple[str, str], str]) -> RecoveredSegment:
-    """Rewrite the readable prefix of the unclosed MCAP ``src`` as ``<bag_dir>/<stem>.mcap``."""
-    from mcap.records import Channel, Footer, Message, Schema
-    from mcap.stream_reader import StreamReader
+def _copy_records(records: Iterator[object], writer: Writer, src: Path,
+                  known_hashes: dict[tuple[str, str], str], lost: list[int] | None = None
+                  ) -> tuple[dict[str, int], str]:
+    """
+    Write the messages of ``records`` (mcap Schema/Channel/Message) through ``writer``.
 
-    work = bag_dir / _SALVAGE_DIR / stem
-    writer = Writer(work, version=METADATA_VERSION, storage_plugin=StoragePlugin.MCAP)
-    writer.open()
+    A message of an undefined channel is an error, or, with ``lost``, counted in ``lost[0]``
+    (its definition was in a damaged chunk).
+    """
+    from mcap.records import Channel, Footer, Message, Schema
+
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     conns: dict[int, object] = {}
     counts: dict[str, int] = {}
     stopped = 'end of data'
+    try:
+        for record in records:
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                if lost is not None and record.channel_id not in channels:
+                    lost[0] += 1
+                    continue
+                if record.channel_id not in conns:
+                    channel = channels[record.channel_id]
+                    schema = schemas[channel.schema_id]
+                    msgdef = schema.data.decode('utf-8')
+                    rihs01 = known_hashes.get((channel.topic, schema.name)) or \
+                        definition_from_msgdef(schema.name, msgdef, str(src)).rihs01
+                    conns[record.channel_id] = writer.add_connection(
+                        channel.topic, schema.name, msgdef=msgdef, rihs01=rihs01,
+                        serialization_format=channel.message_encoding,
+                        offered_qos_profiles=parse_qos(
+                            channel.metadata.get('offered_qos_profiles', '')))
+                writer.write(conns[record.channel_id], record.log_time, record.data)
+                topic = channels[record.channel_id].topic
+                counts[topic] = counts.get(topic, 0) + 1
+            elif isinstance(record, Footer):
+                break
+    except (BagError, KeyError) as err:
+        raise BagError(f'{src}: inconsistent MCAP records: {err}') from None
+    except Exception as err:  # noqa: BLE001 - any unreadable record ends the prefix
+        stopped = f'{type(err).__name__}: {err}' if str(err) else type(err).__name__
+    return counts, stopped
+
+
+def _rewrite_mcap(records: Iterator[object], src: Path, work: Path,
+                  known_hashes: dict[tuple[str, str], str], lost: list[int] | None = None
+                  ) -> tuple[Path, dict[str, int], str]:
+    """Write ``records`` as a closed MCAP file ``<work>/<work.name>.mcap`` (CRCs sealed)."""
+    writer = Writer(work, version=METADATA_VERSION, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    enable_mcap_crcs(writer)
+    try:
+        counts, stopped = _copy_records(records, writer, src, known_hashes, lost)
+    except BagError:
+        writer.abort()
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    writer.close()
+    out = work / (work.name + '.mcap')
+    seal_mcap_crcs(out)
+    return out, counts, stopped
+
+
+def _recover_mcap(src: Path, bag_dir: Path, stem: str,
+                  known_hashes: dict[tuple[str, str], str]) -> RecoveredSegment:
+    """Rewrite the readable prefix of the unclosed MCAP ``src`` as ``<bag_dir>/<stem>.mcap``."""
+    from mcap.stream_reader import StreamReader
+
+    work = bag_dir / _SALVAGE_DIR / stem
     with open(src, 'rb') as raw:
         stream = _StrictStream(raw)
-        reader = StreamReader(stream, record_size_limit=1 << 31)  # type: ignore[arg-type]
-        try:
-            for record in reader.records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                elif isinstance(record, Message):
-                    if record.channel_id not in conns:
-                        channel = channels[record.channel_id]
-                        schema = schemas[channel.schema_id]
-                        msgdef = schema.data.decode('utf-8')
-                        rihs01 = known_hashes.get((channel.topic, schema.name)) or \
-                            definition_from_msgdef(schema.name, msgdef, str(src)).rihs01
-                        conns[record.channel_id] = writer.add_connection(
-                            channel.topic, schema.name, msgdef=msgdef, rihs01=rihs01,
-                            serialization_format=channel.message_encoding,
-                            offered_qos_profiles=parse_qos(
-                                channel.metadata.get('offered_qos_profiles', '')))
-                    writer.write(conns[record.channel_id], record.log_time, record.data)
-                    topic = channels[record.channel_id].topic
-                    counts[topic] = counts.get(topic, 0) + 1
-                elif isinstance(record, Footer):
-                    break
-        except (BagError, KeyError) as err:
-            writer.abort()
-            shutil.rmtree(work, ignore_errors=True)
-            raise BagError(f'{src}: inconsistent MCAP records: {err}') from None
-        except Exception as err:  # noqa: BLE001 - any unreadable record ends the prefix
-            stopped = f'{type(err).__name__}: {err}' if str(err) else type(err).__name__
-    writer.close()
+        reader = StreamReader(stream, record_size_limit=1 << 31,  # type: ignore[arg-type]
+                              validate_crcs=True)
+        out, counts, stopped = _rewrite_mcap(reader.records, src, work, known_hashes)
     fname = stem + '.mcap'
-    os.replace(work / fname, bag_dir / fname)
+    os.replace(out, bag_dir / fname)
     shutil.rmtree(work, ignore_errors=True)
     return RecoveredSegment(fname, 'mcap-prefix', sum(counts.values()), counts, stopped)
 
@@ -192,7 +241,8 @@ def _recover_sqlite3(src: Path, bag_dir: Path, stem: str) -> RecoveredSegment:
 
 
 def _detect_storage(bag_dir: Path, old: dict | None) -> str:
-    if old and old.get('storage_identifier') in STORAGE_EXTENSIONS:
+    if old and isinstance(old.get('storage_identifier'), str) and \
+            old['storage_identifier'] in STORAGE_EXTENSIONS:
         return str(old['storage_identifier'])
     for storage, ext in STORAGE_EXTENSIONS.items():
         if any(bag_dir.glob(f'*{ext}')) or any((bag_dir / OPEN_DIR).glob(f'*/*{ext}')):
@@ -200,10 +250,40 @@ def _detect_storage(bag_dir: Path, old: dict | None) -> str:
     raise BagError(f'{bag_dir}: no .mcap or .db3 segment found; not a recording?')
 
 
-def _segment_files(bag_dir: Path, ext: str) -> list[Path]:
-    prefix = bag_dir.name + '_'
-    files = [p for p in bag_dir.glob(f'{prefix}*{ext}') if p.stem[len(prefix):].isdigit()]
-    return sorted(files, key=lambda p: segment_index(p.stem))
+def _listed(old: dict | None) -> list[str]:
+    """The file names the old metadata lists ([] if it lists none or the list is malformed)."""
+    paths = (old or {}).get('relative_file_paths')
+    return [Path(str(p)).name for p in paths] if isinstance(paths, list) else []
+
+
+def _segment_files(bag_dir: Path, ext: str, old: dict | None) -> list[Path]:
+    """
+    The segment files of the bag: every ``<name>_<i><ext>`` in the directory, whatever ``<name>``
+    (a copied bag keeps its files' names), plus any other file the old metadata lists.
+    """
+    listed = _listed(old)
+    files = {p.name: p for p in bag_dir.glob(f'*{ext}') if p.is_file() and is_segment_stem(p.stem)}
+    files.update({n: bag_dir / n for n in listed if (bag_dir / n).is_file()})
+    order = {n: i for i, n in enumerate(listed)}
+
+    def key(p: Path) -> tuple:
+        index = segment_index(p.stem) if is_segment_stem(p.stem) else order.get(p.name, 0)
+        return index, order.get(p.name, 1 << 30), p.name
+
+    return sorted(files.values(), key=key)
+
+
+def _check_file(fpath: Path, storage: str) -> FileCheck:
+    return verify_mcap_file(fpath) if storage == 'mcap' else verify_sqlite3_file(fpath)
+
+
+def _readable_listed(bag_dir: Path, old: dict | None, storage: str) -> int:
+    """Messages a reader can read through the old metadata: the readable ones of its files."""
+    total = 0
+    for name in _listed(old):
+        if (bag_dir / name).is_file():
+            total += _check_file(bag_dir / name, storage).messages
+    return total
 
 
 def _describe(fpath: Path, storage: str, topics: dict[str, TopicSpec],
@@ -234,33 +314,36 @@ def _describe(fpath: Path, storage: str, topics: dict[str, TopicSpec],
         reader.close()
 
 
-def salvage(bag_dir: str | Path, *, force: bool = False) -> SalvageReport:
-    """
-    Recover the open segment(s) of an unclosed recording and rewrite ``metadata.yaml``.
+def _known_hashes(old: dict | None) -> dict[tuple[str, str], str]:
+    known: dict[tuple[str, str], str] = {}
+    entries = (old or {}).get('topics_with_message_count', []) or []
+    for entry in entries if isinstance(entries, list) else []:
+        meta = entry.get('topic_metadata') if isinstance(entry, dict) else None
+        if isinstance(meta, dict) and all(isinstance(meta.get(k), str) for k in
+                                          ('name', 'type', 'type_description_hash')):
+            known[(meta['name'], meta['type'])] = meta['type_description_hash']
+    return known
 
-    Safe to run on a bag that was closed properly (it only rebuilds the metadata) and to run
-    again after an interrupted salvage.
 
-    :param force: salvage even if ``_open/LOCK`` names a live process.
-    :raises BagError: not a bag directory, still being recorded, or a segment is unreadable.
-    """
-    path = Path(bag_dir)
-    if not path.is_dir():
-        raise BagError(f'{path}: not a directory')
-    owner = _lock_owner(path)
-    if owner is not None and not force:
-        raise BagError(f'{path}: still being recorded by process {owner} '
-                       f'(stop it first, or force if that pid is stale)')
-    old = read_metadata(path)
-    storage = _detect_storage(path, old)
-    ext = STORAGE_EXTENSIONS[storage]
-    known_hashes: dict[tuple[str, str], str] = {}
-    for entry in (old or {}).get('topics_with_message_count', []) or []:
-        meta = entry.get('topic_metadata', {})
-        if meta.get('type_description_hash'):
-            known_hashes[(meta['name'], meta['type'])] = meta['type_description_hash']
+def _read_old_metadata(path: Path, notes: list[str]) -> dict | None:
+    """The old metadata, or None if there is none or it is unreadable (then kept, noted)."""
+    try:
+        old = read_metadata(path)
+    except BagError as err:
+        (path / DAMAGED_DIR).mkdir(exist_ok=True)
+        shutil.copy2(path / 'metadata.yaml', path / DAMAGED_DIR / 'metadata.yaml')
+        notes.append(f'{err}: rebuilt from the segment files (its custom_data is lost; the '
+                     f'damaged file is kept as {DAMAGED_DIR}/metadata.yaml)')
+        return None
+    if old is not None and not isinstance(old.get('custom_data') or {}, dict):
+        notes.append('metadata.yaml: custom_data is not a mapping; dropped')
+        old = {k: v for k, v in old.items() if k != 'custom_data'}
+    return old
 
-    shutil.rmtree(path / _SALVAGE_DIR, ignore_errors=True)   # an interrupted earlier salvage
+
+def _recover_open(path: Path, storage: str, ext: str,
+                  known_hashes: dict[tuple[str, str], str]) -> list[RecoveredSegment]:
+    """Recover the segments left in ``_open/`` (step 1 of the module docstring)."""
     recovered: list[RecoveredSegment] = []
     open_dir = path / OPEN_DIR
     stagings = sorted((d for d in open_dir.iterdir() if d.is_dir()),
@@ -288,10 +371,84 @@ def salvage(bag_dir: str | Path, *, force: bool = False) -> SalvageReport:
             open_dir.rmdir()
         except OSError:
             pass
-    shutil.rmtree(path / _SALVAGE_DIR, ignore_errors=True)
+    return recovered
 
-    topics: dict[str, TopicSpec] = {}
-    segments = [_describe(f, storage, topics, known_hashes) for f in _segment_files(path, ext)]
+
+def _repair_damaged(path: Path, files: list[Path], storage: str,
+                    known_hashes: dict[tuple[str, str], str]
+                    ) -> tuple[dict[str, Path], list[RecoveredSegment]]:
+    """Rewrite each damaged closed segment from its good chunks into ``_salvage/``."""
+    repaired: dict[str, Path] = {}
+    recovered: list[RecoveredSegment] = []
+    for fpath in files:
+        check = _check_file(fpath, storage)
+        if check.ok:
+            continue
+        if storage != 'mcap':
+            raise BagError(f'{check.problems[0]}; cannot salvage a damaged sqlite3 segment')
+        work = path / _SALVAGE_DIR / fpath.stem
+        lost = [0]
+        out, counts, stopped = _rewrite_mcap(good_chunk_records(check), fpath, work,
+                                             known_hashes, lost)
+        repaired[fpath.name] = out
+        why = check.problems[0]
+        if lost[0]:
+            why += f'; {lost[0]} message(s) of good chunks dropped: their channel was defined ' \
+                   'only in a damaged chunk'
+        if stopped != 'end of data':
+            why += f'; stopped at: {stopped}'
+        recovered.append(RecoveredSegment(fpath.name, 'mcap-good-chunks', sum(counts.values()),
+                                          counts, why))
+    return repaired, recovered
+
+
+def salvage(bag_dir: str | Path, *, force: bool = False) -> SalvageReport:
+    """
+    Recover the open segment(s) of an unclosed recording, rewrite damaged closed segments from
+    their good chunks, and rewrite ``metadata.yaml`` (module docstring).
+
+    Safe to run on a bag that was closed properly (it only rebuilds the metadata) and to run
+    again after an interrupted salvage.
+
+    :param force: salvage even if ``_open/LOCK`` names a live process.
+    :raises BagError: not a bag directory, still being recorded, a damaged sqlite3 segment, or
+        the new metadata would list fewer readable messages than the old one (nothing listed by
+        the old metadata is then changed).
+    """
+    path = Path(bag_dir)
+    if not path.is_dir():
+        raise BagError(f'{path}: not a directory')
+    owner = _lock_owner(path)
+    if owner is not None and not force:
+        raise BagError(f'{path}: still being recorded by process {owner} '
+                       f'(stop it first, or force if that pid is stale)')
+    notes: list[str] = []
+    old = _read_old_metadata(path, notes)
+    storage = _detect_storage(path, old)
+    ext = STORAGE_EXTENSIONS[storage]
+    known_hashes = _known_hashes(old)
+    before = _readable_listed(path, old, storage)
+
+    shutil.rmtree(path / _SALVAGE_DIR, ignore_errors=True)   # an interrupted earlier salvage
+    recovered = _recover_open(path, storage, ext, known_hashes)
+    files = _segment_files(path, ext, old)
+    try:
+        repaired, rewritten = _repair_damaged(path, files, storage, known_hashes)
+        topics: dict[str, TopicSpec] = {}
+        segments = [_describe(repaired.get(f.name, f), storage, topics, known_hashes)
+                    for f in files]
+        after = sum(s.message_count for s in segments)
+        if after < before:
+            raise BagError(f'{path}: salvage found {len(files)} segment file(s) with {after} '
+                           f'readable message(s), fewer than the {before} that metadata.yaml '
+                           'lists readable now; refusing to rewrite it (nothing changed)')
+        for name, out in repaired.items():          # keep the damaged originals
+            (path / DAMAGED_DIR).mkdir(exist_ok=True)
+            os.replace(path / name, path / DAMAGED_DIR / name)
+            os.replace(out, path / name)
+    finally:
+        shutil.rmtree(path / _SALVAGE_DIR, ignore_errors=True)
+    recovered += rewritten
     for rec in recovered:
         if rec.how == 'moved':
             seg = next(s for s in segments if s.path == rec.path)
@@ -300,4 +457,4 @@ def salvage(bag_dir: str | Path, *, force: bool = False) -> SalvageReport:
     if recovered or custom.get(STATE_KEY) != 'closed':
         custom[STATE_KEY] = 'salvaged'
     write_metadata(path, metadata_dict(storage, list(topics.values()), segments, custom))
-    return SalvageReport(path, storage, segments, recovered)
+    return SalvageReport(path, storage, segments, recovered, notes)

@@ -11,11 +11,20 @@ readable prefix of an open segment is at most one flush period old.  This reache
 storage objects (``storage.close_chunk``, ``storage.bio``, ``storage.conn``), which is why the
 rosbags version is pinned to the tested range; without those attributes flushing is skipped and
 :attr:`SegmentedBagWriter.flush_supported` is False.
+
+rosbags writes every MCAP CRC as 0 ("not computed"), so a flipped bit would go unnoticed.
+:func:`enable_mcap_crcs` makes its storage write each chunk's ``uncompressed_crc`` (CRC-32 of the
+chunk's records, also in the open segment, so salvage can check it), and :func:`seal_mcap_crcs`
+fills in the data-section CRC (``DataEnd``) and the summary CRC (``Footer``) of a closed file:
+every byte of a closed segment but the trailing magic is then under a CRC that
+:mod:`insar_metrology.bag.verify` checks.
 """
 
 from __future__ import annotations
 
 import os
+import struct
+import zlib
 from pathlib import Path
 from typing import Mapping
 
@@ -26,6 +35,9 @@ from rosbags.rosbag2.errors import WriterError
 from insar_metrology.bag.errors import BagError
 from insar_metrology.bag.layout import (
     LOCK_FILE,
+    MCAP_MAGIC,
+    MCAP_OPCODES,
+    MCAP_RECORD_HEAD,
     METADATA_VERSION,
     OPEN_DIR,
     STATE_KEY,
@@ -37,11 +49,90 @@ from insar_metrology.bag.layout import (
     write_metadata,
 )
 
-__all__ = ['SegmentedBagWriter', 'MCAP_MESSAGE_OVERHEAD_BYTES']
+__all__ = ['SegmentedBagWriter', 'MCAP_MESSAGE_OVERHEAD_BYTES', 'enable_mcap_crcs',
+           'seal_mcap_crcs']
 
 _PLUGINS = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 # opcode 1 + record length 8 + channel id 2 + sequence 4 + log time 8 + publish time 8
 MCAP_MESSAGE_OVERHEAD_BYTES = 31
+
+
+# a chunk's uncompressed_crc follows its start, end and uncompressed size (3 x u64); the footer
+# (3 fields, 20 B) is the last record before the closing magic, DataEnd (a u32) the one before
+# the summary
+_RECORD_HEAD = MCAP_RECORD_HEAD
+_CHUNK_CRC_AT = _RECORD_HEAD + 24
+_MAGIC_LEN = len(MCAP_MAGIC)
+_FOOTER_LEN = _RECORD_HEAD + 20
+_DATA_END_LEN = _RECORD_HEAD + 4
+_OP_FOOTER, _OP_DATA_END = MCAP_OPCODES['footer'], MCAP_OPCODES['data_end']
+
+
+def enable_mcap_crcs(writer: Writer) -> bool:
+    """
+    Make the (open) rosbags ``writer``'s MCAP storage write every chunk's ``uncompressed_crc``.
+
+    Returns False (and changes nothing) for another storage or a rosbags without ``close_chunk``.
+    """
+    storage = writer.storage
+    close_chunk = getattr(storage, 'close_chunk', None)
+    if close_chunk is None or not hasattr(storage, 'chunk') or not hasattr(storage, 'bio'):
+        return False
+
+    def close_chunk_with_crc() -> None:
+        crc = zlib.crc32(storage.chunk.bio.getbuffer())      # type: ignore[union-attr]
+        start = storage.bio.tell()                           # type: ignore[union-attr]
+        close_chunk()
+        end = storage.bio.tell()                             # type: ignore[union-attr]
+        storage.bio.seek(start + _CHUNK_CRC_AT)              # type: ignore[union-attr]
+        storage.bio.write(struct.pack('<I', crc))            # type: ignore[union-attr]
+        storage.bio.seek(end)                                # type: ignore[union-attr]
+
+    storage.close_chunk = close_chunk_with_crc               # type: ignore[union-attr]
+    return True
+
+
+def _crc_of_range(stream, start: int, stop: int) -> int:
+    stream.seek(start)
+    crc, left = 0, stop - start
+    while left > 0:
+        block = stream.read(min(left, 1 << 20))
+        if not block:
+            raise BagError(f'{getattr(stream, "name", "?")}: file ends at {stop - left}')
+        crc, left = zlib.crc32(block, crc), left - len(block)
+    return crc
+
+
+def seal_mcap_crcs(path: str | Path) -> None:
+    """
+    Write the data-section CRC (``DataEnd``) and the summary CRC (``Footer``) of the closed MCAP
+    file ``path`` as rosbags laid it out (``DataEnd`` right before the summary).
+
+    :raises BagError: the file does not end with a footer and a ``DataEnd`` where rosbags puts them.
+    """
+    path = Path(path)
+    with open(path, 'r+b') as stream:
+        size = stream.seek(0, os.SEEK_END)
+        footer_at = size - _MAGIC_LEN - _FOOTER_LEN
+        stream.seek(footer_at)
+        head = stream.read(_RECORD_HEAD + 16)
+        if len(head) != _RECORD_HEAD + 16 or head[0] != _OP_FOOTER:
+            raise BagError(f'{path}: no MCAP footer at offset {footer_at}; cannot seal its CRCs')
+        summary_start = struct.unpack_from('<Q', head, _RECORD_HEAD)[0]
+        data_end_at = summary_start - _DATA_END_LEN
+        stream.seek(data_end_at)
+        rec = stream.read(_RECORD_HEAD)
+        if data_end_at < _MAGIC_LEN or len(rec) != _RECORD_HEAD or rec[0] != _OP_DATA_END or \
+                struct.unpack_from('<Q', rec, 1)[0] != 4:
+            raise BagError(f'{path}: no MCAP DataEnd record at offset {data_end_at}; cannot seal')
+        data_crc = _crc_of_range(stream, 0, data_end_at)
+        stream.seek(data_end_at + _RECORD_HEAD)
+        stream.write(struct.pack('<I', data_crc))
+        summary_crc = _crc_of_range(stream, summary_start, footer_at + _RECORD_HEAD + 16)
+        stream.seek(footer_at + _RECORD_HEAD + 16)
+        stream.write(struct.pack('<I', summary_crc))
+        stream.flush()
+        os.fsync(stream.fileno())
 
 
 def _flush_storage(storage: object) -> bool:
@@ -144,6 +235,8 @@ class SegmentedBagWriter:
         except (WriterError, OSError) as err:
             raise BagError(f'output: cannot open segment {self._staging(self._index)}: '
                            f'{err}') from None
+        if self.storage == 'mcap':
+            enable_mcap_crcs(writer)
         self._writer = writer
         self._conns = [self._add_connection(t) for t in self._topics]
         self._seg_counts = [0] * len(self._topics)
@@ -170,6 +263,8 @@ class SegmentedBagWriter:
         writer, self._writer = self._writer, None
         try:
             writer.close()
+            if self.storage == 'mcap':
+                seal_mcap_crcs(staging / fname)
             os.replace(staging / fname, self.path / fname)
             (staging / 'metadata.yaml').unlink(missing_ok=True)
             staging.rmdir()

@@ -12,6 +12,9 @@
    generator (3 LED markers + laser per stamp, realistic values) in a second process publishing
    at rate R on wall time; a rate is held when every message is received and fused and the
    estimator keeps up (no backlog at the end).
+
+``bench graph --view`` measures only the cost of the live view (:func:`view_cost`): the
+accelerated real-time factor without and with the ``visualizer`` node, alternating, and its ratio.
 """
 
 from __future__ import annotations
@@ -208,8 +211,85 @@ def _vs_chain(duration: float, lat: dict) -> tuple[dict, dict]:
                    'estimator_share_goal_met': lat['processing_p99_ms'] <= 1.0}
 
 
+def view_cost(duration: float, repeats: int) -> dict:
+    """
+    The live view's cost: ``repeats`` pairs of accelerated ``paper_a`` runs, without and with the
+    view, alternating (so both see the same machine); the view on a free port with every channel
+    written to an MCAP file (a consumer of everything it builds, as a subscribed Foxglove is).
+    ``cost`` = 1 - best RTF with / best RTF without (goal <= 0.10): on a shared machine noise only
+    slows a run down, so the fastest run of each kind is the least disturbed one; ``cost_median``
+    the same with the medians (the spread between runs shows in the lists); ``busy_fraction``: the
+    visualizer's own callbacks' wall time / the run's wall time (median); ``cpu_ratio``: the
+    process's CPU time (all threads: the SDK's server and writer too) per simulated second, median
+    with / median without (steadier than the RTF on a loaded machine).
+    """
+    import resource
+
+    from insar_metrology.graph.launch import Graph, run_config
+    from insar_metrology.view.config import ViewConfig
+
+    def cpu_s() -> float:
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        return r.ru_utime + r.ru_stime
+
+    path = str(config_path('paper_a.yaml'))
+    cfg = run_config(path, duration=duration,
+                     params={} if duration > 20.0 else {'simulation.settle_s': 0.5 * duration})
+    rtf: dict[str, list[float]] = {'without': [], 'with': []}
+    cpu: dict[str, list[float]] = {'without': [], 'with': []}
+    busy, updates, nis = [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(repeats):
+            for mode in ('without', 'with'):
+                view = ViewConfig(port=0, mcap=os.path.join(tmp, f'view{i}.mcap')) if mode == 'with' else None
+                with Graph(cfg, view=view) as graph:
+                    c0 = cpu_s()
+                    run = graph.run()
+                    cpu[mode].append((cpu_s() - c0) / run.sim_s)
+                    if view is not None:
+                        busy.append(graph.visualizer.busy_s / run.wall_s)
+                        updates.append(graph.visualizer.view.updates)
+                        nis.append(graph.visualizer.view.messages['nis'])
+                rtf[mode].append(run.sim_s / run.wall_s)
+    med = {k: float(np.median(v)) for k, v in rtf.items()}
+    best = {k: float(np.max(v)) for k, v in rtf.items()}
+    cost = 1.0 - best['with'] / best['without']
+    cpu_ratio = float(np.median(cpu['with']) / np.median(cpu['without']))
+    return {'cpu_ms_per_sim_s_without': float(np.median(cpu['without'])) * 1e3,
+            'cpu_ms_per_sim_s_with': float(np.median(cpu['with'])) * 1e3, 'cpu_ratio': cpu_ratio,
+            'sim_s': duration, 'repeats': repeats, 'rtf_without': rtf['without'], 'rtf_with': rtf['with'],
+            'rtf_without_median': med['without'], 'rtf_with_median': med['with'],
+            'rtf_without_best': best['without'], 'rtf_with_best': best['with'], 'cost': cost,
+            'cost_median': 1.0 - med['with'] / med['without'],
+            'cost_goal': 0.10, 'cost_goal_met': cost <= 0.10, 'busy_fraction': float(np.median(busy)),
+            'updates': updates, 'nis_messages': nis}
+
+
+def _print_view_cost(v: dict) -> None:
+    print(f"bench graph --view (paper_a, accelerated, {v['sim_s']:.0f} s simulated, {v['repeats']} runs each, "
+          "alternating; the view writing every channel to MCAP)")
+    print(f"  without the view: real-time factor best {v['rtf_without_best']:.1f}, median "
+          f"{v['rtf_without_median']:.1f} ({', '.join(f'{r:.1f}' for r in v['rtf_without'])})")
+    print(f"  with the view:    real-time factor best {v['rtf_with_best']:.1f}, median "
+          f"{v['rtf_with_median']:.1f} ({', '.join(f'{r:.1f}' for r in v['rtf_with'])}); "
+          f"{v['updates'][0]} updates (frames, scene, errors) and {v['nis_messages'][0]} NIS messages per run")
+    print(f"  view cost: {100 * v['cost']:.1f} % of the accelerated real-time factor, best runs (goal <= "
+          f"{100 * v['cost_goal']:.0f} %: {'met' if v['cost_goal_met'] else 'NOT met'}); medians "
+          f"{100 * v['cost_median']:.1f} %; the visualizer's own callbacks {100 * v['busy_fraction']:.1f} % "
+          "of the wall time")
+    print(f"  process CPU per simulated second: {v['cpu_ms_per_sim_s_without']:.1f} ms without, "
+          f"{v['cpu_ms_per_sim_s_with']:.1f} ms with the view (x{v['cpu_ratio']:.3f}; every thread, the SDK's too)")
+
+
 def bench_graph(args: argparse.Namespace) -> int:
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    if args.view:
+        v = view_cost(args.duration, args.view_repeats)
+        if args.json:
+            print(json.dumps({'view': v}, indent=2))
+        else:
+            _print_view_cost(v)
+        return 0
     res = {'rtf': [], 'latency': None, 'rates': []}
     for ex in ('events', 'single'):
         res['rtf'].append(_rtf(ex, args.duration))
@@ -263,5 +343,8 @@ def add_bench_graph(bench_subparsers: SubParsers) -> None:
     b.add_argument('--latency-duration', type=float, default=10.0, help='real-time run [s]')
     b.add_argument('--rates', default='20,100,500,1000,1500', help='sensor rates to try [Hz] (20: paper_a)')
     b.add_argument('--rate-duration', type=float, default=3.0, help='seconds per rate')
+    b.add_argument('--view', action='store_true',
+                   help="only the live view's cost: accelerated real-time factor without and with it")
+    b.add_argument('--view-repeats', type=int, default=5, help='--view: runs of each kind (alternating)')
     b.add_argument('--json', action='store_true')
     b.set_defaults(func=bench_graph)

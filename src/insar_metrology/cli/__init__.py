@@ -11,6 +11,7 @@ Sub-commands::
     bag        rosbag2 helpers (salvage)
     analyze    metrics and plots of a recorded bag
     replay     re-run the estimator on a recorded bag
+    campaign   Monte Carlo campaigns with dispersions on Dask (run, rerun, report)
 """
 
 from __future__ import annotations
@@ -133,14 +134,17 @@ def build_parser() -> argparse.ArgumentParser:
     from insar_metrology.cli.budget import add_bench_budget, add_budget_commands
     from insar_metrology.graph.cli import add_graph_commands
     from insar_metrology.offline.studies import add_study_commands
+    from insar_metrology.campaign.cli import add_bench_campaign, add_campaign_commands
 
     add_bench_graph(bsub)
     add_bench_budget(bsub)
+    add_bench_campaign(bsub)
     add_budget_commands(sub)
     add_bag_commands(sub)
     add_graph_commands(sub)
     add_study_commands(sub)
     add_analysis_commands(sub)
+    add_campaign_commands(sub)
     return parser
 
 

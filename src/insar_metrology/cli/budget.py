@@ -38,8 +38,12 @@ def _common(p: argparse.ArgumentParser) -> None:
                                     'paper-B geometry, identical to that file')
 
 
-def _err(msg: str) -> int:
-    print(f'error: {msg}', file=sys.stderr)
+def _err(args: argparse.Namespace, msg: str) -> int:
+    """Print ``insar-metrology <command>: error: msg`` (as every command does); exit code 2."""
+    words = [getattr(args, k, None) for k in ('command', 'budget_command', 'bench')]
+    name = ' '.join(w for w in words if isinstance(w, str))
+    print(f'insar-metrology {name}: error: {msg}' if name else f'insar-metrology: error: {msg}',
+          file=sys.stderr)
     return 2
 
 
@@ -51,7 +55,7 @@ def _cmd_sensitivity(args) -> int:
     try:
         chain = _load_chain(args.config)
     except ConfigError as e:
-        return _err(str(e))
+        return _err(args, str(e))
     t0 = time.perf_counter()
     sens = chain.sensitivities()
     t_ms = (time.perf_counter() - t0) * 1e3
@@ -88,7 +92,7 @@ def _cmd_sweep(args) -> int:
         chain = _load_chain(args.config)
         alloc = _load_alloc(args.allocation) if args.synthesise else None
     except ConfigError as e:
-        return _err(str(e))
+        return _err(args, str(e))
     d = sw.DEFAULT_READING
     try:
         # --axis keeps its per-side curves of both sides unless --sides says otherwise
@@ -119,7 +123,7 @@ def _cmd_sweep(args) -> int:
                                             args.confidence, axis_step_deg=args.step, grid_step_deg=args.grid_step)
                if args.synthesise else None)
     except ValueError as e:
-        return _err(str(e))
+        return _err(args, str(e))
     plot = args.plot or 'budget_sweep_features.png'
     from insar_metrology.plots.budget import plot_sweep_features
 
@@ -180,11 +184,11 @@ def _cmd_montecarlo(args) -> int:
         chain = _load_chain(args.config)
         alloc = _load_alloc(args.allocation)
     except ConfigError as e:
-        return _err(str(e))
+        return _err(args, str(e))
     if args.samples < 2:
-        return _err('--samples must be >= 2')
+        return _err(args, '--samples must be >= 2')
     if args.repeat is not None and args.repeat < 2:
-        return _err('--repeat must be >= 2')
+        return _err(args, '--repeat must be >= 2')
 
     step = max(args.samples // 10, 1)
 
@@ -248,7 +252,7 @@ def _cmd_covariance(args) -> int:
         chain = _load_chain(args.config)
         alloc = _load_alloc(args.allocation)
     except ConfigError as e:
-        return _err(str(e))
+        return _err(args, str(e))
     lin = linear_budget(chain, alloc, args.confidence, rule=args.rule)
     s = lin.summary()
     if args.json:
@@ -279,19 +283,19 @@ def _cmd_allocate(args) -> int:
     if args.iterate:
         return _cmd_allocate_iterate(args)
     if args.rule != DEFAULT_RULE:
-        return _err('--rule applies to --iterate only (the inversion is the physical rule)')
+        return _err(args, '--rule applies to --iterate only (the inversion is the physical rule)')
 
     try:
         chain = _load_chain(args.config)
         base = None if args.base == 'none' else _load_alloc(args.base)
     except ConfigError as e:
-        return _err(str(e))
+        return _err(args, str(e))
     links = tuple(s.strip() for s in args.links.split(',')) if args.links else None
     try:
         inv = invert_allocation(chain, args.length_req_mm, args.angle_req_arcsec, args.confidence, base=base,
                                 links=links, margin=args.margin)
     except (InfeasibleError, ValueError) as e:
-        return _err(str(e))
+        return _err(args, str(e))
     header = (f'Written by `insar-metrology budget allocate`: {inv.allocation.description}.\n'
               f'Linear prediction: {inv.predicted_k_sigma[0]:.4f} mm, {inv.predicted_k_sigma[1]:.4f} arcsec '
               f'at {args.confidence} sigma. 3-sigma values, units in the key names.')
@@ -324,20 +328,20 @@ def _cmd_allocate_iterate(args) -> int:
     try:
         chain = _load_chain(args.config)
         if args.base == 'none':
-            return _err('--iterate needs a pre-allocation: --base FILE or the default Table 5')
+            return _err(args, '--iterate needs a pre-allocation: --base FILE or the default Table 5')
         base = _load_alloc(args.base)
     except ConfigError as e:
-        return _err(str(e))
+        return _err(args, str(e))
     links = tuple(s.strip() for s in args.links.split(',')) if args.links else None
     sources = tuple(s.strip() for s in args.adjust.split(',') if s.strip())
     if args.verify_samples < 2:
-        return _err('--verify-samples must be >= 2')
+        return _err(args, '--verify-samples must be >= 2')
     try:
         it = iterate_allocation(chain, args.length_req_mm, args.angle_req_arcsec, args.confidence, base=base,
                                 rule=args.rule, sources=sources, links=links, margin=args.margin, tol=args.tol,
                                 max_iter=args.max_iter, samples=args.verify_samples, seed=args.seed)
     except (InfeasibleError, ValueError) as e:
-        return _err(str(e))
+        return _err(args, str(e))
     last = it.rows[-1]
     header = (f'Written by `insar-metrology budget allocate --iterate` (paper B Fig. 4 loop), rule {it.rule}.\n'
               f'{len(it.rows)} passes; final MC ({args.verify_samples} samples, seed {args.seed}): '
@@ -396,7 +400,7 @@ def _cmd_fit(args) -> int:
     try:
         chain = _load_chain(args.config)
     except ConfigError as e:
-        return _err(str(e))
+        return _err(args, str(e))
     before = score(HAND_DERIVED)
     if args.refit:
         res = fit(starts=args.starts, seed=args.seed, anchor_weight=args.anchor_weight,
@@ -448,7 +452,7 @@ def _cmd_bench(args) -> int:
         chain = _load_chain(args.config)
         alloc = _load_alloc(args.allocation)
     except ConfigError as e:
-        return _err(str(e))
+        return _err(args, str(e))
     r = bench_budget(chain, sigma_total(alloc), args.samples, args.loop_samples, args.chunk)
     print(json.dumps(r, indent=1) if args.json else format_bench(r))
     return 0

@@ -6,7 +6,11 @@ A dataclass field may carry ``metadata`` built with :func:`spec`:
 - ``unit``: the SI unit (documentation, ROS parameter descriptions);
 - ``doc``: one line of description;
 - ``range``: ``(lo, hi)`` inclusive bounds for numbers and for every element of a tuple;
-  ``lo_open`` / ``hi_open`` make a bound exclusive;
+  ``lo_open`` / ``hi_open`` make a bound exclusive.  One source for the range as described and as
+  enforced: :func:`range_text` writes it (``[0.5, 1.0)``) for error messages and the ROS
+  parameter descriptions, :func:`accepted_bounds` gives the closed bounds of exactly the values
+  that :func:`from_mapping` accepts (an open float bound moved inward by one ulp), which are
+  both its check and the ROS descriptor's ``FloatingPointRange`` / ``IntegerRange``;
 - ``choices``: the allowed strings;
 - ``length``: the exact length of a tuple field (``inner_length`` for a tuple of tuples);
 - ``read_only``: the value must not change at run time (ROS parameters).
@@ -46,7 +50,8 @@ from pathlib import Path
 from typing import Any, Mapping, Protocol
 
 __all__ = ['ConfigError', 'spec', 'from_mapping', 'to_mapping', 'parse_yaml', 'dump_yaml', 'load_yaml_mapping',
-           'load_dataclass', 'replace_path', 'apply_overrides', 'field_specs']
+           'load_dataclass', 'replace_path', 'apply_overrides', 'field_specs', 'range_text',
+           'accepted_bounds']
 
 
 class SubParsers(Protocol):
@@ -78,6 +83,32 @@ def _where(source: str, key: str) -> str:
     return f'{source}: {key}' if key else source
 
 
+def range_text(meta: Mapping) -> str:
+    """The range of a field's ``meta`` as written in messages and descriptions, e.g. ``[0.5, 1.0)``."""
+    bounds = meta.get('range')
+    if bounds is None:
+        return ''
+    lo, hi = bounds
+    return (f"{'(' if meta.get('lo_open') else '['}{lo}, {hi}"
+            f"{')' if meta.get('hi_open') else ']'}")
+
+
+def accepted_bounds(meta: Mapping, kind: type) -> tuple[float | int | None, float | int | None]:
+    """
+    The closed bounds ``(lo, hi)`` of exactly the ``kind`` values the field accepts (``None``: no
+    bound): an open float bound moves one ulp inward (``math.nextafter``), an open int bound by 1.
+    """
+    bounds = meta.get('range')
+    if bounds is None:
+        return None, None
+    lo, hi = bounds
+    if lo is not None and meta.get('lo_open'):
+        lo = math.nextafter(float(lo), math.inf) if kind is float else int(lo) + 1
+    if hi is not None and meta.get('hi_open'):
+        hi = math.nextafter(float(hi), -math.inf) if kind is float else int(hi) - 1
+    return lo, hi
+
+
 def _check_number(value: Any, kind: type, key: str, source: str, meta: Mapping) -> float | int:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f'{_where(source, key)}: expected {kind.__name__}, got '
@@ -88,16 +119,10 @@ def _check_number(value: Any, kind: type, key: str, source: str, meta: Mapping) 
         value = float(value)
         if not math.isfinite(value):
             raise ConfigError(f'{_where(source, key)}: value {value!r} is not finite')
-    bounds = meta.get('range')
-    if bounds is not None:
-        lo, hi = bounds
-        bad_lo = lo is not None and (value <= lo if meta.get('lo_open') else value < lo)
-        bad_hi = hi is not None and (value >= hi if meta.get('hi_open') else value > hi)
-        if bad_lo or bad_hi:
-            left = '(' if meta.get('lo_open') else '['
-            right = ')' if meta.get('hi_open') else ']'
-            raise ConfigError(f'{_where(source, key)}: value {value!r} is out of range '
-                              f'{left}{lo}, {hi}{right}')
+    lo, hi = accepted_bounds(meta, kind)
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(f'{_where(source, key)}: value {value!r} is out of range '
+                          f'{range_text(meta)}')
     return value
 
 

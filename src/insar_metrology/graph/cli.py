@@ -14,6 +14,7 @@ import threading
 from insar_metrology.core.configtools import SubParsers
 from insar_metrology.graph.launch import run_graph
 from insar_metrology.metrics import GraphRun, graph_metrics, latency_metrics
+from insar_metrology.view.config import add_view_arguments, view_config
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -34,7 +35,8 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         run = run_graph(args.config, seed=args.seed, duration=args.duration, realtime=args.realtime,
-                        bag=args.bag, progress=progress, stop=stop, executor_kind=args.executor)
+                        bag=args.bag, progress=progress, stop=stop, executor_kind=args.executor,
+                        view=view_config(args))
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -97,4 +99,5 @@ def add_graph_commands(subparsers: SubParsers) -> None:
                    help="rclpy executor: 'events' (EventsExecutor) or "
                         "'single' (SingleThreadedExecutor); default: events, see "
                         "graph.launch.default_executor")
+    add_view_arguments(p)
     p.set_defaults(func=_run)

@@ -4,7 +4,7 @@ The whole node graph in one process, one executor (``insar-metrology run``, grap
 The scenario file is loaded once (:func:`run_config`: the file, then the typed overrides) and
 given to every node as typed rclpy parameters (:func:`scenario_parameters`, ``parameter_overrides``;
 ``ros2 run`` keeps its ``--ros-args --params-file``).  The four nodes (and the recorder with
-``--bag``) spin in one executor (rclpy's EventsExecutor for both clocks:
+``--bag``, the visualizer with ``--view``) spin in one executor (rclpy's EventsExecutor for both clocks:
 :func:`default_executor`) with the run monitor
 (:mod:`.monitor`), a subscriber that records what the graph publishes.  The run's
 :class:`~insar_metrology.metrics.GraphRun` (truth, estimates, NIS, latencies) comes from those
@@ -27,6 +27,7 @@ if TYPE_CHECKING:
     from rclpy.parameter import Parameter
 
     from insar_metrology.core.config import ScenarioConfig
+    from insar_metrology.view.config import ViewConfig
 
 __all__ = ['Graph', 'default_executor', 'make_executor', 'run_config', 'run_graph',
            'scenario_parameters', 'split_param_args']
@@ -157,10 +158,12 @@ class Graph:
 
     :param cfg: the scenario (:func:`run_config`).
     :param ros_args: further ROS arguments for the context (no ``-p``: see :func:`split_param_args`).
+    :param view: serve the live Foxglove view (the ``visualizer`` node, :attr:`visualizer`) with these
+        settings; None: no view.
     """
 
     def __init__(self, cfg: ScenarioConfig, *, bag: str | None = None, executor_kind: str | None = None,
-                 ros_args: list[str] | None = None) -> None:
+                 ros_args: list[str] | None = None, view: ViewConfig | None = None) -> None:
         import rclpy
 
         from insar_metrology.nodes.common import check_security
@@ -174,6 +177,8 @@ class Graph:
                    signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
         self.nodes: list = []
         self.recorder = None
+        self.view_cfg = view
+        self.visualizer = None
         self.executor = make_executor(executor_kind or default_executor(self.realtime), self.context)
         try:
             self._create_nodes()
@@ -211,6 +216,10 @@ class Graph:
                                          context=ctx, node_name='recorder',
                                          custom_data=scenario_custom_data(self.cfg))
             self.nodes.append(self.recorder)
+        if self.view_cfg is not None:
+            from insar_metrology.nodes.visualizer import VisualizerNode
+            self.visualizer = VisualizerNode(view=self.view_cfg, context=ctx, parameter_overrides=params)
+            self.nodes.append(self.visualizer)
         for n in self.nodes:
             self.executor.add_node(n)
 
@@ -258,6 +267,8 @@ class Graph:
                                f'(step {m.k}/{m.steps}, fused {self.estimator.last_fused_ns})')
         self.estimator.flush_diagnostics()            # the last sets' fused_sets
         self._drain()
+        if self.visualizer is not None:
+            self._drain_view()
         wall_s = time.perf_counter() - t_wall
         if progress is not None:
             progress(self.mast.k, self.mast.steps, self.mast.k * self.mast.dt_ns * 1e-9, wall_s)
@@ -320,6 +331,15 @@ class Graph:
         while not complete() and time.perf_counter() < t_end and self.context.ok():
             self.executor.spin_once(timeout_sec=0.02)
 
+    def _drain_view(self) -> None:
+        """Spin until the visualizer has the estimator's last diagnostics, then show the last estimate."""
+        viz, est = self.visualizer, self.estimator
+        t_end = time.perf_counter() + _DRAIN_S
+        while viz.diagnostics_received < est.diagnostics_published and time.perf_counter() < t_end \
+                and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.02)
+        viz.flush()
+
     def report(self, *, interrupted: bool, wall_s: float) -> GraphRun:
         """The :class:`GraphRun`: what the monitor received, and the nodes' message counters."""
         from insar_metrology.nodes.common import LED_TOPICS, TOPICS
@@ -360,7 +380,8 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
               progress: Callable[[int, int, float, float], None] | None = None,
               stop: threading.Event | None = None, extra_args: list[str] | None = None,
               params: Mapping[str, Any] | None = None, max_inflight_steps: int | None = None,
-              timeout_s: float | None = None, executor_kind: str | None = None) -> GraphRun:
+              timeout_s: float | None = None, executor_kind: str | None = None,
+              view: ViewConfig | None = None) -> GraphRun:
     """
     Run the graph of scenario file ``config`` until the estimator has fused the last step (or
     ``stop`` is set): :func:`run_config`, then :class:`Graph` and :meth:`Graph.run`.
@@ -370,6 +391,7 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
         (applied before them), the others go to the context.
     :param executor_kind: ``'events'`` (rclpy's EventsExecutor, C++, about twice as fast) or
         ``'single'`` (the SingleThreadedExecutor); None: :func:`default_executor`.
+    :param view: serve the live Foxglove view with these settings (:class:`Graph`); None: none.
     """
     from insar_metrology.nodes.common import check_security
 
@@ -377,5 +399,5 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
     from_args, ros_args = split_param_args(extra_args)
     cfg = run_config(config, seed=seed, duration=duration, realtime=realtime,
                      max_inflight_steps=max_inflight_steps, params={**from_args, **(params or {})})
-    with Graph(cfg, bag=bag, executor_kind=executor_kind, ros_args=ros_args) as graph:
+    with Graph(cfg, bag=bag, executor_kind=executor_kind, ros_args=ros_args, view=view) as graph:
         return graph.run(progress=progress, stop=stop, timeout_s=timeout_s)

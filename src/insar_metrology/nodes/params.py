@@ -22,7 +22,8 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 
 from insar_metrology.core.config import ScenarioConfig
-from insar_metrology.core.configtools import ConfigError, field_specs, from_mapping, replace_path
+from insar_metrology.core.configtools import (ConfigError, accepted_bounds, field_specs, from_mapping,
+                                              range_text, replace_path)
 
 __all__ = ['RUNTIME_TUNABLE', 'declare_scenario', 'ParameterError']
 
@@ -37,18 +38,26 @@ class ParameterError(ConfigError):
 
 
 def _descriptor(name: str, tp, meta) -> ParameterDescriptor:
+    """
+    The ROS descriptor of one scenario key: its description ends with the range as enforced
+    (:func:`~insar_metrology.core.configtools.range_text`), and its ``FloatingPointRange`` /
+    ``IntegerRange`` are the closed bounds of exactly the accepted values
+    (:func:`~insar_metrology.core.configtools.accepted_bounds`; a tuple's range is in the text only).
+    """
     unit = meta.get('unit') or ''
     doc = meta.get('doc') or ''
+    description = f'{doc} [{unit}]' if unit else doc
+    if range_text(meta):
+        description += f'; range {range_text(meta)}'
     desc = ParameterDescriptor(
         name=name,
-        description=f'{doc} [{unit}]' if unit else doc,
+        description=description,
         read_only=name not in RUNTIME_TUNABLE,
         # our own check (same rules as files) answers a wrong type, naming the key
         dynamic_typing=name in RUNTIME_TUNABLE,
     )
-    bounds = meta.get('range')
-    if bounds is not None and tp in (float, int):
-        lo, hi = bounds
+    if tp in (float, int):
+        lo, hi = accepted_bounds(meta, tp)
         if tp is float and lo is not None and hi is not None and math.isfinite(lo) and math.isfinite(hi):
             desc.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi),
                                                             step=0.0)]
@@ -87,7 +96,8 @@ def declare_scenario(node: Node) -> ScenarioConfig:
     specs = field_specs(ScenarioConfig)
     names = {name for name, *_ in specs}
     overrides = getattr(node, '_parameter_overrides', {}) or {}
-    unknown = sorted(k for k in overrides if k not in names and k != 'use_sim_time')
+    # a node's own parameters, declared before this call (the visualizer's view.*), are not unknown
+    unknown = sorted(k for k in overrides if k not in names and k != 'use_sim_time' and not node.has_parameter(k))
     if unknown:
         raise ParameterError(f'{_SOURCE}: {unknown[0]}: unknown parameter (not a scenario key; '
                              f'see config/paper_a.yaml for the layout)')

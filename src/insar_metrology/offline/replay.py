@@ -49,6 +49,7 @@ import numpy as np
 
 from insar_metrology.bag.layout import CONFIG_KEY, SCENARIO_KEY, SEED_KEY
 from insar_metrology.core.configtools import ConfigError, SubParsers
+from insar_metrology.view.config import ViewConfig, add_view_arguments, view_config
 from insar_metrology.nodes.topics import load_contract, topic_names
 
 if TYPE_CHECKING:
@@ -159,8 +160,9 @@ def load_recording(path: str | Path, namespace: str | None = None) -> Recording:
     Read and decode a recording, with rosbags (no ROS needed).
 
     :param namespace: the mast's namespace; by default the one of the only ``.../baseline`` topic.
-    :raises RecordingError: not a bag, unreadable, no ``baseline`` topic, a contract topic of
-        another type, or a message that does not decode (naming the path and the topic).
+    :raises RecordingError: not a bag, unreadable, damaged (a chunk CRC, the framing, sqlite3
+        integrity: checked before reading), no ``baseline`` topic, a contract topic of another
+        type, or a message that does not decode (naming the path and the topic).
     """
     from insar_metrology.bag import BagError
     from insar_metrology.bag.layout import read_metadata
@@ -175,6 +177,7 @@ def load_recording(path: str | Path, namespace: str | None = None) -> Recording:
     if info is None:
         raise RecordingError(f'{path}: not a rosbag2 bag (no metadata.yaml; an unclosed recording '
                              f'can be recovered with `insar-metrology bag salvage {path}`)')
+    _verify(path)
     topics = {e['topic_metadata']['name']: e['topic_metadata']['type']
               for e in info.get('topics_with_message_count') or []}
     ns = _find_namespace(path, topics, namespace)
@@ -185,6 +188,22 @@ def load_recording(path: str | Path, namespace: str | None = None) -> Recording:
     if not rec.estimates:
         raise RecordingError(f'{path}: no {rec.topic(BASELINE)} messages (the estimates) in the bag')
     return rec
+
+
+def _verify(path: Path) -> None:
+    """Refuse a damaged bag (:func:`insar_metrology.bag.verify.verify_bag`)."""
+    from insar_metrology.bag import BagError
+    from insar_metrology.bag.verify import verify_bag
+
+    try:
+        report = verify_bag(path)
+    except BagError as err:
+        raise RecordingError(str(err)) from None
+    if not report.ok:
+        more = len(report.all_problems()) - 1
+        also = f' (and {more} more problem(s))' if more else ''
+        raise RecordingError(f'{report.first_problem()}{also}; `insar-metrology bag salvage '
+                             f'{path}` recovers the good chunks')
 
 
 def _read_into(rec: Recording) -> None:
@@ -399,8 +418,12 @@ REPRODUCE_TOL = 1e-9
 
 
 def run_replay(bag: str | Path, config: str | Path | None = None, overrides: Sequence[str] = (),
-               now: str = 'stamp', namespace: str | None = None) -> dict:
-    """Everything ``replay`` prints, as a dict (see :func:`add_replay_command`)."""
+               now: str = 'stamp', namespace: str | None = None, view: ViewConfig | None = None,
+               view_speed: float = 1.0, view_wait_s: float = 30.0) -> dict:
+    """
+    Everything ``replay`` prints, as a dict (see :func:`add_replay_command`); with ``view``, the
+    replay is also played to a Foxglove view (:func:`~insar_metrology.offline.replay_view.show_replay`).
+    """
     rec = load_recording(bag, namespace)
     recorded = recorded_config(rec, fallback=config)
     cfg = replay_config(rec, config if rec.custom_data.get(CONFIG_KEY) else None, overrides,
@@ -410,6 +433,9 @@ def run_replay(bag: str | Path, config: str | Path | None = None, overrides: Seq
         raise RecordingError(f'{rec.path}: no {rec.topic(TRUTH)} messages (the truth) in the bag')
     result = replay(rec, cfg, now)
     out = replay_metrics(rec, result)
+    if view is not None:
+        from insar_metrology.offline.replay_view import show_replay
+        out['view'] = show_replay(rec, result, cfg, view, speed=view_speed, wait_s=view_wait_s)
     cmp = compare_estimates(rec.estimates, result.estimates)
     out.update({
         'bag': str(rec.path), 'config': str(config) if config else 'recorded',
@@ -455,6 +481,10 @@ def format_replay(m: dict) -> str:
     if not m['tuned']:
         lines.append('  reproduces the live estimates to 1e-9: '
                      f"{'yes' if m['reproduces_live'] else 'NO'}")
+    if 'view' in m:
+        v = m['view']
+        lines.append(f"  view: {v['updates']} updates, {v['messages']['nis']} NIS at {v['url']}"
+                     + (f", MCAP {v['mcap']}" if v['mcap'] else ''))
     return '\n'.join(lines)
 
 
@@ -462,7 +492,8 @@ def _replay_cmd(args: argparse.Namespace) -> int:
     from insar_metrology.bag import BagError
 
     try:
-        m = run_replay(args.bag, args.config, args.set or (), args.now, args.namespace)
+        m = run_replay(args.bag, args.config, args.set or (), args.now, args.namespace,
+                       view=view_config(args), view_speed=args.view_speed, view_wait_s=args.view_wait)
     except (RecordingError, BagError, ConfigError) as err:
         print(f'insar-metrology replay: error: {err}', file=sys.stderr)
         return 2
@@ -486,5 +517,10 @@ def add_replay_command(subparsers: SubParsers) -> None:
                    help="the assembler's clock: the message's stamp (default) or the recorder's "
                         'receive time')
     p.add_argument('--namespace', help="the mast's namespace (default: the only one in the bag)")
+    add_view_arguments(p)
+    p.add_argument('--view-speed', type=float, default=1.0, metavar='X',
+                   help='--view: play at X times real time (default 1; 0: as fast as possible, every estimate)')
+    p.add_argument('--view-wait', type=float, default=30.0, metavar='S',
+                   help='--view: wait up to S seconds for a Foxglove client before playing (default 30)')
     p.add_argument('--json', action='store_true')
     p.set_defaults(func=_replay_cmd)

@@ -1,0 +1,1 @@
+"""Monte Carlo campaigns: indexed dispersed cases of a scenario, run on Dask, archived in Parquet, re-run exactly."""

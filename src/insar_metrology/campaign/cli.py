@@ -1,0 +1,152 @@
+"""
+The ``campaign`` commands (``run``, ``rerun``, ``report``).  Dask and pyarrow are imported only inside the
+handlers, so the command line (and the core) work without the ``campaign`` extra installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from insar_metrology.core.configtools import ConfigError, SubParsers
+
+
+def add_bench_campaign(bench_subparsers: SubParsers) -> None:
+    """Register ``bench campaign`` (:mod:`insar_metrology.campaign.bench`)."""
+    from insar_metrology.campaign.bench import add_bench_campaign as add
+
+    add(bench_subparsers)
+
+__all__ = ['add_campaign_commands', 'add_bench_campaign']
+
+_MISSING = ("the campaign commands need the 'campaign' extra (dask[distributed], pyarrow): "
+            "pip install 'insar_metrology[campaign]'")
+
+
+def _need_extra() -> None:
+    try:
+        import dask.distributed  # noqa: F401
+        import pyarrow  # noqa: F401
+    except ImportError as err:
+        raise ConfigError(f'{_MISSING} ({err})') from None
+
+
+def _run(args: argparse.Namespace) -> int:
+    _need_extra()
+    from insar_metrology.campaign.run import Progress, run_campaign
+    from insar_metrology.campaign.spec import load_campaign
+
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f'--workers: must be >= 1, got {args.workers}')
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise ConfigError(f'--chunk-size: must be >= 1, got {args.chunk_size}')
+    cs = load_campaign(args.spec)
+    workers = args.workers or 2
+    progress = Progress(cs.config.name, cs.config.cases, 0, as_json=args.json)
+    from insar_metrology.campaign.archive import open_archive
+    progress.already = len(open_archive(args.out, cs))       # refuses a foreign archive before a cluster starts
+    res = run_campaign(cs, args.out, workers=workers, scheduler=args.scheduler,
+                       chunk_size=args.chunk_size, progress=progress)
+    if args.json:
+        print(json.dumps(res.as_dict(), indent=2))
+    else:
+        state = 'interrupted (run the same command to resume)' if res.interrupted else 'complete'
+        print(f'[campaign] {cs.config.name}: {state}: {res.ok} ok, {res.failed} failed, {res.lost} lost, '
+              f'{res.resumed} resumed, of {res.total}; retained {len(res.retained)} time series; '
+              f'{res.wall_s:.1f} s -> {res.out}')
+    if res.interrupted:
+        return 130
+    return 1 if res.lost else 0
+
+
+def _rerun(args: argparse.Namespace) -> int:
+    _need_extra()
+    from insar_metrology.campaign.rerun import rerun_case
+
+    r = rerun_case(args.dir, args.case)
+    rec = {'case': args.case, 'seed': r.row['seed'], 'status': r.row['status'], 'reason': r.row['reason'],
+           'identical': r.identical, 'differences': r.differences, 'params': r.row['params'],
+           'metrics': r.row['metrics'], 'schema_changes': r.schema_changes}
+    if args.plots and r.result is not None:
+        from pathlib import Path
+
+        from insar_metrology.plots.simulation import plot_simulation
+        rec['plots'] = [str(p) for p in plot_simulation(r.result, Path(args.plots))]
+    if args.trace and r.result is not None:
+        from insar_metrology.campaign.archive import atomic_write
+        from insar_metrology.campaign.case import case_series
+        from pathlib import Path
+
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+        table = pa.table({k: pa.array(v) for k, v in case_series(r.result).items()})
+        atomic_write(Path(args.trace), lambda tmp: pq.write_table(table, tmp))
+        rec['trace'] = args.trace
+    if args.json:
+        print(json.dumps(rec, indent=2))
+    else:
+        verdict = 'bit-identical to the archive' if r.identical else 'DIFFERS from the archive'
+        print(f"[campaign] case {args.case} (seed {rec['seed']}, {rec['status']}): {verdict}")
+        for line in r.differences:
+            print(f'  {line}', file=sys.stderr)
+        if r.schema_changes:
+            print(f"  the scenario schema changed since the archive: {', '.join(r.schema_changes)}", file=sys.stderr)
+    return 0 if r.identical else 1
+
+
+def _report(args: argparse.Namespace) -> int:
+    _need_extra()
+    from insar_metrology.campaign.report import campaign_report
+
+    req = {}
+    for item in args.require or ():
+        key, sep, value = item.partition('=')
+        try:
+            req[key.strip()] = float(value)
+        except ValueError:
+            sep = ''
+        if not sep:
+            raise ConfigError(f'--require {item!r}: expected METRIC=VALUE (a number)')
+    rep = campaign_report(args.dir, req)
+    if args.json:
+        print(json.dumps(rep, indent=2))
+        return 0
+    print(f"[campaign] {rep['name']}: {rep['ok']} ok, {len(rep['failures'])} failed of {rep['cases']}")
+    for m, st in rep['stats'].items():
+        meet = f", {100 * st['fraction_meeting']:.1f} % <= {st['requirement']:g}" if 'requirement' in st else ''
+        top = rep['sensitivities'][m][:1]
+        drv = f"; driven most by {top[0]['param']} (rho {top[0]['spearman_rho']:+.2f})" if top else ''
+        print(f"  {m}: mean {st['mean']:.4g}, sigma {st['sigma']:.3g}, p95 {st['p95']:.4g}, "
+              f"mean+1.6sigma {st['mean_plus_1p6sigma']:.4g}{meet}{drv}")
+    print(f"  -> {args.dir}/report/index.html")
+    return 0
+
+
+def add_campaign_commands(subparsers: SubParsers) -> None:
+    """Register ``campaign run``, ``rerun`` and ``report`` on the top-level parser's ``subparsers``."""
+    top = subparsers.add_parser('campaign', help='Monte Carlo campaigns with dispersions, on Dask',
+                                description='Indexed dispersed cases of a scenario on dask.distributed, '
+                                            'archived in Parquet (docs/campaign.md).')
+    sub = top.add_subparsers(dest='campaign_command', required=True)
+    p = sub.add_parser('run', help='run or resume a campaign')
+    p.add_argument('spec', metavar='SPEC', help='campaign spec YAML (config/campaign_*.yaml)')
+    p.add_argument('--out', required=True, metavar='DIR', help='archive directory (resumed if it exists)')
+    p.add_argument('--workers', type=int, help='local worker processes (default 2; without --scheduler)')
+    p.add_argument('--scheduler', metavar='ADDRESS', help='an existing Dask scheduler, tcp://host:8786')
+    p.add_argument('--chunk-size', type=int, help="cases per task (default: the spec's chunk_size)")
+    p.add_argument('--json', action='store_true', help='JSON progress lines on stderr, the outcome on stdout')
+    p.set_defaults(func=_run)
+    r = sub.add_parser('rerun', help='re-run one archived case here, bit for bit')
+    r.add_argument('dir', metavar='DIR', help='the archive directory')
+    r.add_argument('case', metavar='CASE', type=int, help='case index')
+    r.add_argument('--trace', metavar='PATH.parquet', help="write the case's full time series")
+    r.add_argument('--plots', metavar='DIR', help="write the case's figures (paper A's 3-6, NEES/NIS)")
+    r.add_argument('--json', action='store_true', help='print one JSON object')
+    r.set_defaults(func=_rerun)
+    q = sub.add_parser('report', help='statistics, histograms, sensitivities, failures: DIR/report/')
+    q.add_argument('dir', metavar='DIR', help='the archive directory')
+    q.add_argument('--require', action='append', metavar='METRIC=VALUE',
+                   help='a requirement: the fraction of cases with METRIC <= VALUE (repeatable)')
+    q.add_argument('--json', action='store_true', help='print the report as JSON')
+    q.set_defaults(func=_report)
