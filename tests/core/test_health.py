@@ -112,3 +112,17 @@ def test_bad_parameters_are_refused():
         HealthMonitor(0.25, 0.5, silence_s={'camera': -1.0})
     with pytest.raises(ValueError, match=r'^silence_s: '):
         HealthMonitor(0.25, 0.5, silence_s={'radar': 1.0})
+
+
+def test_a_sensor_never_heard_from_is_stale_but_not_a_stale_event():
+    """At start-up the laser has not delivered yet: DEGRADED (honest), but no event is counted."""
+    h = HealthMonitor(0.25, 0.5)
+    h.arrived('led1', 1 * S)
+    h.accepted('camera', 1 * S)
+    h.published()
+    assert h.update(1 * S, True, 1 * S, ALL) and h.state == STATE_DEGRADED
+    assert h.stale_sensors(1 * S, ALL) == {'laser': 'timeout'} and h.stale_events == {'camera': 0, 'laser': 0}
+    h.accepted('laser', 1 * S)
+    assert h.update(1 * S, True, 1 * S, ALL) and h.state == STATE_OK
+    assert h.update(1 * S + int(0.3 * S), True, 1 * S, ALL)                 # both go quiet
+    assert h.stale_events == {'camera': 1, 'laser': 1}

@@ -19,7 +19,7 @@ import yaml
 
 from insar_metrology.cli import main
 from insar_metrology.core.config import ScenarioConfig, load_scenario
-from insar_metrology.core.configtools import (ConfigError, apply_overrides, from_mapping, parse_yaml, replace_path,
+from insar_metrology.core.configtools import (ConfigError, apply_overrides, dump_yaml, from_mapping, parse_yaml, replace_path,
                                               to_mapping)
 
 REPO = Path(__file__).resolve().parents[2]
@@ -206,9 +206,9 @@ def test_shipped_files_read_as_before(path):
     for it), and a scenario survives the round trip through the bag's stored config."""
     text = path.read_text(encoding='utf-8')
     assert parse_yaml(text) == yaml.safe_load(text)
-    if path.parent.name == 'config' and not path.name.startswith(('budget', 'dual_side')):
+    if path.parent.name == 'config' and not path.name.startswith(('budget', 'dual_side', 'campaign')):
         cfg = load_scenario(path)
-        stored = yaml.safe_dump(to_mapping(cfg), sort_keys=False)     # as graph/launch.py stores it
+        stored = dump_yaml(to_mapping(cfg))                            # as the bag's custom_data stores it
         assert from_mapping(ScenarioConfig, parse_yaml(stored)) == cfg
 
 

@@ -182,6 +182,29 @@ class FilterConfig:
     max_modal_var: float = spec(1.0, unit='m^2, (m/s)^2, rad^2, (rad/s)^2', range=(0.0, 1e8),
                                 lo_open=True,
                                 doc='covariance ceiling of every modal amplitude and rate')
+    # fault detection and isolation per sensor (core/faults.py): tests on each sensor's whitened
+    # innovation against the prediction; a flagged sensor is excluded until its recovery test passes
+    fault_detection: bool = spec(False, doc='run the per-sensor fault tests (CUSUM, windowed NIS, '
+                                            'rejection run) and exclude a faulted sensor; off by default '
+                                            'until its cost (x2.2-2.5 per fused set, measured) is cut '
+                                            '(docs/failure_behaviour.md)')
+    fault_cusum_k: float = spec(1.0, unit='innovation sigma', range=(0.0, 10.0),
+                                doc="drift k of Page's two-sided CUSUM on each whitened component "
+                                    '(tuned to a step of 2k)')
+    fault_cusum_h: float = spec(8.6, unit='innovation sigma', range=(0.0, 1000.0), lo_open=True,
+                                doc='CUSUM threshold h; 8.6 with k = 1: Siegmund ARL0 1.5e8 samples per '
+                                    'statistic, < 1 false alarm per 10 h at 20 Hz over the 18 statistics')
+    fault_window: int = spec(20, unit='samples', range=(1, 100000),
+                             doc='windowed NIS test: number of a sensor\'s last samples summed')
+    fault_window_pfa: float = spec(1e-12, unit='1', range=(0.0, 0.5), lo_open=True,
+                                   doc='windowed NIS test: chi^2 tail probability of its threshold')
+    fault_rollback_window: int = spec(128, unit='measurement sets', range=(0, 100000),
+                                      doc='at a fault, the filter is rolled back to the estimated onset, at '
+                                          'most this many sets back, and they are fused again without '
+                                          'the faulted sensor (0: no roll-back)')
+    fault_recovery_window: int = spec(100, unit='samples', range=(1, 10000000),
+                                      doc='a faulted sensor is re-admitted after this many consecutive '
+                                          'samples inside the gate with no CUSUM / windowed-NIS alarm')
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,10 @@ States (the diagnostics ``state``):
   limit (``'silent'``: the QoS deadline of the topic contract, ``graph.deadline_periods`` sample
   periods on the wall clock; the camera only when every expected marker is silent).  Both are
   read from the clock by the caller's timer: detection does not depend on the middleware's
-  deadline events (the deadline stays offered and requested, as a contract);
+  deadline events (the deadline stays offered and requested, as a contract); or while a sensor
+  is **faulted**: the fault tests of :mod:`insar_metrology.core.faults` flagged it and it is
+  excluded from the fusion (:meth:`HealthMonitor.faulted`, with the reason naming the sensor
+  and the test) until its recovery test passes;
 - ``COASTING`` while, after the first estimate, no set has been fused and no sensor message has
   arrived for ``coast_after_s``;
 - ``SAFE`` after a failed output integrity check, until the next published estimate.
@@ -58,7 +61,9 @@ class HealthMonitor:
         self.last_seen_ns: dict[str, int | None] = dict.fromkeys(SENSORS)   # last accepted stamp
         self.last_arrival_ns: int | None = None                              # clock at the last message
         self.arrival_ns: dict[str, int] = {}   # topic ('led1'.., 'laser') -> clock at its last message
-        self.stale_events = dict.fromkeys(SENSORS, 0)   # times a sensor became stale (after the first estimate)
+        self.stale_events = dict.fromkeys(SENSORS, 0)   # times a delivering sensor became stale (after the first estimate)
+        self.fault_events = dict.fromkeys(SENSORS, 0)   # times a sensor became faulted
+        self.faults: dict[str, str] = {}                # sensor -> why it is faulted (faulted ones only)
         self._stale: set[str] = set()
 
     # ---------------------------------------------------------------- inputs
@@ -75,6 +80,21 @@ class HealthMonitor:
         """An estimate was published: the first one, or the first after ``SAFE``, makes the state ``OK``."""
         if self.state in (STATE_INIT, STATE_SAFE):
             self.state = STATE_OK
+
+    def faulted(self, sensor: str, reason: str) -> None:
+        """
+        ``sensor``'s fault state: ``reason`` (non-empty) while it is excluded by a fault test,
+        '' once it is re-admitted.  A faulted sensor makes the state ``DEGRADED`` (at the next
+        :meth:`update`); the reason is kept in :attr:`faults`.
+        """
+        if sensor not in SENSORS:
+            raise ValueError(f'sensor must be one of {SENSORS}, got {sensor!r}')
+        if reason:
+            if sensor not in self.faults:
+                self.fault_events[sensor] += 1
+            self.faults[sensor] = str(reason)
+        else:
+            self.faults.pop(sensor, None)
 
     def integrity_failed(self) -> None:
         """The output integrity check failed: ``SAFE`` until the next published estimate."""
@@ -110,17 +130,21 @@ class HealthMonitor:
 
     def update(self, now_ns: int, initialised: bool, last_fused_ns: int,
                expected_markers: Iterable[int]) -> bool:
-        """Re-evaluate OK / DEGRADED / COASTING at ``now_ns`` (INITIALISING and SAFE hold); True if it changed."""
+        """
+        Re-evaluate OK / DEGRADED (a sensor stale or faulted) / COASTING at ``now_ns``
+        (INITIALISING and SAFE hold); True if it changed.
+        """
         if self.state in (STATE_INIT, STATE_SAFE):
             return False
         stale = set(self.stale_sensors(now_ns, expected_markers))
         for sensor in stale - self._stale:
-            self.stale_events[sensor] += 1
+            if self.last_seen_ns[sensor] is not None:     # one that had delivered: not the start
+                self.stale_events[sensor] += 1
         self._stale = stale
         if self.coasting(now_ns, initialised, last_fused_ns):
             new = STATE_COASTING
         else:
-            new = STATE_DEGRADED if stale else STATE_OK
+            new = STATE_DEGRADED if stale or self.faults else STATE_OK
         changed = new != self.state
         self.state = new
         return changed

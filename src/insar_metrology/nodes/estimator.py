@@ -292,6 +292,8 @@ class EstimatorNode(Node):
         for event in self.engine.release(now):
             self.last_event = event
             entry = (event.t_ns,) + event.nis_total
+            for sensor in ('camera', 'laser'):       # the fault tests' verdicts (core.faults)
+                self.health.faulted(sensor, event.faults.get(sensor, ''))
             if event.safe_reason:
                 self._enter_safe(event)
             elif event.output is not None:
@@ -359,6 +361,9 @@ class EstimatorNode(Node):
             'overruns_camera': self.overruns['camera'], 'overruns_laser': self.overruns['laser'],
             'stale_events_camera': self.health.stale_events['camera'],
             'stale_events_laser': self.health.stale_events['laser'],
+            'faults': '; '.join(self.health.faults[s] for s in sorted(self.health.faults)),
+            'fault_events_camera': self.health.fault_events['camera'],
+            'fault_events_laser': self.health.fault_events['laser'],
             'incompatible_qos': self.incompatible_qos,
             'reinits': e.reinits, 'safe_entries': self.engine.safe_entries,
             'ceiling_hits': e.ceiling_hits,

@@ -636,3 +636,5 @@ def add_study_commands(subparsers: SubParsers) -> None:
     p.set_defaults(func=_study_nonlinear)
     from insar_metrology.offline.reading import add_reading_command    # study reading: paper A's unit reading (issue #12)
     add_reading_command(ssub)
+    from insar_metrology.offline.faults import add_faults_command      # study faults (issue #14)
+    add_faults_command(ssub)

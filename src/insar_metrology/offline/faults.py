@@ -1,0 +1,262 @@
+"""
+Fault detection and isolation figures (issue #14): seeded runs of the estimator's fusion loop
+(:class:`~insar_metrology.core.fusion.FusionEngine`, what the node and ``replay`` run) on a
+simulated trajectory with a sensor bias injected, and the detectors' false-alarm rate on clean
+whitened innovations in bulk.
+
+Bias sizes are in units of the **innovation sigma** of the biased component (``sqrt(S_ii)``,
+``S = H P^- H^T + R`` at the onset): what the detectors see.  For the laser of both scenarios it
+is 1.0-1.6 times the noise sigma (1 mm); for paper A's camera 8.5 times its 1 um noise (the
+predicted attitude dominates), for the srtm camera 1.04 times.  A ramp is in innovation sigma
+per second from the onset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from insar_metrology.core.config import ScenarioConfig
+from insar_metrology.core.configtools import SubParsers
+from insar_metrology.core.kalman import ChiSquareGate
+from insar_metrology.core.driver import SENSOR_ROWS
+from insar_metrology.core.faults import Cusum, FaultSettings
+from insar_metrology.core.fusion import FusionEngine
+from insar_metrology.core.simulation import simulate
+
+__all__ = ['FaultRun', 'fault_run', 'false_alarm_rate', 'AXES']
+
+AXES = {'laser': {'lateral-x': 0, 'range': 1, 'lateral-z': 2}, 'camera': {'x1': 0, 'y1': 1}}
+_T0_NS = 10**9                                   # stamp of step 0 (a zero stamp is refused)
+
+
+@dataclass
+class FaultRun:
+    """
+    One seeded run with a bias on ``sensor`` component ``axis`` from ``onset_k`` to ``end_k``.
+
+    :ivar sigma: the innovation sigma of the component at the onset [m].
+    :ivar detect_k: first step flagged at or after the onset (None: never).
+    :ivar readmit_k: first step after the end not flagged (None: never).
+    :ivar false_flags: steps flagged before the onset.
+    :ivar inside: per published step k, whether every component of the error ``[dm; mu]`` was
+        inside its 3 sigma (dict k -> bool).
+    :ivar nees6: per published step, the 6-dof NEES of ``[dm; mu]``.
+    :ivar reasons: the fault reasons seen, in order (distinct).
+    :ivar fused_while_flagged: sets in which ``sensor`` was flagged and still had a part fused
+        (0: the exclusion holds; the lock-out guard never sees its data).
+    """
+
+    sensor: str
+    axis: int
+    size: float
+    ramp: float
+    onset_k: int
+    end_k: int
+    sigma: float
+    detect_k: int | None
+    readmit_k: int | None
+    false_flags: int
+    inside: dict
+    nees6: dict
+    reasons: list
+    fused_while_flagged: int = 0
+
+    @property
+    def delay(self) -> int | None:
+        """Detection delay [samples at the sensor's rate = steps at 20 Hz], None if not flagged."""
+        return None if self.detect_k is None else self.detect_k - self.onset_k
+
+    def inside_fraction(self, k0: int, k1: int) -> float:
+        """Fraction of the published steps in ``[k0, k1)`` inside their 3 sigma (NaN if none)."""
+        v = [ok for k, ok in self.inside.items() if k0 <= k < k1]
+        return float(np.mean(v)) if v else math.nan
+
+
+def _sigma_at(eng: FusionEngine, t: float, sensor: str, axis: int) -> float:
+    """Innovation sigma of ``sensor``'s component ``axis`` against the prediction to ``t`` [m]."""
+    X, Pg = eng.est.predicted(t)
+    rows = SENSOR_ROWS[sensor]
+    _, H = eng.model.linearise(sensor, X[0], eng.model.meas.z0[rows])
+    S = H @ Pg[0] @ H.T + eng.model.R[rows, rows]
+    return float(np.sqrt(S[axis, axis]))
+
+
+def fault_run(cfg: ScenarioConfig, sensor: str, axis: int, size: float, ramp: float = 0.0,
+              onset_s: float = 20.0, end_s: float | None = None, duration_s: float = 60.0,
+              seed: int = 0) -> FaultRun:
+    """
+    Simulate one run (:func:`simulate`, one run, ``seed``), feed its raw measurements through a
+    :class:`FusionEngine` one stamp at a time, with ``size + ramp (t - onset)`` innovation sigmas
+    added to ``sensor``'s component ``axis`` on ``[onset_s, end_s)`` [s] (``end_s`` None: to
+    the end), and record flags, re-admission and the error against the truth.
+    """
+    res = simulate(cfg, runs=1, seed=seed, duration_s=duration_s, keep_runs=1)
+    dt = cfg.simulation.dt_s
+    k_on, k_off = int(round(onset_s / dt)), res.steps + 1 if end_s is None else int(round(end_s / dt))
+    zc, mc, fc = res.raw_run0['camera']
+    zl, _, fl = res.raw_run0['laser']
+    zc, zl = zc.copy(), zl.copy()
+    eng = FusionEngine(cfg)
+    T = res.fm.mast.T
+    run = FaultRun(sensor, axis, size, ramp, k_on, k_off, math.nan, None, None, 0, {}, {}, [])
+
+    def record(events: list) -> None:
+        for ev in events:
+            k = int(round((ev.t_ns - _T0_NS) / (dt * 1e9)))
+            flagged = sensor in ev.faults
+            for reason in ev.faults.values():
+                if reason not in run.reasons:
+                    run.reasons.append(reason)
+            if flagged and k < k_on:
+                run.false_flags += 1
+            if flagged and k >= k_on and run.detect_k is None:
+                run.detect_k = k
+            if not flagged and k >= k_off and run.readmit_k is None and run.detect_k is not None:
+                run.readmit_k = k
+            run.fused_while_flagged += int(flagged and ev.dof[sensor] > 0)
+            if ev.output is not None:
+                err = ev.output.error - T @ res.x_true[k, 0]
+                C = ev.output.error_cov
+                run.inside[k] = bool(np.all(np.abs(err) <= 3.0 * np.sqrt(np.diag(C))))
+                run.nees6[k] = float(err @ np.linalg.solve(C, err))
+
+    for k in range(1, res.steps + 1):
+        t_ns = _T0_NS + int(round(res.t[k] * 1e9))
+        if k == k_on:
+            run.sigma = _sigma_at(eng, (t_ns - eng.origin_ns) * 1e-9, sensor, axis)
+        if k_on <= k < k_off:
+            bias = (size + ramp * (k - k_on) * dt) * run.sigma
+            (zc if sensor == 'camera' else zl)[k, axis] += bias
+        if fc[k]:
+            for j in range(3):
+                if mc[k, 2 * j]:
+                    eng.add_marker(j, t_ns, zc[k, 2 * j:2 * j + 2], t_ns)
+        if fl[k]:
+            eng.add_laser(t_ns, zl[k], t_ns)
+        record(eng.release(t_ns))
+    record(eng.release(_T0_NS + int(round(res.t[-1] * 1e9)) + 10**9, flush=True))
+    return run
+
+
+def false_alarm_rate(settings: FaultSettings, dim: int, samples: int, gate_probability: float = 0.9999,
+                     streams: int = 1000, seed: int = 0) -> dict:
+    """
+    The detectors' false alarms on ``samples`` clean whitened innovations (``N(0, I_dim)``, white)
+    in total, over ``streams`` parallel sequences (restarted after each alarm): what the monitor
+    does while admitted (samples outside the base gate skip the CUSUM and the window).
+
+    :return: ``cusum`` and ``window`` alarm counts, ``samples``, and ``per_10h_20hz`` (alarms of
+        either test per 720 000 samples), and ``siegmund`` the CUSUMs' predicted count.
+    """
+    from insar_metrology.core.faults import siegmund_arl
+
+    rng = np.random.default_rng(seed)
+    steps = -(-int(samples) // streams)
+    cus = Cusum(dim, settings.k, settings.h, streams)
+    gate = ChiSquareGate(gate_probability).threshold(dim)       # the estimator's own gate
+    w_thr = chi2.isf(settings.window_pfa, settings.window * dim)
+    ring = np.zeros((settings.window, streams))
+    count = np.zeros(streams, dtype=int)             # samples in each stream's window
+    n_cusum = n_window = 0
+    for n in range(steps):
+        e = rng.standard_normal((streams, dim))
+        nis = np.einsum('ij,ij->i', e, e)
+        ok = nis <= gate
+        hit_c = cus.step(e, np.repeat(ok[:, None], dim, axis=1)).any(axis=1) & ok
+        slot = n % settings.window
+        ring[slot] = np.where(ok, nis, ring[slot])   # (a rejected sample keeps the slot: approx.)
+        count = np.minimum(count + ok, settings.window)
+        hit_w = ok & ~hit_c & (ring.sum(axis=0) > w_thr) & (count == settings.window)
+        n_cusum += int(hit_c.sum())
+        n_window += int(hit_w.sum())
+        alarm = hit_c | hit_w
+        if alarm.any():
+            cus.reset(alarm)
+            ring[:, alarm] = 0.0
+            count[alarm] = 0
+    total = steps * streams
+    return {'samples': total, 'cusum': n_cusum, 'window': n_window,
+            'per_10h_20hz': (n_cusum + n_window) * 720000.0 / total,
+            'siegmund': total * 2 * dim / siegmund_arl(settings.k, settings.h)}
+
+
+def fault_table(cfg: ScenarioConfig, cases: list[tuple[str, int, float, float]], seeds: range,
+                onset_s: float = 10.0, end_s: float = 20.0, duration_s: float = 30.0) -> list[dict]:
+    """
+    One row per case ``(sensor, axis, size, ramp)`` over the ``seeds``: the fraction flagged,
+    the detection delay (mean and max) [samples], the fraction of steps inside 3 sigma during
+    and after the fault (the worst run) and the re-admission delay after the end (max) [samples].
+    """
+    rows = []
+    for sensor, axis, size, ramp in cases:
+        runs = [fault_run(cfg, sensor, axis, size, ramp, onset_s, end_s, duration_s, seed) for seed in seeds]
+        delays = [r.delay for r in runs if r.delay is not None]
+        readmit = [r.readmit_k - r.end_k for r in runs if r.readmit_k is not None]
+        rows.append({
+            'scenario': cfg.name, 'sensor': sensor, 'axis': axis, 'size_sigma': size, 'ramp_sigma_per_s': ramp,
+            'sigma_m': float(np.mean([r.sigma for r in runs])),
+            'flagged': len(delays) / len(runs),
+            'delay_mean': float(np.mean(delays)) if delays else math.nan,
+            'delay_max': max(delays) if delays else math.nan,
+            'inside_before_min': min(r.inside_fraction(0, r.onset_k) for r in runs),
+            'inside_during_min': min(r.inside_fraction(r.onset_k, r.end_k) for r in runs),
+            'inside_after_min': min(r.inside_fraction(r.end_k, 10**9) for r in runs),
+            'readmit_max': max(readmit) if readmit else math.nan,
+            'false_flags': sum(r.false_flags for r in runs),
+            'fused_while_flagged': sum(r.fused_while_flagged for r in runs),
+        })
+    return rows
+
+
+def _study_faults(args: 'argparse.Namespace') -> int:
+    """``study faults``: the detection figures and the false-alarm rate, as tables."""
+    import json
+
+    from insar_metrology.core.config import load_scenario
+
+    from insar_metrology.core.configtools import replace_path
+
+    cfg = replace_path(load_scenario(args.config), 'filter.fault_detection', True, source='study faults')
+    seeds = range(args.seed, args.seed + args.runs)
+    names = {'laser': ('x', 'y(range)', 'z'), 'camera': ('x1', 'y1', 'x2', 'y2', 'x3', 'y3')}
+    cases = [(s, a, size, 0.0) for s, a in (('laser', 0), ('laser', 1), ('laser', 2), ('camera', 0), ('camera', 3))
+             for size in (1.0, 2.0, 3.0, 5.0, 10.0)]
+    cases += [(s, a, 0.0, ramp) for s, a in (('laser', 0), ('laser', 1), ('camera', 0)) for ramp in (0.5, 2.0)]
+    rows = fault_table(cfg, cases, seeds)
+    settings = FaultSettings.from_config(cfg.filter)
+    fa = {s: false_alarm_rate(settings, len(names[s]), int(args.fa_hours * 72000), streams=2000, seed=args.seed)
+          for s in ('laser', 'camera')}
+    if args.json:
+        print(json.dumps({'rows': rows, 'false_alarms': fa}, indent=1))
+        return 0
+    print(f'{cfg.name}: bias from 10 s to 20 s of 30 s, {args.runs} seeded runs per row; sizes in innovation sigma')
+    print(f'{"sensor":7} {"axis":9} {"size":>5} {"ramp/s":>6} {"sigma":>9} {"flag":>5} {"delay":>6} {"max":>4} '
+          f'{"in3s before":>11} {"during":>7} {"after":>6} {"readmit":>7}')
+    for r in rows:
+        print(f'{r["sensor"]:7} {names[r["sensor"]][r["axis"]]:9} {r["size_sigma"]:5.1f} {r["ramp_sigma_per_s"]:6.1f} '
+              f'{r["sigma_m"]:9.2e} {r["flagged"]:5.2f} {r["delay_mean"]:6.1f} {r["delay_max"]:4} '
+              f'{r["inside_before_min"]:11.3f} {r["inside_during_min"]:7.3f} {r["inside_after_min"]:6.3f} '
+              f'{r["readmit_max"]:7}')
+    for s, v in fa.items():
+        print(f'false alarms, {s}: {v["cusum"] + v["window"]} in {v["samples"] / 72000:.0f} h at 20 Hz '
+              f'(cusum {v["cusum"]}, window {v["window"]}; Siegmund predicts {v["siegmund"]:.2f}): '
+              f'{v["per_10h_20hz"]:.3f} per 10 h')
+    return 0
+
+
+def add_faults_command(ssub: 'SubParsers') -> None:
+    """Register ``study faults`` on the ``study`` sub-parsers."""
+    p = ssub.add_parser('faults', help='fault detection and isolation: delay vs bias size and ramp, '
+                                       'false-alarm rate, error during and after a fault')
+    p.add_argument('--config', required=True, help='scenario YAML (config/*.yaml)')
+    p.add_argument('--runs', type=int, default=5, help='seeded runs per case (default 5)')
+    p.add_argument('--seed', type=int, default=0, help='first seed (default 0)')
+    p.add_argument('--fa-hours', type=float, default=100.0,
+                   help='hours of clean 20 Hz whitened innovations per sensor for the false-alarm rate')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.set_defaults(func=_study_faults)

@@ -1,0 +1,160 @@
+"""
+Fault detection and isolation in the estimator's fusion loop (FusionEngine: what the node and
+replay run), on seeded simulated runs with a bias injected on one sensor component from 10 s to
+20 s (offline/faults.py ``fault_run``): flagged, the sensor excluded (none of its data fused while
+flagged, so the lock-out guard never sees it), the estimate inside its 3 sigma before, during and
+after, re-admitted after the recovery window; no flag on clean data.  And the limit: paper A's
+range axis, where a bias is absorbed as the position random walk in 2-3 samples.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from insar_metrology.core.config import load_scenario
+from insar_metrology.core.configtools import replace_path
+from insar_metrology.core.fusion import FusionEngine
+from insar_metrology.core.health import STATE_DEGRADED, STATE_OK, HealthMonitor
+from insar_metrology.offline.faults import fault_run
+
+CONFIG = Path(__file__).resolve().parents[2] / 'config'
+RECOVERY = 100                                     # filter.fault_recovery_window (default) [samples]
+
+
+def _cfg(name: str):
+    """The scenario with the fault tests on (filter.fault_detection is off by default)."""
+    return replace_path(load_scenario(CONFIG / f'{name}.yaml'), 'filter.fault_detection', True)
+
+
+def _check_isolated(r, max_delay: int) -> None:
+    assert r.false_flags == 0
+    assert r.delay is not None and 0 <= r.delay <= max_delay, (r.delay, r.reasons)
+    assert r.reasons and all(x.startswith(f'{r.sensor}: ') for x in r.reasons), r.reasons
+    assert r.fused_while_flagged == 0
+    # re-admitted after the recovery window of clean samples (the last biased samples that had
+    # not raised an alarm yet count too: up to (h + 1.166) / (delta - k) ~ 5 of them at 3 sigma)
+    assert r.readmit_k is not None and RECOVERY - 10 <= r.readmit_k - r.end_k + 1 <= RECOVERY + 10, r.readmit_k
+    before = r.inside_fraction(0, r.onset_k)
+    during, after = r.inside_fraction(r.onset_k, r.end_k), r.inside_fraction(r.end_k, 10**9)
+    # every component inside 3 sigma at every step but a few (the clean run's own rate: 1 - 0.997^6)
+    assert during >= min(0.97, before - 0.02) and after >= min(0.97, before - 0.02), (before, during, after)
+
+
+@pytest.mark.parametrize('sensor, axis, size', [(s, a, size) for s, a in (('laser', 0), ('laser', 1), ('laser', 2))
+                                                for size in (3.0, 5.0, 10.0)]
+                         + [('camera', a, size) for a in (0, 3) for size in (3.0, 10.0)])
+def test_srtm_a_bias_on_any_axis_is_flagged_excluded_and_readmitted(sensor, axis, size):
+    r = fault_run(_cfg('srtm'), sensor, axis, size, onset_s=10.0, end_s=20.0, duration_s=30.0, seed=2)
+    _check_isolated(r, max_delay=15)
+    if size == 10.0:                                  # rejected at every sample: the rejection run
+        assert r.reasons[0].startswith(f'{sensor}: rejection run: 10 gate rejections in a row')
+    if size == 3.0:                                   # inside the gate: the CUSUM
+        assert r.reasons[0].startswith(f'{sensor}: cusum ')
+
+
+@pytest.mark.parametrize('sensor, axis', [('laser', 0), ('laser', 2), ('camera', 0), ('camera', 3)])
+@pytest.mark.parametrize('size', [3.0, 10.0])
+def test_paper_a_a_bias_on_a_lateral_axis_or_the_camera_is_flagged(sensor, axis, size):
+    r = fault_run(_cfg('paper_a'), sensor, axis, size, onset_s=10.0, end_s=20.0, duration_s=30.0, seed=2)
+    _check_isolated(r, max_delay=15)
+
+
+def test_srtm_a_lateral_ramp_is_flagged_and_the_estimate_stays_inside():
+    """1 sigma per second on the laser's x: flagged at ~2 sigma, error inside its 3 sigma."""
+    r = fault_run(_cfg('srtm'), 'laser', 0, 0.0, ramp=1.0, onset_s=10.0, end_s=20.0, duration_s=30.0, seed=2)
+    _check_isolated(r, max_delay=80)
+
+
+def test_paper_a_range_bias_below_10_sigma_is_absorbed_undetected_a_known_limit():
+    """
+    Paper A's position random walk is 1 mm per step (Thr = 1e-6 m^2), the laser's noise 1 mm, and
+    the camera does not see range: a range bias is absorbed into y_p in 2-3 samples, the
+    innovations are white again, and no test on them can flag it (docs/failure_behaviour.md).
+    At 10 sigma it is rejected by the gate and the rejection run flags it.
+    """
+    r = fault_run(_cfg('paper_a'), 'laser', 1, 5.0, onset_s=10.0, end_s=20.0, duration_s=30.0, seed=2)
+    assert r.delay is None and r.false_flags == 0
+    assert r.inside_fraction(r.onset_k, r.end_k) < 0.1          # the estimate carries the bias
+    r = fault_run(_cfg('paper_a'), 'laser', 1, 10.0, onset_s=10.0, end_s=20.0, duration_s=30.0, seed=2)
+    _check_isolated(r, max_delay=10)
+
+
+@pytest.mark.parametrize('name', ['paper_a', 'srtm'])
+def test_no_flag_on_clean_data_and_detection_off_changes_nothing(name):
+    """A clean 60 s run: never flagged; and with filter.fault_detection off the same estimates."""
+    r = fault_run(_cfg(name), 'laser', 1, 0.0, onset_s=60.0, duration_s=60.0, seed=5)
+    assert r.false_flags == 0 and r.detect_k is None and not r.reasons
+    off = fault_run(replace_path(_cfg(name), 'filter.fault_detection', False), 'laser', 1, 0.0,
+                    onset_s=60.0, duration_s=60.0, seed=5)
+    assert off.nees6 == r.nees6 and off.inside == r.inside
+
+
+def test_the_engine_reports_the_fault_and_health_goes_degraded_with_the_reason():
+    """The node's path: FusionEvent.faults -> HealthMonitor.faulted -> DEGRADED, then OK again."""
+    cfg = _cfg('srtm')
+    eng = FusionEngine(cfg)
+    health = HealthMonitor(cfg.graph.sensor_timeout_s, cfg.graph.coast_after_s)
+    rng = np.random.default_rng(1)
+    z0, sig = eng.model.meas.z0, np.sqrt(np.diag(eng.model.R))
+    states, reasons = [], []
+    for k in range(1, 800):
+        t_ns = 10**9 + k * 50_000_000
+        z = z0 + sig * rng.standard_normal(9)
+        if 200 <= k < 300:
+            z[7] += 4.0 * sig[7]                          # the laser's range, 4 noise sigma
+        for j in range(3):
+            eng.add_marker(j, t_ns, z[2 * j:2 * j + 2], t_ns)
+        eng.add_laser(t_ns, z[6:], t_ns)
+        for ev in eng.release(t_ns):
+            for s in ('camera', 'laser'):
+                health.faulted(s, ev.faults.get(s, ''))
+            health.accepted('camera', ev.t_ns)
+            health.accepted('laser', ev.t_ns)
+            if ev.output is not None:
+                health.published()
+            health.update(t_ns, eng.initialised, ev.t_ns, (0, 1, 2))
+            states.append((round((ev.t_ns - 10**9) / 50_000_000), health.state))
+            reasons.append(ev.faults.get('laser', ''))
+    degraded = [i for i, (_, s) in enumerate(states) if s == STATE_DEGRADED]
+    first, last = states[degraded[0]][0], states[degraded[-1]][0]
+    assert 200 <= first <= 215 and 300 + RECOVERY - 5 <= last <= 300 + RECOVERY + 10, (first, last)
+    assert len(degraded) == last - first + 1                      # one stretch
+    assert all(reasons[i].startswith('laser: ') for i in degraded)
+    assert states[-1][1] == STATE_OK and health.fault_events == {'camera': 0, 'laser': 1}
+    assert eng.monitors['laser'].alarms == 1 and eng.monitors['laser'].recoveries == 1
+    assert eng.monitors["camera"].alarms == 0 and eng.rollbacks == 1
+
+
+def test_health_faulted_input_degrades_with_the_reason_and_clears():
+    h = HealthMonitor(0.25, 0.5)
+    now = 10**9
+    for s in ('camera', 'laser'):
+        h.accepted(s, now)
+    h.published()
+    assert h.update(now, True, now, (0, 1, 2)) is False and h.state == STATE_OK
+    h.faulted('laser', 'laser: cusum y+ (g = 9.0 > h = 8.6)')
+    h.faulted('laser', 'laser: cusum y+ (g = 9.0 > h = 8.6)')      # still the same fault: one event
+    assert h.update(now, True, now, (0, 1, 2)) is True and h.state == STATE_DEGRADED
+    assert h.faults == {'laser': 'laser: cusum y+ (g = 9.0 > h = 8.6)'} and h.fault_events == {'camera': 0, 'laser': 1}
+    h.faulted('laser', '')
+    assert h.update(now, True, now, (0, 1, 2)) is True and h.state == STATE_OK and h.faults == {}
+    with pytest.raises(ValueError, match="sensor must be one of \\('camera', 'laser'\\), got 'radar'"):
+        h.faulted('radar', 'x')
+
+
+def test_the_roll_back_takes_out_what_was_absorbed_during_the_detection_delay():
+    """
+    srtm, 3 sigma on the laser's range, the worst of seeds 0-2: the camera barely sees range, so
+    without the roll-back the bias fused during the 4-6 samples of delay stays in the estimate
+    (outside its 3 sigma at a fifth of the steps); rolled back to the CUSUM's onset, it is gone.
+    """
+    cfg = _cfg('srtm')
+    no_rollback = replace_path(cfg, 'filter.fault_rollback_window', 0)
+    with_rb = [fault_run(cfg, 'laser', 1, 3.0, onset_s=10.0, end_s=20.0, duration_s=25.0, seed=s) for s in (0, 1)]
+    without = [fault_run(no_rollback, 'laser', 1, 3.0, onset_s=10.0, end_s=20.0, duration_s=25.0, seed=s)
+               for s in (0, 1)]
+    for a, b in zip(with_rb, without):
+        assert a.delay == b.delay and a.delay is not None          # the same detection
+        assert a.inside_fraction(a.onset_k, a.end_k) >= 0.97
+    assert min(b.inside_fraction(b.onset_k, b.end_k) for b in without) < 0.9
