@@ -64,3 +64,13 @@ def test_package_ships_py_typed():
     assert (SRC / 'py.typed').is_file()
     setup = (SRC.parents[1] / 'setup.py').read_text()
     assert "package_data={PACKAGE: ['py.typed']}" in setup
+
+
+def test_test_modules_have_unique_basenames():
+    """pytest imports test modules by basename (no packages under tests/): two alike break collection."""
+    tests = SRC.parents[1] / 'tests'
+    names: dict[str, list[str]] = {}
+    for p in tests.rglob('*.py'):
+        if p.name != 'conftest.py':
+            names.setdefault(p.name, []).append(str(p.relative_to(tests)))
+    assert {k: v for k, v in names.items() if len(v) > 1} == {}
