@@ -172,17 +172,21 @@ def test_bad_timestamps_are_rejected_and_no_negative_dt_reaches_the_filter(rig):
     r.clock(t21)
     r.send_laser(t22, traj.zl[22])
     r.send_laser(t22, traj.zl[22])            # duplicate of a pending stamp
-    r.send_laser(t21, traj.zl[21])            # older than the previous laser part
+    r.send_laser(t21, traj.zl[21])            # older than the previous laser part, still pending
     r.settle()
-    assert r.values()['invalid_laser'] == 6
+    # the duplicate is refused; the older one is within filter.max_lag_s, so it is fused
+    assert r.values()['invalid_laser'] == 5 and r.values()['late_laser'] == 0
     # the laser silent for 0.4 s: stale, its sets are fused without waiting for it; its first
-    # part after the silence comes after its stamp was fused (camera first): rejected as late
+    # part after the silence comes after its stamp was fused (camera first): fused late, by a
+    # re-filter (#14 item 3), not refused
     r.run(traj, range(22, 30), laser=False)
     r.run(traj, range(30, 40))
-    assert r.values()['invalid_laser'] == 7
+    v = r.values()
+    assert v['invalid_laser'] == 5 and v['late_laser'] == 1 and v['refilters'] == 1, v
+    assert v['too_late_laser'] == 0 and v['too_late_camera'] == 0
     assert min(steps_seen) >= 0.0, 'a negative time step reached the filter'
     assert r.values()['callback_errors'] == 0 and r.values()['safe_entries'] == 0
-    _assert_rejected_and_alive(r, traj, 40, 19)
+    _assert_rejected_and_alive(r, traj, 40, 17)
 
 
 # ------------------------------------------------------------------------------ case 4

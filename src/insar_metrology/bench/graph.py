@@ -13,6 +13,10 @@
    at rate R on wall time; a rate is held when every message is received and fused and the
    estimator keeps up (no backlog at the end).
 
+4. Out-of-sequence parts (:mod:`.refilter`, the fusion engine alone): the cost of the history
+   and the re-filter cost per late part, as multiples of an in-order set (``--refilter``: only
+   this).
+
 ``bench graph --view`` measures only the cost of the live view (:func:`view_cost`): the
 accelerated real-time factor without and with the ``visualizer`` node, alternating, and its ratio.
 """
@@ -31,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from insar_metrology.bench.refilter import print_refilter_cost, refilter_cost
 from insar_metrology.core.configtools import SubParsers
 from insar_metrology.core.resources import config_path
 
@@ -290,6 +295,12 @@ def bench_graph(args: argparse.Namespace) -> int:
         else:
             _print_view_cost(v)
         return 0
+    if args.refilter:
+        r = refilter_cost()
+        print(json.dumps({'refilter': r}, indent=2) if args.json else 'bench graph --refilter (paper_a)')
+        if not args.json:
+            print_refilter_cost(r)
+        return 0
     res = {'rtf': [], 'latency': None, 'rates': []}
     for ex in ('events', 'single'):
         res['rtf'].append(_rtf(ex, args.duration))
@@ -301,6 +312,7 @@ def bench_graph(args: argparse.Namespace) -> int:
             res['rates'].append(_rate(rate, args.rate_duration, Path(tmp)))
     held = [r['rate_hz'] for r in res['rates'] if r['held']]
     res['highest_rate_held_hz'] = max(held) if held else 0.0
+    res['refilter'] = refilter_cost()
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
@@ -334,6 +346,7 @@ def bench_graph(args: argparse.Namespace) -> int:
               f"estimator p50 {r['processing_p50_ms']:.3f}, p99 {r['processing_p99_ms']:.3f} ms) -> "
               f"{'held' if r['held'] else 'NOT held'}")
     print(f"  highest rate held with zero drops: {res['highest_rate_held_hz']:.0f} Hz")
+    print_refilter_cost(res['refilter'])
     return 0
 
 
@@ -345,6 +358,8 @@ def add_bench_graph(bench_subparsers: SubParsers) -> None:
     b.add_argument('--rate-duration', type=float, default=3.0, help='seconds per rate')
     b.add_argument('--view', action='store_true',
                    help="only the live view's cost: accelerated real-time factor without and with it")
+    b.add_argument('--refilter', action='store_true',
+                   help='only the out-of-sequence figures (the fusion engine alone, no ROS)')
     b.add_argument('--view-repeats', type=int, default=5, help='--view: runs of each kind (alternating)')
     b.add_argument('--json', action='store_true')
     b.set_defaults(func=bench_graph)

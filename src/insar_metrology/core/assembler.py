@@ -9,10 +9,17 @@ delivered its part (the camera: the markers it delivered in its previous frame),
 delivered a later stamp (messages of one topic arrive in order), or ``max_wait_ns`` has passed
 since the stamp's first part arrived.  A sensor whose latest part is more than ``stale_ns``
 older than the stamp (a silent sensor) is not waited for, so a degraded set is fused at once;
-when it speaks again, its first part may come after its stamp was fused without it (rejected
-as late), and from then on it is waited for again.  A part older than the last released stamp, a duplicate,
-or a stamp more than ``future_skew_ns`` ahead of the clock is refused with a
-:class:`PartRejected` that says why, so a negative time step never reaches the filter.
+when it speaks again, its first part may come after its stamp was fused without it (a late
+part, below), and from then on it is waited for again.  A duplicate, or a stamp more than
+``future_skew_ns`` ahead of the clock, is refused with a :class:`PartRejected` that says why.
+
+Late parts (out-of-sequence measurements).  A part stamped at or before the last released stamp
+but at most ``max_lag_ns`` before it is accepted as *late*: :meth:`take_late` hands it over, with
+the other late parts of its stamp, and the fusion engine re-filters from before that stamp
+(:class:`~insar_metrology.core.fusion.FusionEngine`).  Within the lag a topic's own parts may
+come in any order (the rate guard compares a part with its neighbours in stamp order).  A part
+older than the lag (with ``max_lag_ns = 0``: any part not after the last released stamp) is
+refused with :class:`TooLate`, so a negative time step never reaches the filter.
 
 Load bounds.  A part stamped less than ``min_spacing`` sample periods of its sensor after the
 previous accepted part of the same topic (a sensor babbling faster than its configured rate) is
@@ -26,11 +33,12 @@ Times are integer nanoseconds.
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ['PartRejected', 'Overrun', 'MeasurementSet', 'MeasurementAssembler', 'DEFAULT_PART_NAMES']
+__all__ = ['PartRejected', 'Overrun', 'TooLate', 'MeasurementSet', 'MeasurementAssembler', 'DEFAULT_PART_NAMES']
 
 #: names of the four parts in rejection messages when the caller gives none
 DEFAULT_PART_NAMES = ('marker 1', 'marker 2', 'marker 3', 'laser')
@@ -42,6 +50,10 @@ class PartRejected(ValueError):
 
 class Overrun(PartRejected):
     """A part came sooner after the previous one of its topic than the rate guard allows."""
+
+
+class TooLate(PartRejected):
+    """A part came after its stamp was fused, and more than the lag before the last fused stamp."""
 
 
 @dataclass
@@ -80,11 +92,14 @@ class MeasurementAssembler:
     :param max_pending: most stamps held waiting for their set (None: unbounded).
     :param stale_ns: a sensor whose latest part is older than the stamp by more than this (and
         than two of its sample periods) is not waited for [ns] (None: always wait).
+    :param max_lag_ns: the oldest late part accepted, before the last released stamp [ns]
+        (0: none).
     """
 
     def __init__(self, dt_ns: int, every: dict, max_wait_ns: int, future_skew_ns: int,
                  min_spacing: float = 0.0, max_pending: int | None = None,
-                 stale_ns: int | None = None, part_names: tuple[str, ...] | None = None) -> None:
+                 stale_ns: int | None = None, part_names: tuple[str, ...] | None = None,
+                 max_lag_ns: int = 0) -> None:
         self.dt_ns = int(dt_ns)
         # names of the parts (markers 1..3, laser) in rejection messages: the caller's topic names
         self.part_names = tuple(part_names) if part_names is not None else DEFAULT_PART_NAMES
@@ -97,7 +112,13 @@ class MeasurementAssembler:
         self.max_pending = max_pending
         self.stale_ns = (None if stale_ns is None else
                          {s: max(int(stale_ns), 2 * self.every[s] * self.dt_ns) for s in self.every})
-        self.last_part_ns: dict[str, int] = {}        # topic ('led1'.., 'laser') -> last accepted stamp
+        self.max_lag_ns = int(max_lag_ns)
+        # topic ('led1'.., 'laser') -> its accepted stamps, increasing: the last one, and those
+        # within the lag (the rate guard's neighbours of a late part)
+        self.topic_stamps: dict[str, list[int]] = {}
+        #: stamp -> the late parts of that stamp not yet taken (:meth:`take_late`)
+        self.late: dict[int, MeasurementSet] = {}
+        self.late_parts = {'camera': 0, 'laser': 0}    # late parts accepted
         self.overflows = 0                             # sets released early by max_pending
         self.pending: dict[int, MeasurementSet] = {}
         self.last_released_ns = -1
@@ -105,35 +126,61 @@ class MeasurementAssembler:
         self.watermark = {'camera': -1, 'laser': -1}
         self.expected_markers = {0, 1, 2}
 
-    def _check(self, t_ns: int, now_ns: int, what: str, sensor: str) -> None:
-        if t_ns <= self.last_released_ns:
+    def _check(self, t_ns: int, now_ns: int, what: str, sensor: str) -> bool:
+        """Refuse a part that cannot be fused (:class:`PartRejected`); True if it is late."""
+        late = t_ns <= self.last_released_ns
+        if late and (not self.max_lag_ns or self.last_released_ns - t_ns > self.max_lag_ns):
             # too late to be fused, but the sensor is alive: its stream is waited for again
             if t_ns > self.watermark[sensor]:
                 self._seen(sensor, t_ns)
-            raise PartRejected(f'{what}: stamp {t_ns} ns is not after the last fused stamp '
-                               f'{self.last_released_ns} ns (out of order or duplicate)')
+            if self.max_lag_ns:
+                raise TooLate(f'{what}: stamp {t_ns} ns is {(self.last_released_ns - t_ns) * 1e-9:.6f} s '
+                              f'before the last fused stamp {self.last_released_ns} ns (more than the '
+                              f'lag filter.max_lag_s {self.max_lag_ns * 1e-9} s: too late to be fused)')
+            raise TooLate(f'{what}: stamp {t_ns} ns is not after the last fused stamp '
+                          f'{self.last_released_ns} ns (out of order or duplicate)')
         if now_ns > 0 and t_ns - now_ns > self.future_skew_ns:
             raise PartRejected(f'{what}: stamp {t_ns} ns is {(t_ns - now_ns) * 1e-9:.3f} s in the '
                                f'future (more than {self.future_skew_ns * 1e-9} s)')
+        return late
 
     def _rate_guard(self, sensor: str, topic: str, t_ns: int, what: str) -> None:
-        last = self.last_part_ns.get(topic)
-        if last is None:
+        stamps = self.topic_stamps.get(topic)
+        if not stamps:
             return
+        last = stamps[-1]
         if t_ns == last:
             raise PartRejected(f'{what}: duplicate stamp {t_ns} ns')
-        if t_ns < last:
+        if t_ns < last and not self.max_lag_ns:
             raise PartRejected(f'{what}: stamp {t_ns} ns is before the previous part of its topic '
                                f'{last} ns (out of order)')
-        if t_ns - last < self.min_spacing_ns[sensor]:
-            raise Overrun(f'{what}: stamp {t_ns} ns only {(t_ns - last) * 1e-9:.6f} s after the previous '
-                          f'one (less than {self.min_spacing_ns[sensor] * 1e-9} s: faster than the '
-                          'configured rate allows)')
+        i = bisect.bisect_left(stamps, t_ns)
+        if i < len(stamps) and stamps[i] == t_ns:
+            raise PartRejected(f'{what}: duplicate stamp {t_ns} ns')
+        spacing = self.min_spacing_ns[sensor]
+        for other in stamps[max(i - 1, 0):i + 1]:
+            if abs(t_ns - other) < spacing:
+                raise Overrun(f'{what}: stamp {t_ns} ns only {abs(t_ns - other) * 1e-9:.6f} s from the '
+                              f'part {other} ns of its topic (less than {spacing * 1e-9} s: faster than '
+                              'the configured rate allows)')
 
-    def _slot(self, t_ns: int, now_ns: int) -> MeasurementSet:
-        s = self.pending.get(t_ns)
+    def _accepted(self, topic: str, t_ns: int) -> None:
+        """Record an accepted stamp of ``topic``; forget those older than the lag (all but the last)."""
+        stamps = self.topic_stamps.setdefault(topic, [])
+        if not stamps or t_ns > stamps[-1]:
+            stamps.append(t_ns)
+        else:
+            bisect.insort(stamps, t_ns)
+        horizon = self.last_released_ns - self.max_lag_ns - self.min_spacing_ns.get('camera', 0) \
+            - self.min_spacing_ns.get('laser', 0)
+        if len(stamps) > 1 and stamps[0] < horizon:
+            del stamps[:min(bisect.bisect_left(stamps, horizon), len(stamps) - 1)]
+
+    def _slot(self, t_ns: int, now_ns: int, late: bool) -> MeasurementSet:
+        sets = self.late if late else self.pending
+        s = sets.get(t_ns)
         if s is None:
-            s = self.pending[t_ns] = MeasurementSet(t_ns=t_ns, arrival_ns=now_ns)
+            s = sets[t_ns] = MeasurementSet(t_ns=t_ns, arrival_ns=now_ns)
         return s
 
     def _seen(self, sensor: str, t_ns: int) -> None:
@@ -144,26 +191,37 @@ class MeasurementAssembler:
     def add_marker(self, j: int, t_ns: int, xy: np.ndarray, now_ns: int) -> None:
         """Add marker ``j``'s image ``(x, y)`` [m] at ``t_ns``; raises :class:`PartRejected`."""
         what = self.part_names[j]
-        self._check(t_ns, now_ns, what, 'camera')
-        self._rate_guard('camera', f'led{j + 1}', t_ns, what)
-        slot = self._slot(t_ns, now_ns)
+        late = self._check(t_ns, now_ns, what, 'camera')
+        topic = f'led{j + 1}'
+        self._rate_guard('camera', topic, t_ns, what)
+        slot = self._slot(t_ns, now_ns, late)
         if j in slot.markers:
             raise PartRejected(f'{what}: duplicate stamp {t_ns} ns')
         slot.markers[j] = (float(xy[0]), float(xy[1]))
-        self.last_part_ns[f'led{j + 1}'] = t_ns
+        self._accepted(topic, t_ns)
+        self.late_parts['camera'] += late
         self._seen('camera', t_ns)
 
     def add_laser(self, t_ns: int, v: np.ndarray, now_ns: int) -> None:
         """Add the laser vector ``v`` [m] at ``t_ns``; raises :class:`PartRejected`."""
         what = self.part_names[3]
-        self._check(t_ns, now_ns, what, 'laser')
+        late = self._check(t_ns, now_ns, what, 'laser')
         self._rate_guard('laser', 'laser', t_ns, what)
-        slot = self._slot(t_ns, now_ns)
+        slot = self._slot(t_ns, now_ns, late)
         if slot.laser is not None:
             raise PartRejected(f'{what}: duplicate stamp {t_ns} ns')
         slot.laser = np.asarray(v, dtype=float)
-        self.last_part_ns['laser'] = t_ns
+        self._accepted('laser', t_ns)
+        self.late_parts['laser'] += late
         self._seen('laser', t_ns)
+
+    def take_late(self) -> list[MeasurementSet]:
+        """The late parts accepted since the last call, one set per stamp, oldest first."""
+        if not self.late:
+            return []
+        out = [self.late[t] for t in sorted(self.late)]
+        self.late = {}
+        return out
 
     def _expected(self, sensor: str, t_ns: int) -> bool:
         first = self.first_ns[sensor]

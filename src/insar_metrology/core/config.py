@@ -202,6 +202,11 @@ class FilterConfig:
                                       doc='at a fault, the filter is rolled back to the estimated onset, at '
                                           'most this many sets back, and they are fused again without '
                                           'the faulted sensor (0: no roll-back)')
+    max_lag_s: float = spec(1.0, unit='s', range=(0.0, 60.0),
+                            doc='out-of-sequence measurements: a part arriving after its stamp was '
+                                'fused, at most this long before the last fused stamp, is fused '
+                                'exactly (the filter re-filters from before it); older parts are '
+                                'refused and counted (0: every late part is refused)')
     fault_recovery_window: int = spec(100, unit='samples', range=(1, 10000000),
                                       doc='a faulted sensor is re-admitted after this many consecutive '
                                           'samples inside the gate with no CUSUM / windowed-NIS alarm')

@@ -36,25 +36,38 @@ same order:
    absorbed during the detection delay is removed from the estimate (estimates already
    published are not recalled).  The lock-out guard is restored with the filter.
    With no fault the monitors change nothing (the prediction is computed aside).
+8. out-of-sequence measurements (``filter.max_lag_s``): the engine keeps a bounded history of
+   the sets fused over the last ``max_lag_s`` (each with the filter's state, covariance, time,
+   lock-out guard and counters before it).  A part that arrives after its stamp was fused, but
+   at most ``max_lag_s`` before the last fused stamp, is merged into its set (or makes a new set
+   between two fused ones), the filter is restored from before that set, and every set from
+   there is fused again in stamp order: the result is the in-order filter's, to rounding (the
+   same operations on the same numbers).  The re-fused sets' events are marked ``refiltered``
+   (:meth:`FusionEngine.release` returns them only with ``include_refiltered``: estimates already
+   published are not recalled; the next set's estimate carries the correction).  Older parts,
+   and parts older than the history (before a re-initialisation), are refused with
+   :class:`~insar_metrology.core.assembler.TooLate` and counted.  The fault monitors see a part
+   when its set is first fused: a late part is not screened, and a sensor excluded at its stamp
+   stays excluded there.  Roll-backs (7) and re-filters restore the counters too, so nothing is
+   counted twice.
 """
 
 from __future__ import annotations
 
 import copy
 import math
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _potrf
 
 from insar_metrology.core import faults
-from insar_metrology.core.assembler import MeasurementAssembler
+from insar_metrology.core.assembler import MeasurementAssembler, MeasurementSet, TooLate
 from insar_metrology.core.config import ScenarioConfig, sensor_decimation
 from insar_metrology.core.driver import SENSOR_ROWS, variance_ceilings   # (variance_ceilings: re-exported)
 from insar_metrology.core.estimator import BaselineEstimator, BaselineOutput, FilterModel
 
-__all__ = ['FusionEvent', 'FusionEngine', 'positive_definite', 'variance_ceilings']
+__all__ = ['FusionEvent', 'FusionEngine', 'HistoryEntry', 'positive_definite', 'variance_ceilings']
 
 _NUMERICAL_FAILURES = (np.linalg.LinAlgError, FloatingPointError)
 
@@ -83,6 +96,7 @@ class FusionEvent:
     :ivar safe_reason: why the output was withheld and the filter re-initialised, or ''.
     :ivar faults: sensor -> why it is excluded (the faulted sensors after this set; a faulted
         sensor's part is not fused and its ``nis`` / ``dof`` are NaN / 0).
+    :ivar refiltered: the set was fused again after a late part (item 8 of the module docstring).
     """
 
     t_ns: int
@@ -92,11 +106,37 @@ class FusionEvent:
     accepted: bool
     safe_reason: str = ''
     faults: dict = field(default_factory=dict)
+    refiltered: bool = False
 
     @property
     def nis_total(self) -> tuple[float, int]:
         """``(NIS of the set, its dof)``: camera + laser (independent sequential innovations)."""
         return (sum(self.nis[s] for s in self.nis if self.dof[s]), sum(self.dof.values()))
+
+
+@dataclass
+class HistoryEntry:
+    """
+    One fused set in the engine's history (items 7-8 of the module docstring).
+
+    :ivar snapshot: the filter before the set (:meth:`FusionEngine._snapshot`).
+    :ivar t_ns: the set's stamp [ns].
+    :ivar prev_ns: the stamp of the filter's state in ``snapshot`` [ns] (the previous set's).
+    :ivar mset: its parts (late parts merged in).
+    :ivar excluded: the sensors whose part is not fused (excluded by the fault tests).
+    """
+
+    snapshot: tuple
+    t_ns: int
+    prev_ns: int
+    mset: MeasurementSet
+    excluded: set = field(default_factory=set)
+
+    def parts(self) -> tuple:
+        """``(camera, laser)`` as :meth:`BaselineEstimator.update_set` takes them."""
+        m = self.mset
+        camera = m.camera_arrays() if m.markers and 'camera' not in self.excluded else None
+        return camera, (None if 'laser' in self.excluded else m.laser)
 
 
 class FusionEngine:
@@ -119,7 +159,9 @@ class FusionEngine:
                                               int(g.future_skew_s * 1e9),
                                               min_spacing=g.min_sample_spacing,
                                               max_pending=g.max_pending_stamps,
-                                              stale_ns=int(g.sensor_timeout_s * 1e9), part_names=part_names)
+                                              stale_ns=int(g.sensor_timeout_s * 1e9), part_names=part_names,
+                                              max_lag_ns=int(round(cfg.filter.max_lag_s * 1e9)))
+        self.max_lag_ns = self.assembler.max_lag_ns
         self.origin_ns: int | None = None
         self.initialised = False
         self.last_fused_ns = -1
@@ -132,10 +174,15 @@ class FusionEngine:
         #: sensor -> the last alarm raised on it while the other sensor was excluded: not acted on
         #: (single-fault assumption: the last admitted sensor is never excluded)
         self.unisolated: dict[str, str] = {}
-        #: the last fused sets: [filter snapshot before it, t, camera part, laser part] (roll-back)
+        #: the last fused sets, oldest first (roll-back and re-filtering): those within the lag,
+        #: and with fault detection at least the last ``fault_rollback_window``
         self.rollback_sets = cfg.filter.fault_rollback_window
-        self._history: deque = deque(maxlen=max(self.rollback_sets, 1))
+        self._keep_sets = self.rollback_sets if self.monitors else 0
+        self._history: list[HistoryEntry] = []
         self.rollbacks = 0
+        self.refilters = 0                  # re-filters after late parts
+        self.refiltered_sets = 0            # sets fused again by them
+        self.too_late = {'camera': 0, 'laser': 0}   # late parts refused (older than the lag / history)
         # warm up what is computed lazily (Phi(dt), Q(dt), chi^2 quantiles), so that the first
         # measurements of a live run are not late
         self.model.discretise(dt)
@@ -145,50 +192,156 @@ class FusionEngine:
 
     def add_marker(self, j: int, t_ns: int, xy: np.ndarray, now_ns: int) -> None:
         """Marker ``j``'s image ``(x, y)`` [m]; raises ``PartRejected``."""
-        self.assembler.add_marker(j, t_ns, xy, now_ns)
+        self._check_history(t_ns, self.assembler.part_names[j], 'camera')
+        try:
+            self.assembler.add_marker(j, t_ns, xy, now_ns)
+        except TooLate:
+            self.too_late['camera'] += 1
+            raise
 
     def add_laser(self, t_ns: int, v: np.ndarray, now_ns: int) -> None:
         """The laser vector ``v`` [m]; raises ``PartRejected``."""
-        self.assembler.add_laser(t_ns, v, now_ns)
+        self._check_history(t_ns, self.assembler.part_names[3], 'laser')
+        try:
+            self.assembler.add_laser(t_ns, v, now_ns)
+        except TooLate:
+            self.too_late['laser'] += 1
+            raise
 
-    def release(self, now_ns: int, flush: bool = False) -> list[FusionEvent]:
-        """Fuse every complete set (``flush``: every pending set); the events, oldest first."""
-        return [self._fuse(mset) for mset in self.assembler.release(now_ns, flush=flush)]
+    def _check_history(self, t_ns: int, what: str, sensor: str) -> None:
+        """A late part within the lag, but before the history (a re-initialisation): TooLate."""
+        if not self.max_lag_ns or t_ns > self.assembler.last_released_ns:
+            return
+        first = self._history[0].prev_ns if self._history else None
+        if (first is None or t_ns <= first) and self.assembler.last_released_ns - t_ns <= self.max_lag_ns:
+            self.too_late[sensor] += 1
+            raise TooLate(f'{what}: stamp {t_ns} ns is late and before the filter\'s history '
+                          f'(it starts after {first} ns: re-initialised since): too late to be fused')
 
-    def _fuse(self, mset) -> FusionEvent:
+    def release(self, now_ns: int, flush: bool = False, include_refiltered: bool = False) -> list[FusionEvent]:
+        """
+        Fuse the late parts (re-filtering, item 8 of the module docstring), then every complete
+        set (``flush``: every pending set); the events, oldest first.  ``include_refiltered``:
+        the re-fused sets' events too (first, marked ``refiltered``).
+        """
+        late = self.assembler.take_late()
+        events = self._refilter(late) if late else []
+        if not include_refiltered:                   # a re-initialisation is always reported
+            events = [e for e in events if e.safe_reason]
+        events.extend(self._fuse(mset) for mset in self.assembler.release(now_ns, flush=flush))
+        return events
+
+    def _fuse(self, mset: MeasurementSet) -> FusionEvent:
         t_ns = mset.t_ns
         if self.origin_ns is None:
             self.origin_ns = t_ns - self.dt_ns
             self.est.reset(0.0)
         t = (t_ns - self.origin_ns) * 1e-9
+        prev_ns = max(self.last_fused_ns, self.origin_ns)
         self.last_fused_ns = t_ns
+        camera, laser = mset.camera_arrays() if mset.markers else None, mset.laser
+        record = self.max_lag_ns or (self.monitors and self.rollback_sets)
+        try:
+            if self.monitors and self.initialised:
+                camera, laser = self._screen(t, camera, laser)
+            snapshot = self._snapshot() if record else None
+            results = self.est.update_set(t, camera, laser)
+        except _NUMERICAL_FAILURES as err:
+            return self._failed(t_ns, f'update failed: {err}')
+        if record:
+            excluded = {s for s, p in (('camera', mset.markers or None), ('laser', mset.laser)) if p is not None}
+            excluded -= {s for s, p in (('camera', camera), ('laser', laser)) if p is not None}
+            self._history.append(HistoryEntry(snapshot, t_ns, prev_ns, mset, excluded))
+            self._prune(t_ns)
+        return self._outcome(t_ns, t, results)
+
+    def _outcome(self, t_ns: int, t: float, results: dict, refiltered: bool = False) -> FusionEvent:
+        """The event of a set just fused (``results``: sensor -> its update), integrity checked."""
         nis = {'camera': math.nan, 'laser': math.nan}
         dof = {'camera': 0, 'laser': 0}
         accepted = False
-        camera, laser = mset.camera_arrays() if mset.markers else None, mset.laser
+        for sensor, res in results.items():
+            nis[sensor], dof[sensor] = res.nis, res.dim
+            accepted |= res.accepted
         try:
-            screened = self.monitors and self.initialised
-            if screened:
-                camera, laser = self._screen(t, camera, laser)
-                snapshot = self._snapshot()
-            results = self.est.update_set(t, camera, laser)
-            if screened and self.rollback_sets:
-                self._history.append([snapshot, t, camera, laser])
-            for sensor, res in results.items():
-                nis[sensor], dof[sensor] = res.nis, res.dim
-                accepted |= res.accepted
             out = self.est.output() if results or not self.initialised else self.est.predicted_output(t)
         except _NUMERICAL_FAILURES as err:
-            self._safe_state()
-            return FusionEvent(t_ns, None, nis, dof, accepted, f'update failed: {err}')
+            return self._failed(t_ns, f'update failed: {err}')
         if not self.initialised and not accepted:
-            return FusionEvent(t_ns, None, nis, dof, accepted)   # nothing before the first update
+            return FusionEvent(t_ns, None, nis, dof, accepted, refiltered=refiltered)   # nothing before the first update
         reason = self._integrity(out)
         if reason:
             self._safe_state()
-            return FusionEvent(t_ns, None, nis, dof, accepted, reason)
+            return FusionEvent(t_ns, None, nis, dof, accepted, reason, refiltered=refiltered)
         self.initialised = True
-        return FusionEvent(t_ns, out, nis, dof, accepted, faults=self.faults())
+        return FusionEvent(t_ns, out, nis, dof, accepted, faults=self.faults(), refiltered=refiltered)
+
+    def _failed(self, t_ns: int, reason: str) -> FusionEvent:
+        self._safe_state()
+        return FusionEvent(t_ns, None, {'camera': math.nan, 'laser': math.nan}, {'camera': 0, 'laser': 0},
+                           False, reason)
+
+    def _prune(self, t_ns: int) -> None:
+        """Forget the sets older than the lag (keeping the last ``_keep_sets``)."""
+        h = self._history
+        horizon = t_ns - self.max_lag_ns
+        drop = 0
+        while len(h) - drop > self._keep_sets and h[drop].t_ns < horizon:
+            drop += 1
+        if drop:
+            del h[:drop]
+
+    def _refilter(self, late: list[MeasurementSet]) -> list[FusionEvent]:
+        """Merge the late sets into the history, restore the filter before the first, fuse again."""
+        h = self._history
+        first = len(h)
+        for ls in late:
+            if not h or ls.t_ns <= h[0].prev_ns:     # the history was lost (a re-initialisation)
+                for sensor, part in (('camera', ls.markers), ('laser', ls.laser)):
+                    self.too_late[sensor] += part is not None and len(part)
+                continue
+            i = self._position(ls.t_ns)
+            if i < len(h) and h[i].t_ns == ls.t_ns:
+                h[i].mset.markers.update(ls.markers)
+                if ls.laser is not None:
+                    h[i].mset.laser = ls.laser
+            else:                                    # a stamp never fused: a new set before h[i]
+                prev = h[i - 1].t_ns if i else h[0].prev_ns
+                if i < len(h):
+                    h.insert(i, HistoryEntry(h[i].snapshot, ls.t_ns, prev, ls))
+                    h[i + 1].prev_ns = ls.t_ns
+                else:
+                    h.append(HistoryEntry(self._snapshot(), ls.t_ns, prev, ls))
+            first = min(first, i)
+        if first == len(h):
+            return []
+        self._restore(h[first].snapshot)
+        self.refilters += 1
+        events = []
+        for entry in list(h[first:]):
+            entry.snapshot = self._snapshot()
+            t = (entry.t_ns - self.origin_ns) * 1e-9
+            try:
+                results = self.est.update_set(t, *entry.parts())
+            except _NUMERICAL_FAILURES as err:
+                events.append(self._failed(entry.t_ns, f'update failed: {err}'))
+                break
+            self.refiltered_sets += 1
+            events.append(self._outcome(entry.t_ns, t, results, refiltered=True))
+            if events[-1].safe_reason:
+                break
+        return events
+
+    def _position(self, t_ns: int) -> int:
+        """Index of the first history entry stamped at or after ``t_ns``."""
+        lo, hi = 0, len(self._history)
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if self._history[mid].t_ns < t_ns:
+                lo = mid + 1
+            else:
+                hi = mid
+        return lo
 
     def faults(self) -> dict[str, str]:
         """sensor -> why it is excluded now, for the faulted sensors only."""
@@ -228,9 +381,26 @@ class FusionEngine:
         return kept['camera'], kept['laser']
 
     def _snapshot(self) -> tuple:
-        """The filter's state, covariance, time and lock-out guard (a copy, None if idle)."""
-        guard = self.est.guard
-        return self.est.X.copy(), self.est.Pg.copy(), self.est.t, None if guard.idle else copy.deepcopy(guard)
+        """
+        The filter before a set: state, covariance, time, lock-out guard (a copy, None if idle),
+        whether it was initialised, and its counters.
+        """
+        e = self.est
+        guard = e.guard
+        return (e.X.copy(), e.Pg.copy(), e.t, None if guard.idle else copy.deepcopy(guard), self.initialised,
+                (dict(e.updates), dict(e.rejections), e.reinits, e.ceiling_hits, dict(e.last_nis)))
+
+    def _restore(self, snapshot: tuple) -> None:
+        """The filter as :meth:`_snapshot` saw it."""
+        e = self.est
+        X, Pg, e.t, guard, self.initialised, counters = snapshot
+        e.X, e.Pg = X.copy(), Pg.copy()
+        if guard is None:
+            e.guard.reset()
+        else:
+            e.guard = copy.deepcopy(guard)
+        updates, rejections, e.reinits, e.ceiling_hits, last_nis = counters
+        e.updates, e.rejections, e.last_nis = dict(updates), dict(rejections), dict(last_nis)
 
     def _roll_back(self, sensor: str, samples: int) -> None:
         """
@@ -238,24 +408,21 @@ class FusionEngine:
         onset, at most ``filter.fault_rollback_window`` sets back): restore the filter from
         before the first of them and fuse those sets again without ``sensor``.
         """
-        index = len(self._history)
-        while samples > 0 and index > 0:
+        h = self._history
+        index = len(h)
+        low = max(len(h) - self.rollback_sets, 0)
+        while samples > 0 and index > low:
             index -= 1
-            entry = self._history[index]
-            samples -= (entry[2] if sensor == 'camera' else entry[3]) is not None
-        if index == len(self._history):
+            samples -= h[index].parts()[0 if sensor == 'camera' else 1] is not None
+        if index == len(h):
             return
-        est = self.est
-        X, Pg, t0, guard = self._history[index][0]
-        est.X, est.Pg, est.t = X.copy(), Pg.copy(), t0
-        if guard is None:
-            est.guard.reset()
-        else:
-            est.guard = copy.deepcopy(guard)
-        for entry in list(self._history)[index:]:
-            entry[2 if sensor == 'camera' else 3] = None
-            entry[0] = self._snapshot()
-            est.update_set(entry[1], entry[2], entry[3])
+        initialised = self.initialised
+        self._restore(h[index].snapshot)
+        self.initialised = initialised
+        for entry in h[index:]:
+            entry.excluded.add(sensor)
+            entry.snapshot = self._snapshot()
+            self.est.update_set((entry.t_ns - self.origin_ns) * 1e-9, *entry.parts())
         self.rollbacks += 1
 
     def whitened_innovation(self, sensor: str, x: np.ndarray, P: np.ndarray, z: np.ndarray,
@@ -320,4 +487,4 @@ class FusionEngine:
         self.initialised = False
         for monitor in self.monitors.values():      # a new filter: every sensor admitted again
             monitor.clear()
-        self._history.clear()
+        self._history = []

@@ -73,8 +73,10 @@ class HealthMonitor:
         self.arrival_ns[topic] = now_ns
 
     def accepted(self, sensor: str, stamp_ns: int) -> None:
-        """A part of ``sensor`` with stamp ``stamp_ns`` was accepted."""
-        self.last_seen_ns[sensor] = stamp_ns
+        """A part of ``sensor`` with stamp ``stamp_ns`` was accepted (a late part changes nothing)."""
+        last = self.last_seen_ns.get(sensor)
+        if last is None or stamp_ns > last:
+            self.last_seen_ns[sensor] = stamp_ns
 
     def published(self) -> None:
         """An estimate was published: the first one, or the first after ``SAFE``, makes the state ``OK``."""

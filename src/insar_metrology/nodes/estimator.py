@@ -56,7 +56,7 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 
 from insar_metrology.core import kalman
-from insar_metrology.core.assembler import Overrun, PartRejected
+from insar_metrology.core.assembler import Overrun, PartRejected, TooLate
 from insar_metrology.core.estimator import BaselineEstimator
 from insar_metrology.core.fusion import FusionEngine
 from insar_metrology.core.health import STATE_COASTING, STATE_DEGRADED, STATE_INIT, STATE_OK, STATE_SAFE, HealthMonitor
@@ -207,8 +207,11 @@ class EstimatorNode(Node):
         return self.get_clock().now().nanoseconds
 
     def _reject(self, sensor: str, err: Exception) -> None:
-        counter, kind = (self.overruns, 'overrun') if isinstance(err, Overrun) else (self.invalid, 'rejected')
-        counter[sensor] += 1
+        if isinstance(err, TooLate):                 # counted by the engine (too_late_*)
+            counter, kind = self.engine.too_late, 'too late'
+        else:
+            counter, kind = (self.overruns, 'overrun') if isinstance(err, Overrun) else (self.invalid, 'rejected')
+            counter[sensor] += 1
         if counter[sensor] <= 10 or counter[sensor] % 1000 == 0:
             self.get_logger().warning(f'{kind} {sensor} message ({counter[sensor]} so far): {err}')
 
@@ -371,6 +374,10 @@ class EstimatorNode(Node):
             'coasted': self.coasted,
             'pending_stamps': len(self.engine.assembler.pending),
             'pending_overflows': self.engine.assembler.overflows,
+            'late_camera': self.engine.assembler.late_parts['camera'],
+            'late_laser': self.engine.assembler.late_parts['laser'],
+            'too_late_camera': self.engine.too_late['camera'], 'too_late_laser': self.engine.too_late['laser'],
+            'refilters': self.engine.refilters, 'refiltered_sets': self.engine.refiltered_sets,
         }
 
     def flush_diagnostics(self) -> None:
