@@ -25,7 +25,11 @@ def cfg():
     c = load_scenario(config_path('paper_a.yaml'))
     # a guard that re-initialises after 3 rejections: its state must be restored by a re-filter
     c = replace_path(c, 'filter.lockout_count', 3)
-    return replace_path(c, 'filter.lockout_action', 'reinit')
+    c = replace_path(c, 'filter.lockout_action', 'reinit')
+    # fault detection off: its rejection-run test would flag the 5 cm laser run (one sign) at the
+    # third rejection, before the guard re-initialises, and a late part is not screened (so the
+    # shuffled and in-order runs would see different exclusions); this file tests the re-filter
+    return replace_path(c, 'filter.fault_detection', False)
 
 
 def _parts(engine: FusionEngine, n: int, seed: int) -> list[tuple]:
@@ -52,6 +56,13 @@ def _add(engine: FusionEngine, part: tuple, now_ns: int) -> None:
         engine.add_marker(j, t_ns, value, now_ns)
     else:
         engine.add_laser(t_ns, value, now_ns)
+
+
+def _in_order(engine: FusionEngine, parts: list[tuple]) -> None:
+    """Feed the parts in stamp order, each arriving at its stamp."""
+    for p in parts:
+        _add(engine, p, p[0])
+        engine.release(p[0])
 
 
 def _run(engine: FusionEngine, parts: list[tuple], delays_ns: np.ndarray) -> dict:
@@ -114,9 +125,7 @@ def test_a_whole_set_that_arrives_late_is_inserted_between_fused_sets(cfg):
 def test_a_part_older_than_the_lag_is_refused_and_counted_and_changes_nothing(cfg):
     eng = FusionEngine(cfg)
     parts = _parts(eng, 40, seed=14)
-    for p in parts:
-        _add(eng, p, p[0])
-        eng.release(p[0])
+    _in_order(eng, parts)
     x, P = eng.est.x.copy(), eng.est.P.copy()
     old = parts[0]                                     # stamp 0, 39 steps = 1.95 s before the last
     with pytest.raises(TooLate, match=r'^marker 1: stamp 5000000000 ns is 1\.950000 s before the last fused '
@@ -132,9 +141,7 @@ def test_a_part_older_than_the_lag_is_refused_and_counted_and_changes_nothing(cf
 def test_a_late_duplicate_is_refused(cfg):
     eng = FusionEngine(cfg)
     parts = _parts(eng, 10, seed=15)
-    for p in parts:
-        _add(eng, p, p[0])
-        eng.release(p[0])
+    _in_order(eng, parts)
     with pytest.raises(PartRejected, match=r'^laser: duplicate stamp 5150000000 ns$'):
         eng.add_laser(T0 + 3 * eng.dt_ns, np.zeros(3), parts[-1][0])
     assert eng.refilters == 0
@@ -143,9 +150,7 @@ def test_a_late_duplicate_is_refused(cfg):
 def test_with_no_lag_every_late_part_is_refused_as_before(cfg):
     eng = FusionEngine(replace_path(cfg, 'filter.max_lag_s', 0.0))
     parts = _parts(eng, 10, seed=16)
-    for p in parts:
-        _add(eng, p, p[0])
-        eng.release(p[0])
+    _in_order(eng, parts)
     with pytest.raises(TooLate, match=r'^marker 2: stamp 5400000000 ns is not after the last fused stamp '
                                       r'5450000000 ns \(out of order or duplicate\)$'):
         eng.add_marker(1, T0 + 8 * eng.dt_ns, np.zeros(2), parts[-1][0])
@@ -156,9 +161,7 @@ def test_a_late_part_before_a_reinitialisation_is_refused(cfg):
     """After the filter re-initialised (safe state), its history starts again: older parts are too late."""
     eng = FusionEngine(cfg)
     parts = _parts(eng, 20, seed=17)
-    for p in parts[:40]:                                # stamps 0..9
-        _add(eng, p, p[0])
-        eng.release(p[0])
+    _in_order(eng, parts[:40])                          # stamps 0..9
     eng._safe_state()
     for p in parts[40:]:
         if p[1] == 'laser' or p[0] > T0 + 10 * eng.dt_ns:
@@ -176,8 +179,6 @@ def test_a_late_part_before_a_reinitialisation_is_refused(cfg):
 def test_the_history_is_bounded_by_the_lag(cfg):
     eng = FusionEngine(replace_path(cfg, 'filter.max_lag_s', 0.5))
     parts = _parts(eng, 400, seed=18)
-    for p in parts:
-        _add(eng, p, p[0])
-        eng.release(p[0])
+    _in_order(eng, parts)
     assert 10 <= len(eng._history) <= 11               # 0.5 s of 0.05 s sets
     assert len(eng.assembler.topic_stamps['laser']) <= 13

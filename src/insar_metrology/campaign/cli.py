@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
+from typing import Callable
 
 from insar_metrology.core.configtools import ConfigError, SubParsers
 
@@ -64,28 +66,41 @@ def _rerun(args: argparse.Namespace) -> int:
     _need_extra()
     from insar_metrology.campaign.rerun import rerun_case
 
+    if args.bag and not args.graph:
+        raise ConfigError('campaign rerun: --bag needs --graph (a bag records the graph\'s topics; '
+                          'the core re-run has none)')
+    if args.graph and args.through_graph is None:
+        raise ConfigError('campaign rerun: --graph: no graph runner was registered with this command line')
+    if args.bag and Path(args.bag).exists():
+        raise ConfigError(f'campaign rerun: --bag {args.bag}: exists (a recording is never overwritten)')
     r = rerun_case(args.dir, args.case)
     rec = {'case': args.case, 'seed': r.row['seed'], 'status': r.row['status'], 'reason': r.row['reason'],
            'identical': r.identical, 'differences': r.differences, 'params': r.row['params'],
            'metrics': r.row['metrics'], 'schema_changes': r.schema_changes}
     if args.plots and r.result is not None:
-        from pathlib import Path
-
         from insar_metrology.plots.simulation import plot_simulation
         rec['plots'] = [str(p) for p in plot_simulation(r.result, Path(args.plots))]
     if args.trace and r.result is not None:
         from insar_metrology.campaign.archive import atomic_write
         from insar_metrology.campaign.case import case_series
-        from pathlib import Path
 
         import pyarrow as pa
         import pyarrow.parquet as pq
         table = pa.table({k: pa.array(v) for k, v in case_series(r.result).items()})
         atomic_write(Path(args.trace), lambda tmp: pq.write_table(table, tmp))
         rec['trace'] = args.trace
+    if args.graph and r.row['status'] == 'ok':
+        from insar_metrology.campaign.spec import case_scenario
+        cfg = case_scenario(r.spec, args.case, r.row['seed'], r.row['params'])
+        rec['graph'] = args.through_graph(cfg, args.bag)
     if args.json:
         print(json.dumps(rec, indent=2))
     else:
+        if 'graph' in rec:
+            g = rec['graph']
+            print(f"[campaign] case {args.case} through the graph: length RMSE {g['length_rmse_mm']:.4g} mm "
+                  f"(core: {r.row['metrics']['length_rmse_mm']:.4g} mm), final state {g['final_state']}"
+                  + (f", recorded to {g['bag']}" if g['bag'] else ''))
         verdict = 'bit-identical to the archive' if r.identical else 'DIFFERS from the archive'
         print(f"[campaign] case {args.case} (seed {rec['seed']}, {rec['status']}): {verdict}")
         for line in r.differences:
@@ -123,8 +138,14 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_campaign_commands(subparsers: SubParsers) -> None:
-    """Register ``campaign run``, ``rerun`` and ``report`` on the top-level parser's ``subparsers``."""
+def add_campaign_commands(subparsers: SubParsers, through_graph: Callable[..., dict] | None = None) -> None:
+    """
+    Register ``campaign run``, ``rerun`` and ``report`` on the top-level parser's ``subparsers``.
+
+    :param through_graph: ``rerun --graph``: runs a case scenario through the ROS 2 graph,
+        ``(cfg, bag) -> run summary`` (:func:`insar_metrology.cli.campaign_graph.case_through_graph`;
+        given by the command line, since the campaign engine does not import the graph).
+    """
     top = subparsers.add_parser('campaign', help='Monte Carlo campaigns with dispersions, on Dask',
                                 description='Indexed dispersed cases of a scenario on dask.distributed, '
                                             'archived in Parquet (docs/campaign.md).')
@@ -142,8 +163,11 @@ def add_campaign_commands(subparsers: SubParsers) -> None:
     r.add_argument('case', metavar='CASE', type=int, help='case index')
     r.add_argument('--trace', metavar='PATH.parquet', help="write the case's full time series")
     r.add_argument('--plots', metavar='DIR', help="write the case's figures (paper A's 3-6, NEES/NIS)")
+    r.add_argument('--graph', action='store_true',
+                   help='also run the case through the ROS 2 graph (its own noise draws; metrics beside)')
+    r.add_argument('--bag', metavar='BAG', help='with --graph: record the graph run to this rosbag2 directory')
     r.add_argument('--json', action='store_true', help='print one JSON object')
-    r.set_defaults(func=_rerun)
+    r.set_defaults(func=_rerun, through_graph=through_graph)
     q = sub.add_parser('report', help='statistics, histograms, sensitivities, failures: DIR/report/')
     q.add_argument('dir', metavar='DIR', help='the archive directory')
     q.add_argument('--require', action='append', metavar='METRIC=VALUE',

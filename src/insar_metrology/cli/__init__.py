@@ -144,7 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_graph_commands(sub)
     add_study_commands(sub)
     add_analysis_commands(sub)
-    add_campaign_commands(sub)
+    from insar_metrology.cli.campaign_graph import case_through_graph
+
+    add_campaign_commands(sub, through_graph=case_through_graph)
     return parser
 
 
