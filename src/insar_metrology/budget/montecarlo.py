@@ -87,7 +87,12 @@ class _Moments:
         if nb == 0:
             return
         mb = float(np.mean(x))
-        m2b = float(np.sum((x - mb) ** 2))
+        self.combine(nb, mb, float(np.sum((x - mb) ** 2)))
+
+    def combine(self, nb: int, mb: float, m2b: float) -> None:
+        """Merge a part of ``nb`` samples of mean ``mb`` and sum of squared deviations ``m2b``."""
+        if nb == 0:
+            return
         n = self.n + nb
         delta = mb - self.mean
         self.mean += delta * nb / n
@@ -99,7 +104,7 @@ class _Moments:
         return math.sqrt(self.m2 / (self.n - 1)) if self.n > 1 else float('nan')
 
 
-def make_rng(seed: int | None) -> np.random.Generator:
+def make_rng(seed: int | np.random.SeedSequence | None) -> np.random.Generator:
     """
     The budget's random generator: ``numpy.random.Generator(SFC64(seed))``.  SFC64 is numpy's
     fastest bit generator here (the Monte Carlo is bound by drawing normals); it passes PractRand /

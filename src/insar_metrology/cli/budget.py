@@ -189,21 +189,32 @@ def _cmd_montecarlo(args) -> int:
         return _err(args, '--samples must be >= 2')
     if args.repeat is not None and args.repeat < 2:
         return _err(args, '--repeat must be >= 2')
+    from insar_metrology.cli.budget_blocked import PLOT_KEEP, check_blocked, engine_line, run_engine
 
-    step = max(args.samples // 10, 1)
+    if (msg := check_blocked(args)) is not None:
+        return _err(args, msg)
 
-    def progress(done, total):      # a progress line on stderr, about every 10 %
-        if not args.json and total >= 5 * args.chunk and (done % step < args.chunk or done == total):
-            print(f'\r  {done}/{total} samples', end='', file=sys.stderr, flush=True)
+    def legacy():                   # the one-stream in-process run, a progress line about every 10 %
+        step = max(args.samples // 10, 1)
 
-    keep = min(args.samples, 1_000_000) if args.plot else 0
-    res = run_rule_montecarlo(chain, alloc, args.samples, rule=args.rule, confidence=args.confidence,
-                              seed=args.seed, chunk=args.chunk, keep=keep, progress=progress)
-    if not args.json and args.samples >= 5 * args.chunk:
-        print(file=sys.stderr)
+        def progress(done, total):
+            if not args.json and total >= 5 * args.chunk and (done % step < args.chunk or done == total):
+                print(f'\r  {done}/{total} samples', end='', file=sys.stderr, flush=True)
+
+        keep = min(args.samples, PLOT_KEEP) if args.plot else 0
+        r = run_rule_montecarlo(chain, alloc, args.samples, rule=args.rule, confidence=args.confidence,
+                                seed=args.seed, chunk=args.chunk, keep=keep, progress=progress)
+        if not args.json and args.samples >= 5 * args.chunk:
+            print(file=sys.stderr)
+        return r
+
+    try:
+        res, engine = run_engine(args, chain, alloc, legacy)
+    except ConfigError as e:
+        return _err(args, str(e))
     lin = linear_budget(chain, alloc, args.confidence, rule=args.rule)
     se_l, se_j = res.std_standard_error()
-    out = dict(rule=args.rule, **res.summary())
+    out = dict(rule=args.rule, **res.summary(), **({} if engine is None else {'engine': engine}))
     if args.repeat is not None:
         out['repeat'] = repeat_montecarlo(chain, alloc, args.repeat_samples, args.repeat, rule=args.rule,
                                           confidence=args.confidence, seed0=args.seed,
@@ -228,6 +239,8 @@ def _cmd_montecarlo(args) -> int:
           f'+- {out["length_k_sigma_se_mm"]:.4f} (std. error); linear {lin.length_k_sigma_mm:.4f} mm')
     print(f'  baseline angle error : {res.angle_k_sigma_arcsec:.4f} arcsec ({k} sigma) '
           f'+- {out["angle_k_sigma_se_arcsec"]:.4f}; linear {lin.angle_k_sigma_arcsec:.4f} arcsec')
+    if engine is not None:
+        print(engine_line(engine))
     if args.repeat is not None:
         r = out['repeat']
         print(f'  {r["repeats"]} runs of {r["samples"]} samples (seeds {r["seeds"][0]}..{r["seeds"][1]}): '
@@ -521,10 +534,14 @@ def _add_synthesis_parsers(sub) -> None:
                            help='also K seeded runs (seeds SEED..SEED+K-1) of --repeat-samples: mean +- std')
             p.add_argument('--repeat-samples', type=int, default=2000,
                            help='samples per repeated run (default 2000, the paper\'s)')
-            p.add_argument('--samples', type=int, default=100_000)
+            from insar_metrology.cli.budget_blocked import add_blocked_options, sample_count
+
+            p.add_argument('--samples', type=sample_count, default=100_000, help='a whole number (1e9 too)')
             p.add_argument('--seed', type=int, default=0)
-            p.add_argument('--chunk', type=int, default=16384, help='samples per chunk (memory bound)')
+            p.add_argument('--chunk', type=int, default=16384,
+                           help='samples per chunk (memory bound; the in-process one-stream engine only)')
             p.add_argument('--plot', metavar='PNG', help='histograms with the k-sigma lines')
+            add_blocked_options(p)
         p.set_defaults(func=func)
 
 
