@@ -5,11 +5,13 @@ against baselines measured beside them, never absolute goals asserted in tests).
 1. per-core throughput of the batched core simulation (paper_a, linear KF, ``--runs`` runs x
    ``--steps`` steps) in run-steps/s, beside the time to draw its random numbers alone (25 normals
    per run-step: 16 process, 9 sensor); the cost ratio;
-2. the campaign's own per-case throughput (one core call per case, ``runs_per_case`` 1) in the
-   same units, and its ratio to 1;
-3. Dask overhead: ``--cases`` cases through :func:`run_chunk` directly in this process against
-   the same cases as a campaign on one worker (chunks of ``--chunk``; the cluster's start-up is
-   reported apart);
+2. the campaign's own per-case throughput (``runs_per_case`` 1) in the same units: its chunks
+   as :func:`run_chunk` runs them (one cross-case batched core call per chunk,
+   :func:`insar_metrology.core.batch.simulate_cases`), beside the same cases as one core call each
+   (:func:`run_case`, what a chunk did before), with their ratios to 1 and to each other;
+3. Dask overhead: ``--cases`` cases through :func:`run_chunk` directly in this process (chunks of
+   ``--chunk``) against the same cases as a campaign on one worker (the cluster's start-up,
+   with one warm-up case per worker for its imports and first calls, is reported apart);
 4. scaling: the same campaign on two workers against one;
 5. memory: the peak RSS of each worker after campaigns of ``--memory-cases`` short cases.
 """
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import resource
 import tempfile
 import time
@@ -25,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from insar_metrology.campaign.case import run_chunk
+from insar_metrology.campaign.case import run_case, run_chunk
 from insar_metrology.campaign.spec import CampaignSpec, spec_from_mapping
 from insar_metrology.core.config import load_scenario
 from insar_metrology.core.configtools import SubParsers, replace_path
@@ -52,16 +55,41 @@ def peak_rss_mb() -> float:
 def _batched(runs: int, steps: int) -> dict:
     cfg = replace_path(load_scenario(config_path('paper_a.yaml')), 'simulation.settle_s', steps * 0.025)
     simulate(cfg, runs=min(runs, 50), duration_s=steps * 0.05, keep_runs=1)          # warm-up
-    t0 = time.perf_counter()
-    simulate(cfg, runs=runs, duration_s=steps * 0.05, keep_runs=1)
-    sim_s = time.perf_counter() - t0
     rng = np.random.default_rng(0)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        rng.standard_normal((runs, 25))
-    draw_s = time.perf_counter() - t0
+    sim_s = draw_s = math.inf
+    for _ in range(3):                  # each the best of three, taken in turn (a shared machine)
+        t0 = time.perf_counter()
+        simulate(cfg, runs=runs, duration_s=steps * 0.05, keep_runs=1)
+        sim_s = min(sim_s, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            rng.standard_normal((runs, 25))
+        draw_s = min(draw_s, time.perf_counter() - t0)
     return {'batched_run_steps_per_s': runs * steps / sim_s, 'draw_only_run_steps_per_s': runs * steps / draw_s,
             'batched_cost_over_draw': sim_s / draw_s}
+
+
+def _per_case(cs: CampaignSpec, args: argparse.Namespace) -> dict:
+    """The campaign's cases through :func:`run_chunk` (chunk by chunk) and one by one (:func:`run_case`)."""
+    run_chunk(cs, range(min(5, args.cases)))                                         # warm-up
+    t0 = time.perf_counter()
+    for start in range(0, args.cases, args.chunk):
+        run_chunk(cs, range(start, min(args.cases, start + args.chunk)))
+    direct = time.perf_counter() - t0
+    few = min(args.cases, 40)                       # (one call each is slow: a sample of the cases)
+    t0 = time.perf_counter()
+    for i in range(few):
+        run_case(cs, i)
+    single = few * args.steps / (time.perf_counter() - t0)
+    cross = args.cases * args.steps / direct
+    return {'direct_s': direct, 'campaign_case_run_steps_per_s': cross, 'per_case_calls_cases': few,
+            'per_case_calls_run_steps_per_s': single, 'cross_case_over_per_case_calls': cross / single}
+
+
+def _warm_worker(cs: CampaignSpec) -> float:
+    """In a worker: run one short case (the imports, scipy's first calls), then its peak RSS [MB]."""
+    run_chunk(cs, [0])
+    return peak_rss_mb()
 
 
 def _campaign_s(cs: CampaignSpec, workers: int, chunk: int) -> tuple[float, float, list[float]]:
@@ -71,7 +99,8 @@ def _campaign_s(cs: CampaignSpec, workers: int, chunk: int) -> tuple[float, floa
     client, cluster = start_client(workers=workers)
     start_s = time.perf_counter() - t0
     try:
-        client.run(peak_rss_mb)
+        client.run(_warm_worker, cs)        # imports and first-call caches: start-up, not overhead
+        start_s = time.perf_counter() - t0
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
             res = run_campaign(cs, Path(d) / 'a', chunk_size=chunk, client=client)
@@ -88,15 +117,13 @@ def bench_campaign(args: argparse.Namespace) -> int:
     """Print the figures of the module docstring (``--json``: one object)."""
     out = _batched(args.runs, args.steps)
     cs = bench_spec(args.cases, args.steps, args.chunk)
-    run_chunk(cs, range(min(5, args.cases)))                                         # warm-up
-    t0 = time.perf_counter()
-    run_chunk(cs, range(args.cases))
-    direct = time.perf_counter() - t0
-    out['campaign_case_run_steps_per_s'] = args.cases * args.steps / direct
+    out.update(_per_case(cs, args))
+    direct = out['direct_s']
     out['campaign_case_over_batched'] = out['campaign_case_run_steps_per_s'] / out['batched_run_steps_per_s']
+    out['per_case_calls_over_batched'] = out['per_case_calls_run_steps_per_s'] / out['batched_run_steps_per_s']
     one, start1, _ = _campaign_s(cs, 1, args.chunk)
     two, start2, _ = _campaign_s(cs, 2, args.chunk)
-    out.update({'cases': args.cases, 'steps': args.steps, 'chunk': args.chunk, 'direct_s': direct,
+    out.update({'cases': args.cases, 'steps': args.steps, 'chunk': args.chunk,
                 'one_worker_s': one, 'two_workers_s': two, 'cluster_start_s': [start1, start2],
                 'dask_overhead': one / direct - 1.0, 'scaling_1_to_2': one / two})
     rss = {}
@@ -111,8 +138,12 @@ def bench_campaign(args: argparse.Namespace) -> int:
     print(f"batched core simulation: {out['batched_run_steps_per_s'] / 1e6:.3f} M run-steps/s "
           f"({args.runs} runs x {args.steps} steps); drawing its normals alone "
           f"{out['draw_only_run_steps_per_s'] / 1e6:.2f} M run-steps/s; cost ratio {out['batched_cost_over_draw']:.2f}")
-    print(f"campaign per case (1 run each): {out['campaign_case_run_steps_per_s'] / 1e6:.4f} M run-steps/s "
-          f"= {out['campaign_case_over_batched']:.3f} x batched")
+    print(f"campaign per case (1 run each), chunks of {args.chunk} as one cross-case batched call: "
+          f"{out['campaign_case_run_steps_per_s'] / 1e6:.4f} M run-steps/s = {out['campaign_case_over_batched']:.3f} x batched")
+    print(f"  the same cases one core call each ({out['per_case_calls_cases']} cases): "
+          f"{out['per_case_calls_run_steps_per_s'] / 1e6:.4f} M run-steps/s = "
+          f"{out['per_case_calls_over_batched']:.4f} x batched; cross-case / per-case calls "
+          f"{out['cross_case_over_per_case_calls']:.2f}x")
     print(f"dask overhead: {args.cases} cases direct {direct:.2f} s, 1 worker {one:.2f} s "
           f"({100 * out['dask_overhead']:+.1f} %; cluster start {start1:.2f} s apart)")
     print(f"scaling: 2 workers {two:.2f} s, {out['scaling_1_to_2']:.2f}x of 1 worker")

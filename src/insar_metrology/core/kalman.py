@@ -233,14 +233,37 @@ def chi2_band_total(total_dof: int | np.ndarray, n_runs: int, probability: float
     ok = total > 0
     lo = np.full(total.shape, np.nan)
     hi = np.full(total.shape, np.nan)
-    lo[ok] = scipy.stats.chi2.ppf(0.5 * (1.0 - probability), total[ok]) / n_runs
-    hi[ok] = scipy.stats.chi2.ppf(0.5 * (1.0 + probability), total[ok]) / n_runs
+    dofs, back = np.unique(total[ok], return_inverse=True)      # (few distinct dof: ppf once each)
+    q_lo, q_hi = _chi2_quantiles(float(probability), dofs)
+    lo[ok] = (q_lo / n_runs)[back.reshape(-1)]
+    hi[ok] = (q_hi / n_runs)[back.reshape(-1)]
     return lo, hi
+
+
+_CHI2_QUANTILES: dict[tuple[float, float], tuple[float, float]] = {}
+
+
+def _chi2_quantiles(probability: float, dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``chi2.ppf((1 -/+ p)/2, dof)`` of each of ``dofs``, cached per (p, dof) (scipy's call costs ~0.3 ms)."""
+    missing = [d for d in dofs.tolist() if (probability, d) not in _CHI2_QUANTILES]
+    if missing:
+        m = np.array(missing)
+        q_lo = scipy.stats.chi2.ppf(0.5 * (1.0 - probability), m)
+        q_hi = scipy.stats.chi2.ppf(0.5 * (1.0 + probability), m)
+        if len(_CHI2_QUANTILES) > 65536:
+            _CHI2_QUANTILES.clear()
+        for d, a, b in zip(missing, q_lo.tolist(), q_hi.tolist()):
+            _CHI2_QUANTILES[(probability, d)] = (a, b)
+    pairs = [_CHI2_QUANTILES[(probability, d)] for d in dofs.tolist()]
+    return np.array([a for a, _ in pairs]), np.array([b for _, b in pairs])
 
 
 # ---------------------------------------------------------------------------------------------
 # Gating
 # ---------------------------------------------------------------------------------------------
+_GATE_THRESHOLDS: dict[tuple[float, int], float] = {}
+
+
 class ChiSquareGate:
     """
     Innovation gate at the chi^2 quantile of its dimension: accept when NIS <= chi2.ppf(p, m).
@@ -266,7 +289,12 @@ class ChiSquareGate:
         dim = int(dim)
         if dim < 0:
             raise ValueError(f'innovation dimension must be >= 0, got {dim}')
-        value = np.inf if dim == 0 else float(scipy.stats.chi2.ppf(self.probability, dim))
+        key = (self.probability, dim)
+        value = _GATE_THRESHOLDS.get(key)          # (shared by every gate of this probability)
+        if value is None:
+            value = np.inf if dim == 0 else float(scipy.stats.chi2.ppf(self.probability, dim))
+            if len(_GATE_THRESHOLDS) < 4096:
+                _GATE_THRESHOLDS[key] = value
         self._cache[dim] = value
         return value
 

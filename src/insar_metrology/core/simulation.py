@@ -299,7 +299,10 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
     """
     Run ``runs`` Monte Carlo runs of the closed loop, batched: the truth
     (:func:`simulate_truth`), the measurements (:func:`simulate_measurements`), the filter
-    (:func:`run_filter`) and the bound (:func:`posterior_bound`), then the metrics.
+    (:func:`run_filter`) and the bound (:func:`posterior_bound`), then the metrics.  A scenario
+    that :func:`insar_metrology.core.batch.batchable` accepts (linear sensors, ``kf``) runs as
+    :func:`insar_metrology.core.batch.simulate_cases` of one case (the same closed loop, tested
+    equal to this one and to the single-run estimator; a campaign's chunk is that call over cases).
 
     :param cfg: the scenario.
     :param runs: number of runs N >= 1.
@@ -315,6 +318,9 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
     sim = cfg.simulation
     seed = sim.seed if seed is None else int(seed)
     duration = sim.duration_s if duration_s is None else float(duration_s)
+    from insar_metrology.core.batch import batchable, simulate_cases
+    if batchable(cfg):                  # linear KF: the cross-case batched loop with one case
+        return simulate_cases([cfg], int(runs), [seed], duration, keep_runs, progress)[0]
     K = int(round(duration / sim.dt_s))
     t = np.arange(K + 1) * sim.dt_s
     fm = FilterModel.from_config(cfg)
@@ -342,6 +348,17 @@ def _length_angle_errors(fm: FilterModel, x_est: np.ndarray, x_ref: np.ndarray):
     return L_e - L_r, J_e - J_r
 
 
+def _length_angle_differences(m0: np.ndarray, dm_est: np.ndarray, dm_ref: np.ndarray):
+    """``L(m0 + dm_est) - L(m0 + dm_ref)`` and the same of ``J`` (:func:`length_angle`, elementwise)."""
+    def la(dm):
+        x, y, z = m0[0] + dm[..., 0], m0[1] + dm[..., 1], m0[2] + dm[..., 2]
+        h2 = x * x + y * y
+        return np.sqrt(h2 + z * z), np.arctan2(z, np.sqrt(h2))
+    L_e, J_e = la(dm_est)
+    L_r, J_r = la(dm_ref)
+    return L_e - L_r, J_e - J_r
+
+
 def fraction_in_band(values_sum: np.ndarray, dof_sum: np.ndarray, runs: int, p: float = 0.95) -> float:
     """
     Fraction of steps whose run-averaged statistic ``values_sum / runs`` lies in the two-sided
@@ -358,7 +375,13 @@ def compute_metrics(r: SimResult) -> dict:
     fm = r.fm
     settled = r.t >= r.cfg.simulation.settle_s
     settled[0] = False
-    dL, dJ = _length_angle_errors(fm, r.x_filt[settled], r.x_true[settled])
+    k0 = int(np.argmax(settled))
+    if settled.any() and settled[k0:].all():       # (the usual case: a slice, no copies)
+        settled = slice(k0, None)
+    T = fm.mast.T
+    e_est = r.x_filt[settled] @ T.T                                  # [dm; mu] = T X (eq. 8)
+    e_ref = r.x_true[settled] @ T.T
+    dL, dJ = _length_angle_differences(fm.geom.m, e_est[..., :3], e_ref[..., :3])
     rmse_L = float(np.sqrt(np.mean(dL ** 2)))
     rmse_J = float(np.sqrt(np.mean(dJ ** 2)))
     # bound of the length/angle: gradients at the nominal baseline (first order)
@@ -379,11 +402,10 @@ def compute_metrics(r: SimResult) -> dict:
     sig_L = float(np.sqrt(np.mean(np.einsum('i,krij,j->kr', aL, P_k, aL))))
     sig_J = float(np.sqrt(np.mean(np.einsum('i,krij,j->kr', aJ, P_k, aJ))))
     rejected = {s: int((~r.accepted[s][1:]).sum()) for s in SENSORS}
-    T = fm.mast.T
-    att_err = (r.x_filt[settled] - r.x_true[settled]) @ T[3:].T      # mu, OCS axes [rad]
-    pos_err = (r.x_filt[settled] - r.x_true[settled]) @ T[:3].T      # dm, ICS axes [m]
-    att_xyz = np.sqrt(np.mean(att_err ** 2, axis=(0, 1)))
-    pos_xyz = np.sqrt(np.mean(pos_err ** 2, axis=(0, 1)))
+    err6 = (e_est - e_ref).reshape(-1, 6)
+    ms6 = np.ones(err6.shape[0]) @ (err6 * err6) / err6.shape[0]      # mean squares of dm, mu per axis
+    att_xyz = np.sqrt(ms6[3:])                                       # mu, OCS axes [rad]
+    pos_xyz = np.sqrt(ms6[:3])                                       # dm, ICS axes [m]
     rmse_mu = float(np.sqrt(np.mean(att_xyz ** 2)))                 # pooled over the three axes
     var_mu = np.einsum('ij,kjl,il->k', T[3:], crlb, T[3:]) / 3.0     # mean per-axis bound
     sig_mu = np.sqrt(np.mean(np.einsum('ij,krjl,il->kr', T[3:], P_k, T[3:]) / 3.0))

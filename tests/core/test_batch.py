@@ -1,0 +1,120 @@
+"""
+The cross-case batched simulation (core/batch.py): a case in a batch is bit for bit the case
+alone (whatever the other cases, their order or number), the per-case model matrices are really
+per case, and scenarios of another structure are refused by it and sorted apart by batch_groups
+(the campaign's chunk falls back to one call each).
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from insar_metrology.core.batch import batch_groups, batchable, simulate_cases, structure_key
+from insar_metrology.core.config import load_scenario
+from insar_metrology.core.configtools import replace_path
+from insar_metrology.core.simulation import simulate
+
+CONFIG = Path(__file__).resolve().parents[2] / 'config'
+ARRAYS = ('x_true', 'x_filt', 'nees', 'nis', 'nis_dof', 'P_diag', 'kept_P', 'kept_x_pred', 'kept_P_pred',
+          'crlb', 'structural')
+
+
+def _case(i: int, **extra):
+    """paper_a with case i's own frequencies, sigmas, focal length (H), filter model and gate."""
+    cfg = replace_path(load_scenario(CONFIG / 'paper_a.yaml'), 'simulation.settle_s', 1.0)
+    values = {'mast.frequencies_hz': (0.096 * (1 + 0.05 * i), 0.127, 0.188, 0.845, 0.851),
+              'laser.sigma_m': 1e-3 * (1 + 0.2 * i), 'camera.focal_length_m': 0.5 + 0.05 * i,
+              'filter.frequency_scale': 1.0 + 0.01 * i, 'filter.gate_probability': 0.6 + 0.05 * i,
+              'filter.lockout_count': 2, 'filter.max_position_var_m2': 1e-6,
+              'structural.sigma_a_m': 1e-4, **extra}
+    for key, value in values.items():
+        cfg = replace_path(cfg, key, value)
+    return cfg
+
+
+def assert_identical(a, b) -> None:
+    for name in ARRAYS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.shape == y.shape and x.tobytes() == y.tobytes(), name
+    for s in a.accepted:
+        np.testing.assert_array_equal(a.accepted[s], b.accepted[s])
+    same = {k: v for k, v in a.metrics.items() if k != 'wall_s'}
+    assert same == {k: v for k, v in b.metrics.items() if k != 'wall_s'}
+
+
+@pytest.fixture(scope='module')
+def batch():
+    cfgs = [_case(i) for i in range(4)]
+    seeds = [101, 102, 103, 104]
+    return cfgs, seeds, simulate_cases(cfgs, runs=5, seeds=seeds, duration_s=6.0, keep_runs=2)
+
+
+def test_a_case_in_a_batch_is_the_case_alone_bit_for_bit(batch):
+    cfgs, seeds, results = batch
+    # the tight gates split the covariance groups and the lock-out guard acts (the per-run path)
+    assert all(sum(int((~r.accepted[s]).sum()) for s in r.accepted) > 10 for r in results)
+    for cfg, seed, r in zip(cfgs, seeds, results):
+        alone = simulate(cfg, runs=5, seed=seed, duration_s=6.0, keep_runs=2)
+        assert_identical(r, alone)
+    # another composition, order and batch size: the same cases
+    again = simulate_cases([cfgs[3], cfgs[1]], runs=5, seeds=[seeds[3], seeds[1]], duration_s=6.0, keep_runs=2)
+    assert_identical(again[0], results[3])
+    assert_identical(again[1], results[1])
+    # without the smoother's predictions (a campaign chunk): everything else the same
+    bare = simulate_cases(cfgs[:2], runs=5, seeds=seeds[:2], duration_s=6.0, keep_runs=2, predictions=False)
+    assert bare[0].kept_P_pred.shape == (121, 0, 16, 16) and bare[0].kept_x_pred.shape == (121, 0, 16)
+    for name in ('kept_x_pred', 'kept_P_pred'):
+        setattr(bare[1], name, getattr(results[1], name))
+    assert_identical(bare[1], results[1])
+
+
+def test_the_model_matrices_are_per_case(batch):
+    cfgs, _, results = batch
+    Phi = [r.fm.discretise(0.05)[0] for r in results]
+    H = [r.fm.meas.H0 for r in results]
+    R = [r.fm.R for r in results]
+    for i in range(1, 4):
+        assert not np.allclose(Phi[0], Phi[i]) and not np.allclose(H[0], H[i]) and not np.allclose(R[0], R[i])
+    # one seed, two frequencies: the truths part, and each follows its own case's model
+    a, b = simulate_cases([cfgs[0], cfgs[2]], runs=2, seeds=[7, 7], duration_s=3.0, keep_runs=1)
+    assert np.array_equal(a.structural, b.structural) and np.array_equal(a.x_true[0], b.x_true[0])
+    assert not np.allclose(a.x_true[-1], b.x_true[-1])
+    # the filter's steady covariance is its own case's Riccati one (R, H, Phi, Q of that case)
+    assert not np.allclose(a.kept_P[-1], b.kept_P[-1])
+    assert_identical(a, simulate(cfgs[0], runs=2, seed=7, duration_s=3.0, keep_runs=1))
+
+
+def test_other_structures_are_refused_and_sorted_apart():
+    base = _case(0)
+    rates = replace_path(base, 'camera.rate_hz', 10.0)               # another sensor decimation
+    ekf = replace_path(base, 'filter.kind', 'ekf')
+    exact = replace_path(base, 'simulation.measurement_model', 'exact')
+    assert batchable(base) and batchable(rates) and not batchable(ekf) and not batchable(exact)
+    assert structure_key(base) == structure_key(_case(3)) != structure_key(rates)
+    assert batch_groups([base, rates, _case(1), ekf, exact, _case(2)]) == [[0, 2, 5], [1], [3], [4]]
+    with pytest.raises(ValueError, match='differ in structure'):
+        simulate_cases([base, rates], runs=1, duration_s=1.0)
+    with pytest.raises(ValueError, match='differ in structure'):
+        simulate_cases([ekf], runs=1, duration_s=1.0)
+    # the non-batchable ones still run through simulate (the per-case path)
+    r = simulate(ekf, runs=2, seed=3, duration_s=1.0, keep_runs=1)
+    assert r.x_filt.shape == (21, 2, 16) and np.isfinite(r.metrics['nees_mean'])
+
+
+def test_a_chunk_with_a_structure_changing_dispersion_falls_back_per_structure():
+    """A dispersed sensor rate changes the decimation: those cases batch apart, each still alone-equal."""
+    from insar_metrology.campaign.case import run_case, run_chunk
+    from insar_metrology.campaign.spec import spec_from_mapping
+    data = {'name': 't', 'scenario': 'paper_a.yaml', 'cases': 6, 'seed': 3, 'runs_per_case': 2,
+            'set': {'simulation.duration_s': 2.0, 'simulation.settle_s': 1.0},
+            'dispersions': [{'key': 'camera.rate_hz', 'dist': 'uniform', 'low': -12.0, 'high': 0.0},
+                            {'key': 'mast.damping[0]', 'dist': 'normal', 'sigma': 0.1, 'relative': True}]}
+    cs = spec_from_mapping(data, '<test>', CONFIG)
+    rows = run_chunk(cs, [4, 0, 5, 1, 2, 3])
+    assert [r['index'] for r in rows] == [4, 0, 5, 1, 2, 3]
+    rates = {r['params']['camera.rate_hz'] for r in rows}
+    assert len(rates) == 6 and all(r['status'] == 'ok' for r in rows)
+    for row in rows:
+        alone, _ = run_case(cs, row['index'])
+        assert alone['metrics'] == row['metrics'] and alone['seed'] == row['seed']
