@@ -58,8 +58,9 @@ class BlockedConfig:
     in_flight_per_thread: int = spec(4, range=(1, 1024), doc='Dask tasks queued per worker thread')
     progress_every_s: float = spec(2.0, unit='s', range=(0.0, 3600.0), doc='progress line period (not a tty)')
     worker_mmap_threshold: int = spec(16 << 20, unit='B', range=(0, 32 << 20),
-                                      doc="glibc mmap threshold set on the Dask workers (0: leave them); "
-                                          "Dask's MALLOC_TRIM_THRESHOLD_ otherwise unmaps every temporary")
+                                      doc="glibc mmap threshold set on the Dask workers by budget montecarlo "
+                                          "and campaign run (0: leave them); Dask's MALLOC_TRIM_THRESHOLD_ "
+                                          "otherwise unmaps every temporary")
 
 
 DEFAULT_BLOCKED = BlockedConfig()

@@ -14,7 +14,6 @@ any ``task_blocks``.  A lost worker's task is re-run elsewhere (``retries``) wit
 
 from __future__ import annotations
 
-import ctypes
 import math
 import os
 import resource
@@ -29,12 +28,10 @@ from dask.distributed import Client, as_completed
 from insar_metrology.budget.blocks import (DEFAULT_BLOCKED, BlockedInputs, BlockMerger, BlockPlan,
                                            SampleProgress, montecarlo_blocks)
 from insar_metrology.budget.montecarlo import MonteCarloResult
-from insar_metrology.campaign.run import start_client
+from insar_metrology.campaign.run import start_client, tune_malloc
 
 __all__ = ['BlockedRun', 'tune_malloc', 'peak_rss_mb', 'worker_peak_rss_mb', 'run_budget_campaign']
 
-#: glibc's mallopt parameters (malloc.h).
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
 #: Retries of a task whose worker died (its result does not depend on where it runs).
 TASK_RETRIES = 3
 
@@ -91,21 +88,6 @@ def _worker_cpu_s(client: Client) -> dict[str, float]:
 def worker_peak_rss_mb(client: Client) -> dict[str, float]:
     """The peak RSS [MB] of every worker process of ``client``'s cluster, by ``host:pid``."""
     return dict(client.run(_who_rss).values())
-
-
-def tune_malloc(mmap_threshold: int) -> bool:
-    """
-    On a worker (glibc): keep arrays below ``mmap_threshold`` bytes on the heap, trimmed above twice
-    that.  Dask's nanny starts workers with ``MALLOC_TRIM_THRESHOLD_=65536``, which fixes glibc's mmap
-    threshold at 128 kB: every numpy temporary of a sub-chunk is then mapped and unmapped, and the
-    page faults cost about twice the chain's own time.  Returns whether it was set.
-    """
-    try:
-        libc = ctypes.CDLL('libc.so.6')
-    except OSError:
-        return False
-    return bool(libc.mallopt(M_MMAP_THRESHOLD, int(mmap_threshold))) and \
-        bool(libc.mallopt(M_TRIM_THRESHOLD, 2 * int(mmap_threshold)))
 
 
 def _task(inp: BlockedInputs, plan: BlockPlan, first: int, count: int) -> tuple[int, np.ndarray, str]:

@@ -14,6 +14,7 @@ equal to their archived metrics and written to ``series/``.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import math
@@ -26,17 +27,20 @@ from typing import IO, Any
 import numpy as np
 from dask.distributed import Client, LocalCluster, as_completed
 
+from insar_metrology.budget.blocks import DEFAULT_BLOCKED
 from insar_metrology.campaign.archive import (SERIES, add_hosts, open_archive, read_cases, rows_table,
                                               write_part, write_series)
 from insar_metrology.campaign.case import run_chunk
 from insar_metrology.campaign.spec import METRICS, CampaignSpec
 from insar_metrology.core.configtools import ConfigError
 
-__all__ = ['WORKER_ENV', 'CampaignOutcome', 'Progress', 'chunks', 'start_client', 'run_campaign',
+__all__ = ['WORKER_ENV', 'CampaignOutcome', 'Progress', 'chunks', 'start_client', 'tune_malloc', 'run_campaign',
            'select_retained']
 
 #: Environment of the local workers: one BLAS thread per worker process.
 WORKER_ENV = {'OPENBLAS_NUM_THREADS': '1', 'OMP_NUM_THREADS': '1', 'MKL_NUM_THREADS': '1'}
+#: glibc's mallopt parameters (malloc.h).
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
 
 
 @dataclass
@@ -104,6 +108,21 @@ def start_client(workers: int | None = None, scheduler: str | None = None) -> tu
     cluster = LocalCluster(n_workers=workers or 1, threads_per_worker=1, processes=True,
                            dashboard_address=':0', silence_logs=logging.ERROR, env=dict(WORKER_ENV))
     return Client(cluster), cluster
+
+
+def tune_malloc(mmap_threshold: int) -> bool:
+    """
+    On a worker (glibc): keep arrays below ``mmap_threshold`` bytes on the heap, trimmed above twice
+    that.  Dask's nanny starts workers with ``MALLOC_TRIM_THRESHOLD_=65536``, which fixes glibc's mmap
+    threshold at 128 kB: every numpy temporary of a sub-chunk is then mapped and unmapped, and the
+    page faults cost about twice the chain's own time.  Returns whether it was set.
+    """
+    try:
+        libc = ctypes.CDLL('libc.so.6')
+    except OSError:
+        return False
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, int(mmap_threshold))) and \
+        bool(libc.mallopt(M_TRIM_THRESHOLD, 2 * int(mmap_threshold)))
 
 
 def _submit(client: Client, cs: CampaignSpec, parts: list[list[int]], series: bool) -> list:
@@ -196,6 +215,8 @@ def run_campaign(cs: CampaignSpec, out: str | Path, workers: int | None = None, 
     if own:
         client, cluster = start_client(workers, scheduler)
     try:
+        if DEFAULT_BLOCKED.worker_mmap_threshold:      # measured: x1.5 the worker's CPU per case without
+            client.run(tune_malloc, DEFAULT_BLOCKED.worker_mmap_threshold)
         hosts = _run_cases(client, cs, out, todo, size, res, progress)
         if progress is not None:
             progress.update(res.ok, res.failed, final=True)
