@@ -36,6 +36,7 @@ class GraphRun:
     computed_ahead: int = 0                            # real time: poses the mast computed ahead
     bag: str | None = None
     recording: object = None
+    integrity: list = field(default_factory=list)     # graph integrity findings (core.integrity), '' -free
 
 
 def latency_metrics(run: GraphRun) -> dict:

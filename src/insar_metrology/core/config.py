@@ -266,6 +266,16 @@ class GraphConfig:
     max_pending_stamps: int = spec(100, unit='1', range=(1, 1000000),
                                    doc='estimator: most stamps waiting for the rest of their set; '
                                        'beyond it the oldest is fused as it is (counted)')
+    relock_after_s: float = spec(1.0, unit='s', range=(0.0, 1e6), lo_open=True,
+                                 doc='graph integrity: a node locked onto one publisher of an input '
+                                     'takes another once the locked one has delivered nothing for '
+                                     'this long (node clock; a killed sensor the graph still lists)')
+    integrity_hold_s: float = spec(2.0, unit='s', range=(0.0, 1e6),
+                                   doc='graph integrity: an input stays flagged (DEGRADED) this long '
+                                       'after a sample of a publisher other than the locked one')
+    integrity_poll_s: float = spec(0.5, unit='s', range=(0.0, 1e6), lo_open=True,
+                                   doc='graph integrity: period of the publisher and node-name '
+                                       'listing of every node (wall time)')
 
 
 @dataclass(frozen=True)

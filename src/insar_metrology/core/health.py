@@ -64,6 +64,7 @@ class HealthMonitor:
         self.stale_events = dict.fromkeys(SENSORS, 0)   # times a delivering sensor became stale (after the first estimate)
         self.fault_events = dict.fromkeys(SENSORS, 0)   # times a sensor became faulted
         self.faults: dict[str, str] = {}                # sensor -> why it is faulted (faulted ones only)
+        self.integrity = ''                             # graph integrity findings ('' : clean; core.integrity)
         self._stale: set[str] = set()
 
     # ---------------------------------------------------------------- inputs
@@ -97,6 +98,13 @@ class HealthMonitor:
             self.faults[sensor] = str(reason)
         else:
             self.faults.pop(sensor, None)
+
+    def integrity_flagged(self, reason: str) -> None:
+        """
+        The graph integrity findings (:mod:`insar_metrology.core.integrity`: a second publisher on
+        an input, named): non-empty makes the state ``DEGRADED`` (at the next :meth:`update`).
+        """
+        self.integrity = str(reason)
 
     def integrity_failed(self) -> None:
         """The output integrity check failed: ``SAFE`` until the next published estimate."""
@@ -146,7 +154,7 @@ class HealthMonitor:
         if self.coasting(now_ns, initialised, last_fused_ns):
             new = STATE_COASTING
         else:
-            new = STATE_DEGRADED if stale or self.faults else STATE_OK
+            new = STATE_DEGRADED if stale or self.faults or self.integrity else STATE_OK
         changed = new != self.state
         self.state = new
         return changed

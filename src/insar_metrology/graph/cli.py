@@ -16,6 +16,9 @@ from insar_metrology.graph.launch import run_graph
 from insar_metrology.metrics import GraphRun, graph_metrics, latency_metrics
 from insar_metrology.view.config import add_view_arguments, view_config
 
+#: exit code of ``run`` when the graph was not alone on its topics (graph integrity, core.integrity)
+EXIT_INTEGRITY = 4
+
 
 def _run(args: argparse.Namespace) -> int:
     stop = threading.Event()
@@ -44,8 +47,12 @@ def _run(args: argparse.Namespace) -> int:
     m = summary(run)
     if args.json:
         print(json.dumps(m, indent=2))
-        return 0
-    print('\n'.join(summary_lines(m)))
+    else:
+        print('\n'.join(summary_lines(m)))
+    if m['integrity']:
+        print(f'run: error: graph integrity: {len(m["integrity"])} finding(s) (another graph or publisher '
+              'on this ROS_DOMAIN_ID?); see "integrity" above', file=sys.stderr)
+        return EXIT_INTEGRITY
     return 0
 
 
@@ -55,7 +62,7 @@ def summary(run: GraphRun) -> dict:
     m.update({'messages': run.counts, 'drops': run.drops, 'wall_s': run.wall_s, 'sim_s': run.sim_s,
               'real_time_factor': run.sim_s / run.wall_s if run.wall_s > 0 else 0.0,
               'interrupted': run.interrupted, 'clock': run.cfg.graph.clock,
-              'final_state': run.diagnostics.get('state')})
+              'final_state': run.diagnostics.get('state'), 'integrity': list(run.integrity)})
     m.update(latency_metrics(run))
     if run.bag:
         m['bag'] = run.bag
@@ -79,6 +86,7 @@ def summary_lines(m: dict) -> list[str]:
             f"  drops              {', '.join(f'{k} {v}' for k, v in m['drops'].items())}",
             f"  wall {m['wall_s']:.2f} s for {m['sim_s']:.2f} s simulated: real-time factor "
             f"{m['real_time_factor']:.1f}"]
+    out += [f"  integrity          {r}" for r in m.get('integrity', ())]
     for key, what in (('latency_ms', 'latency stamp -> estimate published'),
                       ('receipt_latency_ms', 'latency stamp -> estimate received by the monitor'),
                       ('processing_ms', "the estimator's own share (last part taken -> published)")):

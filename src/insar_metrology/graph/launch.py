@@ -160,10 +160,13 @@ class Graph:
     :param ros_args: further ROS arguments for the context (no ``-p``: see :func:`split_param_args`).
     :param view: serve the live Foxglove view (the ``visualizer`` node, :attr:`visualizer`) with these
         settings; None: no view.
+    :param pin: pin every node's inputs (and the monitor) onto the publishers of this graph
+        (:meth:`_pin_inputs`); False: the nodes lock on by the rules of
+        :mod:`insar_metrology.core.integrity`, as separate processes (``ros2 run``) do.
     """
 
     def __init__(self, cfg: ScenarioConfig, *, bag: str | None = None, executor_kind: str | None = None,
-                 ros_args: list[str] | None = None, view: ViewConfig | None = None) -> None:
+                 ros_args: list[str] | None = None, view: ViewConfig | None = None, pin: bool = True) -> None:
         import rclpy
 
         from insar_metrology.nodes.common import check_security
@@ -179,6 +182,7 @@ class Graph:
         self.recorder = None
         self.view_cfg = view
         self.visualizer = None
+        self.pin = pin
         self.executor = make_executor(executor_kind or default_executor(self.realtime), self.context)
         try:
             self._create_nodes()
@@ -205,7 +209,8 @@ class Graph:
         self.nodes.append(self.laser)
         self.estimator = EstimatorNode(context=ctx, parameter_overrides=params + sim_time)
         self.nodes.append(self.estimator)
-        self.monitor = RunMonitor(self.cfg.graph.qos_depth, receipt_times=self.realtime, context=ctx)
+        pins = self._pin_inputs() if self.pin else None
+        self.monitor = RunMonitor(self.cfg.graph.qos_depth, receipt_times=self.realtime, context=ctx, pins=pins)
         self.nodes.append(self.monitor)
         if self.bag:
             from insar_metrology.bag import RecorderConfig
@@ -222,6 +227,49 @@ class Graph:
             self.nodes.append(self.visualizer)
         for n in self.nodes:
             self.executor.add_node(n)
+
+    def _pin_inputs(self) -> dict[str, bytes]:
+        """
+        Graph integrity: pin every node's inputs onto the publishers this graph created (a second
+        graph on the domain, or an injector, is then never fused, only reported); the monitor's
+        pins (stream -> GID) are returned.
+        """
+        from insar_metrology.nodes.attributed import publisher_gid
+        from insar_metrology.nodes.common import LED_TOPICS, TOPICS
+
+        truth = publisher_gid(self.mast.pub)
+        for sensor in (self.camera, self.laser):
+            sensor.integrity.pin(TOPICS['truth_pose'], truth)
+        for topic, pub in zip(LED_TOPICS, self.camera.pubs):
+            self.estimator.integrity.pin(topic, publisher_gid(pub))
+        self.estimator.integrity.pin(TOPICS['laser'], publisher_gid(self.laser.pub))
+        if self.mast.accelerated:                          # the estimator's sim time
+            self.estimator.integrity.pin(TOPICS['clock'], publisher_gid(self.mast.clock_pub))
+        baseline = publisher_gid(self.estimator.pub)
+        if self.mast.integrity.monitor.inputs:             # flow control: mast subscribes baseline
+            self.mast.integrity.pin(TOPICS['baseline'], baseline)
+        return {'truth': truth, 'baseline': baseline, 'diagnostics': publisher_gid(self.estimator.diag_pub)}
+
+    def integrity_findings(self) -> list[str]:
+        """
+        Every graph integrity finding of the run: what each node found at any time
+        (:attr:`IntegrityMonitor.history`, after a last look at the graph now) and the messages of
+        publishers not of this graph the monitor received.
+        """
+        from insar_metrology.nodes.common import TOPICS
+
+        out: list[str] = []
+        for node in self.graph_nodes:
+            node.integrity.refresh()
+            node.integrity.reasons()
+            out += [f'{node.get_name()}: {r}' for r in node.integrity.monitor.history.values()]
+        topics = {'truth': TOPICS['truth_pose'], 'baseline': TOPICS['baseline'], 'diagnostics': TOPICS['diagnostics']}
+        for stream, n in sorted(self.monitor.foreign.items()):
+            if n:
+                gids = ', '.join(sorted(g.hex() for g in self.monitor.foreign_gids[stream]))
+                out.append(f'run_monitor: {topics[stream]}: {n} messages of publishers not of this graph '
+                           f'(gid {gids}): not used')
+        return out
 
     @property
     def graph_nodes(self) -> list:
@@ -342,6 +390,7 @@ class Graph:
 
     def report(self, *, interrupted: bool, wall_s: float) -> GraphRun:
         """The :class:`GraphRun`: what the monitor received, and the nodes' message counters."""
+        from insar_metrology.core.integrity import shortfall
         from insar_metrology.nodes.common import LED_TOPICS, TOPICS
 
         rec = self.monitor.recorded()
@@ -358,20 +407,24 @@ class Graph:
         # seen by the monitor (truth, baseline); the sensors' topics: their publishers' counters
         run.counts = {truth: rec.counts[truth], leds: cam.published, laser: las.published,
                       baseline: rec.counts[baseline]}
-        # drops: published minus received, per topic and subscriber (0 when interrupted early)
+        # drops: published minus received, per topic and subscriber (0 when interrupted early),
+        # never negative: every node counts only what it received from this graph's publishers
+        # (graph integrity), what came from others is in run.integrity
         run.drops = {} if interrupted else {
-            f'{truth}->camera': mast.published - cam.received - cam.rejected,
-            f'{truth}->laser_rangefinder': mast.published - las.received - las.rejected,
-            f'{leds}->estimator': cam.published - est.received['camera'],
-            f'{laser}->estimator': las.published - est.received['laser'],
-            f'{baseline}->mast_dynamics': (est.published - mast.received_estimates
+            f'{truth}->camera': shortfall(mast.published, cam.received + cam.rejected),
+            f'{truth}->laser_rangefinder': shortfall(mast.published, las.received + las.rejected),
+            f'{leds}->estimator': shortfall(cam.published, est.received['camera']),
+            f'{laser}->estimator': shortfall(las.published, est.received['laser']),
+            f'{baseline}->mast_dynamics': (shortfall(est.published, mast.received_estimates)
                                            if self.cfg.graph.max_inflight_steps and not self.realtime else 0),
-            f'{truth}->run_monitor': mast.published - rec.counts[truth],
-            f'{baseline}->run_monitor': est.published - rec.counts[baseline],
+            f'{truth}->run_monitor': shortfall(mast.published, rec.counts[truth]),
+            f'{baseline}->run_monitor': shortfall(est.published, rec.counts[baseline]),
             # a lost diagnostics message loses its batch of fused_sets (every set's NIS)
-            f"{TOPICS['diagnostics']}->run_monitor": est.diagnostics_published - self.monitor.diagnostics_received,
+            f"{TOPICS['diagnostics']}->run_monitor": shortfall(est.diagnostics_published, self.monitor.diagnostics_received),
         }
         run.drops['estimator_invalid'] = est.invalid['camera'] + est.invalid['laser']
+        run.drops['estimator_too_late'] = sum(est.engine.too_late.values())    # older than filter.max_lag_s
+        run.integrity = self.integrity_findings()
         return run
 
 

@@ -23,6 +23,7 @@ from rclpy.node import Node
 
 from insar_metrology.core.frames import dcm_from_quat
 from insar_metrology.nodes import cdr
+from insar_metrology.nodes.attributed import AttributedSubscription
 from insar_metrology.nodes.common import TOPICS, reliable_qos
 from insar_metrology.nodes.convert import cdr_to_pose, msg_to_baseline
 from insar_metrology.nodes.estimator import parse_fused_sets
@@ -65,10 +66,15 @@ class RunMonitor(Node):
     :param qos_depth: keep-last depth of its reliable subscriptions (``graph.qos_depth``).
     :param receipt_times: keep the wall-clock receipt time of every estimate (real time).
     :param streams: the topics to keep: ``'truth'``, ``'baseline'``, ``'diagnostics'``.
+    :param pins: stream -> the GID of the graph's own publisher of it (graph integrity,
+        :mod:`insar_metrology.core.integrity`): a message of any other publisher on that topic (a
+        second graph on the domain) is not recorded, it is counted in :attr:`foreign` (by GID in
+        :attr:`foreign_gids`).  None: every message is recorded.
     """
 
     def __init__(self, qos_depth: int, *, receipt_times: bool = False,
-                 streams: tuple[str, ...] = ('truth', 'baseline', 'diagnostics'), **kwargs: Any) -> None:
+                 streams: tuple[str, ...] = ('truth', 'baseline', 'diagnostics'),
+                 pins: dict[str, bytes] | None = None, **kwargs: Any) -> None:
         unknown = sorted(set(streams) - {'truth', 'baseline', 'diagnostics'})
         if unknown:
             raise ValueError(f'RunMonitor streams: {unknown[0]!r} is not one of truth, baseline, diagnostics')
@@ -81,13 +87,38 @@ class RunMonitor(Node):
         self.diagnostics: dict = {}
         self.diagnostics_received = 0
         self._receipt_times = receipt_times
-        if 'truth' in streams:
-            self.create_subscription(PoseStamped, TOPICS['truth_pose'], self._truth.append, qos, raw=True)
-        if 'baseline' in streams:
-            self.create_subscription(PoseWithCovarianceStamped, TOPICS['baseline'], self._on_baseline,
-                                     qos, raw=True)
-        if 'diagnostics' in streams:
-            self.create_subscription(DiagnosticArray, TOPICS['diagnostics'], self._on_diagnostics, qos)
+        self.pins = dict(pins or {})
+        self.foreign = {k: 0 for k in self.pins}                 # stream -> messages not recorded
+        self.foreign_gids: dict[str, set] = {k: set() for k in self.pins}
+        self._attributed: list = []
+        for stream, msg_type, topic, cb in (
+                ('truth', PoseStamped, TOPICS['truth_pose'], self._truth.append),
+                ('baseline', PoseWithCovarianceStamped, TOPICS['baseline'], self._on_baseline),
+                ('diagnostics', DiagnosticArray, TOPICS['diagnostics'], self._on_diagnostics_raw)):
+            if stream not in streams:
+                continue
+            if stream in self.pins:
+                self._attributed.append(AttributedSubscription(
+                    self, msg_type, topic, qos, lambda data, gid, s=stream, cb=cb: self._pinned(s, cb, data, gid)))
+            else:
+                self.create_subscription(msg_type, topic, cb, qos, raw=True)
+
+    def _pinned(self, stream: str, callback: Any, data: bytes, gid: bytes) -> None:
+        if gid == self.pins[stream]:
+            callback(data)
+        else:
+            self.foreign[stream] += 1
+            self.foreign_gids[stream].add(gid)
+
+    def destroy_node(self) -> None:
+        for sub in self._attributed:
+            sub.destroy()
+        self._attributed = []
+        super().destroy_node()
+
+    def _on_diagnostics_raw(self, data: bytes) -> None:
+        from rclpy.serialization import deserialize_message
+        self._on_diagnostics(deserialize_message(data, DiagnosticArray))
 
     def _on_baseline(self, data: bytes) -> None:
         if self._receipt_times:

@@ -28,6 +28,7 @@ class CameraNode(SensorNode):
         super().__init__('camera', **kwargs)
         qos = sensor_qos(self.cfg, 'camera')                 # offers the estimator's deadline
         self.pubs = [self.create_publisher(PointStamped, t, qos) for t in LED_TOPICS]
+        self.integrity.own_outputs(*self.pubs)
         self.f = self.cfg.camera.focal_length_m
         self.get_logger().info(f'scenario {self.cfg.name}: 3 markers at {self.cfg.camera.rate_hz} Hz, '
                                f'f = {self.f} m, seed {self.cfg.simulation.seed}')

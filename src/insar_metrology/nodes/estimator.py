@@ -63,6 +63,7 @@ from insar_metrology.core.health import STATE_COASTING, STATE_DEGRADED, STATE_IN
 from insar_metrology.nodes.common import LED_TOPICS, TOPICS, reliable_qos, run_node, sensor_deadline_s, sensor_qos
 from insar_metrology.nodes.convert import (FRAME_ATT, FRAME_EDM, MeasurementError, baseline_cdr, baseline_covariance,
                       cdr_to_point, image_point, time_msg)
+from insar_metrology.nodes.integrity import NodeIntegrity
 from insar_metrology.nodes.params import add_runtime_validation, declare_scenario
 
 __all__ = ['EstimatorNode', 'FUSED_SETS_MAX', 'format_fused_sets', 'parse_fused_sets', 'main']
@@ -113,16 +114,20 @@ class EstimatorNode(Node):
         self._build()
         add_runtime_validation(self, lambda: self.cfg, self._apply_runtime)
         qos = reliable_qos(self.cfg.graph.qos_depth)
-        # raw: the serialized bytes, decoded by convert.cdr_to_point (see nodes.cdr)
-        for j, topic in enumerate(LED_TOPICS):
-            self.create_subscription(PointStamped, topic, lambda data, j=j: self._guard(self._on_led, data, j),
-                                     sensor_qos(self.cfg, 'camera'), raw=True,
-                                     event_callbacks=self._events('camera', f'led{j + 1}'))
-        self.create_subscription(PointStamped, TOPICS['laser'], lambda data: self._guard(self._on_laser, data),
-                                 sensor_qos(self.cfg, 'laser'), raw=True,
-                                 event_callbacks=self._events('laser', 'laser'))
         self.pub = self.create_publisher(PoseWithCovarianceStamped, TOPICS['baseline'], qos)
         self.diag_pub = self.create_publisher(DiagnosticArray, TOPICS['diagnostics'], qos)
+        # graph integrity (nodes.integrity): only the samples of the publisher locked onto per topic
+        # reach the callbacks; raw bytes, decoded by convert.cdr_to_point (see nodes.cdr)
+        g = self.cfg.graph
+        self.integrity = NodeIntegrity(self, relock_after_s=g.relock_after_s, hold_s=g.integrity_hold_s,
+                                       poll_s=g.integrity_poll_s, outputs=(self.pub, self.diag_pub),
+                                       on_change=lambda: self._guard(self._update_state))
+        for j, topic in enumerate(LED_TOPICS):
+            self.integrity.subscribe(PointStamped, topic, sensor_qos(self.cfg, 'camera'),
+                                     lambda data, j=j: self._on_led(data, j),
+                                     self._events('camera', f'led{j + 1}'), guard=self._guard)
+        self.integrity.subscribe(PointStamped, TOPICS['laser'], sensor_qos(self.cfg, 'laser'), self._on_laser,
+                                 self._events('laser', 'laser'), guard=self._guard)
         # One housekeeping timer (every timer on the ROS clock costs at each /clock update) whose
         # period divides the nominal sample period; by the node's clock it releases the sets
         # whose wait is over and updates the state every ~20 ms, coasts at the nominal sample
@@ -263,6 +268,10 @@ class EstimatorNode(Node):
         self._process(now)
         self._update_state(now)
 
+    def destroy_node(self) -> None:
+        self.integrity.destroy()
+        super().destroy_node()
+
     @property
     def state(self) -> str:
         """The health state (:mod:`insar_metrology.core.health`)."""
@@ -339,6 +348,7 @@ class EstimatorNode(Node):
 
     def _update_state(self, now: int | None = None) -> None:
         now = self._now_ns() if now is None else now
+        self.health.integrity_flagged('; '.join(self.integrity.monitor.input_reasons(now)))
         if self.health.update(now, self.engine.initialised, self.last_fused_ns,
                               self.engine.assembler.expected_markers):
             self._publish_diagnostics(self.last_fused_ns)
@@ -374,6 +384,7 @@ class EstimatorNode(Node):
             'coasted': self.coasted,
             'pending_stamps': len(self.engine.assembler.pending),
             'pending_overflows': self.engine.assembler.overflows,
+            **self.integrity.values({'camera': LED_TOPICS, 'laser': (TOPICS['laser'],)}),
             'late_camera': self.engine.assembler.late_parts['camera'],
             'late_laser': self.engine.assembler.late_parts['laser'],
             'too_late_camera': self.engine.too_late['camera'], 'too_late_laser': self.engine.too_late['laser'],

@@ -26,6 +26,7 @@ class LaserRangefinderNode(SensorNode):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('laser_rangefinder', **kwargs)
         self.pub = self.create_publisher(PointStamped, TOPICS['laser'], sensor_qos(self.cfg, 'laser'))
+        self.integrity.own_outputs(self.pub)
         self.get_logger().info(f'scenario {self.cfg.name}: laser at {self.cfg.laser.rate_hz} Hz, '
                                f'seed {self.cfg.simulation.seed}')
 

@@ -32,6 +32,7 @@ from insar_metrology.core.mast import MastModel
 from insar_metrology.core.truth import MastTruth, stream
 from insar_metrology.nodes.common import TOPICS, reliable_qos, run_node
 from insar_metrology.nodes.convert import pose_cdr, time_msg
+from insar_metrology.nodes.integrity import NodeIntegrity
 from insar_metrology.nodes.params import declare_scenario
 
 __all__ = ['MastDynamicsNode', 'main']
@@ -56,7 +57,8 @@ class MastDynamicsNode(Node):
         self.published = 0
         self.skipped = 0                 # real time: samples skipped by late timer calls
         self.computed_ahead = 0          # real time: samples published as _prepare computed them
-        self.received_estimates = 0
+        self.received_estimates = 0      # from the estimator locked onto (core.integrity)
+        self.uncaused_estimates = 0      # of which stamped after the last pose published: not used
         self.done = False
         self.last_stamp_ns = -1          # stamp of the last published pose (no history is kept)
         qos = reliable_qos(cfg.graph.qos_depth)
@@ -65,15 +67,19 @@ class MastDynamicsNode(Node):
         self.blocked = False
         self.stalled_steps = 0           # steps taken by the flow_stall_s escape
         self._progress_s = time.monotonic()  # wall time of the last estimate or step
+        g = cfg.graph
+        self.integrity = NodeIntegrity(self, relock_after_s=g.relock_after_s, hold_s=g.integrity_hold_s,
+                                       poll_s=g.integrity_poll_s, outputs=(self.pub,))
         if self.accelerated:
             self.t0_ns = 0
             self.clock_pub = self.create_publisher(ClockMsg, '/clock', 10)
             self.clock_pub.publish(ClockMsg(clock=time_msg(0)))
+            self.integrity.own_outputs(self.clock_pub)
             if cfg.graph.max_inflight_steps > 0:
                 # raw: only the stamp is needed (CDR: 4-byte encapsulation, then int32 sec and
-                # uint32 nanosec of header.stamp), so the message is not deserialised
-                self.create_subscription(PoseWithCovarianceStamped, TOPICS['baseline'],
-                                         self._on_estimate, qos, raw=True)
+                # uint32 nanosec of header.stamp), so the message is not deserialised; only the
+                # estimator locked onto is heard (a foreign publisher on baseline is not)
+                self.integrity.subscribe(PoseWithCovarianceStamped, TOPICS['baseline'], qos, self._on_estimate)
             period = (cfg.simulation.dt_s / cfg.graph.accel_max_factor
                       if cfg.graph.accel_max_factor > 0 else 2e-4)
             # a steady (wall) clock: this node is the one that advances sim time
@@ -117,11 +123,24 @@ class MastDynamicsNode(Node):
         self.last_ns = t_ns
         return t_ns, n
 
+    def destroy_node(self) -> None:
+        self.integrity.destroy()
+        super().destroy_node()
+
     def _on_estimate(self, data: bytes) -> None:
+        """
+        Flow control: an estimate of the estimator locked onto.  Only a stamp this node has
+        published (at most the last one) moves the flow on: an estimate it did not cause (stamped
+        ahead of the truth) is counted in ``uncaused_estimates`` and ignored.
+        """
         self.received_estimates += 1
         order = '<' if data[1] == 1 else '>'            # CDR_LE / CDR_BE encapsulation
         sec, nanosec = struct.unpack_from(order + 'iI', data, 4)
-        self.estimate_stamp_ns = max(self.estimate_stamp_ns, sec * 1_000_000_000 + nanosec)
+        t_ns = sec * 1_000_000_000 + nanosec
+        if t_ns > self.last_stamp_ns:
+            self.uncaused_estimates += 1
+            return
+        self.estimate_stamp_ns = max(self.estimate_stamp_ns, t_ns)
         self._progress_s = time.monotonic()
         if self.blocked:                 # flow control: step now rather than at the next tick
             self._tick()

@@ -19,6 +19,7 @@ from insar_metrology.core.geometry import Geometry
 from insar_metrology.core.truth import SensorTruth, draw_structural, pose_error, stream
 from insar_metrology.nodes.common import TOPICS, reliable_qos
 from insar_metrology.nodes.convert import MeasurementError, cdr_to_pose
+from insar_metrology.nodes.integrity import NodeIntegrity
 from insar_metrology.nodes.params import declare_scenario
 
 
@@ -39,8 +40,16 @@ class SensorNode(Node):
         self.published = 0
         self.rejected = 0
         self.qos = reliable_qos(cfg.graph.qos_depth)
-        # raw: the serialized bytes, decoded by convert.cdr_to_pose (see nodes.cdr)
-        self.create_subscription(PoseStamped, TOPICS['truth_pose'], self._on_pose, self.qos, raw=True)
+        # graph integrity (nodes.integrity): the truth of the one mast locked onto (a second
+        # graph's mast on the domain is not sampled); raw bytes, decoded by convert.cdr_to_pose
+        g = cfg.graph
+        self.integrity = NodeIntegrity(self, relock_after_s=g.relock_after_s, hold_s=g.integrity_hold_s,
+                                       poll_s=g.integrity_poll_s)
+        self.integrity.subscribe(PoseStamped, TOPICS['truth_pose'], self.qos, self._on_pose)
+
+    def destroy_node(self) -> None:
+        self.integrity.destroy()
+        super().destroy_node()
 
     def _on_pose(self, data: bytes) -> None:
         try:

@@ -1,0 +1,177 @@
+"""
+The ROS side of graph integrity (:mod:`insar_metrology.core.integrity`): a node's publisher
+watch and its attributed input subscriptions.
+
+:class:`NodeIntegrity` lists the publishers of the node's inputs and outputs
+(``get_publishers_info_by_topic``: count, GIDs, node names) and every node name of the domain, on
+a steady timer every ``graph.integrity_poll_s`` and at once (at most every 50 ms) when a sample
+comes from a publisher the node is not locked onto; its input subscriptions are
+:class:`~insar_metrology.nodes.attributed.AttributedSubscription` s whose samples reach the node's
+callback only when :meth:`IntegrityMonitor.admit` says so.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable
+
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+
+from insar_metrology.core.integrity import Endpoint, InputLock, IntegrityMonitor, OutputWatch, full_name
+from insar_metrology.nodes.attributed import AttributedSubscription, publisher_gid
+from insar_metrology.nodes.topics import load_contract
+
+__all__ = ['NodeIntegrity', 'contract_publisher']
+
+_REFRESH_MIN_S = 0.05            # [s, wall] least interval of the on-demand graph refreshes
+
+
+def contract_publisher(topic: str) -> str:
+    """The node name the contract gives the publisher of ``topic`` (relative name), '' if none."""
+    for t in load_contract():
+        if t['name'] == topic:
+            return str(t.get('publisher', ''))
+    return ''
+
+
+class NodeIntegrity:
+    """
+    One node's graph integrity (module docstring).
+
+    :param node: the node.
+    :param outputs: the node's own publishers on its output topics (their GIDs are its own).
+    :param on_change: called after a graph refresh that changed the findings.
+    """
+
+    def __init__(self, node: Node, *, relock_after_s: float, hold_s: float, poll_s: float,
+                 outputs: tuple = (), on_change: Callable[[], None] | None = None) -> None:
+        self.node = node
+        self.monitor = IntegrityMonitor(full_name(node.get_name(), node.get_namespace()), {}, (),
+                                        relock_after_ns=int(relock_after_s * 1e9), hold_ns=int(hold_s * 1e9))
+        self._relock_ns, self._hold_ns = int(relock_after_s * 1e9), int(hold_s * 1e9)
+        self.subscriptions: list[AttributedSubscription] = []
+        self.on_change = on_change
+        self._last_refresh = -1.0
+        self._last_reasons: list[str] = []
+        self.own_outputs(*outputs)
+        self._attribute_clock()
+        self.timer = node.create_timer(poll_s, self._on_poll, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def subscribe(self, msg_type: Any, topic: str, qos: Any, callback: Callable[[bytes], None],
+                  event_callbacks: Any = None, guard: Callable[..., None] | None = None) -> AttributedSubscription:
+        """An input: ``callback(data)`` for the samples of the publisher the node is locked onto."""
+        name = self._resolve(topic)
+        self.monitor.inputs[name] = InputLock(name, contract_publisher(topic), self._relock_ns, self._hold_ns)
+
+        def on_sample(data: bytes, gid: bytes) -> None:
+            lock = self.monitor.inputs[name]
+            if gid != lock.locked and lock.pinned is None:     # who is it? (a pinned lock need not ask)
+                self.refresh(force=False)
+            if lock.admit(gid, self.node.get_clock().now().nanoseconds):
+                callback(data)
+
+        cb = on_sample if guard is None else (lambda data, gid: guard(on_sample, data, gid))
+        sub = AttributedSubscription(self.node, msg_type, topic, qos, cb, event_callbacks)
+        self.subscriptions.append(sub)
+        return sub
+
+    def _attribute_clock(self) -> None:
+        """
+        On sim time, ``/clock`` is an input too: rclpy's TimeSource subscription (which takes the
+        clock of every publisher, e.g. of a second graph's mast on the domain) is replaced by an
+        attributed one that sets the node's clock from the publisher locked onto only.  (This
+        uses rclpy's ``Node._time_source``; switching ``use_sim_time`` at run time afterwards is
+        not supported.)
+        """
+        from rclpy.serialization import deserialize_message
+        from rclpy.time_source import CLOCK_TOPIC
+        from rosgraph_msgs.msg import Clock as ClockMsg
+
+        source = getattr(self.node, '_time_source', None)
+        sub = getattr(source, '_clock_sub', None)
+        if sub is None:
+            return
+        self.node.destroy_subscription(sub)
+        source._clock_sub = None
+        self.subscribe(ClockMsg, CLOCK_TOPIC, sub.qos_profile,
+                       lambda data: source.clock_callback(deserialize_message(data, ClockMsg)))
+
+    def _resolve(self, topic: str) -> str:
+        return self.node.resolve_topic_name(topic)
+
+    def pin(self, topic: str, gid: bytes) -> None:
+        """Fuse only ``gid``'s samples on input ``topic`` (a launcher that created the publisher)."""
+        self.monitor.inputs[self._resolve(topic)].pin(gid)
+
+    def own_outputs(self, *publishers: Any) -> None:
+        """Watch the topics of these publishers of the node as its outputs (their GIDs its own)."""
+        for pub in publishers:
+            watch = self.monitor.outputs.setdefault(pub.topic_name, OutputWatch(pub.topic_name))
+            watch.own.add(publisher_gid(pub))
+
+    def watch_output(self, topic: str, own: tuple[bytes, ...] = ()) -> None:
+        """Also watch ``topic`` as an output, ``own`` being this graph's publishers on it."""
+        name = self._resolve(topic)
+        watch = self.monitor.outputs.setdefault(name, OutputWatch(name))
+        watch.own.update(own)
+
+    def refresh(self, force: bool = True) -> None:
+        """List the publishers and node names now (``force=False``: unless done within 50 ms)."""
+        now = time.monotonic()
+        if not force and now - self._last_refresh < _REFRESH_MIN_S:
+            return
+        self._last_refresh = now
+        node = self.node
+        listings = {}
+        for topic in (*self.monitor.inputs, *self.monitor.outputs):
+            listings[topic] = [Endpoint(bytes(i.endpoint_gid), i.node_name, i.node_namespace)
+                               for i in node.get_publishers_info_by_topic(topic)]
+        names = [full_name(n, ns) for n, ns in node.get_node_names_and_namespaces()]
+        self.monitor.observe(listings, names)
+
+    def _on_poll(self) -> None:
+        try:
+            self.refresh()
+            reasons = self.reasons()
+        except Exception as err:  # noqa: BLE001  (a graph query failing must not stop the node)
+            self.node.get_logger().error(f'graph integrity check failed: {type(err).__name__}: {err}')
+            return
+        if reasons != self._last_reasons:
+            for r in sorted(set(reasons) - set(self._last_reasons)):
+                self.node.get_logger().warning(f'graph integrity: {r}')
+            self._last_reasons = reasons
+            if self.on_change is not None:
+                self.on_change()
+
+    def reasons(self) -> list[str]:
+        """Every finding now (:meth:`IntegrityMonitor.reasons`)."""
+        return self.monitor.reasons(self.node.get_clock().now().nanoseconds)
+
+    def values(self, groups: dict[str, tuple[str, ...]]) -> dict[str, Any]:
+        """
+        Diagnostics values: ``integrity`` (every finding, '; '-joined, '' when clean); per group of
+        input topics (``{'camera': LED_TOPICS}``) ``publishers_<group>`` (the most any of its topics
+        has), ``foreign_<group>`` (samples not fused) and ``relocks_<group>``; per output
+        ``other_publishers_<topic>``; ``domain_clashes`` (other nodes of this node's name).
+        """
+        mon = self.monitor
+        out: dict[str, Any] = {'integrity': '; '.join(self.reasons())}
+        for key, topics in groups.items():
+            locks = [mon.inputs[self._resolve(t)] for t in topics]
+            out[f'publishers_{key}'] = max((len(lock.publishers) for lock in locks), default=0)
+            out[f'foreign_{key}'] = sum(lock.counts['foreign'] for lock in locks)
+            out[f'relocks_{key}'] = sum(lock.counts['relocks'] for lock in locks)
+        for topic, watch in mon.outputs.items():
+            out[f'other_publishers_{topic.strip("/").replace("/", "_")}'] = len(watch.others())
+        out['domain_clashes'] = mon.clashes
+        return out
+
+    def destroy(self) -> None:
+        """Destroy the subscriptions and the timer (before ``node.destroy_node()``)."""
+        for sub in self.subscriptions:
+            sub.destroy()
+        self.subscriptions = []
+        if self.timer is not None:
+            self.node.destroy_timer(self.timer)
+            self.timer = None
