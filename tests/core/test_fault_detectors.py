@@ -239,3 +239,39 @@ def test_settings_and_inputs_are_checked():
         Cusum(3, 1.0, 0.0)
     with pytest.raises(ValueError, match='WindowedNis needs'):
         WindowedNis(0, 1e-3)
+
+
+def test_consistent_before_needs_half_a_recovery_window_of_consistent_samples_before_the_time():
+    """The isolation test: the last recovery_window gated samples before t, against chi^2."""
+    rng = np.random.default_rng(21)
+    clean, inflated = SensorMonitor('laser', SETTINGS), SensorMonitor('laser', SETTINGS)
+    n = SETTINGS.recovery_window
+    for i in range(2 * n):
+        e = rng.standard_normal(3)
+        clean.observe(e, None, True, t=float(i))
+        inflated.observe(1.5 * e if i < n else e, None, True, t=float(i))   # 2.25x variance, then clean
+    assert clean.consistent_before(2.0 * n, SETTINGS.isolation_pfa)
+    assert not clean.consistent_before(n / 2 - 1.0, SETTINGS.isolation_pfa)   # too few samples before
+    assert not inflated.consistent_before(float(n), SETTINGS.isolation_pfa)   # before n: inflated
+    # gate-rejected samples are not evidence either way
+    mon = SensorMonitor('laser', SETTINGS)
+    for i in range(n):
+        mon.observe(np.array([0.0, 30.0, 0.0]) * (-1) ** i, None, False, t=float(i))
+    assert not mon.consistent_before(float(n), SETTINGS.isolation_pfa)
+
+
+def test_hold_keeps_the_sensor_in_as_suspect_until_its_recovery_test_passes():
+    rng = np.random.default_rng(9)
+    mon = SensorMonitor('laser', SETTINGS)
+    bias = np.array([0.0, 4.0, 0.0])
+    events = [mon.observe(rng.standard_normal(3) + bias, None, True) for _ in range(30)]
+    assert 'fault' in events and mon.faulted
+    reason = mon.hold()
+    assert reason.startswith('laser: cusum y+') and mon.suspect == reason
+    assert not mon.faulted and mon.reason == '' and mon.alarms == 0 and mon.unisolated_alarms == 1
+    events = []
+    for _ in range(SETTINGS.recovery_window):
+        e = rng.standard_normal(3)
+        events.append(mon.observe(e, None, e @ e <= GATE[3]))
+    assert events[-1] == 'cleared' and 'fault' not in events and mon.suspect == ''
+    assert events.count('cleared') == 1 and mon.recoveries == 0

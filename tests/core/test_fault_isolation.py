@@ -23,8 +23,10 @@ RECOVERY = 100                                     # filter.fault_recovery_windo
 
 
 def _cfg(name: str):
-    """The scenario with the fault tests on (filter.fault_detection is off by default)."""
-    return replace_path(load_scenario(CONFIG / f'{name}.yaml'), 'filter.fault_detection', True)
+    """The scenario as shipped: the fault tests are on by default."""
+    cfg = load_scenario(CONFIG / f'{name}.yaml')
+    assert cfg.filter.fault_detection
+    return cfg
 
 
 def _check_isolated(r, max_delay: int) -> None:
@@ -158,3 +160,68 @@ def test_the_roll_back_takes_out_what_was_absorbed_during_the_detection_delay():
         assert a.delay == b.delay and a.delay is not None          # the same detection
         assert a.inside_fraction(a.onset_k, a.end_k) >= 0.97
     assert min(b.inside_fraction(b.onset_k, b.end_k) for b in without) < 0.9
+
+
+@pytest.mark.parametrize('name', ['paper_a', 'srtm'])
+def test_the_screening_whitens_both_sensors_in_one_go_as_each_alone(name):
+    """
+    The engine's one-go whitening (nine rows, cross-sensor blocks zeroed, one Cholesky factor)
+    against each sensor's own ``L^-1 nu`` (:meth:`FusionEngine.whitened_innovation`) at the same
+    prediction, with every marker and with one out of view; KF (paper A) and EKF (srtm).
+    """
+    eng = FusionEngine(_cfg(name))
+    rng = np.random.default_rng(3)
+    eng.est.reset(0.0)
+    eng.est.X = 1e-4 * rng.standard_normal((1, 16))          # a state off nominal (EKF: H differs)
+    z = eng.model.meas.h(eng.est.X[0]) + np.sqrt(np.diag(eng.model.R)) * rng.standard_normal(9)
+    for visible in ([True, True, True], [True, False, True]):
+        vis = np.array(visible)
+        xy = np.where(np.repeat(vis, 2), z[:6], np.nan).reshape(3, 2)
+        e, rows = eng._whitened_set(0.05, (xy, vis), z[6:])
+        e = np.array(e)
+        x, P = eng.est.predicted(0.05)
+        for sensor, zs, present in (('camera', np.nan_to_num(xy.reshape(6)), np.repeat(vis, 2)),
+                                    ('laser', z[6:], np.ones(3, dtype=bool))):
+            ref, dim = eng.whitened_innovation(sensor, x[0], P[0], zs, present)
+            got = e[:6] if sensor == 'camera' else e[6:]
+            assert dim == rows.dims[sensor] and np.all(got[~present] == 0.0)
+            np.testing.assert_allclose(got, ref, rtol=1e-7, atol=1e-9)
+
+
+def _srtm_set_loop(eng, rng, k: int, camera_scale: float, laser_bias: float) -> list:
+    """One stamp of nominal srtm measurements (camera noise scaled, laser range biased) through ``eng``."""
+    z0, sig = eng.model.meas.z0, np.sqrt(np.diag(eng.model.R))
+    t_ns = 10**9 + k * 50_000_000
+    z = z0 + sig * rng.standard_normal(9)
+    z[:6] = z0[:6] + camera_scale * (z[:6] - z0[:6])
+    z[7] += laser_bias * sig[7]
+    for j in range(3):
+        eng.add_marker(j, t_ns, z[2 * j:2 * j + 2], t_ns)
+    eng.add_laser(t_ns, z[6:], t_ns)
+    return eng.release(t_ns)
+
+
+def test_an_alarm_while_the_other_sensor_is_inconsistent_is_unisolated_not_excluded():
+    """
+    srtm, a 4-sigma laser range bias from step 200 to 300 (the case the engine test above
+    excludes), but the camera's noise 1.25x its R all along (variance 1.56x: below its own
+    tests, but its NIS over 100 samples is far above chi^2): the laser's alarm cannot be put on
+    the laser alone, so it is unisolated (the laser stays in, the reason kept in
+    ``FusionEngine.unisolated`` until its recovery test passes), never excluded.
+    """
+    eng = FusionEngine(_cfg('srtm'))
+    rng = np.random.default_rng(1)
+    seen = []
+    for k in range(1, 700):
+        for ev in _srtm_set_loop(eng, rng, k, 1.25, 4.0 if 200 <= k < 300 else 0.0):
+            assert ev.faults == {}, ev.faults                     # nothing excluded
+            seen.append((k, dict(eng.unisolated)))
+    flagged = [k for k, u in seen if 'laser' in u]
+    assert flagged and 200 <= flagged[0] <= 215, flagged[:3]
+    assert all(u['laser'].startswith('laser: ') for k, u in seen if 'laser' in u)
+    laser = eng.monitors['laser']
+    assert laser.alarms == 0 and laser.unisolated_alarms >= 1 and not laser.faulted
+    # cleared once the laser passes its recovery test (the bias it was let fuse is undone by the
+    # filter after the end, which the laser's own tests see first: a few alarms more)
+    assert flagged[-1] < 650 and 'laser' not in eng.unisolated, (flagged[-1], laser.unisolated_alarms)
+    assert eng.monitors['camera'].alarms == 0 and eng.rollbacks == 0

@@ -126,3 +126,13 @@ def test_a_sensor_never_heard_from_is_stale_but_not_a_stale_event():
     assert h.update(1 * S, True, 1 * S, ALL) and h.state == STATE_OK
     assert h.update(1 * S + int(0.3 * S), True, 1 * S, ALL)                 # both go quiet
     assert h.stale_events == {'camera': 1, 'laser': 1}
+
+
+def test_an_unisolated_fault_alarm_or_an_integrity_finding_degrades_until_cleared():
+    """A state that says OK must be true: alarms the engine could not isolate are DEGRADED too."""
+    for set_reason in ('unisolated_alarms', 'integrity_flagged'):
+        h = _ok()
+        getattr(h, set_reason)('laser: cusum y+ (unisolated: camera NIS inconsistent)')
+        assert h.update(1 * S, True, 1 * S, ALL) and h.state == STATE_DEGRADED
+        getattr(h, set_reason)('')
+        assert h.update(1 * S, True, 1 * S, ALL) and h.state == STATE_OK

@@ -130,8 +130,14 @@ def test_nodes_hold_no_per_step_containers():
     long, long_monitor, n_long = _run_and_measure(20.0)
     assert (n_short, n_long) == (100, 400)
     assert short.keys() == long.keys() and len(long) > 50, sorted(set(short) ^ set(long))
-    # measured: only the mast model's Phi/Q cache by time step (8 -> 10 entries; at most 256)
-    grown = {k: (short[k], long[k]) for k in long if long[k] > short[k] + 4}
+    # measured: only the mast model's Phi/Q cache by time step (8 -> 10 entries; at most 256);
+    # and, with fault detection (on by default), bounded by design: the roll-back history of the
+    # last filter.fault_rollback_window sets and each sensor monitor's last samples (a deque)
+    f = load_scenario(PAPER_A).filter
+    bounded = {'estimator.engine._history': f.fault_rollback_window,
+               **{f'estimator.engine.monitors[{i}].recent': 512 + f.fault_recovery_window for i in (0, 1)}}
+    grown = {k: (short[k], long[k]) for k in long
+             if long[k] > short[k] + 4 and not long[k] <= bounded.get(k, -1)}
     assert not grown, grown
     assert long['estimator.fused_sets'] == 0                 # flushed at the end of the run
     assert long_monitor['run_monitor._baseline'] - short_monitor['run_monitor._baseline'] == 300

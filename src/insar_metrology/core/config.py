@@ -184,10 +184,9 @@ class FilterConfig:
                                 doc='covariance ceiling of every modal amplitude and rate')
     # fault detection and isolation per sensor (core/faults.py): tests on each sensor's whitened
     # innovation against the prediction; a flagged sensor is excluded until its recovery test passes
-    fault_detection: bool = spec(False, doc='run the per-sensor fault tests (CUSUM, windowed NIS, '
-                                            'rejection run) and exclude a faulted sensor; off by default '
-                                            'until its cost (x2.2-2.5 per fused set, measured) is cut '
-                                            '(docs/failure_behaviour.md)')
+    fault_detection: bool = spec(True, doc='run the per-sensor fault tests (CUSUM, windowed NIS, '
+                                           'rejection run) and exclude a faulted sensor (with no fault '
+                                           'the estimates are those without it; docs/failure_behaviour.md)')
     fault_cusum_k: float = spec(1.0, unit='innovation sigma', range=(0.0, 10.0),
                                 doc="drift k of Page's two-sided CUSUM on each whitened component "
                                     '(tuned to a step of 2k)')
@@ -210,6 +209,11 @@ class FilterConfig:
     fault_recovery_window: int = spec(100, unit='samples', range=(1, 10000000),
                                       doc='a faulted sensor is re-admitted after this many consecutive '
                                           'samples inside the gate with no CUSUM / windowed-NIS alarm')
+    fault_isolation_pfa: float = spec(1e-3, unit='1', range=(0.0, 0.5), lo_open=True,
+                                      doc='isolation: an alarm on one sensor is not isolated (the sensor '
+                                          'stays in, unisolated alarm) if the other sensor\'s NIS over its '
+                                          'last fault_recovery_window samples before the onset exceeds chi^2 at '
+                                          'this tail probability')
 
 
 @dataclass(frozen=True)

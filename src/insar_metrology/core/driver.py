@@ -144,6 +144,7 @@ class FilterDriver:
         # False only while fuse predicts for one run: its update symmetrises the posterior (and
         # a prior that no update replaced is symmetrised after it)
         self._symmetric_prediction = True
+        self._prior = None               # prior(): the next fuse's prediction (and linearisation)
         self.reset(t0)
 
     def reset(self, t0: float) -> None:
@@ -226,9 +227,33 @@ class FilterDriver:
         if not dt >= 0.0:
             raise ValueError(f'cannot predict backwards: t = {t!r} < current time {self.t!r}')
         if dt > 0.0:
-            self.X, self.Pg, capped = self._prediction(dt, self._symmetric_prediction)
+            hit = self._prior
+            if (hit is not None and hit[0] == dt and hit[1] is self.X and hit[2] is self.Pg
+                    and not self._symmetric_prediction):
+                self.X, self.Pg, capped = hit[3], hit[4], hit[5]     # prior(): the same numbers
+            else:
+                self.X, self.Pg, capped = self._prediction(dt, self._symmetric_prediction)
             self.ceiling_hits += capped
             self.t = float(t)
+
+    def prior(self, t: float, linearise: bool = False) -> tuple:
+        """
+        One run: ``(x (16,), P (16, 16), J, h)``, the prediction to ``t`` exactly as the next
+        :meth:`fuse` at ``t`` computes it (``P`` not symmetrised yet, under the ceilings), and
+        with ``linearise`` the measurement Jacobian ``J`` (9, 16) and ``h(x)`` (9,) there (else
+        None).  The driver is unchanged; that fuse takes these numbers instead of computing them
+        again (EKF: the linearisation too, for every part fused at this state) if the filter has
+        not changed in between (a hook: the fault screening predicts and linearises the set once).
+        """
+        dt = float(t) - self.t
+        if not dt >= 0.0:
+            raise ValueError(f'cannot predict backwards: t = {t!r} < current time {self.t!r}')
+        X, Pg, capped = (self.X, self.Pg, False) if dt == 0.0 else self._prediction(dt, symmetric=False)
+        J = h = None
+        if linearise:
+            J, h = self.model.meas.jacobian(X[0]), self.model.meas.h(X[0])
+        self._prior = (dt, self.X, self.Pg, X, Pg, capped, J, h)
+        return X[0], Pg[0], J, h
 
     def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """``(X, Pg)`` predicted to ``t >= self.t`` [s] without changing the driver (coasting)."""
@@ -270,6 +295,7 @@ class FilterDriver:
             if out is None:
                 out = [self._update_one([part], final=True)[0] for part in parts]
         finally:
+            self._prior = None
             if self.Pg is prior:                     # no update replaced it: the prior stands
                 self.Pg = kalman.symmetrise(prior)
         return out
@@ -363,8 +389,15 @@ class FilterDriver:
     def _linearised_rows(self, parts, x: np.ndarray):
         """One run, EKF, one part: ``(nu, H, R, dims)`` of its present components at ``x``."""
         [(sensor, z, mask)] = parts
-        R = self.model.R[SENSOR_ROWS[sensor], SENSOR_ROWS[sensor]]
-        z_lin, H = self.model.linearise(sensor, x, z if mask is None else np.where(mask, z, 0.0))
+        rows = SENSOR_ROWS[sensor]
+        R = self.model.R[rows, rows]
+        z = z if mask is None else np.where(mask, z, 0.0)
+        hint = self._prior
+        if hint is not None and hint[6] is not None and hint[3] is self.X:   # prior(): linearised at x
+            H = hint[6][rows]                        # (model.linearise's operations, its numbers)
+            z_lin = z - hint[7][rows] + H @ x
+        else:
+            z_lin, H = self.model.linearise(sensor, x, z)
         if mask is not None and not mask.all():
             z_lin, H, R = z_lin[mask], H[mask], R[np.ix_(mask, mask)]
         return z_lin - H.dot(x), H, R, (z_lin.shape[0],)

@@ -48,11 +48,20 @@ is re-admitted.  Biased samples just before the end of a fault that have not rai
 yet count too (at most about ``(h + 1.166) / (delta - k)`` of them).  (A stricter count, only
 while every statistic is below ``h / 2``, never re-admitted paper A's camera after a 10 s
 exclusion: its innovations against a camera-less prediction are not quite white.)
+
+**Isolation** (the caller's: :class:`~insar_metrology.core.fusion.FusionEngine`).  An alarm on
+one sensor is acted on only if the other sensor's innovations were consistent before the
+alarm's onset (:meth:`SensorMonitor.consistent_before`: its NIS over its last
+``recovery_window`` gated samples before the onset within ``chi2.isf(isolation_pfa, dof)``);
+else :meth:`SensorMonitor.hold` keeps the sensor in as *suspect* (an unisolated alarm) until
+its recovery test passes.  The CUSUMs of one monitor run on plain floats (3-6 components: a
+tenth of the numpy calls' cost); :class:`Cusum` is the same test on arrays, for many streams.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -68,6 +77,7 @@ __all__ = ['FaultSettings', 'siegmund_arl', 'cusum_threshold', 'Cusum', 'Windowe
 
 _SIEGMUND = 1.166            # Siegmund's correction of the threshold (2 * 0.583, Gaussian overshoot)
 _REJECTED_CLIP = 0.5         # a gate-rejected sample adds at most this to a CUSUM statistic [sigma]
+_RECENT = 512                # samples kept per sensor (times, NIS) besides the isolation test's
 
 
 def siegmund_arl(k: float, h: float, delta: float = 0.0) -> float:
@@ -113,7 +123,8 @@ class FaultSettings:
     :ivar window: windowed-NIS window [samples].  :ivar window_pfa: its per-sample false-alarm
         probability [1].  :ivar recovery_window: samples of the recovery test [samples].
     :ivar run_length: gate rejections in a row for the rejection-run test [samples] (the
-        lock-out guard's ``lockout_count``).
+        lock-out guard's ``lockout_count``).  :ivar isolation_pfa: the isolation test's chi^2 tail
+        probability [1] (:meth:`SensorMonitor.inconsistent_before`).
     """
 
     k: float = 1.0
@@ -122,12 +133,14 @@ class FaultSettings:
     window_pfa: float = 1e-12
     recovery_window: int = 100
     run_length: int = 10
+    isolation_pfa: float = 1e-3
 
     @classmethod
     def from_config(cls, f: 'FilterConfig') -> 'FaultSettings':
         """From a :class:`~insar_metrology.core.config.FilterConfig`."""
         return cls(k=f.fault_cusum_k, h=f.fault_cusum_h, window=f.fault_window, window_pfa=f.fault_window_pfa,
-                   recovery_window=f.fault_recovery_window, run_length=f.lockout_count)
+                   recovery_window=f.fault_recovery_window, run_length=f.lockout_count,
+                   isolation_pfa=f.fault_isolation_pfa)
 
 
 class Cusum:
@@ -188,6 +201,7 @@ class WindowedNis:
         self._dof: list[int] = []
         self._thresholds: dict[int, float] = {}
         self.total = 0.0
+        self.dof = 0                      # the window's summed dof
 
     def threshold(self, dof: int) -> float:
         """``chi2.isf(pfa, dof)`` (cached)."""
@@ -200,17 +214,22 @@ class WindowedNis:
         """Add one sample's NIS and dof; True if the window's sum is above its quantile."""
         self._nis.append(float(nis))
         self._dof.append(int(dof))
+        self.dof += dof
         if len(self._nis) > self.window:
+            self.dof -= self._dof[0]
             del self._nis[0], self._dof[0]
         self.total = sum(self._nis)
-        dof_sum = sum(self._dof)
-        return dof_sum > 0 and self.total > self.threshold(dof_sum)
+        if self.dof <= 0:
+            return False
+        thr = self._thresholds.get(self.dof)
+        return self.total > (self.threshold(self.dof) if thr is None else thr)
 
     def reset(self) -> None:
         """Empty the window."""
         self._nis.clear()
         self._dof.clear()
         self.total = 0.0
+        self.dof = 0
 
 
 COMPONENTS = {'camera': ('x1', 'y1', 'x2', 'y2', 'x3', 'y3'), 'laser': ('x', 'y', 'z')}   # names in reasons
@@ -219,7 +238,7 @@ COMPONENTS = {'camera': ('x1', 'y1', 'x2', 'y2', 'x3', 'y3'), 'laser': ('x', 'y'
 class SensorMonitor:
     """
     The fault state of one sensor: its CUSUMs, windowed NIS and rejection-run test while it is
-    admitted, its recovery test while it is faulted (module docstring).  One call of
+    admitted, its recovery test while it is faulted or suspect (module docstring).  One call of
     :meth:`observe` per measurement of the sensor, before it is fused.
 
     :param sensor: 'camera' or 'laser' (the names of its components in :data:`COMPONENTS`).
@@ -227,6 +246,8 @@ class SensorMonitor:
 
     :ivar faulted: whether the sensor is excluded now.  :ivar reason: why ('' when admitted):
         ``'<sensor>: <test> ...'``.  :ivar alarms: faults declared.  :ivar recoveries: re-admissions.
+    :ivar suspect: an alarm that was not isolated to this sensor (:meth:`hold`), kept until the
+        recovery test passes ('' when none).  :ivar unisolated_alarms: how many.
     :ivar last_delay: samples from the last (re)start of the statistics to the last alarm.
     """
 
@@ -235,37 +256,57 @@ class SensorMonitor:
             raise ValueError(f'sensor must be one of {tuple(COMPONENTS)}, got {sensor!r}')
         self.sensor, self.settings = sensor, settings
         dim = len(COMPONENTS[sensor])
-        self.cusum = Cusum(dim, settings.k, settings.h)
+        # the two-sided CUSUMs of :class:`Cusum` on one stream, in plain floats (faster than
+        # numpy for 3-6 components): g+, g-, and the samples since each was last zero
+        self.pos, self.neg = [0.0] * dim, [0.0] * dim
+        self.age_pos, self.age_neg = [0] * dim, [0] * dim
         self.window = WindowedNis(settings.window, settings.window_pfa)
+        for n in range(1, settings.window + 1):       # warm up the quantiles of the unmasked windows
+            self.window.threshold(n * dim)
         self.faulted = False
         self.reason = ''
+        self.suspect = ''
         self.alarms = 0
+        self.unisolated_alarms = 0
         self.recoveries = 0
         self.samples = 0                  # samples observed since the statistics (re)started
+        self.seen = 0                     # samples observed in all
         self.last_delay = 0
         self._run = 0                     # consecutive base-gate rejections
-        self._signs = np.zeros(dim)       # their summed signs per component
+        self._signs = [0] * dim           # their summed signs per component
         self._clean = 0                   # recovery: consecutive clean samples
+        #: the last samples, ``(t, NIS, dof, gated)``, oldest first (the isolation test)
+        self.recent: deque = deque(maxlen=_RECENT + settings.recovery_window)
         #: at a fault: how many samples back (this one included) the test places its onset (the
         #: alarming CUSUM's time since it was last zero, the rejection run, or the window)
         self.onset_samples = 0
 
-    def observe(self, e: np.ndarray, present: np.ndarray | None, gated: bool) -> str:
+    def observe(self, e: np.ndarray, present: np.ndarray | None, gated: bool, t: float | None = None) -> str:
         """
         One measurement of the sensor.
 
         :param e: its whitened innovation against the prediction, (dim,) over every component of
-            the sensor (absent ones: any value, see ``present``).
+            the sensor (absent ones: any value, see ``present``); an array or a list of floats.
         :param present: (dim,) bool, the components measured (None: all).
         :param gated: whether its NIS passes the per-sample gate at its base threshold.
+        :param t: its time [s] (None: the count of samples), kept in :attr:`recent`.
         :return: ``'fault'`` (the sensor is faulted from this sample on, this one excluded),
-            ``'recovered'`` (admitted again, this one fused), or ``''``.
+            ``'recovered'`` (admitted again, this one fused), ``'cleared'`` (a suspect passed
+            the recovery test), or ``''``.
         """
-        dim = self.cusum.pos.shape[1]
-        present = np.ones(dim, dtype=bool) if present is None else np.asarray(present, dtype=bool)
-        e = np.where(present, np.asarray(e, dtype=float), 0.0)
+        v = e.tolist() if isinstance(e, np.ndarray) else [float(x) for x in e]
+        if present is not None:
+            present = np.asarray(present, dtype=bool).tolist()
+            if all(present):
+                present = None
+            else:
+                v = [x if q else 0.0 for x, q in zip(v, present)]
         self.samples += 1
-        alarm = self._test(e, present, gated)
+        self.seen += 1
+        nis = sum([x * x for x in v])
+        self.recent.append((self.seen if t is None else t, nis, len(v) if present is None else sum(present),
+                            gated))
+        alarm = self._test(v, present, gated, nis)
         if not self.faulted:
             if alarm:
                 self.faulted, self.reason = True, f'{self.sensor}: {alarm}'
@@ -273,8 +314,9 @@ class SensorMonitor:
                 self.last_delay = self.samples
                 self._restart()
                 return 'fault'
-            return ''
-        if alarm:
+            if not (self.suspect and gated):
+                return ''
+        elif alarm:
             self._restart()
             return ''
         if not gated:                     # a rejected sample neither counts nor restarts the count
@@ -282,53 +324,119 @@ class SensorMonitor:
         self._clean += 1
         if self._clean < self.settings.recovery_window:
             return ''
+        self._restart()
+        if not self.faulted:
+            self.suspect = ''
+            return 'cleared'
         self.faulted, self.reason = False, ''
         self.recoveries += 1
-        self._restart()
         return 'recovered'
 
-    def _test(self, e: np.ndarray, present: np.ndarray, gated: bool) -> str:
-        """The tests on one sample: why it alarms, or ''."""
-        names = COMPONENTS[self.sensor]
+    def hold(self) -> str:
+        """
+        Turn the fault just declared into an unisolated alarm: the sensor stays admitted and
+        :attr:`suspect` (until its recovery test passes); :return: the reason.
+        """
+        reason = self.reason
+        self.faulted, self.reason, self.suspect = False, '', reason
+        self.alarms -= 1
+        self.unisolated_alarms += 1
+        self._restart()
+        return reason
+
+    def onset_time(self) -> float:
+        """The time of the sample where the last alarm placed its onset (:attr:`onset_samples` back)."""
+        n = min(max(self.onset_samples, 1), len(self.recent))
+        return self.recent[-n][0] if n else math.inf
+
+    def consistent_before(self, t: float, pfa: float) -> bool:
+        """
+        The isolation test: whether this sensor's last ``recovery_window`` samples inside the
+        gate before ``t`` (the onset of the other sensor's alarm) are at least half that many
+        and sum to a NIS at most ``chi2.isf(pfa, their dof)``: its innovations were shown
+        consistent before the other sensor changed (the evidence that would re-admit a sensor).
+        """
+        samples = self.settings.recovery_window
+        nis = dof = n = 0
+        for ti, v, d, gated in reversed(self.recent):
+            if ti >= t or not gated:
+                continue
+            nis, dof, n = nis + v, dof + d, n + 1
+            if n == samples:
+                break
+        return 2 * n >= samples and nis <= float(chi2.isf(pfa, dof))
+
+    def _test(self, v: list, present: list | None, gated: bool, nis: float) -> str:
+        """The tests on one sample (``v`` its components, absent ones 0): why it alarms, or ''."""
         if not gated:
             self._run += 1
-            self._signs += np.sign(e)
+            signs = self._signs
+            for i, x in enumerate(v):
+                signs[i] += (x > 0.0) - (x < 0.0)
             run = self.settings.run_length
-            same = np.flatnonzero(np.abs(self._signs) >= run) if self._run >= run else ()
-            if len(same):
-                i = int(same[0])
-                self.onset_samples = max(self._run, int(self.cusum.age_pos[0, i]), int(self.cusum.age_neg[0, i]))
-                return (f'rejection run: {self._run} gate rejections in a row, '
-                        f'{names[i]}{"+" if self._signs[i] > 0 else "-"} throughout')
-            clip = self.cusum.k + _REJECTED_CLIP
-            hit = self.cusum.step(np.clip(e, -clip, clip), present)[0]
+            if self._run >= run:
+                same = [i for i, n in enumerate(signs) if abs(n) >= run]
+                if same:
+                    i = same[0]
+                    self.onset_samples = max(self._run, self.age_pos[i], self.age_neg[i])
+                    return (f'rejection run: {self._run} gate rejections in a row, '
+                            f'{COMPONENTS[self.sensor][i]}{"+" if signs[i] > 0 else "-"} throughout')
+            clip = self.settings.k + _REJECTED_CLIP
+            hit = self._step([max(-clip, min(clip, x)) for x in v], present)
         else:
-            self._run = 0
-            self._signs[:] = 0.0
-            hit = self.cusum.step(e, present)[0]
-        if hit.any():
-            i = int(np.flatnonzero(hit)[0])
-            c = self.cusum
-            side, g, age = (('+', c.pos[0, i], c.age_pos[0, i]) if c.pos[0, i] > c.h
-                            else ('-', c.neg[0, i], c.age_neg[0, i]))
-            self.onset_samples = int(age)
-            return f'cusum {names[i]}{side} (g = {g:.1f} > h = {self.cusum.h:g})'
-        if gated and self.window.step(float(e.dot(e)), int(present.sum())):
+            if self._run:
+                self._run = 0
+                self._signs = [0] * len(v)
+            hit = self._step(v, present)
+        if hit >= 0:
+            return self._cusum_reason(hit)
+        if gated and self.window.step(nis, len(v) if present is None else sum(present)):
             self.onset_samples = len(self.window._nis)
             return (f'windowed NIS {self.window.total:.1f} over {len(self.window._nis)} samples '
-                    f'> chi2 quantile {self.window.threshold(sum(self.window._dof)):.1f}')
+                    f'> chi2 quantile {self.window.threshold(self.window.dof):.1f}')
         return ''
+
+    def _step(self, v: list, present: list | None) -> int:
+        """One step of the CUSUMs (:class:`Cusum`'s; absent components hold): the first alarming component, or -1."""
+        k, h = self.settings.k, self.settings.h
+        pos, neg, age_pos, age_neg = self.pos, self.neg, self.age_pos, self.age_neg
+        hit = -1
+        for i, x in enumerate(v):
+            if present is not None and not present[i]:
+                continue
+            g = pos[i] + x - k
+            if g > 0.0:
+                pos[i], age_pos[i] = g, age_pos[i] + 1
+            else:
+                pos[i], age_pos[i] = 0.0, 0
+            g = neg[i] - x - k
+            if g > 0.0:
+                neg[i], age_neg[i] = g, age_neg[i] + 1
+            else:
+                neg[i], age_neg[i] = 0.0, 0
+            if hit < 0 and (pos[i] > h or neg[i] > h):
+                hit = i
+        return hit
+
+    def _cusum_reason(self, i: int) -> str:
+        """Component ``i``'s alarming CUSUM statistic, named; sets :attr:`onset_samples`."""
+        h = self.settings.h
+        side, g, age = ('+', self.pos[i], self.age_pos[i]) if self.pos[i] > h else ('-', self.neg[i], self.age_neg[i])
+        self.onset_samples = int(age)
+        return f'cusum {COMPONENTS[self.sensor][i]}{side} (g = {g:.1f} > h = {h:g})'
 
     def clear(self) -> None:
         """Admit the sensor again with every statistic restarted (a new filter); counters kept."""
-        self.faulted, self.reason = False, ''
+        self.faulted, self.reason, self.suspect = False, '', ''
         self._restart()
 
     def _restart(self) -> None:
         """Restart every statistic (after an alarm, a failed recovery sample, a re-admission)."""
-        self.cusum.reset()
+        dim = len(self.pos)
+        self.pos, self.neg = [0.0] * dim, [0.0] * dim
+        self.age_pos, self.age_neg = [0] * dim, [0] * dim
         self.window.reset()
         self._run = 0
-        self._signs[:] = 0.0
+        self._signs = [0] * dim
         self._clean = 0
         self.samples = 0

@@ -28,14 +28,21 @@ same order:
    sensor is cleared at the fault and at the re-admission, so a widened gate never carries
    over.  The rejection-run test fires at the ``lockout_count``-th consecutive rejection, before
    the guard would widen its gate or re-initialise P, whenever some component kept its sign.
-   Single-fault assumption: the last admitted sensor is never excluded; an alarm on it while
-   the other is excluded is kept in :attr:`FusionEngine.unisolated` and its tests restart.
+   **Isolation**: an alarm excludes its sensor only if the other sensor is admitted (single-fault
+   assumption: the last admitted sensor is never excluded) and was shown consistent before the
+   alarm's onset (its NIS over its last ``fault_recovery_window`` gated samples before it within
+   ``chi2.isf(fault_isolation_pfa, dof)``, and at least half that many samples).  Otherwise the
+   alarm is *unisolated*: the sensor stays in, its tests restart, and the alarm is kept in
+   :attr:`FusionEngine.unisolated` (sensor -> reason) until that sensor's recovery test passes
+   (sub-gate errors of one sensor corrupt the shared state, and the other's innovations see it).
+   The prediction (and the EKF linearisation) the screening uses is the set's own
+   (:meth:`~insar_metrology.core.driver.FilterDriver.prior`): computed once.
    **Roll-back**: at a fault the filter is restored from before the fault's estimated onset
    (the alarming CUSUM's last zero, the rejection run; at most ``filter.fault_rollback_window``
    sets back) and those sets are fused again without the sensor, so the part of the bias
    absorbed during the detection delay is removed from the estimate (estimates already
    published are not recalled).  The lock-out guard is restored with the filter.
-   With no fault the monitors change nothing (the prediction is computed aside).
+   With no fault the monitors change nothing (the fused set uses the same prediction numbers).
 8. out-of-sequence measurements (``filter.max_lag_s``): the engine keeps a bounded history of
    the sets fused over the last ``max_lag_s`` (each with the filter's state, covariance, time,
    lock-out guard and counters before it).  A part that arrives after its stamp was fused, but
@@ -59,7 +66,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf as _potrf
+from scipy.linalg.lapack import dpotrf as _potrf, dtrtrs as _trtrs
 
 from insar_metrology.core import faults
 from insar_metrology.core.assembler import MeasurementAssembler, MeasurementSet, TooLate
@@ -112,6 +119,37 @@ class FusionEvent:
     def nis_total(self) -> tuple[float, int]:
         """``(NIS of the set, its dof)``: camera + laser (independent sequential innovations)."""
         return (sum(self.nis[s] for s in self.nis if self.dof[s]), sum(self.dof.values()))
+
+
+@dataclass
+class _ScreenRows:
+    """
+    The fault screening's constants of one pattern of present components (cached):
+    ``S *= W; S += D`` keeps each present sensor's block of ``H P H^T``, adds its ``R`` and makes
+    every absent component an independent unit row.
+    """
+
+    dims: dict              # sensor -> its number of present components
+    present: dict           # sensor -> (dim,) bool, or None if all (or no part)
+    absent: np.ndarray | None    # indices of the absent rows of the nine, or None
+    W: np.ndarray           # (9, 9) 0 / 1
+    D: np.ndarray           # (9, 9): R on the present blocks, 1 on the absent diagonal
+
+    @classmethod
+    def build(cls, camera: tuple | None, laser: np.ndarray | None, R: np.ndarray) -> '_ScreenRows':
+        present = np.zeros(9, dtype=bool)
+        if camera is not None:
+            present[:6] = np.repeat(np.asarray(camera[1], dtype=bool), 2)
+        present[6:] = laser is not None
+        same = np.zeros((9, 9), dtype=bool)
+        for sensor, rows in SENSOR_ROWS.items():
+            same[rows, rows] = True
+        W = (same & present[:, None] & present[None, :]).astype(float)
+        D = R * W + np.diag((~present).astype(float))
+        masks = {s: present[r] for s, r in SENSOR_ROWS.items()}
+        return cls({s: int(m.sum()) for s, m in masks.items()},
+                   {s: None if m.all() else m for s, m in masks.items()},
+                   None if present.all() else np.flatnonzero(~present), W, D)
 
 
 @dataclass
@@ -171,9 +209,11 @@ class FusionEngine:
         #: sensor -> its fault monitor (empty with ``filter.fault_detection: false``)
         self.monitors = ({s: faults.SensorMonitor(s, settings) for s in ('camera', 'laser')}
                          if cfg.filter.fault_detection else {})
-        #: sensor -> the last alarm raised on it while the other sensor was excluded: not acted on
-        #: (single-fault assumption: the last admitted sensor is never excluded)
+        #: sensor -> its unisolated alarm (not acted on: item 7), until its recovery test passes
         self.unisolated: dict[str, str] = {}
+        self._screen_rows: dict[tuple, _ScreenRows] = {}       # per pattern of present components
+        self._H0 = self.model.meas.H0
+        self._H0T = np.ascontiguousarray(self._H0.T)
         #: the last fused sets, oldest first (roll-back and re-filtering): those within the lag,
         #: and with fault detection at least the last ``fault_rollback_window``
         self.rollback_sets = cfg.filter.fault_rollback_window
@@ -350,35 +390,88 @@ class FusionEngine:
     def _screen(self, t: float, camera: tuple | None, laser: np.ndarray | None) -> tuple:
         """
         The fault monitors on one set (item 7 of the module docstring): each part's whitened
-        innovation against the prediction to ``t``; the parts of the sensors faulted after it
-        are dropped.  :return: ``(camera, laser)`` as :meth:`BaselineEstimator.update_set` takes them.
+        innovation against the prediction to ``t`` (the prediction and, EKF, the linearisation
+        the set's fusion then uses: :meth:`FilterDriver.prior`); the parts of the sensors
+        faulted after it are dropped.  :return: ``(camera, laser)`` as
+        :meth:`BaselineEstimator.update_set` takes them.
         """
-        X, Pg = self.est.predicted(t)
+        e, rows = self._whitened_set(t, camera, laser)
         gate = self.model.gate
-        kept = {}
         for sensor, part in (('camera', camera), ('laser', laser)):
-            if part is None:
-                kept[sensor] = None
+            dims = rows.dims[sensor]
+            if part is None or not dims:
                 continue
-            if sensor == 'camera':
-                z, present = np.asarray(part[0], dtype=float).reshape(6), np.repeat(np.asarray(part[1], dtype=bool), 2)
-            else:
-                z, present = np.asarray(part, dtype=float).reshape(3), np.ones(3, dtype=bool)
-            e, dim = self.whitened_innovation(sensor, X[0], Pg[0], z, present)
+            es = e[:6] if sensor == 'camera' else e[6:]      # (lists of floats: cheaper here)
+            gated = gate is None or sum([x * x for x in es]) <= gate.threshold(dims)
             monitor = self.monitors[sensor]
-            if dim:
-                gated = gate is None or float(e.dot(e)) <= gate.threshold(dim)
-                event = monitor.observe(e, present, gated)
-                if event == 'fault' and any(m.faulted for s, m in self.monitors.items() if s != sensor):
-                    self.unisolated[sensor] = monitor.reason     # single-fault: the last sensor stays in
-                    monitor.clear()
-                elif event:
-                    self.est.guard.record_runs(sensor, True)     # fault / re-admission: count cleared
-                    if event == 'fault' and self.rollback_sets:
-                        self._roll_back(sensor, monitor.onset_samples - 1)
-                        X, Pg = self.est.predicted(t)
-            kept[sensor] = None if monitor.faulted else part
-        return kept['camera'], kept['laser']
+            event = monitor.observe(es, rows.present[sensor], gated, t)
+            if event == 'fault' and not self._isolated(sensor):
+                self.unisolated[sensor] = monitor.hold()       # reported, not excluded
+            elif event == 'cleared':
+                self.unisolated.pop(sensor, None)
+            elif event:
+                self.est.guard.record_runs(sensor, True)     # fault / re-admission: count cleared
+                if event == 'fault' and self.rollback_sets:
+                    self._roll_back(sensor, monitor.onset_samples - 1)
+                    e, rows = self._whitened_set(t, camera, laser)
+        monitors = self.monitors
+        return (None if monitors['camera'].faulted else camera), (None if monitors['laser'].faulted else laser)
+
+    def _isolated(self, sensor: str) -> bool:
+        """
+        Whether an alarm on ``sensor`` is isolated to it (item 7): the other sensor is admitted
+        (single-fault assumption: the last admitted sensor is never excluded) and its own
+        innovations were shown consistent before the alarm's onset
+        (:meth:`~insar_metrology.core.faults.SensorMonitor.consistent_before`); else the evidence
+        points at both (e.g. the other sensor's sub-gate errors corrupting the shared state), or
+        there is too little of it (the first seconds of a filter).
+        """
+        monitor = self.monitors[sensor]
+        for other, m in self.monitors.items():
+            if other != sensor and (m.faulted or not m.consistent_before(monitor.onset_time(),
+                                                                         monitor.settings.isolation_pfa)):
+                return False
+        return True
+
+    def _whitened_set(self, t: float, camera: tuple | None, laser: np.ndarray | None) -> tuple:
+        """
+        ``(e, rows)``: both sensors' whitened innovations (9 floats, a list) against the prediction to ``t``,
+        in one go: ``S = H P H^T + R`` over the nine rows with the cross-sensor blocks and the
+        absent components' rows zeroed (1 on the diagonal), one Cholesky factor and one
+        triangular solve (``e`` = 0 at the absent components).  ``rows``: :class:`_ScreenRows`.
+        """
+        kf = self.model.kind == 'kf'
+        x, P, J, h = self.est.prior(t, linearise=not kf)
+        key = (None if camera is None else camera[1].tobytes(), laser is not None)
+        rows = self._screen_rows.get(key)
+        if rows is None:
+            rows = self._screen_rows[key] = _ScreenRows.build(camera, laser, self.model.R)
+        if camera is not None and laser is not None:
+            z = np.concatenate((camera[0].reshape(6), laser))
+        else:
+            z = np.zeros(9)
+            if camera is not None:
+                z[:6] = camera[0].reshape(6)
+            if laser is not None:
+                z[6:] = laser
+        if kf:
+            H, HT = self._H0, self._H0T
+            nu = z - self.model.meas.z0
+            nu -= H.dot(x)
+        else:
+            H, HT = J, J.T
+            nu = z - h
+        if rows.absent is not None:
+            nu[rows.absent] = 0.0
+        S = H.dot(P).dot(HT)
+        S *= rows.W
+        S += rows.D
+        L, info = _potrf(S, lower=1, clean=0)
+        if info == 0:
+            e, info = _trtrs(L, nu, lower=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f'innovation covariance of the fault screening not positive definite ({info})')
+        return e.tolist(), rows
 
     def _snapshot(self) -> tuple:
         """
@@ -487,4 +580,5 @@ class FusionEngine:
         self.initialised = False
         for monitor in self.monitors.values():      # a new filter: every sensor admitted again
             monitor.clear()
+        self.unisolated.clear()
         self._history = []

@@ -65,6 +65,7 @@ class HealthMonitor:
         self.fault_events = dict.fromkeys(SENSORS, 0)   # times a sensor became faulted
         self.faults: dict[str, str] = {}                # sensor -> why it is faulted (faulted ones only)
         self.integrity = ''                             # graph integrity findings ('' : clean; core.integrity)
+        self.unisolated = ''                            # fault alarms not isolated to one sensor ('' : none)
         self._stale: set[str] = set()
 
     # ---------------------------------------------------------------- inputs
@@ -105,6 +106,13 @@ class HealthMonitor:
         an input, named): non-empty makes the state ``DEGRADED`` (at the next :meth:`update`).
         """
         self.integrity = str(reason)
+
+    def unisolated_alarms(self, reason: str) -> None:
+        """
+        Fault alarms the engine could not isolate to one sensor (``FusionEngine.unisolated``:
+        both sensors stay in): non-empty makes the state ``DEGRADED`` (at the next :meth:`update`).
+        """
+        self.unisolated = str(reason)
 
     def integrity_failed(self) -> None:
         """The output integrity check failed: ``SAFE`` until the next published estimate."""
@@ -154,7 +162,7 @@ class HealthMonitor:
         if self.coasting(now_ns, initialised, last_fused_ns):
             new = STATE_COASTING
         else:
-            new = STATE_DEGRADED if stale or self.faults or self.integrity else STATE_OK
+            new = STATE_DEGRADED if stale or self.faults or self.integrity or self.unisolated else STATE_OK
         changed = new != self.state
         self.state = new
         return changed

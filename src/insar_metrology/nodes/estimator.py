@@ -306,6 +306,8 @@ class EstimatorNode(Node):
             entry = (event.t_ns,) + event.nis_total
             for sensor in ('camera', 'laser'):       # the fault tests' verdicts (core.faults)
                 self.health.faulted(sensor, event.faults.get(sensor, ''))
+            unisolated = self.engine.unisolated
+            self.health.unisolated_alarms('; '.join(unisolated[s] for s in sorted(unisolated)))
             if event.safe_reason:
                 self._enter_safe(event)
             elif event.output is not None:
@@ -377,6 +379,7 @@ class EstimatorNode(Node):
             'faults': '; '.join(self.health.faults[s] for s in sorted(self.health.faults)),
             'fault_events_camera': self.health.fault_events['camera'],
             'fault_events_laser': self.health.fault_events['laser'],
+            'unisolated': '; '.join(self.engine.unisolated[s] for s in sorted(self.engine.unisolated)),
             'incompatible_qos': self.incompatible_qos,
             'reinits': e.reinits, 'safe_entries': self.engine.safe_entries,
             'ceiling_hits': e.ceiling_hits,

@@ -49,6 +49,7 @@ class FaultRun:
     :ivar reasons: the fault reasons seen, in order (distinct).
     :ivar fused_while_flagged: sets in which ``sensor`` was flagged and still had a part fused
         (0: the exclusion holds; the lock-out guard never sees its data).
+    :ivar unisolated: alarms not isolated to one sensor (both sensors; the sensor stays in).
     """
 
     sensor: str
@@ -65,6 +66,7 @@ class FaultRun:
     nees6: dict
     reasons: list
     fused_while_flagged: int = 0
+    unisolated: int = 0
 
     @property
     def delay(self) -> int | None:
@@ -140,6 +142,7 @@ def fault_run(cfg: ScenarioConfig, sensor: str, axis: int, size: float, ramp: fl
             eng.add_laser(t_ns, zl[k], t_ns)
         record(eng.release(t_ns))
     record(eng.release(_T0_NS + int(round(res.t[-1] * 1e9)) + 10**9, flush=True))
+    run.unisolated = sum(m.unisolated_alarms for m in eng.monitors.values())
     return run
 
 
@@ -209,6 +212,7 @@ def fault_table(cfg: ScenarioConfig, cases: list[tuple[str, int, float, float]],
             'readmit_max': max(readmit) if readmit else math.nan,
             'false_flags': sum(r.false_flags for r in runs),
             'fused_while_flagged': sum(r.fused_while_flagged for r in runs),
+            'unisolated': sum(r.unisolated for r in runs),
         })
     return rows
 
@@ -221,6 +225,7 @@ def _study_faults(args: 'argparse.Namespace') -> int:
 
     from insar_metrology.core.configtools import replace_path
 
+    # (on by default; a scenario file may turn it off)
     cfg = replace_path(load_scenario(args.config), 'filter.fault_detection', True, source='study faults')
     seeds = range(args.seed, args.seed + args.runs)
     names = {'laser': ('x', 'y(range)', 'z'), 'camera': ('x1', 'y1', 'x2', 'y2', 'x3', 'y3')}
@@ -236,12 +241,12 @@ def _study_faults(args: 'argparse.Namespace') -> int:
         return 0
     print(f'{cfg.name}: bias from 10 s to 20 s of 30 s, {args.runs} seeded runs per row; sizes in innovation sigma')
     print(f'{"sensor":7} {"axis":9} {"size":>5} {"ramp/s":>6} {"sigma":>9} {"flag":>5} {"delay":>6} {"max":>4} '
-          f'{"in3s before":>11} {"during":>7} {"after":>6} {"readmit":>7}')
+          f'{"in3s before":>11} {"during":>7} {"after":>6} {"readmit":>7} {"unisol":>6}')
     for r in rows:
         print(f'{r["sensor"]:7} {names[r["sensor"]][r["axis"]]:9} {r["size_sigma"]:5.1f} {r["ramp_sigma_per_s"]:6.1f} '
               f'{r["sigma_m"]:9.2e} {r["flagged"]:5.2f} {r["delay_mean"]:6.1f} {r["delay_max"]:4} '
               f'{r["inside_before_min"]:11.3f} {r["inside_during_min"]:7.3f} {r["inside_after_min"]:6.3f} '
-              f'{r["readmit_max"]:7}')
+              f'{r["readmit_max"]:7} {r["unisolated"]:6}')
     for s, v in fa.items():
         print(f'false alarms, {s}: {v["cusum"] + v["window"]} in {v["samples"] / 72000:.0f} h at 20 Hz '
               f'(cusum {v["cusum"]}, window {v["window"]}; Siegmund predicts {v["siegmund"]:.2f}): '
