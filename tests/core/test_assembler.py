@@ -82,3 +82,27 @@ def test_a_babbling_sensor_is_an_overrun_and_pending_stamps_are_bounded():
 def test_part_names_must_be_four():
     with pytest.raises(ValueError, match='part_names: 4 names'):
         MeasurementAssembler(DT, {'camera': 1, 'laser': 1}, WAIT, DT, part_names=('a', 'b'))
+
+
+def test_interleaved_marker_topics_do_not_release_a_frame_early():
+    """Marker 1's next frame arriving before markers 2 and 3 of this one (their topics are separate
+    queues) does not complete the frame; the camera two frames ahead does (a marker out of view)."""
+    a = _asm()
+    _full(a, T0, T0)
+    a.release(T0)
+    t1, t2, t3 = T0 + DT, T0 + 2 * DT, T0 + 3 * DT
+    a.add_laser(t1, (0.1, 60.0, 0.2), t1)
+    a.add_marker(0, t1, (0.0, 0.0), t1)
+    a.add_marker(0, t2, (0.0, 0.0), t1)                 # marker 1 of the next frame first
+    assert a.release(t1) == []                          # markers 2, 3 of t1 still to come
+    a.add_marker(1, t1, (0.0, 0.0), t1)
+    a.add_marker(2, t1, (0.0, 0.0), t1)
+    (s,) = a.release(t1)
+    assert s.t_ns == t1 and set(s.markers) == {0, 1, 2}
+    # marker 3 out of view from t2 on: the camera two frames ahead completes t2 without it
+    a.add_marker(1, t2, (0.0, 0.0), t2)
+    a.add_laser(t2, (0.1, 60.0, 0.2), t2)
+    assert a.release(t2) == []
+    a.add_marker(0, t3 + DT, (0.0, 0.0), t2)
+    (s,) = a.release(t2)
+    assert s.t_ns == t2 and set(s.markers) == {0, 1}

@@ -6,8 +6,9 @@ use it, so a replay of a recording fuses exactly what the live estimator fused.
 
 A stamp is complete once every sensor expected at that stamp (from the configured rates) has
 delivered its part (the camera: the markers it delivered in its previous frame), or has
-delivered a later stamp (messages of one topic arrive in order), or ``max_wait_ns`` has passed
-since the stamp's first part arrived.  A sensor whose latest part is more than ``stale_ns``
+delivered a later stamp on that part's own topic (messages of one topic arrive in order; the
+three marker topics may interleave, so another marker's later frame does not count until the
+camera is two frames ahead), or ``max_wait_ns`` has passed since the stamp's first part arrived.  A sensor whose latest part is more than ``stale_ns``
 older than the stamp (a silent sensor) is not waited for, so a degraded set is fused at once;
 when it speaks again, its first part may come after its stamp was fused without it (a late
 part, below), and from then on it is waited for again.  A duplicate, or a stamp more than
@@ -235,8 +236,13 @@ class MeasurementAssembler:
         if now_ns - s.arrival_ns > self.max_wait_ns:
             return True
         t = s.t_ns
-        cam = (not self._expected('camera', t) or self.watermark['camera'] > t
-               or self.expected_markers <= set(s.markers))
+        # the camera is done with t when each expected marker is in, or its own topic has moved on
+        # (one topic arrives in order; the three marker topics may interleave), or the camera is
+        # two frames ahead (a marker gone out of view delivers nothing more)
+        stamps = self.topic_stamps
+        cam = (not self._expected('camera', t)
+               or self.watermark['camera'] >= t + 2 * self.every['camera'] * self.dt_ns
+               or all(j in s.markers or (stamps.get(f'led{j + 1}') or (-1,))[-1] > t for j in self.expected_markers))
         las = not self._expected('laser', t) or self.watermark['laser'] > t or s.laser is not None
         return cam and las
 

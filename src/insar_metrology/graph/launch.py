@@ -313,6 +313,8 @@ class Graph:
             m = self.mast
             raise TimeoutError(f'graph run did not finish within {timeout_s} s '
                                f'(step {m.k}/{m.steps}, fused {self.estimator.last_fused_ns})')
+        if outcome == 'stopped':                      # no new step while the last messages drain
+            self.mast.timer.cancel()
         self.estimator.flush_diagnostics()            # the last sets' fused_sets
         self._drain()
         if self.visualizer is not None:

@@ -67,6 +67,7 @@ class MastDynamicsNode(Node):
         self.blocked = False
         self.stalled_steps = 0           # steps taken by the flow_stall_s escape
         self._progress_s = time.monotonic()  # wall time of the last estimate or step
+        self._last_tick_s = self._progress_s    # wall time of the last tick (a process stall restarts the clock)
         g = cfg.graph
         self.integrity = NodeIntegrity(self, relock_after_s=g.relock_after_s, hold_s=g.integrity_hold_s,
                                        poll_s=g.integrity_poll_s, outputs=(self.pub,))
@@ -83,6 +84,7 @@ class MastDynamicsNode(Node):
             period = (cfg.simulation.dt_s / cfg.graph.accel_max_factor
                       if cfg.graph.accel_max_factor > 0 else 2e-4)
             # a steady (wall) clock: this node is the one that advances sim time
+            self._stall_gap_s = max(0.5 * cfg.graph.flow_stall_s, 2.0 * period)
             self.timer = self.create_timer(period, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         else:
             self.t0_ns = None           # set at the first tick
@@ -177,8 +179,14 @@ class MastDynamicsNode(Node):
         if self.accelerated and self.cfg.graph.max_inflight_steps > 0 and self.k > 0:
             behind = (self.t0_ns + self.k * self.dt_ns - self.estimate_stamp_ns) // self.dt_ns
             self.blocked = behind > self.cfg.graph.max_inflight_steps
+            now = time.monotonic()
+            if now - self._last_tick_s > self._stall_gap_s:
+                # this process did not run for a while (descheduled, a long callback): the other
+                # nodes had no chance either, so the stall clock starts again
+                self._progress_s = max(self._progress_s, now)
+            self._last_tick_s = now
             if self.blocked:
-                if time.monotonic() - self._progress_s <= self.cfg.graph.flow_stall_s:
+                if now - self._progress_s <= self.cfg.graph.flow_stall_s:
                     return
                 self.stalled_steps += 1          # no estimate for flow_stall_s: step anyway
                 if self.stalled_steps == 1:
