@@ -28,7 +28,7 @@ from dask.distributed import Client, as_completed
 from insar_metrology.budget.blocks import (DEFAULT_BLOCKED, BlockedInputs, BlockMerger, BlockPlan,
                                            SampleProgress, montecarlo_blocks)
 from insar_metrology.budget.montecarlo import MonteCarloResult
-from insar_metrology.campaign.run import start_client, tune_malloc
+from insar_metrology.campaign.run import campaign_client, tune_malloc
 
 __all__ = ['BlockedRun', 'tune_malloc', 'peak_rss_mb', 'worker_peak_rss_mb', 'run_budget_campaign']
 
@@ -136,18 +136,12 @@ def run_budget_campaign(inp: BlockedInputs, plan: BlockPlan, *, confidence: floa
     """
     if task_blocks < 1:
         raise ValueError(f'task_blocks must be >= 1, got {task_blocks}')
-    own = client is None
-    cluster = None
-    if own:
-        client, cluster = start_client(workers, scheduler)
-    try:
+    with campaign_client(workers, scheduler, client) as client:
         t0 = time.perf_counter()
         if progress is not None:
             progress.t0 = t0                     # the rate of the work, not of the cluster start
         info = client.scheduler_info()['workers']
         threads = sum(w.get('nthreads', 1) for w in info.values()) or 1
-        if DEFAULT_BLOCKED.worker_mmap_threshold:
-            client.run(tune_malloc, DEFAULT_BLOCKED.worker_mmap_threshold)
         inp_f = client.scatter(inp, broadcast=True, hash=False)
         merger, used_by, cpu0 = BlockMerger(plan), {}, _worker_cpu_s(client)
         parts = plan.tasks(task_blocks)
@@ -157,8 +151,3 @@ def run_budget_campaign(inp: BlockedInputs, plan: BlockPlan, *, confidence: floa
         cpu = {k: v - cpu0.get(k, 0.0) for k, v in _worker_cpu_s(client).items()}
         return BlockedRun(res, plan, task_blocks, len(parts), len(info), used_by, worker_peak_rss_mb(client),
                           scheduler, cpu)
-    finally:
-        if own:
-            client.close()
-            if cluster is not None:
-                cluster.close()

@@ -14,6 +14,7 @@ equal to their archived metrics and written to ``series/``.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import json
 import logging
@@ -22,7 +23,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Iterator
 
 import numpy as np
 from dask.distributed import Client, LocalCluster, as_completed
@@ -34,7 +35,8 @@ from insar_metrology.campaign.case import run_chunk
 from insar_metrology.campaign.spec import METRICS, CampaignSpec
 from insar_metrology.core.configtools import ConfigError
 
-__all__ = ['WORKER_ENV', 'CampaignOutcome', 'Progress', 'chunks', 'start_client', 'tune_malloc', 'run_campaign',
+__all__ = ['WORKER_ENV', 'CampaignOutcome', 'Progress', 'chunks', 'start_client', 'tune_malloc', 'campaign_client',
+           'run_campaign',
            'select_retained']
 
 #: Environment of the local workers: one BLAS thread per worker process.
@@ -125,6 +127,29 @@ def tune_malloc(mmap_threshold: int) -> bool:
         bool(libc.mallopt(M_TRIM_THRESHOLD, 2 * int(mmap_threshold)))
 
 
+@contextlib.contextmanager
+def campaign_client(workers: int | None = None, scheduler: str | None = None,
+                    client: Client | None = None) -> Iterator[Client]:
+    """
+    The client both engines (``campaign run``, ``budget montecarlo``) work through: ``client`` as
+    given (left open), else :func:`start_client` (closed, with its cluster, at the end); its
+    workers' malloc tuned (:func:`tune_malloc`, ``budget.blocks.BlockedConfig.worker_mmap_threshold``).
+    """
+    own = client is None
+    cluster = None
+    if own:
+        client, cluster = start_client(workers, scheduler)
+    try:
+        if DEFAULT_BLOCKED.worker_mmap_threshold:      # measured: x1.5 the worker's CPU per case without
+            client.run(tune_malloc, DEFAULT_BLOCKED.worker_mmap_threshold)
+        yield client
+    finally:
+        if own:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+
 def _submit(client: Client, cs: CampaignSpec, parts: list[list[int]], series: bool) -> list:
     tag = 'series' if series else 'cases'
     return [client.submit(run_chunk, cs, idx, series, key=f'campaign-{cs.digest()[:12]}-{tag}-{idx[0]}',
@@ -210,25 +235,15 @@ def run_campaign(cs: CampaignSpec, out: str | Path, workers: int | None = None, 
     size = chunk_size or cs.config.chunk_size
     if size < 1:
         raise ConfigError(f'--chunk-size: must be >= 1, got {size}')
-    own = client is None
-    cluster = None
-    if own:
-        client, cluster = start_client(workers, scheduler)
     try:
-        if DEFAULT_BLOCKED.worker_mmap_threshold:      # measured: x1.5 the worker's CPU per case without
-            client.run(tune_malloc, DEFAULT_BLOCKED.worker_mmap_threshold)
-        hosts = _run_cases(client, cs, out, todo, size, res, progress)
-        if progress is not None:
-            progress.update(res.ok, res.failed, final=True)
-        if not res.interrupted and not res.lost:
-            _retain(client, cs, out, res)
-        add_hosts(out, hosts)
+        with campaign_client(workers, scheduler, client) as client:
+            hosts = _run_cases(client, cs, out, todo, size, res, progress)
+            if progress is not None:
+                progress.update(res.ok, res.failed, final=True)
+            if not res.interrupted and not res.lost:
+                _retain(client, cs, out, res)
+            add_hosts(out, hosts)
     except KeyboardInterrupt:
         res.interrupted = True
-    finally:
-        if own:
-            client.close()
-            if cluster is not None:
-                cluster.close()
     res.wall_s = time.perf_counter() - t0
     return res
