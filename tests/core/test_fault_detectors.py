@@ -260,6 +260,29 @@ def test_consistent_before_needs_half_a_recovery_window_of_consistent_samples_be
     assert not mon.consistent_before(float(n), SETTINGS.isolation_pfa)
 
 
+def test_consistent_before_counts_gate_rejections_against_the_binomial_of_clean_data():
+    """
+    More gate rejections in the window than clean data gives at the isolation pfa (binomial,
+    100 samples at the 0.9999 gate's 1e-4: P(>= 2) = 4.9e-5 <= 1e-3 < P(>= 1) = 0.01, so at
+    most 1) and the sensor is not shown consistent: a bias the gate rejects for a few samples
+    and the filter then absorbs shows first in the other sensor's innovations (paper A's range
+    at 10 sigma, seed 5: the camera was blamed before this rule).
+    """
+    from scipy.stats import binom
+    assert SETTINGS.gate_pfa == pytest.approx(1e-4)
+    assert binom.sf(1, 100, 1e-4) <= SETTINGS.isolation_pfa < binom.sf(0, 100, 1e-4)
+    rng = np.random.default_rng(22)
+    n = SETTINGS.recovery_window
+    for rejected, ok in ((0, True), (1, True), (2, False), (5, False)):
+        mon = SensorMonitor('laser', SETTINGS)
+        for i in range(n + rejected):
+            gated = i < n
+            mon.observe(rng.standard_normal(3) if gated else np.array([0.0, 9.0, 0.0]), None, gated, t=float(i))
+        assert mon.consistent_before(float(n + rejected), SETTINGS.isolation_pfa) is ok, rejected
+    no_gate = SensorMonitor('laser', FaultSettings.from_config(FilterConfig(gate_enabled=False)))
+    assert no_gate.settings.gate_pfa == 0.0 and no_gate._rejections_allowed(1e-3) == 0
+
+
 def test_hold_keeps_the_sensor_in_as_suspect_until_its_recovery_test_passes():
     rng = np.random.default_rng(9)
     mon = SensorMonitor('laser', SETTINGS)

@@ -3,8 +3,8 @@ Fault detection and isolation in the estimator's fusion loop (FusionEngine: what
 replay run), on seeded simulated runs with a bias injected on one sensor component from 10 s to
 20 s (offline/faults.py ``fault_run``): flagged, the sensor excluded (none of its data fused while
 flagged, so the lock-out guard never sees it), the estimate inside its 3 sigma before, during and
-after, re-admitted after the recovery window; no flag on clean data.  And the limit: paper A's
-range axis, where a bias is absorbed as the position random walk in 2-3 samples.
+after, re-admitted after the recovery window; no flag on clean data.  And paper A's range axis,
+where a bias is absorbed as the position random walk in 2-3 samples: the matched test.
 """
 
 from pathlib import Path
@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 
 from insar_metrology.core.config import load_scenario
+from insar_metrology.core import faults
 from insar_metrology.core.configtools import replace_path
 from insar_metrology.core.fusion import FusionEngine
 from insar_metrology.core.health import STATE_DEGRADED, STATE_OK, HealthMonitor
+from insar_metrology.core.kalman import riccati_step, steady_state_covariance
 from insar_metrology.offline.faults import fault_run
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config'
@@ -68,18 +70,92 @@ def test_srtm_a_lateral_ramp_is_flagged_and_the_estimate_stays_inside():
     _check_isolated(r, max_delay=80)
 
 
-def test_paper_a_range_bias_below_10_sigma_is_absorbed_undetected_a_known_limit():
+@pytest.mark.parametrize('seed', [0, 2, 3])
+def test_paper_a_range_bias_of_3_sigma_is_flagged_by_the_matched_test(seed):
     """
-    Paper A's position random walk is 1 mm per step (Thr = 1e-6 m^2), the laser's noise 1 mm, and
-    the camera does not see range: a range bias is absorbed into y_p in 2-3 samples, the
-    innovations are white again, and no test on them can flag it (docs/failure_behaviour.md).
-    At 10 sigma it is rejected by the gate and the rejection run flags it.
+    Paper A's range: the 1 mm-per-step position walk absorbs a laser range bias in 2-3 samples,
+    and the component CUSUMs never see it; the matched test does (a persistent 3-sigma bias:
+    Siegmund's delay for k_r 0.245, h_r 33.0 at a steady shift of 0.49 per sample is ~140
+    samples, here within 200), the laser is excluded, the roll-back takes the absorbed part out,
+    and the estimate is inside its 3 sigma after it.  At 10 sigma the gate and the rejection
+    run flag it at once, as before.
     """
-    r = fault_run(_cfg('paper_a'), 'laser', 1, 5.0, onset_s=10.0, end_s=20.0, duration_s=30.0, seed=2)
-    assert r.delay is None and r.false_flags == 0
-    assert r.inside_fraction(r.onset_k, r.end_k) < 0.1          # the estimate carries the bias
+    r = fault_run(_cfg('paper_a'), 'laser', 1, 3.0, onset_s=10.0, duration_s=30.0, seed=seed)
+    assert r.false_flags == 0 and r.fused_while_flagged == 0
+    assert r.delay is not None and 20 <= r.delay <= 200, (r.delay, r.reasons)
+    assert r.reasons[0].startswith('laser: matched cusum y bias+ (g = '), r.reasons
+    assert r.inside_fraction(r.detect_k + 20, r.detect_k + 120) >= 0.95
     r = fault_run(_cfg('paper_a'), 'laser', 1, 10.0, onset_s=10.0, end_s=20.0, duration_s=30.0, seed=2)
     _check_isolated(r, max_delay=10)
+
+
+def test_paper_a_range_bias_the_gate_rejects_then_absorbs_is_not_blamed_on_the_camera():
+    """
+    Seed 5, 10 sigma: five gate rejections, then a sample inside the gate is fused and the bias
+    absorbed; the camera's CUSUM sees the corrupted range first.  The laser's rejections make it
+    not consistent before the camera's onset (the binomial rule), so the camera's alarm is
+    unisolated and the laser is flagged (matched test), not the camera excluded.
+    """
+    r = fault_run(_cfg('paper_a'), 'laser', 1, 10.0, onset_s=10.0, end_s=20.0, duration_s=30.0, seed=5)
+    assert r.false_flags == 0 and r.delay is not None and r.delay <= 60, (r.delay, r.reasons)
+    assert r.reasons[0].startswith('laser: ') and r.unisolated >= 1
+    assert r.inside_fraction(r.end_k, 10**9) >= 0.95
+
+
+def test_matched_signature_equals_an_augmented_filter_and_the_statistic_is_unit_normal():
+    """
+    The steady signature of a range bias (faults.matched_signatures, closed form) against two
+    independent computations.  (1) The information on a constant bias that appears at sample 0 is
+    the sum of ``mu_j^T S^-1 mu_j`` over the filter's mean innovation response ``mu_j`` (the plain
+    filter's steady gain, iterated); a filter with the bias as a 17th state (constant, diffuse
+    prior) gains the same information, ``1/P_b(N) - 1/P_b(0)``.  (2) The response's increment
+    tends to the closed form's ``a_r^2``.  And under no fault the matched statistic (normalised
+    by each set's own S) has mean 0 and variance 1, whatever the prior.
+    """
+    cfg = _cfg('paper_a')
+    eng = FusionEngine(cfg)
+    m = eng.matched
+    assert m is not None and m.names == ('y bias',) and m.sensors == ('laser',)
+    Phi, Q = eng.model.discretise(cfg.simulation.dt_s)
+    H, R = eng.model.meas.H0, eng.model.R
+    G, shift, sigma = faults.matched_signatures(Phi, Q, H, R, eng.model.P0)
+    P = steady_state_covariance(Phi, Q, H, R, P0=eng.model.P0).P_prior     # the plain filter's steady prior
+    assert np.max(np.abs(riccati_step(P, Phi, Q, H, R) - P)) <= 1e-9 * np.max(np.abs(P))
+    S = H @ P @ H.T + R
+    Si, K = np.linalg.inv(S), P @ H.T @ np.linalg.inv(S)
+    x, unit, info = np.zeros(16), np.eye(9)[7], []
+    for _ in range(40000):                                  # (1) the mean response of the plain filter
+        mu = unit - H @ Phi @ x
+        info.append(mu @ Si @ mu)
+        x = Phi @ x + K @ mu
+    Pa = np.zeros((17, 17))
+    Pa[:16, :16], Pa[16, 16] = P - K @ H @ P, 1e4          # the steady posterior; a diffuse bias
+    Fa, Qa, Ha = np.eye(17), np.zeros((17, 17)), np.zeros((9, 17))
+    Fa[:16, :16], Qa[:16, :16], Ha[:, :16], Ha[7, 16] = Phi, Q, H, 1.0
+    for _ in range(2000):
+        Pa = Fa @ Pa @ Fa.T + Qa
+        Ka = Pa @ Ha.T @ np.linalg.inv(Ha @ Pa @ Ha.T + R)
+        Pa = (np.eye(17) - Ka @ Ha) @ Pa
+    assert 1.0 / Pa[16, 16] - 1e-4 == pytest.approx(sum(info[:2000]), rel=1e-6)
+    assert info[-1] == pytest.approx((shift[7] / sigma[7]) ** 2, rel=1e-4)     # (2)
+    assert m.shift[0] == pytest.approx(shift[7], rel=1e-12)
+    rng = np.random.default_rng(11)
+    s = []
+    for k in range(4000):                                  # clean data, the filter's own model
+        Pk = P if k % 2 else 4.0 * P                       # any prior: S_k normalises
+        nu = rng.multivariate_normal(np.zeros(9), H @ Pk @ H.T + R)
+        s.extend(m.statistics(nu, Pk, H, None))
+    s = np.asarray(s)
+    assert abs(s.mean()) < 4.0 / np.sqrt(s.size) and abs(s.var() - 1.0) < 4.0 * np.sqrt(2.0 / s.size)
+
+
+def test_matched_tests_only_where_the_components_miss_the_bias():
+    """paper_a: the laser range only; srtm (0.1 mm/sqrt(s) walk): none; fault_matched_sigma 0: none."""
+    assert FusionEngine(_cfg('srtm')).matched is None
+    assert FusionEngine(replace_path(_cfg('paper_a'), 'filter.fault_matched_sigma', 0.0)).matched is None
+    m = FusionEngine(_cfg('paper_a')).matched
+    assert m.k[0] == pytest.approx(0.5 * 3.0 * m.shift[0])
+    assert faults.siegmund_arl(m.k[0], m.h[0]) == pytest.approx(faults.siegmund_arl(1.0, 8.6), rel=1e-6)
 
 
 @pytest.mark.parametrize('name', ['paper_a', 'srtm'])
@@ -177,7 +253,7 @@ def test_the_screening_whitens_both_sensors_in_one_go_as_each_alone(name):
     for visible in ([True, True, True], [True, False, True]):
         vis = np.array(visible)
         xy = np.where(np.repeat(vis, 2), z[:6], np.nan).reshape(3, 2)
-        e, rows = eng._whitened_set(0.05, (xy, vis), z[6:])
+        e, rows, _ = eng._whitened_set(0.05, (xy, vis), z[6:])
         e = np.array(e)
         x, P = eng.est.predicted(0.05)
         for sensor, zs, present in (('camera', np.nan_to_num(xy.reshape(6)), np.repeat(vis, 2)),

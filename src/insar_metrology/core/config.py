@@ -197,10 +197,12 @@ class FilterConfig:
                              doc='windowed NIS test: number of a sensor\'s last samples summed')
     fault_window_pfa: float = spec(1e-12, unit='1', range=(0.0, 0.5), lo_open=True,
                                    doc='windowed NIS test: chi^2 tail probability of its threshold')
-    fault_rollback_window: int = spec(128, unit='measurement sets', range=(0, 100000),
+    fault_rollback_window: int = spec(256, unit='measurement sets', range=(0, 100000),
                                       doc='at a fault, the filter is rolled back to the estimated onset, at '
                                           'most this many sets back, and they are fused again without '
-                                          'the faulted sensor (0: no roll-back)')
+                                          'the faulted sensor (0: no roll-back); 256 at 20 Hz: 12.8 s, '
+                                          'beyond the matched test\'s delay for a 3-sigma range bias on paper A '
+                                          '(83-215 samples)')
     max_lag_s: float = spec(1.0, unit='s', range=(0.0, 60.0),
                             doc='out-of-sequence measurements: a part arriving after its stamp was '
                                 'fused, at most this long before the last fused stamp, is fused '
@@ -209,6 +211,11 @@ class FilterConfig:
     fault_recovery_window: int = spec(100, unit='samples', range=(1, 10000000),
                                       doc='a faulted sensor is re-admitted after this many consecutive '
                                           'samples inside the gate with no CUSUM / windowed-NIS alarm')
+    fault_matched_sigma: float = spec(3.0, unit='innovation sigma', range=(0.0, 100.0),
+                                      doc='matched tests (core/faults.py): a CUSUM on the steady innovation '
+                                          'signature of a bias on every measurement row the component CUSUMs '
+                                          'cannot see at this bias (the filter absorbs it: paper A\'s range), '
+                                          'tuned to it (0: no matched tests)')
     fault_isolation_pfa: float = spec(1e-3, unit='1', range=(0.0, 0.5), lo_open=True,
                                       doc='isolation: an alarm on one sensor is not isolated (the sensor '
                                           'stays in, unisolated alarm) if the other sensor\'s NIS over its '

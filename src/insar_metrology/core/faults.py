@@ -38,6 +38,32 @@ guard's count: the guard would widen its gate or re-initialise P at that point) 
 component kept one sign throughout is a persistent fault (random outliers of random sign give
 such a run with probability ``dim 2^(1 - run_length)`` per run of rejections).
 
+**Matched tests** (a bias that the filter absorbs).  Where the filter can explain a bias on
+row ``r`` by moving its state (paper A's range: a 1 mm-per-step position walk, and a camera that
+sees range only through the LEDs' image scale), the innovations show the bias for 2-3 samples and
+then only a small steady pattern, which the component CUSUMs (drift ``k``) never collect.  With
+the steady gain ``K`` of the time-invariant filter (``P^-`` the steady prior, ``S = H P^- H^T + R``,
+``A = (I - K H) Phi``) a constant bias ``b e_r`` on the measurement makes the state follow
+``U b`` with ``U = (I - A)^-1 K e_r`` and the innovation's mean converge to ``rho_r b``,
+``rho_r = e_r - H Phi U`` (the *steady signature*; nonzero whenever the data carry information on
+the bias: an augmented filter with a constant bias state shows that information growing linearly in
+time, e.g. paper A's range bias known to 0.75 mm after 100 samples and 0.27 mm after 1000).  The
+matched statistic ``s = g^T nu / sqrt(g^T S_k g)``, ``g = S^-1 rho_r``, is the generalised
+likelihood ratio's projection for that signature: ``N(0, 1)`` at every sample under no fault
+(normalised by the set's own ``S_k = H P^-_k H^T + R`` over the components present: any ``g``
+gives a unit variance, the steady one gives the most power), mean ``a_r b`` under the bias,
+``a_r = sqrt(rho_r^T S^-1 rho_r)``.  A two-sided CUSUM runs on ``s`` for every row whose bias
+of the design size (``filter.fault_matched_sigma`` innovation sigmas) the component CUSUMs miss
+when fed its *expected* whitened innovations (:func:`component_sees`: the transient is absorbed
+before they reach ``h``), with drift ``k_r`` = half its steady shift ``a_r b`` and the component
+CUSUMs' in-control ARL (``h_r`` solves ``ARL0(k_r, h_r) = ARL0(k, h)``): on paper A the laser's
+range only (``k_r`` 0.245, ``h_r`` 33.0), on srtm none (its walk is 0.1 mm/sqrt(s): the transient
+lasts, the components catch every row).  Only rows that need it: a test of small drift also
+collects any small persistent model error (the srtm camera's y2 test, tried, alarmed on clean data
+of the exact sensors).  Its alarm is the row's sensor's,
+with the same exclusion, onset (its last zero) and roll-back.  (:func:`matched_signatures`,
+:class:`MatchedRows`.)
+
 **Exclusion and recovery.**  On an alarm the sensor is *faulted* (the caller stops fusing it) and
 its statistics restart from zero.  Its innovations against the prediction still feed the same
 tests, and the **recovery test** counts the samples inside the base gate: ``recovery_window`` of
@@ -62,22 +88,25 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.optimize import brentq
-from scipy.stats import chi2
+from scipy.stats import binom, chi2
 
 if TYPE_CHECKING:
     from insar_metrology.core.config import FilterConfig
 
 __all__ = ['FaultSettings', 'siegmund_arl', 'cusum_threshold', 'Cusum', 'WindowedNis', 'SensorMonitor',
-           'whiten']
+           'whiten', 'matched_signatures', 'component_sees', 'MatchedRows', 'COMPONENTS']
 
 _SIEGMUND = 1.166            # Siegmund's correction of the threshold (2 * 0.583, Gaussian overshoot)
 _REJECTED_CLIP = 0.5         # a gate-rejected sample adds at most this to a CUSUM statistic [sigma]
 _RECENT = 512                # samples kept per sensor (times, NIS) besides the isolation test's
+_MATCHED_MIN_SHIFT = 1e-3    # a matched test's steady shift at the design bias below this: no test [1]
+_MATCHED_CLIP = 2.0          # a matched statistic grows by at most this per sample [sigma]
+_MATCHED_HORIZON = 400       # samples of the expected response the component CUSUMs are checked on
 
 
 def siegmund_arl(k: float, h: float, delta: float = 0.0) -> float:
@@ -125,6 +154,8 @@ class FaultSettings:
     :ivar run_length: gate rejections in a row for the rejection-run test [samples] (the
         lock-out guard's ``lockout_count``).  :ivar isolation_pfa: the isolation test's chi^2 tail
         probability [1] (:meth:`SensorMonitor.inconsistent_before`).
+    :ivar matched_sigma: the design bias of the matched tests [innovation sigma] (0: none).
+    :ivar gate_pfa: the per-sample gate's rejection probability of a clean sample [1] (0: no gate).
     """
 
     k: float = 1.0
@@ -134,13 +165,16 @@ class FaultSettings:
     recovery_window: int = 100
     run_length: int = 10
     isolation_pfa: float = 1e-3
+    matched_sigma: float = 3.0
+    gate_pfa: float = 1e-4
 
     @classmethod
     def from_config(cls, f: 'FilterConfig') -> 'FaultSettings':
         """From a :class:`~insar_metrology.core.config.FilterConfig`."""
         return cls(k=f.fault_cusum_k, h=f.fault_cusum_h, window=f.fault_window, window_pfa=f.fault_window_pfa,
                    recovery_window=f.fault_recovery_window, run_length=f.lockout_count,
-                   isolation_pfa=f.fault_isolation_pfa)
+                   isolation_pfa=f.fault_isolation_pfa, matched_sigma=f.fault_matched_sigma,
+                   gate_pfa=(1.0 - f.gate_probability) if f.gate_enabled else 0.0)
 
 
 class Cusum:
@@ -280,8 +314,21 @@ class SensorMonitor:
         #: at a fault: how many samples back (this one included) the test places its onset (the
         #: alarming CUSUM's time since it was last zero, the rejection run, or the window)
         self.onset_samples = 0
+        self._allowed: dict = {}          # (pfa, gate_pfa) -> the isolation test's rejections allowed
+        #: the matched tests of this sensor's rows (:meth:`add_matched`): names, drifts, thresholds
+        self.matched: tuple[tuple[str, ...], tuple[float, ...], tuple[float, ...]] = ((), (), ())
+        self.mpos: list[float] = []
+        self.mneg: list[float] = []
+        self.mage_pos: list[int] = []
+        self.mage_neg: list[int] = []
 
-    def observe(self, e: np.ndarray, present: np.ndarray | None, gated: bool, t: float | None = None) -> str:
+    def add_matched(self, names: tuple[str, ...], k: tuple[float, ...], h: tuple[float, ...]) -> None:
+        """Run matched CUSUMs (module docstring) on this sensor's statistics passed to :meth:`observe`."""
+        self.matched = (tuple(names), tuple(float(x) for x in k), tuple(float(x) for x in h))
+        self._restart()
+
+    def observe(self, e: np.ndarray, present: np.ndarray | None, gated: bool, t: float | None = None,
+                matched: list[float] | None = None) -> str:
         """
         One measurement of the sensor.
 
@@ -290,6 +337,8 @@ class SensorMonitor:
         :param present: (dim,) bool, the components measured (None: all).
         :param gated: whether its NIS passes the per-sample gate at its base threshold.
         :param t: its time [s] (None: the count of samples), kept in :attr:`recent`.
+        :param matched: the matched statistics of the sample (:class:`MatchedRows`), one per
+            test of :meth:`add_matched`, while the sensor is admitted (None: not this sample).
         :return: ``'fault'`` (the sensor is faulted from this sample on, this one excluded),
             ``'recovered'`` (admitted again, this one fused), ``'cleared'`` (a suspect passed
             the recovery test), or ``''``.
@@ -307,6 +356,8 @@ class SensorMonitor:
         self.recent.append((self.seen if t is None else t, nis, len(v) if present is None else sum(present),
                             gated))
         alarm = self._test(v, present, gated, nis)
+        if not alarm and matched is not None and not self.faulted:
+            alarm = self._matched_step(matched, gated)
         if not self.faulted:
             if alarm:
                 self.faulted, self.reason = True, f'{self.sensor}: {alarm}'
@@ -353,18 +404,41 @@ class SensorMonitor:
         """
         The isolation test: whether this sensor's last ``recovery_window`` samples inside the
         gate before ``t`` (the onset of the other sensor's alarm) are at least half that many
-        and sum to a NIS at most ``chi2.isf(pfa, their dof)``: its innovations were shown
-        consistent before the other sensor changed (the evidence that would re-admit a sensor).
+        and sum to a NIS at most ``chi2.isf(pfa, their dof)``, with no more gate rejections
+        among them than clean data gives at ``pfa`` (:meth:`_rejections_allowed`): its
+        innovations were shown consistent before the other sensor changed (the evidence that
+        would re-admit a sensor).
         """
         samples = self.settings.recovery_window
-        nis = dof = n = 0
+        nis = dof = n = rejected = 0
         for ti, v, d, gated in reversed(self.recent):
-            if ti >= t or not gated:
+            if ti >= t:
+                continue
+            if not gated:
+                rejected += 1
                 continue
             nis, dof, n = nis + v, dof + d, n + 1
             if n == samples:
                 break
-        return 2 * n >= samples and nis <= float(chi2.isf(pfa, dof))
+        return (2 * n >= samples and nis <= float(chi2.isf(pfa, dof))
+                and rejected <= self._rejections_allowed(pfa))
+
+    def _rejections_allowed(self, pfa: float) -> int:
+        """
+        The most gate rejections among ``recovery_window`` clean samples at tail probability
+        ``pfa`` (binomial, the gate's ``gate_pfa`` per sample; 1 for the 0.9999 gate): more, just
+        before another sensor's alarm, is this sensor's own fault (a bias the gate rejects, then
+        absorbed: the other sensor's innovations see it first).
+        """
+        key = (pfa, self.settings.gate_pfa)
+        got = self._allowed.get(key)
+        if got is None:
+            p, n, r = self.settings.gate_pfa, self.settings.recovery_window, 0
+            if p > 0.0:
+                while binom.sf(r, n, p) > pfa:
+                    r += 1
+            got = self._allowed[key] = r
+        return got
 
     def _test(self, v: list, present: list | None, gated: bool, nis: float) -> str:
         """The tests on one sample (``v`` its components, absent ones 0): why it alarms, or ''."""
@@ -418,6 +492,30 @@ class SensorMonitor:
                 hit = i
         return hit
 
+    def _matched_step(self, s: list[float], gated: bool) -> str:
+        """
+        One step of the matched CUSUMs: why it alarms, or ''.  Each sample adds at most
+        ``_MATCHED_CLIP`` to a statistic (a gate-rejected one ``_REJECTED_CLIP``, as for the
+        components): a large fault on another row (a camera bias of a few of its innovation
+        sigmas is tens of its noise sigmas, and the range signature weighs the camera by its
+        noise) moves the matched statistic at once, and must not outrun that row's own tests.
+        """
+        names, ks, hs = self.matched
+        pos, neg, age_pos, age_neg = self.mpos, self.mneg, self.mage_pos, self.mage_neg
+        for i, x in enumerate(s):
+            k, h = ks[i], hs[i]
+            c = k + (_MATCHED_CLIP if gated else _REJECTED_CLIP)
+            x = max(-c, min(c, x))
+            g = pos[i] + x - k
+            pos[i], age_pos[i] = (g, age_pos[i] + 1) if g > 0.0 else (0.0, 0)
+            g = neg[i] - x - k
+            neg[i], age_neg[i] = (g, age_neg[i] + 1) if g > 0.0 else (0.0, 0)
+            if pos[i] > h or neg[i] > h:
+                side, g, age = ('+', pos[i], age_pos[i]) if pos[i] > h else ('-', neg[i], age_neg[i])
+                self.onset_samples = int(age)
+                return f'matched cusum {names[i]}{side} (g = {g:.1f} > h = {h:.1f})'
+        return ''
+
     def _cusum_reason(self, i: int) -> str:
         """Component ``i``'s alarming CUSUM statistic, named; sets :attr:`onset_samples`."""
         h = self.settings.h
@@ -440,3 +538,168 @@ class SensorMonitor:
         self._signs = [0] * dim
         self._clean = 0
         self.samples = 0
+        m = len(self.matched[0])
+        self.mpos, self.mneg, self.mage_pos, self.mage_neg = [0.0] * m, [0.0] * m, [0] * m, [0] * m
+
+
+def matched_signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray,
+                       P0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    The steady signatures of a constant bias on each measurement row (module docstring,
+    *Matched tests*) of the time-invariant filter ``Phi``, ``Q`` (n, n), ``H`` (m, n), ``R`` (m, m).
+
+    :return: ``(G, shift, sigma)``: ``G`` (m, m), column ``r`` the matched direction
+        ``S^-1 rho_r / a_r`` (``g_r^T S g_r = 1``); ``shift`` (m,), ``a_r sqrt(S_rr)``: the steady
+        mean of the matched statistic per innovation sigma of bias on row ``r`` [1];
+        ``sigma`` (m,): the steady innovation sigma ``sqrt(S_rr)`` of each row [its unit].
+    """
+    # imported here: kalman is the filter's module, faults only needs its steady state
+    from insar_metrology.core.kalman import steady_state_covariance
+    Phi, Q, H, R = (np.asarray(a, dtype=float) for a in (Phi, Q, H, R))
+    n, m = Phi.shape[0], H.shape[0]
+    P = steady_state_covariance(Phi, Q, H, R, P0=P0).P_prior
+    S = H @ P @ H.T + R
+    K = np.linalg.solve(S, H @ P).T                        # P H^T S^-1 (S symmetric)
+    A = (np.eye(n) - K @ H) @ Phi
+    U = np.linalg.solve(np.eye(n) - A, K)                  # (n, m): the state's steady response per unit bias
+    rho = np.eye(m) - H @ Phi @ U                          # (m, m): column r, the innovation's steady mean
+    Sinv_rho = np.linalg.solve(S, rho)
+    a = np.sqrt(np.einsum('ir,ir->r', rho, Sinv_rho))
+    sigma = np.sqrt(np.diag(S))
+    return Sinv_rho / a, a * sigma, sigma
+
+
+def component_sees(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray, settings: FaultSettings,
+                   sensor_rows: dict[str, range | slice], P0: np.ndarray | None = None,
+                   samples: int = _MATCHED_HORIZON) -> np.ndarray:
+    """
+    Per measurement row ``r``, whether the component CUSUMs (``settings.k``, ``settings.h``) of its
+    sensor catch a bias of ``settings.matched_sigma`` innovation sigmas on it, fed the *expected*
+    innovations: the steady filter's mean response to that step (``x_j = Phi x_{j-1} + K mu_j``,
+    ``mu_j = b e_r - H Phi x_{j-1}``), whitened per sensor block as the monitors see it, over
+    ``samples`` samples.  A row they miss is absorbed (paper A's range: 2-3 samples, then a small
+    steady pattern) and gets a matched test.  :return: (m,) bool.
+    """
+    from insar_metrology.core.kalman import steady_state_covariance
+    Phi, Q, H, R = (np.asarray(a, dtype=float) for a in (Phi, Q, H, R))
+    n, m = Phi.shape[0], H.shape[0]
+    P = steady_state_covariance(Phi, Q, H, R, P0=P0).P_prior
+    S = H @ P @ H.T + R
+    K = np.linalg.solve(S, H @ P).T
+    HPhi = H @ Phi
+    out = np.zeros(m, dtype=bool)
+    for sl in sensor_rows.values():
+        idx = np.arange(m)[sl]
+        L = np.linalg.cholesky(S[np.ix_(idx, idx)])
+        for r in idx:
+            b = settings.matched_sigma * math.sqrt(S[r, r])
+            x = np.zeros(n)
+            pos = np.zeros(idx.size)
+            neg = np.zeros(idx.size)
+            for _ in range(samples):
+                mu = -HPhi @ x
+                mu[r] += b
+                e = np.linalg.solve(L, mu[idx])
+                pos = np.maximum(pos + e - settings.k, 0.0)
+                neg = np.maximum(neg - e - settings.k, 0.0)
+                if pos.max() > settings.h or neg.max() > settings.h:
+                    out[r] = True
+                    break
+                x = Phi @ x + K @ mu
+    return out
+
+
+@dataclass(frozen=True)
+class MatchedRows:
+    """
+    The matched tests of one filter model (module docstring): the rows they run on and their
+    constants.  Built by :meth:`build`; :meth:`statistics` gives one sample's statistics.
+
+    :ivar rows: indices of the rows tested, of the ``m`` measurement rows (paper A: camera x1,
+        y1, x2, y2, x3, y3, laser x, y, z).  :ivar sensors: the sensor of each.
+    :ivar names: ``'<component> bias'`` per row (in reasons).  :ivar G: (m, len(rows)) the matched
+        directions.  :ivar r_diag: (m,) the diagonal of ``R``.  :ivar k, h: per row, the CUSUM's
+        drift and threshold [statistic sigma].  :ivar shift: per row, the steady mean per innovation
+        sigma of bias [1].
+    """
+
+    rows: tuple[int, ...]
+    sensors: tuple[str, ...]
+    names: tuple[str, ...]
+    G: np.ndarray
+    r_diag: np.ndarray
+    k: tuple[float, ...]
+    h: tuple[float, ...]
+    shift: tuple[float, ...]
+    h_fixed: np.ndarray | None = None          # the filter's fixed H (KF), to cache H^T G
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @classmethod
+    def build(cls, Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray, settings: FaultSettings,
+              sensor_rows: dict[str, range | slice], P0: np.ndarray | None = None,
+              fixed_h: bool = False) -> 'MatchedRows | None':
+        """
+        The rows whose steady shift at ``settings.matched_sigma`` is below the component CUSUM's
+        drift ``settings.k`` (None if there are none, or ``matched_sigma`` is 0).
+        ``sensor_rows``: sensor -> its rows of ``H``; ``fixed_h``: the filter always uses this ``H``
+        (linear KF: ``H^T g`` is computed once per pattern of present rows).
+        """
+        if settings.matched_sigma <= 0.0:
+            return None
+        G, shift, _ = matched_signatures(Phi, Q, H, R, P0)
+        seen = component_sees(Phi, Q, H, R, settings, sensor_rows, P0)
+        arl0 = siegmund_arl(settings.k, settings.h)
+        rows, sensors, names, ks, hs, shifts = [], [], [], [], [], []
+        for sensor, sl in sensor_rows.items():
+            for j, r in enumerate(range(H.shape[0])[sl]):
+                d = float(shift[r]) * settings.matched_sigma
+                if seen[r] or d < _MATCHED_MIN_SHIFT:   # the components catch it; or it leaves no trace
+                    continue
+                k = 0.5 * d
+                top = 4.0 * math.log(max(2.0 * k * k * arl0, math.e)) / (2.0 * k) + 10.0   # ARL0 ~ exp(2 k h) / (2 k^2)
+                rows.append(r)
+                sensors.append(sensor)
+                names.append(f'{COMPONENTS[sensor][j]} bias')
+                ks.append(k)
+                hs.append(float(brentq(lambda h: math.log(siegmund_arl(k, h)) - math.log(arl0), 1e-3, top)))
+                shifts.append(float(shift[r]))
+        if not rows:
+            return None
+        return cls(tuple(rows), tuple(sensors), tuple(names), np.ascontiguousarray(G[:, rows]),
+                   np.diag(np.asarray(R, dtype=float)).copy(), tuple(ks), tuple(hs), tuple(shifts),
+                   H if fixed_h else None)
+
+    def statistics(self, nu: np.ndarray, P: np.ndarray, H: np.ndarray, mask: np.ndarray | None) -> list[float]:
+        """
+        The matched statistics of one sample: ``g^T nu / sqrt(g^T (H P H^T + R) g)`` per row, with
+        ``g`` restricted to the ``mask`` (bool (m,), None: all) components present (``nu`` 0 at
+        the others).  :param nu: (m,) innovation; :param P: (n, n) prior; :param H: (m, n).
+        """
+        if mask is None and H is self.h_fixed:                       # the common case: precomputed
+            out = []
+            for g, v, c in self._full:                               # (1-D dots: cheaper than einsum here)
+                out.append(float(nu.dot(g)) / math.sqrt(float(v.dot(P.dot(v))) + c))
+            return out
+        G, V, c = self._masked(mask, H)
+        if V is None:
+            V = H.T.dot(G)                                           # (n, rows)
+        var = np.einsum('ir,ir->r', V, P.dot(V))
+        var += c
+        return (nu.dot(G) / np.sqrt(var)).tolist()
+
+    def __post_init__(self) -> None:
+        if self.h_fixed is not None:
+            V, c = self.h_fixed.T.dot(self.G), (self.G * self.G).T.dot(self.r_diag)
+            object.__setattr__(self, '_full', tuple((np.ascontiguousarray(self.G[:, i]), np.ascontiguousarray(V[:, i]),
+                                                     float(c[i])) for i in range(self.G.shape[1])))
+
+    def _masked(self, mask: np.ndarray | None, H: np.ndarray) -> tuple:
+        """``(G, H^T G or None, diag(G^T R G))`` for one pattern of present rows (cached; ``H^T G`` only for the fixed ``H``)."""
+        key = None if mask is None else mask.tobytes()
+        got = self._cache.get(key)
+        if got is None:
+            G = self.G if mask is None else np.ascontiguousarray(self.G * mask[:, None])
+            got = self._cache[key] = [G, None, (G * G).T.dot(self.r_diag), None]
+        if got[3] is not H:              # a new H (EKF: every sample): H^T G computed by the caller
+            got[1], got[3] = (None, None) if self.h_fixed is None or H is not self.h_fixed else (H.T.dot(got[0]), H)
+        return got[0], got[1], got[2]

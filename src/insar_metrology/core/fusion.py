@@ -134,6 +134,7 @@ class _ScreenRows:
     absent: np.ndarray | None    # indices of the absent rows of the nine, or None
     W: np.ndarray           # (9, 9) 0 / 1
     D: np.ndarray           # (9, 9): R on the present blocks, 1 on the absent diagonal
+    mask: np.ndarray | None  # (9,) bool, the present rows (None: all)
 
     @classmethod
     def build(cls, camera: tuple | None, laser: np.ndarray | None, R: np.ndarray) -> '_ScreenRows':
@@ -149,7 +150,8 @@ class _ScreenRows:
         masks = {s: present[r] for s, r in SENSOR_ROWS.items()}
         return cls({s: int(m.sum()) for s, m in masks.items()},
                    {s: None if m.all() else m for s, m in masks.items()},
-                   None if present.all() else np.flatnonzero(~present), W, D)
+                   None if present.all() else np.flatnonzero(~present), W, D,
+                   None if present.all() else present)
 
 
 @dataclass
@@ -206,14 +208,30 @@ class FusionEngine:
         self.safe_entries = 0
         self.coasted = 0
         settings = faults.FaultSettings.from_config(cfg.filter)
+        self._H0 = self.model.meas.H0
+        self._H0T = np.ascontiguousarray(self._H0.T)
         #: sensor -> its fault monitor (empty with ``filter.fault_detection: false``)
         self.monitors = ({s: faults.SensorMonitor(s, settings) for s in ('camera', 'laser')}
                          if cfg.filter.fault_detection else {})
+        #: the matched tests (faults.MatchedRows, on the rows where the filter absorbs a bias), or None
+        self.matched = None
+        self._matched_of: dict[str, list[int]] = {}    # sensor -> its indices among the matched rows
+        if self.monitors:
+            Phi, Q = self.model.discretise(dt)
+            self.matched = faults.MatchedRows.build(Phi, Q, self._H0, self.model.R, settings,
+                                                    SENSOR_ROWS, P0=self.model.P0,
+                                                    fixed_h=self.model.kind == 'kf')
+            if self.matched is not None:
+                m = self.matched
+                for sensor, monitor in self.monitors.items():
+                    idx = [i for i, s in enumerate(m.sensors) if s == sensor]
+                    if idx:
+                        self._matched_of[sensor] = idx
+                        monitor.add_matched(tuple(m.names[i] for i in idx), tuple(m.k[i] for i in idx),
+                                            tuple(m.h[i] for i in idx))
         #: sensor -> its unisolated alarm (not acted on: item 7), until its recovery test passes
         self.unisolated: dict[str, str] = {}
         self._screen_rows: dict[tuple, _ScreenRows] = {}       # per pattern of present components
-        self._H0 = self.model.meas.H0
-        self._H0T = np.ascontiguousarray(self._H0.T)
         #: the last fused sets, oldest first (roll-back and re-filtering): those within the lag,
         #: and with fault detection at least the last ``fault_rollback_window``
         self.rollback_sets = cfg.filter.fault_rollback_window
@@ -395,7 +413,7 @@ class FusionEngine:
         faulted after it are dropped.  :return: ``(camera, laser)`` as
         :meth:`BaselineEstimator.update_set` takes them.
         """
-        e, rows = self._whitened_set(t, camera, laser)
+        e, rows, ms = self._whitened_set(t, camera, laser)
         gate = self.model.gate
         for sensor, part in (('camera', camera), ('laser', laser)):
             dims = rows.dims[sensor]
@@ -404,7 +422,9 @@ class FusionEngine:
             es = e[:6] if sensor == 'camera' else e[6:]      # (lists of floats: cheaper here)
             gated = gate is None or sum([x * x for x in es]) <= gate.threshold(dims)
             monitor = self.monitors[sensor]
-            event = monitor.observe(es, rows.present[sensor], gated, t)
+            mine = None if ms is None else self._matched_of.get(sensor)
+            event = monitor.observe(es, rows.present[sensor], gated, t,
+                                    None if mine is None else [ms[i] for i in mine])
             if event == 'fault' and not self._isolated(sensor):
                 self.unisolated[sensor] = monitor.hold()       # reported, not excluded
             elif event == 'cleared':
@@ -413,7 +433,7 @@ class FusionEngine:
                 self.est.guard.record_runs(sensor, True)     # fault / re-admission: count cleared
                 if event == 'fault' and self.rollback_sets:
                     self._roll_back(sensor, monitor.onset_samples - 1)
-                    e, rows = self._whitened_set(t, camera, laser)
+                    e, rows, ms = self._whitened_set(t, camera, laser)
         monitors = self.monitors
         return (None if monitors['camera'].faulted else camera), (None if monitors['laser'].faulted else laser)
 
@@ -435,10 +455,11 @@ class FusionEngine:
 
     def _whitened_set(self, t: float, camera: tuple | None, laser: np.ndarray | None) -> tuple:
         """
-        ``(e, rows)``: both sensors' whitened innovations (9 floats, a list) against the prediction to ``t``,
+        ``(e, rows, matched)``: both sensors' whitened innovations (9 floats, a list) against the prediction to ``t``,
         in one go: ``S = H P H^T + R`` over the nine rows with the cross-sensor blocks and the
         absent components' rows zeroed (1 on the diagonal), one Cholesky factor and one
         triangular solve (``e`` = 0 at the absent components).  ``rows``: :class:`_ScreenRows`.
+        ``matched``: the matched statistics (:attr:`matched`'s rows, a list), or None.
         """
         kf = self.model.kind == 'kf'
         x, P, J, h = self.est.prior(t, linearise=not kf)
@@ -463,6 +484,14 @@ class FusionEngine:
             nu = z - h
         if rows.absent is not None:
             nu[rows.absent] = 0.0
+        matched = None
+        if self.matched is not None:                 # over the admitted sensors' present rows only
+            mask = rows.mask
+            for sensor, monitor in self.monitors.items():
+                if monitor.faulted:
+                    mask = np.ones(9, dtype=bool) if mask is None else mask.copy()
+                    mask[SENSOR_ROWS[sensor]] = False
+            matched = self.matched.statistics(nu, P, H, mask)
         S = H.dot(P).dot(HT)
         S *= rows.W
         S += rows.D
@@ -471,7 +500,7 @@ class FusionEngine:
             e, info = _trtrs(L, nu, lower=1)
         if info != 0:
             raise np.linalg.LinAlgError(f'innovation covariance of the fault screening not positive definite ({info})')
-        return e.tolist(), rows
+        return e.tolist(), rows, matched
 
     def _snapshot(self) -> tuple:
         """

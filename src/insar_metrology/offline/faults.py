@@ -28,10 +28,11 @@ from insar_metrology.core.faults import Cusum, FaultSettings
 from insar_metrology.core.fusion import FusionEngine
 from insar_metrology.core.simulation import simulate
 
-__all__ = ['FaultRun', 'fault_run', 'false_alarm_rate', 'AXES']
+__all__ = ['FaultRun', 'fault_run', 'false_alarm_rate', 'matched_false_alarms', 'AXES']
 
 AXES = {'laser': {'lateral-x': 0, 'range': 1, 'lateral-z': 2}, 'camera': {'x1': 0, 'y1': 1}}
 _T0_NS = 10**9                                   # stamp of step 0 (a zero stamp is refused)
+_PERSIST_S = 30.0                                # how long a persistent bias is watched [s]
 
 
 @dataclass
@@ -188,6 +189,31 @@ def false_alarm_rate(settings: FaultSettings, dim: int, samples: int, gate_proba
             'siegmund': total * 2 * dim / siegmund_arl(settings.k, settings.h)}
 
 
+def matched_false_alarms(k: float, h: float, samples: int, streams: int = 1000, seed: int = 0) -> dict:
+    """
+    A matched test's false alarms (:class:`~insar_metrology.core.faults.MatchedRows`) on
+    ``samples`` clean statistics in total: ``N(0, 1)`` and white under no fault (tested:
+    ``tests/core/test_fault_isolation.py``), a two-sided CUSUM of drift ``k`` and threshold ``h``
+    over ``streams`` parallel sequences, restarted after each alarm.
+
+    :return: ``alarms``, ``samples``, ``per_10h_20hz``, ``siegmund`` (the predicted count).
+    """
+    from insar_metrology.core.faults import siegmund_arl
+
+    rng = np.random.default_rng(seed)
+    steps = -(-int(samples) // streams)
+    cus = Cusum(1, k, h, streams)
+    alarms = 0
+    for _ in range(steps):
+        hit = cus.step(rng.standard_normal((streams, 1)))[:, 0]
+        if hit.any():
+            alarms += int(hit.sum())
+            cus.reset(hit)
+    total = steps * streams
+    return {'samples': total, 'alarms': alarms, 'per_10h_20hz': alarms * 720000.0 / total,
+            'siegmund': total * 2 / siegmund_arl(k, h)}
+
+
 def fault_table(cfg: ScenarioConfig, cases: list[tuple[str, int, float, float]], seeds: range,
                 onset_s: float = 10.0, end_s: float = 20.0, duration_s: float = 30.0) -> list[dict]:
     """
@@ -236,8 +262,27 @@ def _study_faults(args: 'argparse.Namespace') -> int:
     settings = FaultSettings.from_config(cfg.filter)
     fa = {s: false_alarm_rate(settings, len(names[s]), int(args.fa_hours * 72000), streams=2000, seed=args.seed)
           for s in ('laser', 'camera')}
+    # the matched tests (the rows the filter absorbs): a persistent bias of the design size, and
+    # their own false alarms
+    matched = FusionEngine(cfg).matched
+    persistent, fa_matched = [], {}
+    for i, (row, sensor, name) in enumerate(zip(*(matched.rows, matched.sensors, matched.names) if matched else ((), (), ()))):
+        axis = row - (6 if sensor == 'laser' else 0)
+        runs = [fault_run(cfg, sensor, axis, settings.matched_sigma, onset_s=10.0, duration_s=10.0 + _PERSIST_S,
+                          seed=seed) for seed in seeds]
+        delays = [r.delay for r in runs if r.delay is not None]
+        persistent.append({'sensor': sensor, 'test': name, 'size_sigma': settings.matched_sigma,
+                           'k': matched.k[i], 'h': matched.h[i], 'runs': len(runs), 'flagged': len(delays),
+                           'delays': delays, 'false_flags': sum(r.false_flags for r in runs),
+                           'inside_after_detection_min': min((r.inside_fraction(r.detect_k, r.detect_k + 200)
+                                                              for r in runs if r.detect_k is not None),
+                                                             default=math.nan)})
+        fa_matched[f'{sensor} {name}'] = matched_false_alarms(matched.k[i], matched.h[i],
+                                                              int(args.fa_hours * 72000), streams=2000,
+                                                              seed=args.seed)
     if args.json:
-        print(json.dumps({'rows': rows, 'false_alarms': fa}, indent=1))
+        print(json.dumps({'rows': rows, 'false_alarms': fa, 'matched_persistent': persistent,
+                          'matched_false_alarms': fa_matched}, indent=1))
         return 0
     print(f'{cfg.name}: bias from 10 s to 20 s of 30 s, {args.runs} seeded runs per row; sizes in innovation sigma')
     print(f'{"sensor":7} {"axis":9} {"size":>5} {"ramp/s":>6} {"sigma":>9} {"flag":>5} {"delay":>6} {"max":>4} '
@@ -251,6 +296,16 @@ def _study_faults(args: 'argparse.Namespace') -> int:
         print(f'false alarms, {s}: {v["cusum"] + v["window"]} in {v["samples"] / 72000:.0f} h at 20 Hz '
               f'(cusum {v["cusum"]}, window {v["window"]}; Siegmund predicts {v["siegmund"]:.2f}): '
               f'{v["per_10h_20hz"]:.3f} per 10 h')
+    for p in persistent:
+        d = p['delays']
+        print(f'matched test {p["sensor"]} {p["test"]} (k {p["k"]:.3f}, h {p["h"]:.1f}): a persistent '
+              f'{p["size_sigma"]:g}-sigma bias from 10 s, {_PERSIST_S:g} s watched: flagged in {p["flagged"]} of '
+              f'{p["runs"]} runs, delay mean {np.mean(d) if d else math.nan:.1f} max {max(d) if d else math.nan} '
+              f'min {min(d) if d else math.nan} samples; false flags {p["false_flags"]}; in 3 sigma over the '
+              f'200 steps after the detection (worst run) {p["inside_after_detection_min"]:.3f}')
+    for name, v in fa_matched.items():
+        print(f'false alarms, matched {name}: {v["alarms"]} in {v["samples"] / 72000:.0f} h at 20 Hz '
+              f'(Siegmund predicts {v["siegmund"]:.2f}): {v["per_10h_20hz"]:.3f} per 10 h')
     return 0
 
 
