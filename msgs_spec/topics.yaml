@@ -3,6 +3,10 @@
 # Names are relative (a second mast runs under another namespace, e.g. /left, /right); /clock is
 # global. `key` is the name the code uses for the topic (nodes.topics.topic_names: the one home of
 # the topic names). Units are SI. QoS: reliable, volatile, keep-last `graph.qos_depth` (default 1000).
+# Three lists: `topics`, one side's graph (relative names: in the dual-side graph each side runs
+# them under its namespace, /side1/..., /side2/...); `body_topics`, the spacecraft body's, one per
+# graph in the root namespace; `dual_side_topics`, what the dual-side launcher adds on the
+# accelerated clock (topics.md, "Dual-side graph").
 version: 1
 topics:
   - name: truth/outboard_pose
@@ -107,3 +111,65 @@ topics:
     description: >-
       Simulated time, driven by mast_dynamics when graph.clock is accelerated. Only the estimator
       needs it (use_sim_time: true); the sensors stamp their data with the truth's stamp.
+body_topics:
+  - name: attitude/body
+    key: attitude_body
+    type: sensor_msgs/msg/Imu
+    publisher: star_sensor
+    subscribers: []              # phase 2 of issue #16: baseline_combiner
+    frame_id: o
+    units: {orientation: "unit quaternion (x, y, z, w)", orientation_covariance: "rad^2"}
+    rate: star_sensor.rate_hz (10 Hz)
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    description: >-
+      The body attitude measured by the star sensor: orientation = orientation of the star-sensor
+      frame S in the orbit frame O (paper B's R_OS = dcm_o_from_s; quaternion quat_from_dcm(R_OS)),
+      with its noise; orientation_covariance = sigma^2 I (row major, rad^2; isotropic, so the same
+      about the O and the S axes); angular_velocity_covariance[0] = -1 and
+      linear_acceleration_covariance[0] = -1: not provided (REP-145, sensor_msgs/Imu), their
+      values zero. header.frame_id = o names the reference frame of the orientation (the only
+      data of the message). Stamp = sample time, k / star_sensor.rate_hz on the accelerated clock.
+dual_side_topics:
+  - name: clock
+    key: side_clock
+    type: rosgraph_msgs/msg/Clock
+    publisher: mast_dynamics
+    subscribers: [sim_clock]
+    frame_id: ''
+    units: {clock: s}
+    rate: simulation.dt_s, accelerated clock only
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: 10}
+    clock: accelerated
+    description: >-
+      Per side (/side1/clock, ...): the side's mast_dynamics' /clock, remapped by the dual-side
+      launcher (-r /clock:=clock) so that only sim_clock drives /clock. The time of the side's
+      last truth sample.
+  - name: flow
+    key: flow
+    type: geometry_msgs/msg/PoseWithCovarianceStamped
+    publisher: sim_clock
+    subscribers: [mast_dynamics]
+    frame_id: ics
+    units: {position: m, orientation: unit quaternion, covariance: "m^2, m rad, rad^2"}
+    rate: one per estimate of the side (20 Hz), accelerated clock only
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    description: >-
+      Per side (/side1/flow, ...): the side's own baseline messages, unchanged, forwarded by
+      sim_clock once every side's estimator has published up to their stamp (a side silent for
+      graph.flow_stall_s of wall time is not waited for). The side's mast_dynamics takes it as its
+      flow-control input (-r baseline:=flow), so each mast waits for both sides' estimators.
+  - name: /clock
+    key: clock
+    type: rosgraph_msgs/msg/Clock
+    publisher: sim_clock
+    subscribers: [estimator, star_sensor]
+    frame_id: ''
+    units: {clock: s}
+    rate: with every step of the side furthest ahead, accelerated clock only
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: 10}
+    clock: accelerated
+    description: >-
+      The one clock of the dual-side graph: sim_clock publishes the latest of the sides' clocks
+      (no side's data are stamped ahead of it), and the flow control keeps the sides within
+      graph.max_inflight_steps of the slowest estimator (the launcher's window: one step below
+      what graph.max_wait_s allows, for the relay's hop).

@@ -30,7 +30,9 @@ ALLOWED = {
     'view': {'core'},
     'nodes': {'core', 'bag', 'view'},
     'plots': {'core', 'budget'},
-    'graph': {'core', 'bag', 'nodes', 'metrics', 'view'},
+    # graph -> budget: the dual-side launcher reads paper B's geometry file (budget.geometry, its one
+    # home) for the star sensor's true attitude s_in_o (issue #16)
+    'graph': {'core', 'bag', 'budget', 'nodes', 'metrics', 'view'},
     'offline': {'core', 'bag', 'budget', 'nodes', 'metrics', 'plots', 'view'},
     'bench': {'core', 'budget', 'nodes', 'graph', 'view'},
     'campaign': {'core', 'metrics', 'budget', 'plots'},
@@ -39,7 +41,7 @@ ALLOWED = {
 #: The only modules directly under the package (besides ``__init__``).
 LOOSE = {'metrics'}
 ROS = {'rclpy', 'geometry_msgs', 'std_msgs', 'builtin_interfaces', 'rosidl_runtime_py',
-       'diagnostic_msgs', 'rosgraph_msgs', 'rcl_interfaces'}
+       'diagnostic_msgs', 'rosgraph_msgs', 'rcl_interfaces', 'sensor_msgs'}
 #: The parts that never import ROS, not even lazily.
 ROS_FREE = ('core', 'budget', 'bag', 'metrics', 'plots', 'offline', 'view', 'campaign')
 

@@ -20,7 +20,9 @@ Vec3 = tuple[float, float, float]
 
 __all__ = ['GeometryConfig', 'StructuralConfig', 'MastConfig', 'CameraConfig', 'LaserConfig',
            'InitialConfig', 'FilterConfig', 'SimulationConfig', 'GraphConfig', 'ScenarioConfig', 'load_scenario',
-           'allowed_inflight_steps', 'sensor_decimation', 'ConfigError']
+           'allowed_inflight_steps', 'sensor_decimation', 'ConfigError',
+           'StarSensorConfig', 'CombinerConfig', 'DualSideLiveConfig', 'DualSideScenario', 'is_dual_side_live',
+           'load_dual_side_live', 'SIDE_NAME_CHARS']
 
 _POS = dict(unit='m', length=3)
 _ANG = dict(unit='rad', length=3, range=(-3.15, 3.15))
@@ -383,3 +385,192 @@ def ros_params_to_mapping(data: dict, source: str) -> dict:
             raise ConfigError(f'{source}: {node}.{extra[0]}: unknown key (allowed: ros__parameters)')
         merge(merged, block['ros__parameters'] or {}, '', node)
     return merged
+
+
+# ---------------------------------------------------------------------------------------------
+# The live dual-side graph (issue #16): two sides, each a whole ScenarioConfig under its own ROS
+# namespace, the star sensor and the combiner's settings.  The side scenarios are the files above;
+# what is new is here, once.
+
+_ARCSEC = 4.84813681109536e-06          # [rad] one arcsecond
+
+
+@dataclass(frozen=True)
+class StarSensorConfig:
+    """
+    The simulated star sensor (``star_sensor`` node): the body attitude ``R_OS`` with white noise.
+
+    ROS parameters ``star_sensor.*`` of the node; in a dual-side file the ``star_sensor:`` block
+    (``seed`` and ``rotvec_s_from_o_rad`` are not set there: they come from the file's ``seed`` and
+    from the geometry file's ``s_in_o``).
+    """
+
+    rate_hz: float = spec(10.0, unit='Hz', range=(0.0, 10000.0), lo_open=True,
+                          doc='attitude samples per second (sim time on the accelerated clock)')
+    sigma_rad: float = spec(_ARCSEC, unit='rad', range=(0.0, 0.1),
+                            doc='attitude noise, 1 sigma per axis: a small turn of S about its own axes '
+                                '(isotropic, so the same in O axes)')
+    rotvec_s_from_o_rad: Vec3 = spec((0.0, 0.0, 0.0), **_ANG,
+                                     doc='true body attitude: dcm_s_from_o = dcm_from_rotvec(this), so '
+                                         "paper B's R_OS = dcm_o_from_s is its transpose (the dual-side "
+                                         "launcher sets it from the geometry file's s_in_o)")
+    seed: int = spec(0, unit='1', range=(0, 2**63 - 1), doc='seed of the attitude noise')
+
+
+@dataclass(frozen=True)
+class CombinerConfig:
+    """
+    The dual-side combiner's settings (issue #16: the ``baseline_combiner`` node and
+    ``budget.live``, whose ``CombinerSettings`` adds the allocation rule; the defaults are here only).
+    """
+
+    pair_tolerance_s: float = spec(0.025, unit='s', range=(0.0, 10.0),
+                                   doc='two side estimates (and the attitude) are paired only when '
+                                       'their stamps differ by at most this')
+    stale_after_s: float = spec(0.25, unit='s', range=(0.0, 1e6), lo_open=True,
+                                doc='a side (or the attitude) with no new estimate for this long (ROS '
+                                    'clock) is stale: DEGRADED naming it')
+    requirement_length_m: float = spec(1e-3, unit='m', range=(0.0, 1.0), lo_open=True,
+                                       doc='requirement on the baseline length L, at k_sigma')
+    requirement_angle_rad: float = spec(2.0 * _ARCSEC, unit='rad', range=(0.0, 0.1), lo_open=True,
+                                        doc='requirement on the baseline angle J, at k_sigma (2 arcsec)')
+    k_sigma: float = spec(1.6, unit='1', range=(0.0, 100.0), lo_open=True,
+                          doc='the requirement holds when k_sigma sigma <= the requirement')
+    history_s: float = spec(1.0, unit='s', range=(0.0, 1e6), lo_open=True,
+                            doc='samples kept per stream for pairing, behind its newest (>= pair_tolerance_s)')
+
+
+@dataclass(frozen=True)
+class DualSideLiveConfig:
+    """
+    The typed top level of a dual-side file (``config/dual_side_live.yaml``); its ``sides:`` block
+    is read by :func:`load_dual_side_live` (each side: a scenario file and overrides).
+    """
+
+    name: str = spec('dual_side_live', doc='scenario name, written into every output')
+    seed: int = spec(0, unit='1', range=(0, 2**62),
+                     doc='run seed: side i (1, 2, ... in file order) runs simulation.seed = seed + i, '
+                         'the star sensor star_sensor.seed = seed')
+    geometry: str = spec('dual_side.yaml',
+                         doc="paper B's dual-side geometry file (budget.geometry.load_dual_side), "
+                             'relative to this file; its s_in_o is the star sensor\'s true attitude')
+    star_sensor: StarSensorConfig = spec(StarSensorConfig())
+    combiner: CombinerConfig = spec(CombinerConfig())
+
+
+#: characters of a side name (it is the side's ROS namespace: ``side1`` -> ``/side1``)
+SIDE_NAME_CHARS = frozenset('abcdefghijklmnopqrstuvwxyz0123456789_')
+#: what every side must share (one clock drives them all)
+_SHARED = (('simulation', 'dt_s'), ('simulation', 'duration_s'), ('graph', 'clock'))
+
+
+@dataclass(frozen=True)
+class DualSideScenario:
+    """A loaded dual-side file: its typed top level and each side's whole scenario, in file order."""
+
+    config: DualSideLiveConfig
+    sides: tuple[tuple[str, ScenarioConfig], ...]
+    geometry_path: str
+    source: str = ''
+
+    @property
+    def side_names(self) -> tuple[str, ...]:
+        return tuple(name for name, _ in self.sides)
+
+    def side(self, name: str) -> ScenarioConfig:
+        """The scenario of side ``name``."""
+        return dict(self.sides)[name]
+
+
+def is_dual_side_live(path: str | Path) -> bool:
+    """Whether ``path`` is a dual-side file (a top-level ``sides:`` mapping) rather than a scenario."""
+    data = load_yaml_mapping(path)
+    return isinstance(data, dict) and isinstance(data.get('sides'), dict)
+
+
+def _merge(dst: dict, src: dict) -> dict:
+    for key, value in src.items():
+        if isinstance(value, dict) and isinstance(dst.get(key), dict):
+            _merge(dst[key], value)
+        else:
+            dst[key] = value
+    return dst
+
+
+def _side_mapping(path: Path, name: str, block: object) -> dict:
+    """The mapping of side ``name``: its ``include`` file (scenario or ROS parameters file) + overrides."""
+    source = f'{path}: sides.{name}'
+    if not isinstance(block, dict):
+        raise ConfigError(f'{source}: expected a mapping with include and scenario overrides')
+    block = dict(block)
+    include = block.pop('include', None)
+    if not isinstance(include, str) or not include:
+        raise ConfigError(f'{source}.include: expected the scenario file of the side (relative to {path.name})')
+    if isinstance(block.get('simulation'), dict) and 'seed' in block['simulation']:
+        raise ConfigError(f'{source}.simulation.seed: derived from the file\'s seed (side i: seed + i); '
+                          'set seed at the top level')
+    inc = (path.parent / include).resolve()
+    return _merge(ros_params_to_mapping(load_yaml_mapping(inc), str(inc)), block)
+
+
+def load_dual_side_live(path: str | Path, overrides: dict | None = None) -> DualSideScenario:
+    """
+    Load and validate a dual-side file; errors name the file and the key.
+
+    Layout: the :class:`DualSideLiveConfig` keys, and ``sides:``, a mapping side name ->
+    ``{include: <scenario file, relative to this one>, <ScenarioConfig keys>...}``: the side is the
+    included scenario with those keys replaced (a deep merge).  Side i (1-based, file order) runs
+    ``simulation.seed = seed + i``.  All sides must share ``simulation.dt_s``,
+    ``simulation.duration_s`` and ``graph.clock`` (one clock drives the graph).
+
+    :param overrides: dotted keys, typed values, applied before validation: ``seed``,
+        ``star_sensor.*``, ``combiner.*`` ... to the top level; ``<side>.<key>`` to one side; any other
+        scenario key (``simulation.duration_s``) to every side.
+    """
+    path = Path(path)
+    data = load_yaml_mapping(path)
+    if not isinstance(data, dict) or not isinstance(data.get('sides'), dict) or not data['sides']:
+        raise ConfigError(f'{path}: sides: expected a mapping of at least one side')
+    data = dict(data)
+    sides_raw = data.pop('sides')
+    for block in ('star_sensor',):
+        for key in ('seed', 'rotvec_s_from_o_rad'):
+            if isinstance(data.get(block), dict) and key in data[block]:
+                raise ConfigError(f'{path}: {block}.{key}: not set here (seed: the file\'s seed; the '
+                                  "attitude: the geometry file's s_in_o)")
+    sides = {}
+    for name, block in sides_raw.items():
+        if not isinstance(name, str) or not name or not set(name) <= SIDE_NAME_CHARS or name[0].isdigit():
+            raise ConfigError(f'{path}: sides.{name}: a side name is its ROS namespace: lower-case '
+                              'letters, digits and _, not starting with a digit')
+        sides[name] = _side_mapping(path, name, block)
+    top_keys = {f for f in DualSideLiveConfig.__dataclass_fields__}
+    for key, value in (overrides or {}).items():
+        head, _, rest = key.partition('.')
+        targets = ([data] if head in top_keys else [sides[head]] if head in sides and rest
+                   else list(sides.values()))
+        dotted = rest if head in sides and rest else key
+        for target in targets:
+            *parts, last = dotted.split('.')
+            d = target
+            for part in parts:
+                if not isinstance(d.get(part, {}), dict):
+                    raise ConfigError(f'{path} (overrides): {key}: unknown key')
+                d = d.setdefault(part, {})
+            d[last] = value
+    top = from_mapping(DualSideLiveConfig, data, source=str(path))
+    cfgs = []
+    for i, (name, mapping) in enumerate(sides.items(), start=1):
+        mapping.setdefault('simulation', {})['seed'] = top.seed + i
+        cfgs.append((name, from_mapping(ScenarioConfig, mapping, source=f'{path}: sides.{name}')))
+    first_name, first = cfgs[0]
+    for name, cfg in cfgs[1:]:
+        for group, key in _SHARED:
+            a, b = getattr(getattr(first, group), key), getattr(getattr(cfg, group), key)
+            if a != b:
+                raise ConfigError(f'{path}: sides.{name}.{group}.{key}: {b!r}, side {first_name} has {a!r} '
+                                  '(one clock drives every side: they must agree)')
+    geometry = (path.parent / top.geometry).resolve()
+    if not geometry.is_file():
+        raise ConfigError(f'{path}: geometry: {top.geometry}: no such file (relative to {path.parent})')
+    return DualSideScenario(config=top, sides=tuple(cfgs), geometry_path=str(geometry), source=str(path))

@@ -12,8 +12,10 @@ guard never sees it, so it cannot cost the locked publisher's samples).  Rules:
 - *pinned*: a launcher that created the publisher itself (``insar-metrology run``) pins the lock
   onto its GID: only that publisher is ever fused;
 - *lock-on*: unlocked, the first sample locks onto its publisher, unless the graph lists another
-  publisher whose node has the contract's name for that topic (``camera`` for ``camera/led1``) and
-  this one's does not (names are not authenticated: a preference, not a proof);
+  publisher whose node has the contract's name for that topic (``camera`` for ``camera/led1``),
+  in the subscriber's namespace for a relative topic (``/side1/camera`` for ``/side1/estimator``:
+  two sides of one graph share node names in different namespaces), and this one's does not
+  (names are not authenticated: a preference, not a proof);
 - *re-lock*: a sample of another publisher re-locks onto it when the locked one is gone from the
   graph (a restarted sensor: the old publisher destroyed, a new one in its place), or has
   delivered nothing for ``relock_after_ns`` on the node's clock (a killed process, whose
@@ -26,7 +28,8 @@ guard never sees it, so it cannot cost the locked publisher's samples).  Rules:
 **Outputs** (:class:`OutputWatch`).  A publisher on one of the node's output topics that is not
 the node's own is reported (another ``estimator`` on ``baseline``, a second graph on the domain).
 
-**Domain clashes** (:func:`node_clashes`): another node of the same fully qualified name.
+**Domain clashes** (:func:`node_clashes`): another node of the same fully qualified name
+(``/side1/estimator`` and ``/side2/estimator`` do not clash; two ``/side1/estimator`` do).
 
 **Counters** never go negative: :class:`Tally` refuses a negative step, :func:`shortfall` is a
 published-minus-received count clamped at 0 (what the other side received beyond what this side
@@ -103,14 +106,17 @@ class InputLock:
     :param expected_node: the node name the contract gives its publisher ('' : no preference).
     :param relock_after_ns: silence of the locked publisher after which another may take over [ns].
     :param hold_ns: how long a foreign sample keeps the input flagged [ns].
+    :param expected_namespace: the namespace the preferred publisher must be in ('': any; a relative
+        topic: the subscriber's own, so that ``/side2/camera`` is not preferred on ``/side1/...``).
     """
 
     def __init__(self, topic: str, expected_node: str = '', relock_after_ns: int = 1_000_000_000,
-                 hold_ns: int = 2_000_000_000) -> None:
+                 hold_ns: int = 2_000_000_000, expected_namespace: str = '') -> None:
         if relock_after_ns <= 0 or hold_ns < 0:
             raise ValueError(f'{topic}: relock_after_ns must be > 0 and hold_ns >= 0, got '
                              f'{relock_after_ns}, {hold_ns}')
         self.topic, self.expected_node = topic, expected_node
+        self.expected_namespace = expected_namespace.rstrip('/') or ('/' if expected_namespace else '')
         self.relock_after_ns, self.hold_ns = int(relock_after_ns), int(hold_ns)
         self.pinned: bytes | None = None
         self.locked: bytes | None = None
@@ -131,14 +137,20 @@ class InputLock:
         self.publishers = {bytes(e.gid): e for e in publishers}
         self.retired &= set(self.publishers)             # a retired GID gone from the graph: forgotten
 
+    def _expected(self, e: Endpoint) -> bool:
+        """``e`` has the contract's node name (and, if one is expected, namespace)."""
+        if e.node != self.expected_node:
+            return False
+        return not self.expected_namespace or (e.namespace.rstrip('/') or '/') == self.expected_namespace
+
     def _preferred_elsewhere(self, gid: bytes) -> bool:
-        """Another listed publisher has the contract's node name and ``gid``'s has not."""
+        """Another listed publisher has the contract's node name (and namespace) and ``gid``'s has not."""
         if not self.expected_node:
             return False
         mine = self.publishers.get(gid)
-        if mine is not None and mine.node == self.expected_node:
+        if mine is not None and self._expected(mine):
             return False
-        return any(g != gid and g not in self.retired and e.node == self.expected_node
+        return any(g != gid and g not in self.retired and self._expected(e)
                    for g, e in self.publishers.items())
 
     def _may_take_over(self, gid: bytes, now_ns: int) -> bool:

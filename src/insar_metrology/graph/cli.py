@@ -12,7 +12,7 @@ import sys
 import threading
 
 from insar_metrology.core.configtools import SubParsers
-from insar_metrology.graph.launch import run_graph
+from insar_metrology.graph.launch import DualRun, run_graph
 from insar_metrology.metrics import GraphRun, graph_metrics, latency_metrics
 from insar_metrology.view.config import add_view_arguments, view_config
 
@@ -56,8 +56,14 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def summary(run: GraphRun) -> dict:
-    """The ``run`` summary: :func:`graph_metrics`, the messages, drops, times and latencies."""
+def summary(run: GraphRun | DualRun) -> dict:
+    """
+    The ``run`` summary: :func:`graph_metrics`, the messages, drops, times and latencies; a
+    dual-side run (:class:`DualRun`): that per side (``sides``), the star sensor's and sim_clock's
+    counters and every integrity finding.
+    """
+    if isinstance(run, DualRun):
+        return dual_summary(run)
     m = graph_metrics(run)
     m.update({'messages': run.counts, 'drops': run.drops, 'wall_s': run.wall_s, 'sim_s': run.sim_s,
               'real_time_factor': run.sim_s / run.wall_s if run.wall_s > 0 else 0.0,
@@ -69,8 +75,35 @@ def summary(run: GraphRun) -> dict:
     return m
 
 
+def dual_summary(run: DualRun) -> dict:
+    """The summary of a multi-side run: one :func:`summary` per side, and the graph's own figures."""
+    live = run.live
+    first = live.sides[0][1]
+    return {'scenario': live.config.name, 'seed': live.config.seed, 'clock': first.graph.clock,
+            'sides': {name: summary(side) for name, side in run.sides.items()},
+            'star_sensor': dict(run.star_sensor), 'sim_clock': dict(run.sim_clock),
+            'wall_s': run.wall_s, 'sim_s': run.sim_s,
+            'real_time_factor': run.sim_s / run.wall_s if run.wall_s > 0 else 0.0,
+            'interrupted': run.interrupted, 'integrity': list(run.integrity)}
+
+
 def summary_lines(m: dict) -> list[str]:
-    """The printed lines of a :func:`summary`."""
+    """The printed lines of a :func:`summary` (a dual-side one: each side's, indented)."""
+    if 'sides' in m:
+        out = [f"run {m['scenario']}: {len(m['sides'])} sides, seed {m['seed']}, {m['clock']} clock"
+               f"{' (interrupted)' if m['interrupted'] else ''}"]
+        for name, side in m['sides'].items():
+            out += [f'  [{name}] {line.strip()}' for line in summary_lines(side)
+                    if not line.strip().startswith(('integrity', 'wall'))]
+        star = m['star_sensor']
+        out.append(f"  star sensor        {star['published']} attitudes at {star['rate_hz']} Hz")
+        if m['sim_clock']:
+            out.append(f"  sim_clock          {m['sim_clock']['clocks_published']} clock messages, forwarded "
+                       + ', '.join(f'{k} {v}' for k, v in m['sim_clock']['forwarded'].items()))
+        out.append(f"  wall {m['wall_s']:.2f} s for {m['sim_s']:.2f} s simulated: real-time factor "
+                   f"{m['real_time_factor']:.1f}")
+        out += [f"  integrity          {r}" for r in m['integrity']]
+        return out
     out = [f"run {m['scenario']} ({m['measurement_model']} model, {m['filter']}), seed {m['seed']}, "
            f"{m['clock']} clock{' (interrupted)' if m['interrupted'] else ''}"]
     if 'error' in m:

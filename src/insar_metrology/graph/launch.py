@@ -9,16 +9,29 @@ given to every node as typed rclpy parameters (:func:`scenario_parameters`, ``pa
 (:mod:`.monitor`), a subscriber that records what the graph publishes.  The run's
 :class:`~insar_metrology.metrics.GraphRun` (truth, estimates, NIS, latencies) comes from those
 messages; the nodes keep no history, only counters (the message counts and drops).
+
+**Several sides** (issue #16: ``config/dual_side_live.yaml``, :func:`run_dual_config`): each side
+is the same four nodes, unchanged, under its own namespace (``/side1``, ``/side2``; the side's
+scenario as its typed parameters), with its own run monitor, plus the ``star_sensor`` (root
+namespace) and, on the accelerated clock, ``sim_clock`` (:mod:`.sync`): the one ``/clock``
+source and the joint flow control (each mast's ``/clock`` and flow input are remapped onto it,
+so every mast waits for every side's estimator).  Graph integrity pins every input onto the
+publishers of its own side; node names repeat across namespaces, never within one
+(:func:`~insar_metrology.core.integrity.node_clashes` compares fully qualified names).  The run
+is a :class:`DualRun`: one :class:`~insar_metrology.metrics.GraphRun` per side.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import os
 import threading
 import time
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable, Mapping
 
+from insar_metrology.core.config import DualSideScenario
 from insar_metrology.metrics import GraphRun
 
 if TYPE_CHECKING:
@@ -29,8 +42,8 @@ if TYPE_CHECKING:
     from insar_metrology.core.config import ScenarioConfig
     from insar_metrology.view.config import ViewConfig
 
-__all__ = ['Graph', 'default_executor', 'make_executor', 'run_config', 'run_graph',
-           'scenario_parameters', 'split_param_args']
+__all__ = ['Graph', 'Side', 'DualRun', 'default_executor', 'make_executor', 'run_config', 'run_dual_config',
+           'run_graph', 'scenario_parameters', 'star_sensor_parameters', 'split_param_args']
 
 _DRAIN_S = 2.0                 # [s, wall] at most, for the last messages to reach the monitor
 
@@ -123,6 +136,60 @@ def scenario_parameters(cfg: ScenarioConfig) -> list[Parameter]:
     return out
 
 
+def run_dual_config(config: str, *, seed: int | None = None, duration: float | None = None,
+                    realtime: bool = False, max_inflight_steps: int | None = None,
+                    params: Mapping[str, Any] | None = None) -> DualSideScenario:
+    """
+    The scenario of a dual-side run (:func:`~insar_metrology.core.config.load_dual_side_live`),
+    with the overrides of :func:`run_config` (``seed`` is the file's run seed; ``duration``, the
+    clock and the flow-control window apply to every side; ``params``: dotted keys, ``<side>.<key>``
+    for one side).  The accelerated window is one step less than the smallest any side allows (at
+    least 1): ``/clock`` reaches an estimator through sim_clock, one hop later than in a single
+    side's graph, so the estimator's clock at the arrival of a set's first part can be a step behind
+    its stamp, and the window leaves that step to it (:mod:`.sync`).  The star sensor's true
+    attitude is the geometry file's ``s_in_o`` (:func:`insar_metrology.budget.geometry.load_dual_side`)
+    and its seed the run seed.
+    """
+    from insar_metrology.budget.geometry import load_dual_side
+    from insar_metrology.core.config import allowed_inflight_steps, load_dual_side_live
+    from insar_metrology.core.frames import rotvec_from_dcm
+
+    typed: dict[str, Any] = {'graph.clock': 'realtime' if realtime else 'accelerated'}
+    if seed is not None:
+        typed['seed'] = int(seed)
+    if duration is not None:
+        typed['simulation.duration_s'] = float(duration)
+    typed.update(params or {})
+    live = load_dual_side_live(config, typed)
+    if not realtime and not any(k.endswith('graph.max_inflight_steps') for k in typed):
+        window = (max(1, min(allowed_inflight_steps(c) for _, c in live.sides) - 1) if max_inflight_steps is None
+                  else int(max_inflight_steps))
+        live = load_dual_side_live(config, {**typed, 'graph.max_inflight_steps': window})
+    s_in_o = load_dual_side(live.geometry_path).s_in_o
+    rotvec = tuple(float(v) for v in rotvec_from_dcm(s_in_o.dcm_child_from_parent()))
+    star = dataclasses.replace(live.config.star_sensor, rotvec_s_from_o_rad=rotvec, seed=live.config.seed)
+    return dataclasses.replace(live, config=dataclasses.replace(live.config, star_sensor=star))
+
+
+def star_sensor_parameters(star: Any) -> list[Parameter]:
+    """The ``star_sensor.*`` parameters of a :class:`~insar_metrology.core.config.StarSensorConfig`."""
+    from rclpy.parameter import Parameter
+
+    from insar_metrology.core.configtools import field_specs
+    from insar_metrology.nodes.star_sensor import PREFIX
+
+    kinds = {bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER, float: Parameter.Type.DOUBLE,
+             str: Parameter.Type.STRING}
+    out = []
+    for name, tp, _, _ in field_specs(type(star)):
+        value = getattr(star, name)
+        if tp in kinds:
+            out.append(Parameter(f'{PREFIX}.{name}', kinds[tp], value))
+        else:
+            out.append(Parameter(f'{PREFIX}.{name}', Parameter.Type.DOUBLE_ARRAY, [float(v) for v in value]))
+    return out
+
+
 def default_executor(realtime: bool) -> str:
     """
     ``'events'`` (rclpy's EventsExecutor) for both clocks.  The EventsExecutor of these wheels can
@@ -151,12 +218,70 @@ def make_executor(kind: str, context: Context) -> Executor:
     return SingleThreadedExecutor(context=context)
 
 
+class Side:
+    """
+    One side of a graph: its scenario, namespace and nodes (mast_dynamics, camera,
+    laser_rangefinder, estimator; :attr:`monitor`, its run monitor).  A single-side graph has one,
+    named '' in the root namespace.
+    """
+
+    def __init__(self, name: str, cfg: ScenarioConfig, namespace: str = '/') -> None:
+        self.name, self.cfg, self.namespace = name, cfg, namespace
+        self.mast = self.camera = self.laser = self.estimator = self.monitor = None
+
+    @property
+    def graph_nodes(self) -> list:
+        """The side's four nodes (mast_dynamics, camera, laser_rangefinder, estimator)."""
+        return [self.mast, self.camera, self.laser, self.estimator]
+
+    @property
+    def flow(self) -> bool:
+        """Accelerated flow control: the mast waits for estimates."""
+        return self.cfg.graph.max_inflight_steps > 0 and self.cfg.graph.clock == 'accelerated'
+
+    def finished(self) -> bool:
+        """The mast has published its last step and the estimator has fused it."""
+        m = self.mast
+        return m.done and m.last_stamp_ns >= 0 and self.estimator.last_fused_ns >= m.last_stamp_ns
+
+    def drained(self) -> bool:
+        """The side's monitor (and, with flow control, its mast) has every message the counters say was published."""
+        mon, mast, est = self.monitor, self.mast, self.estimator
+        return (mon.truth_received >= mast.published and mon.estimates_received >= est.published
+                and mon.diagnostics_received >= est.diagnostics_published
+                and (not self.flow or mast.received_estimates >= est.published))
+
+
+@dataclass
+class DualRun:
+    """
+    What a multi-side graph run produced: one :class:`GraphRun` per side (its own truth, estimates,
+    counts, drops and integrity findings), the star sensor's and sim_clock's counters, and every
+    integrity finding of the graph.
+    """
+
+    live: DualSideScenario
+    sides: dict = field(default_factory=dict)            # side name -> GraphRun
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+    interrupted: bool = False
+    star_sensor: dict = field(default_factory=dict)
+    sim_clock: dict = field(default_factory=dict)
+    integrity: list = field(default_factory=list)
+
+    @property
+    def cfg(self) -> DualSideScenario:
+        return self.live
+
+
 class Graph:
     """
     The nodes of one run, in their own context and executor (a context manager: ``with
     Graph(cfg) as g: run = g.run()``; leaving it destroys the nodes and shuts the context down).
 
-    :param cfg: the scenario (:func:`run_config`).
+    :param cfg: the scenario (:func:`run_config`), or a dual-side scenario (:func:`run_dual_config`):
+        then every side runs under its namespace, with the star sensor (and ``sim_clock`` on the
+        accelerated clock), and :meth:`run` returns a :class:`DualRun`.
     :param ros_args: further ROS arguments for the context (no ``-p``: see :func:`split_param_args`).
     :param view: serve the live Foxglove view (the ``visualizer`` node, :attr:`visualizer`) with these
         settings; None: no view.
@@ -165,15 +290,25 @@ class Graph:
         :mod:`insar_metrology.core.integrity`, as separate processes (``ros2 run``) do.
     """
 
-    def __init__(self, cfg: ScenarioConfig, *, bag: str | None = None, executor_kind: str | None = None,
-                 ros_args: list[str] | None = None, view: ViewConfig | None = None, pin: bool = True) -> None:
+    def __init__(self, cfg: ScenarioConfig | DualSideScenario, *, bag: str | None = None,
+                 executor_kind: str | None = None, ros_args: list[str] | None = None,
+                 view: ViewConfig | None = None, pin: bool = True) -> None:
         import rclpy
 
         from insar_metrology.nodes.common import check_security
 
         check_security()
         self.cfg = cfg
-        self.realtime = cfg.graph.clock == 'realtime'
+        self.live = cfg if isinstance(cfg, DualSideScenario) else None
+        if self.live is not None:
+            if bag is not None or view is not None:
+                from insar_metrology.core.configtools import ConfigError
+                raise ConfigError(f'{cfg.source}: a dual-side run records no bag and serves no view yet '
+                                  '(--bag, --view: issue #16 phase 2)')
+            self.sides = [Side(name, c, f'/{name}') for name, c in self.live.sides]
+        else:
+            self.sides = [Side('', cfg)]
+        self.realtime = self.sides[0].cfg.graph.clock == 'realtime'
         self.bag = None if bag is None else str(bag)
         self.context = rclpy.Context()
         rclpy.init(args=['--ros-args', *(ros_args or [])], context=self.context,
@@ -182,6 +317,8 @@ class Graph:
         self.recorder = None
         self.view_cfg = view
         self.visualizer = None
+        self.star_sensor = None
+        self.sync = None
         self.pin = pin
         self.executor = make_executor(executor_kind or default_executor(self.realtime), self.context)
         try:
@@ -190,28 +327,67 @@ class Graph:
             self.close()
             raise
 
-    def _create_nodes(self) -> None:
+    # the single-side graph's nodes (the first side's in a multi-side graph)
+    mast = property(lambda self: self.sides[0].mast)
+    camera = property(lambda self: self.sides[0].camera)
+    laser = property(lambda self: self.sides[0].laser)
+    estimator = property(lambda self: self.sides[0].estimator)
+    monitor = property(lambda self: self.sides[0].monitor)
+
+    def _create_side(self, side: Side) -> None:
         from rclpy.parameter import Parameter
 
-        from insar_metrology.graph.monitor import RunMonitor
         from insar_metrology.nodes.camera import CameraNode
+        from insar_metrology.nodes.common import DUAL_SIDE_TOPICS, TOPICS
         from insar_metrology.nodes.estimator import EstimatorNode
         from insar_metrology.nodes.laser_rangefinder import LaserRangefinderNode
         from insar_metrology.nodes.mast_dynamics import MastDynamicsNode
 
-        ctx, params = self.context, scenario_parameters(self.cfg)
+        ctx, params = self.context, scenario_parameters(side.cfg)
         sim_time = [] if self.realtime else [Parameter('use_sim_time', Parameter.Type.BOOL, True)]
-        self.mast = MastDynamicsNode(context=ctx, parameter_overrides=params)
-        self.nodes.append(self.mast)
-        self.camera = CameraNode(context=ctx, parameter_overrides=params)
-        self.nodes.append(self.camera)
-        self.laser = LaserRangefinderNode(context=ctx, parameter_overrides=params)
-        self.nodes.append(self.laser)
-        self.estimator = EstimatorNode(context=ctx, parameter_overrides=params + sim_time)
-        self.nodes.append(self.estimator)
-        pins = self._pin_inputs() if self.pin else None
-        self.monitor = RunMonitor(self.cfg.graph.qos_depth, receipt_times=self.realtime, context=ctx, pins=pins)
-        self.nodes.append(self.monitor)
+        where = {} if self.live is None else {'namespace': side.namespace}
+        remaps = None
+        if self.live is not None and not self.realtime:     # sim_clock drives /clock and the flow
+            remaps = ['--ros-args', '-r', f"{DUAL_SIDE_TOPICS['clock']}:={DUAL_SIDE_TOPICS['side_clock']}",
+                      '-r', f"{TOPICS['baseline']}:={DUAL_SIDE_TOPICS['flow']}"]
+        side.mast = MastDynamicsNode(context=ctx, parameter_overrides=params, cli_args=remaps, **where)
+        self.nodes.append(side.mast)
+        side.camera = CameraNode(context=ctx, parameter_overrides=params, **where)
+        self.nodes.append(side.camera)
+        side.laser = LaserRangefinderNode(context=ctx, parameter_overrides=params, **where)
+        self.nodes.append(side.laser)
+        side.estimator = EstimatorNode(context=ctx, parameter_overrides=params + sim_time, **where)
+        self.nodes.append(side.estimator)
+
+    def _create_nodes(self) -> None:
+        from rclpy.parameter import Parameter
+
+        from insar_metrology.graph.monitor import RunMonitor
+
+        ctx = self.context
+        for side in self.sides:
+            self._create_side(side)
+        if self.live is not None:
+            from insar_metrology.nodes.star_sensor import StarSensorNode
+            first = self.sides[0].cfg
+            sim_time = [] if self.realtime else [Parameter('use_sim_time', Parameter.Type.BOOL, True)]
+            self.star_sensor = StarSensorNode(context=ctx, parameter_overrides=(
+                star_sensor_parameters(self.live.config.star_sensor)
+                + scenario_parameters(dataclasses.replace(first, name=self.live.config.name)) + sim_time))
+            self.nodes.append(self.star_sensor)
+            if not self.realtime:
+                from insar_metrology.graph.sync import SideSync
+                self.sync = SideSync([s.namespace for s in self.sides], first.graph.qos_depth,
+                                     first.graph.flow_stall_s, context=ctx)
+                self.nodes.append(self.sync)
+        for side in self.sides:
+            pins = self._pin_side(side) if self.pin else None
+            where = {} if self.live is None else {'namespace': side.namespace}
+            side.monitor = RunMonitor(side.cfg.graph.qos_depth, receipt_times=self.realtime, context=ctx,
+                                      pins=pins, **where)
+            self.nodes.append(side.monitor)
+        if self.pin:
+            self._pin_shared()
         if self.bag:
             from insar_metrology.bag import RecorderConfig
             from insar_metrology.bag.layout import scenario_custom_data
@@ -223,58 +399,108 @@ class Graph:
             self.nodes.append(self.recorder)
         if self.view_cfg is not None:
             from insar_metrology.nodes.visualizer import VisualizerNode
-            self.visualizer = VisualizerNode(view=self.view_cfg, context=ctx, parameter_overrides=params)
+            self.visualizer = VisualizerNode(view=self.view_cfg, context=ctx,
+                                             parameter_overrides=scenario_parameters(self.cfg))
             self.nodes.append(self.visualizer)
         for n in self.nodes:
             self.executor.add_node(n)
 
     def _pin_inputs(self) -> dict[str, bytes]:
+        """The single-side graph's pins (:meth:`_pin_side` of its one side)."""
+        return self._pin_side(self.sides[0])
+
+    def _pin_side(self, side: Side) -> dict[str, bytes]:
         """
-        Graph integrity: pin every node's inputs onto the publishers this graph created (a second
-        graph on the domain, or an injector, is then never fused, only reported); the monitor's
-        pins (stream -> GID) are returned.
+        Graph integrity: pin every input of ``side``'s nodes onto the publishers of that side (a
+        second graph on the domain, another side, or an injector, is then never fused, only
+        reported); the side's monitor's pins (stream -> GID) are returned.  The estimator's
+        ``/clock`` and the mast's flow input are pinned onto ``sim_clock`` in a multi-side graph
+        (:meth:`_pin_shared`).
         """
         from insar_metrology.nodes.attributed import publisher_gid
         from insar_metrology.nodes.common import LED_TOPICS, TOPICS
 
-        truth = publisher_gid(self.mast.pub)
-        for sensor in (self.camera, self.laser):
+        mast, camera, laser, estimator = side.graph_nodes
+        truth = publisher_gid(mast.pub)
+        for sensor in (camera, laser):
             sensor.integrity.pin(TOPICS['truth_pose'], truth)
-        for topic, pub in zip(LED_TOPICS, self.camera.pubs):
-            self.estimator.integrity.pin(topic, publisher_gid(pub))
-        self.estimator.integrity.pin(TOPICS['laser'], publisher_gid(self.laser.pub))
-        if self.mast.accelerated:                          # the estimator's sim time
-            self.estimator.integrity.pin(TOPICS['clock'], publisher_gid(self.mast.clock_pub))
-        baseline = publisher_gid(self.estimator.pub)
-        if self.mast.integrity.monitor.inputs:             # flow control: mast subscribes baseline
-            self.mast.integrity.pin(TOPICS['baseline'], baseline)
-        return {'truth': truth, 'baseline': baseline, 'diagnostics': publisher_gid(self.estimator.diag_pub)}
+        for topic, pub in zip(LED_TOPICS, camera.pubs):
+            estimator.integrity.pin(topic, publisher_gid(pub))
+        estimator.integrity.pin(TOPICS['laser'], publisher_gid(laser.pub))
+        baseline = publisher_gid(estimator.pub)
+        if self.sync is None:
+            if mast.accelerated:                              # the estimator's sim time
+                estimator.integrity.pin(TOPICS['clock'], publisher_gid(mast.clock_pub))
+            if mast.integrity.monitor.inputs:                 # flow control: mast subscribes baseline
+                mast.integrity.pin(TOPICS['baseline'], baseline)
+        return {'truth': truth, 'baseline': baseline, 'diagnostics': publisher_gid(estimator.diag_pub)}
+
+    def _pin_shared(self) -> None:
+        """Multi-side: the estimators' and the star sensor's /clock, the masts' flow, sim_clock's inputs."""
+        from insar_metrology.nodes.attributed import publisher_gid
+        from insar_metrology.nodes.common import DUAL_SIDE_TOPICS, TOPICS
+
+        if self.sync is None:
+            return
+        clock = publisher_gid(self.sync.clock_pub)
+        self.star_sensor.integrity.pin(DUAL_SIDE_TOPICS['clock'], clock)
+        for side in self.sides:
+            side.estimator.integrity.pin(DUAL_SIDE_TOPICS['clock'], clock)
+            if side.mast.integrity.monitor.inputs:
+                side.mast.integrity.pin(TOPICS['baseline'], publisher_gid(self.sync.flow_pubs[side.namespace]))
+            self.sync.pin(side.mast.clock_pub.topic_name, side.mast.clock_pub)
+            self.sync.pin(side.estimator.pub.topic_name, side.estimator.pub)
+
+    def _name(self, node: Any) -> str:
+        """A node as the findings name it: its name (single side), its full name (several sides)."""
+        from insar_metrology.core.integrity import full_name
+
+        return node.get_name() if self.live is None else full_name(node.get_name(), node.get_namespace())
+
+    def side_findings(self, side: Side) -> list[str]:
+        """The graph integrity findings of ``side``'s nodes and its monitor (:meth:`integrity_findings`)."""
+        from insar_metrology.nodes.common import TOPICS
+
+        out: list[str] = []
+        for node in side.graph_nodes:
+            out += self._node_findings(node)
+        topics = {'truth': TOPICS['truth_pose'], 'baseline': TOPICS['baseline'], 'diagnostics': TOPICS['diagnostics']}
+        prefix = '' if self.live is None else f'{side.namespace}/'
+        for stream, n in sorted(side.monitor.foreign.items()):
+            if n:
+                gids = ', '.join(sorted(g.hex() for g in side.monitor.foreign_gids[stream]))
+                out.append(f'{self._name(side.monitor)}: {prefix}{topics[stream]}: {n} messages of publishers '
+                           f'not of this graph (gid {gids}): not used')
+        return out
+
+    def _node_findings(self, node: Any) -> list[str]:
+        node.integrity.refresh()
+        node.integrity.reasons()
+        return [f'{self._name(node)}: {r}' for r in node.integrity.monitor.history.values()]
 
     def integrity_findings(self) -> list[str]:
         """
         Every graph integrity finding of the run: what each node found at any time
         (:attr:`IntegrityMonitor.history`, after a last look at the graph now) and the messages of
-        publishers not of this graph the monitor received.
+        publishers not of this graph the monitors (and sim_clock) received.
         """
-        from insar_metrology.nodes.common import TOPICS
-
         out: list[str] = []
-        for node in self.graph_nodes:
-            node.integrity.refresh()
-            node.integrity.reasons()
-            out += [f'{node.get_name()}: {r}' for r in node.integrity.monitor.history.values()]
-        topics = {'truth': TOPICS['truth_pose'], 'baseline': TOPICS['baseline'], 'diagnostics': TOPICS['diagnostics']}
-        for stream, n in sorted(self.monitor.foreign.items()):
-            if n:
-                gids = ', '.join(sorted(g.hex() for g in self.monitor.foreign_gids[stream]))
-                out.append(f'run_monitor: {topics[stream]}: {n} messages of publishers not of this graph '
-                           f'(gid {gids}): not used')
+        for side in self.sides:
+            out += self.side_findings(side)
+        if self.star_sensor is not None:
+            out += self._node_findings(self.star_sensor)
+        if self.sync is not None:
+            for topic, n in sorted(self.sync.foreign.items()):
+                if n:
+                    gids = ', '.join(sorted(g.hex() for g in self.sync.foreign_gids[topic]))
+                    out.append(f'/sim_clock: {topic}: {n} messages of publishers not of this graph '
+                               f'(gid {gids}): not used')
         return out
 
     @property
     def graph_nodes(self) -> list:
-        """The four nodes of the graph (mast_dynamics, camera, laser_rangefinder, estimator)."""
-        return [self.mast, self.camera, self.laser, self.estimator]
+        """The nodes of the graph: each side's four (mast_dynamics, camera, laser_rangefinder, estimator)."""
+        return [n for side in self.sides for n in side.graph_nodes]
 
     def __enter__(self) -> 'Graph':
         return self
@@ -295,11 +521,16 @@ class Graph:
         self.executor.shutdown(timeout_sec=1.0)
         rclpy.try_shutdown(context=self.context)
 
+    def _progress(self) -> tuple[int, int, float]:
+        """(step, steps, sim s) of the side furthest behind."""
+        mast = min((s.mast for s in self.sides), key=lambda m: m.k)
+        return mast.k, mast.steps, mast.k * mast.dt_ns * 1e-9
+
     def run(self, *, progress: Callable[[int, int, float, float], None] | None = None,
-            stop: threading.Event | None = None, timeout_s: float | None = None) -> GraphRun:
+            stop: threading.Event | None = None, timeout_s: float | None = None) -> GraphRun | DualRun:
         """
-        Spin until the estimator has fused the last step (or ``stop`` is set), let the last
-        messages reach the monitor, and report from them (:meth:`report`).
+        Spin until every estimator has fused its side's last step (or ``stop`` is set), let the last
+        messages reach the monitors, and report from them (:meth:`report`).
 
         :param progress: ``progress(step, steps, sim_s, wall_s)``, every 0.5 s of wall time and at the end.
         :raises TimeoutError: not finished within ``timeout_s`` of wall time.
@@ -310,18 +541,20 @@ class Graph:
         t_wall = time.perf_counter()
         outcome = self._spin(t_wall, progress, stop, timeout_s)
         if outcome == 'timeout':
-            m = self.mast
-            raise TimeoutError(f'graph run did not finish within {timeout_s} s '
-                               f'(step {m.k}/{m.steps}, fused {self.estimator.last_fused_ns})')
+            where = ', '.join(f'{s.name or "graph"}: step {s.mast.k}/{s.mast.steps}, fused '
+                              f'{s.estimator.last_fused_ns}' for s in self.sides)
+            raise TimeoutError(f'graph run did not finish within {timeout_s} s ({where})')
         if outcome == 'stopped':                      # no new step while the last messages drain
-            self.mast.timer.cancel()
-        self.estimator.flush_diagnostics()            # the last sets' fused_sets
+            for side in self.sides:
+                side.mast.timer.cancel()
+        for side in self.sides:
+            side.estimator.flush_diagnostics()        # the last sets' fused_sets
         self._drain()
         if self.visualizer is not None:
             self._drain_view()
         wall_s = time.perf_counter() - t_wall
         if progress is not None:
-            progress(self.mast.k, self.mast.steps, self.mast.k * self.mast.dt_ns * 1e-9, wall_s)
+            progress(*self._progress(), wall_s)
         run = self.report(interrupted=outcome == 'stopped', wall_s=wall_s)
         if self.recorder is not None:
             self.recorder.drain(self.executor)
@@ -340,7 +573,6 @@ class Graph:
         from rclpy.task import Future
 
         finished = Future()
-        mast, estimator = self.mast, self.estimator
         next_progress = t_wall
         deadline = None if timeout_s is None else t_wall + timeout_s
 
@@ -350,9 +582,9 @@ class Graph:
                 return
             now = time.perf_counter()
             if progress is not None and now >= next_progress:
-                progress(mast.k, mast.steps, mast.k * mast.dt_ns * 1e-9, now - t_wall)
+                progress(*self._progress(), now - t_wall)
                 next_progress = now + 0.5
-            if mast.done and mast.last_stamp_ns >= 0 and estimator.last_fused_ns >= mast.last_stamp_ns:
+            if all(side.finished() for side in self.sides):
                 finished.set_result('done')
             elif stop is not None and stop.is_set():
                 finished.set_result('stopped')
@@ -368,17 +600,10 @@ class Graph:
         return finished.result() if finished.done() else 'stopped'
 
     def _drain(self) -> None:
-        """Spin until the monitor has every message the nodes' counters say was published."""
-        mon, mast, est = self.monitor, self.mast, self.estimator
-        flow = self.cfg.graph.max_inflight_steps > 0 and not self.realtime
-
-        def complete() -> bool:
-            return (mon.truth_received >= mast.published and mon.estimates_received >= est.published
-                    and mon.diagnostics_received >= est.diagnostics_published
-                    and (not flow or mast.received_estimates >= est.published))
-
+        """Spin until every monitor has every message the nodes' counters say was published."""
         t_end = time.perf_counter() + _DRAIN_S
-        while not complete() and time.perf_counter() < t_end and self.context.ok():
+        while not all(side.drained() for side in self.sides) and time.perf_counter() < t_end \
+                and self.context.ok():
             self.executor.spin_once(timeout_sec=0.02)
 
     def _drain_view(self) -> None:
@@ -390,17 +615,42 @@ class Graph:
             self.executor.spin_once(timeout_sec=0.02)
         viz.flush()
 
-    def report(self, *, interrupted: bool, wall_s: float) -> GraphRun:
-        """The :class:`GraphRun`: what the monitor received, and the nodes' message counters."""
+    def report(self, *, interrupted: bool, wall_s: float) -> GraphRun | DualRun:
+        """
+        The :class:`GraphRun` (what the monitor received, and the nodes' message counters); several
+        sides: the :class:`DualRun` of one :class:`GraphRun` per side.
+        """
+        if self.live is None:
+            run = self.side_report(self.sides[0], interrupted=interrupted, wall_s=wall_s)
+            run.integrity = self.integrity_findings()
+            return run
+        sides = {}
+        for side in self.sides:
+            sides[side.name] = self.side_report(side, interrupted=interrupted, wall_s=wall_s)
+            sides[side.name].integrity = self.side_findings(side)
+        star = self.star_sensor
+        out = DualRun(live=self.live, sides=sides, wall_s=wall_s, interrupted=interrupted,
+                      sim_s=min(r.sim_s for r in sides.values()),
+                      star_sensor={'published': star.published, 'last_stamp_ns': star.last_stamp_ns,
+                                   'skipped': star.skipped, 'rate_hz': star.star.rate_hz},
+                      integrity=self.integrity_findings())
+        if self.sync is not None:
+            out.sim_clock = {'clocks_published': self.sync.clocks_published, 'clock_ns': self.sync.clock_ns,
+                             'forwarded': {k.strip('/'): v for k, v in self.sync.forwarded.items()},
+                             'stall_releases': self.sync.stall_releases}
+        return out
+
+    def side_report(self, side: Side, *, interrupted: bool, wall_s: float) -> GraphRun:
+        """``side``'s :class:`GraphRun`: what its monitor received, and its nodes' message counters."""
         from insar_metrology.core.integrity import shortfall
         from insar_metrology.nodes.common import LED_TOPICS, TOPICS
 
-        rec = self.monitor.recorded()
-        mast, cam, las, est = self.graph_nodes
+        rec = side.monitor.recorded()
+        mast, cam, las, est = side.graph_nodes
         truth, leds = TOPICS['truth_pose'], os.path.commonprefix(LED_TOPICS) + '*'
         laser, baseline = TOPICS['laser'], TOPICS['baseline']
         stamps = sorted(rec.estimates)
-        run = GraphRun(cfg=self.cfg, truth=rec.truth, estimates=rec.estimates, nis=rec.nis,
+        run = GraphRun(cfg=side.cfg, truth=rec.truth, estimates=rec.estimates, nis=rec.nis,
                        wall_s=wall_s, sim_s=mast.k * mast.dt_ns * 1e-9, interrupted=interrupted,
                        diagnostics=rec.diagnostics, computed_ahead=mast.computed_ahead, bag=self.bag,
                        latencies_ns=[rec.latency_ns[t] for t in stamps if t in rec.latency_ns],
@@ -417,16 +667,16 @@ class Graph:
             f'{truth}->laser_rangefinder': shortfall(mast.published, las.received + las.rejected),
             f'{leds}->estimator': shortfall(cam.published, est.received['camera']),
             f'{laser}->estimator': shortfall(las.published, est.received['laser']),
-            f'{baseline}->mast_dynamics': (shortfall(est.published, mast.received_estimates)
-                                           if self.cfg.graph.max_inflight_steps and not self.realtime else 0),
+            # several sides: through sim_clock's flow topic
+            f'{baseline}->mast_dynamics': shortfall(est.published, mast.received_estimates) if side.flow else 0,
             f'{truth}->run_monitor': shortfall(mast.published, rec.counts[truth]),
             f'{baseline}->run_monitor': shortfall(est.published, rec.counts[baseline]),
             # a lost diagnostics message loses its batch of fused_sets (every set's NIS)
-            f"{TOPICS['diagnostics']}->run_monitor": shortfall(est.diagnostics_published, self.monitor.diagnostics_received),
+            f"{TOPICS['diagnostics']}->run_monitor": shortfall(est.diagnostics_published,
+                                                               side.monitor.diagnostics_received),
         }
         run.drops['estimator_invalid'] = est.invalid['camera'] + est.invalid['laser']
         run.drops['estimator_too_late'] = sum(est.engine.too_late.values())    # older than filter.max_lag_s
-        run.integrity = self.integrity_findings()
         return run
 
 
@@ -436,10 +686,11 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
               stop: threading.Event | None = None, extra_args: list[str] | None = None,
               params: Mapping[str, Any] | None = None, max_inflight_steps: int | None = None,
               timeout_s: float | None = None, executor_kind: str | None = None,
-              view: ViewConfig | None = None) -> GraphRun:
+              view: ViewConfig | None = None) -> GraphRun | DualRun:
     """
     Run the graph of scenario file ``config`` until the estimator has fused the last step (or
-    ``stop`` is set): :func:`run_config`, then :class:`Graph` and :meth:`Graph.run`.
+    ``stop`` is set): :func:`run_config`, then :class:`Graph` and :meth:`Graph.run`.  A dual-side
+    file (``config/dual_side_live.yaml``): :func:`run_dual_config`, every side, a :class:`DualRun`.
 
     :param params: typed overrides by dotted key (``{'simulation.settle_s': 1.0}``).
     :param extra_args: ROS arguments; their ``-p KEY:=VALUE`` are typed overrides like ``params``
@@ -451,8 +702,11 @@ def run_graph(config: str, *, seed: int | None = None, duration: float | None = 
     from insar_metrology.nodes.common import check_security
 
     check_security()                          # before anything else: refuse to start unsecured
+    from insar_metrology.core.config import is_dual_side_live
+
     from_args, ros_args = split_param_args(extra_args)
-    cfg = run_config(config, seed=seed, duration=duration, realtime=realtime,
-                     max_inflight_steps=max_inflight_steps, params={**from_args, **(params or {})})
+    load = run_dual_config if is_dual_side_live(config) else run_config
+    cfg = load(config, seed=seed, duration=duration, realtime=realtime,
+               max_inflight_steps=max_inflight_steps, params={**from_args, **(params or {})})
     with Graph(cfg, bag=bag, executor_kind=executor_kind, ros_args=ros_args, view=view) as graph:
         return graph.run(progress=progress, stop=stop, timeout_s=timeout_s)

@@ -24,17 +24,21 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from insar_metrology.core.configtools import ConfigError
-from insar_metrology.nodes.topics import topic_names
+from insar_metrology.nodes.topics import body_topic_names, dual_side_topic_names, topic_names
 
 if TYPE_CHECKING:
     from insar_metrology.core.config import ScenarioConfig
 
-__all__ = ['TOPICS', 'LED_TOPICS', 'reliable_qos', 'sensor_deadline_s', 'sensor_qos', 'check_security',
+__all__ = ['TOPICS', 'LED_TOPICS', 'BODY_TOPICS', 'DUAL_SIDE_TOPICS', 'reliable_qos', 'sensor_deadline_s',
+           'sensor_qos', 'check_security',
            'SecurityError', 'run_node']
 
-# Relative topic names from the contract (a second mast runs under another namespace: /left, /right).
+# Relative topic names from the contract (a second mast runs under another namespace: /side1, /side2).
 TOPICS = topic_names()
 LED_TOPICS = tuple(TOPICS[f'led{j}'] for j in (1, 2, 3))
+# the body's topics (root namespace: the star sensor) and the dual-side launcher's (graph.launch)
+BODY_TOPICS = body_topic_names()
+DUAL_SIDE_TOPICS = dual_side_topic_names()
 
 
 def reliable_qos(depth: int) -> QoSProfile:

@@ -28,8 +28,9 @@ _REFRESH_MIN_S = 0.05            # [s, wall] least interval of the on-demand gra
 
 
 def contract_publisher(topic: str) -> str:
-    """The node name the contract gives the publisher of ``topic`` (relative name), '' if none."""
-    for t in load_contract():
+    """The node name the contract gives the publisher of ``topic`` (relative name), '' if none
+    (one side's topics first, then the body's)."""
+    for t in (*load_contract(), *load_contract('body_topics')):
         if t['name'] == topic:
             return str(t.get('publisher', ''))
     return ''
@@ -62,7 +63,11 @@ class NodeIntegrity:
                   event_callbacks: Any = None, guard: Callable[..., None] | None = None) -> AttributedSubscription:
         """An input: ``callback(data)`` for the samples of the publisher the node is locked onto."""
         name = self._resolve(topic)
-        self.monitor.inputs[name] = InputLock(name, contract_publisher(topic), self._relock_ns, self._hold_ns)
+        # a relative topic: its contract publisher is expected in this node's namespace (two sides
+        # of one graph share node names, /side1/camera and /side2/camera); an absolute one: anywhere
+        namespace = '' if topic.startswith('/') else self.node.get_namespace()
+        self.monitor.inputs[name] = InputLock(name, contract_publisher(topic), self._relock_ns, self._hold_ns,
+                                              expected_namespace=namespace)
 
         def on_sample(data: bytes, gid: bytes) -> None:
             lock = self.monitor.inputs[name]
@@ -99,6 +104,12 @@ class NodeIntegrity:
 
     def _resolve(self, topic: str) -> str:
         return self.node.resolve_topic_name(topic)
+
+    def _relative(self, topic: str) -> str:
+        """``topic`` without this node's namespace (``/side1/baseline`` -> ``baseline``): the
+        diagnostics keys are those of the contract in every namespace."""
+        ns = self.node.get_namespace().rstrip('/')
+        return topic[len(ns) + 1:] if ns and topic.startswith(ns + '/') else topic
 
     def pin(self, topic: str, gid: bytes) -> None:
         """Fuse only ``gid``'s samples on input ``topic`` (a launcher that created the publisher)."""
@@ -163,7 +174,7 @@ class NodeIntegrity:
             out[f'foreign_{key}'] = sum(lock.counts['foreign'] for lock in locks)
             out[f'relocks_{key}'] = sum(lock.counts['relocks'] for lock in locks)
         for topic, watch in mon.outputs.items():
-            out[f'other_publishers_{topic.strip("/").replace("/", "_")}'] = len(watch.others())
+            out[f'other_publishers_{self._relative(topic).strip("/").replace("/", "_")}'] = len(watch.others())
         out['domain_clashes'] = mon.clashes
         return out
 

@@ -10,15 +10,33 @@ from functools import lru_cache
 from insar_metrology.core.configtools import load_yaml_mapping
 from insar_metrology.core.resources import spec_path
 
-
-def load_contract() -> list[dict]:
-    """Every topic of the contract (dicts with name, type, publisher, subscribers, ...)."""
-    return load_yaml_mapping(spec_path('topics.yaml'))['topics']
+#: the lists of the contract: one side's graph, the body's topics, the dual-side launcher's
+SECTIONS = ('topics', 'body_topics', 'dual_side_topics')
 
 
-@lru_cache(maxsize=1)
-def _names() -> tuple[tuple[str, str], ...]:
-    return tuple((t['key'], t['name']) for t in load_contract())
+def load_contract(section: str = 'topics') -> list[dict]:
+    """
+    Every topic of one list of the contract (dicts with name, type, publisher, subscribers, ...):
+    ``'topics'`` (one side's graph, the default), ``'body_topics'`` or ``'dual_side_topics'``.
+    """
+    if section not in SECTIONS:
+        raise ValueError(f'contract section {section!r}: expected one of {", ".join(SECTIONS)}')
+    return load_yaml_mapping(spec_path('topics.yaml')).get(section, [])
+
+
+@lru_cache(maxsize=None)
+def _names(section: str = 'topics') -> tuple[tuple[str, str], ...]:
+    return tuple((t['key'], t['name']) for t in load_contract(section))
+
+
+def body_topic_names() -> dict[str, str]:
+    """``key -> name`` of the body's topics (``'attitude_body' -> 'attitude/body'``, root namespace)."""
+    return dict(_names('body_topics'))
+
+
+def dual_side_topic_names() -> dict[str, str]:
+    """``key -> name`` of the dual-side launcher's topics (``'flow'``, ``'side_clock'``, ``'clock'``)."""
+    return dict(_names('dual_side_topics'))
 
 
 def topic_names() -> dict[str, str]:
