@@ -118,3 +118,32 @@ def test_a_chunk_with_a_structure_changing_dispersion_falls_back_per_structure()
     for row in rows:
         alone, _ = run_case(cs, row['index'])
         assert alone['metrics'] == row['metrics'] and alone['seed'] == row['seed']
+
+
+def test_many_runs_per_case_block_loop_is_the_case_alone_and_the_step_loop(monkeypatch):
+    """
+    With >= 8 runs per case the loop goes by blocks of steps (truth noise, measurements, variances
+    and NEES per block): a case in a batch is still the case alone bit for bit, with split
+    groups and the lock-out guard acting, and the block loop agrees with the step-by-step loop
+    (the same filter) to rounding.
+    """
+    from insar_metrology.core import batch as core_batch
+    cfgs = [_case(i) for i in (0, 2, 3)]
+    seeds = [201, 202, 203]
+    runs, duration = 12, 6.2                              # 124 steps: blocks of 16, the last one short
+    assert core_batch._block_steps(runs, 124) == 16
+    results = simulate_cases(cfgs, runs=runs, seeds=seeds, duration_s=duration, keep_runs=2)
+    assert all(sum(int((~r.accepted[s]).sum()) for s in r.accepted) > 10 for r in results)
+    for cfg, seed, r in zip(cfgs, seeds, results):
+        assert_identical(r, simulate(cfg, runs=runs, seed=seed, duration_s=duration, keep_runs=2))
+    again = simulate_cases(cfgs[::-1], runs=runs, seeds=seeds[::-1], duration_s=duration, keep_runs=2)
+    for a, b in zip(again, results[::-1]):
+        assert_identical(a, b)
+    monkeypatch.setattr(core_batch, '_block_steps', lambda N, K: 1)
+    steps = simulate_cases(cfgs, runs=runs, seeds=seeds, duration_s=duration, keep_runs=2)
+    for a, b in zip(results, steps):
+        for s in a.accepted:
+            np.testing.assert_array_equal(a.accepted[s], b.accepted[s])
+        for name in ('x_true', 'x_filt', 'P_diag', 'kept_P', 'kept_x_pred', 'kept_P_pred', 'nees', 'nis'):
+            x, y = getattr(a, name), getattr(b, name)
+            assert np.abs(x - y).max() <= 1e-12 * np.abs(y).max(), name

@@ -35,7 +35,7 @@ from insar_metrology.bag import (  # noqa: E402
     topic_counts,
 )
 from insar_metrology.bag.layout import read_metadata  # noqa: E402
-from insar_metrology.nodes.recorder import RecorderNode  # noqa: E402
+from insar_metrology.nodes.recorder import DRAIN_PERIODS, RecorderNode  # noqa: E402
 
 STORE = get_typestore(Stores.ROS2_JAZZY)
 DOMAIN_ID = 1 + os.getpid() % 101          # 1..101, distinct for concurrent runs
@@ -305,6 +305,97 @@ def test_signal_stops_recorder_without_loss(ctx, tmp_path, sig):
     assert info['custom_data']['insar_metrology.state'] == 'closed'
     assert info['message_count'] == 2 * n
     assert not (bag / '_open').exists()
+
+
+LIVE_HZ = 20.0                               # the live publisher of the drain tests
+
+
+def test_drain_with_a_live_publisher_is_bounded_and_takes_the_backlog(ctx, tmp_path):
+    """In process: a 20 Hz publisher in the drain's own executor (it never lets the recorder go
+    quiet) and a backlog of points acknowledged before the stop, with a drain period so short that
+    the backlog is left to the final sweep: the drain ends after at most DRAIN_PERIODS periods,
+    and every message published before it is in the closed bag."""
+    n = 500
+    bag = tmp_path / 'drained'
+    executor = SingleThreadedExecutor(context=ctx)
+    recorder = RecorderNode(RecorderConfig(topics=(POSE_TOPIC, POINT_TOPIC), output=str(bag),
+                                           discovery_period_s=0.1), context=ctx)
+    test = Node('test_publisher', context=ctx)
+    pose_pub = test.create_publisher(PoseStamped, POSE_TOPIC, reliable(1000))
+    point_pub = test.create_publisher(PointStamped, POINT_TOPIC, reliable(1000))
+    sent = []
+
+    def tick() -> None:
+        pose_pub.publish(pose(len(sent)))
+        sent.append(len(sent))
+
+    for node in (recorder, test):
+        executor.add_node(node)
+    try:
+        wait_matched([pose_pub, point_pub], 10.0, executor)
+        test.create_timer(1.0 / LIVE_HZ, tick)
+        assert spin_until(executor, lambda: len(sent) >= 10, 30.0)
+        for i in range(n):                       # the backlog: not taken before the stop
+            point_pub.publish(point(i))
+        assert point_pub.wait_for_all_acked(Duration(seconds=10))
+        assert pose_pub.wait_for_all_acked(Duration(seconds=10))
+        before = len(sent)                       # published before the stop
+        quiet_s = 0.001
+        recorder.drain(executor, quiet_s=quiet_s)
+        result = recorder.drain_result
+        summary = recorder.close()
+    finally:
+        executor.shutdown()
+        recorder.destroy_node()
+        test.destroy_node()
+    assert not result.cut and result.swept > 0, result          # the sweep took what was queued
+    # spun until the cap, plus at most one spin of the executor's callbacks (margin: 20 ms)
+    assert result.periods <= DRAIN_PERIODS + 0.02 / quiet_s, result
+    stamps = stamps_by_topic(bag)
+    assert stamps[POINT_TOPIC] == list(range(n))
+    assert stamps[POSE_TOPIC][:before] == list(range(before))
+    assert summary.dropped == 0 and read_metadata(bag)['custom_data']['insar_metrology.state'] == 'closed'
+
+
+def test_sigint_with_a_live_20hz_publisher_drains_bounded_and_loses_nothing(ctx, tmp_path):
+    """
+    The recorder process stopped by SIGINT while a 20 Hz publisher keeps publishing (it used to
+    wait for a 0.2 s quiet spell that never came, until drain_timeout_s): it exits 0 after at most
+    DRAIN_PERIODS drain periods (its log), the bag is closed and readable, and every message
+    acknowledged before the signal is in it.
+    """
+    bag = tmp_path / 'live'
+    proc, log = start_recorder(tmp_path, bag)
+    node = Node('test_publisher', context=ctx)
+    try:
+        pub = node.create_publisher(PoseStamped, POSE_TOPIC, reliable(1000))
+        wait_matched([pub], 30.0)
+        i, stop_at, stopped = 0, 40, None
+        while proc.poll() is None and i < stop_at + int(120 * LIVE_HZ):   # a hang: ends the loop
+            pub.publish(pose(i))
+            if i == stop_at:
+                assert pub.wait_for_all_acked(Duration(seconds=10))    # the recorder's reader has 0..i
+                proc.send_signal(signal.SIGINT)
+                stopped = i
+            i += 1
+            time.sleep(1.0 / LIVE_HZ)
+        assert proc.wait(timeout=30) == 0, log.read_text()
+    finally:
+        node.destroy_node()
+        if proc.poll() is None:
+            proc.kill()
+    text = log.read_text()
+    assert 'drain stopped after' not in text, text
+    line = next(ln for ln in text.splitlines() if 'drained' in ln)
+    periods = float(line.split(' drain period(s)')[0].rsplit(' ', 1)[1])
+    assert periods <= DRAIN_PERIODS + 0.5, line           # margin: one late spin on a loaded machine
+    assert i - stopped <= int(60 * LIVE_HZ), f'{i - stopped} published after SIGINT'
+    poses = stamps_by_topic(bag)[POSE_TOPIC]
+    assert poses == list(range(len(poses))) and len(poses) > stopped, (stopped, poses[-5:])
+    info = read_metadata(bag)
+    assert info['custom_data']['insar_metrology.state'] == 'closed' and not (bag / '_open').exists()
+    assert info['message_count'] == len(poses)
+    print(f'SIGINT at {stopped}: {len(poses)} recorded, {i - stopped} published until the exit; {line}')
 
 
 def test_sigkill_loses_at_most_the_open_segment_and_salvage_recovers(ctx, tmp_path):

@@ -6,7 +6,8 @@ writer thread that owns a :class:`~insar_metrology.bag.writer.SegmentedBagWriter
   *dropped and counted* (per topic); drops are reported by :meth:`BagRecorder.stats`, in the
   closing summary and in the bag's ``custom_data`` (``insar_metrology.dropped``).
 - The writer thread flushes the open segment every ``flush_period_s`` (bounded loss on SIGKILL).
-- :meth:`BagRecorder.close` drains the queue, closes the bag and returns a summary; it also runs
+- :meth:`BagRecorder.close` drains the queue, closes the bag (with the owner's last ``custom_data``,
+  e.g. the recorder's graph integrity findings, :data:`INTEGRITY_KEY`) and returns a summary; it also runs
   at interpreter exit if the owner forgot to call it (the thread is a daemon, so a forgotten
   recorder never hangs the exit).
 """
@@ -28,7 +29,11 @@ from insar_metrology.bag.errors import BagError
 from insar_metrology.bag.layout import DROPPED_KEY, SegmentInfo, TopicSpec
 from insar_metrology.bag.writer import SegmentedBagWriter
 
-__all__ = ['RecorderConfig', 'BagRecorder', 'TopicStats', 'RecordingSummary']
+__all__ = ['RecorderConfig', 'BagRecorder', 'TopicStats', 'RecordingSummary', 'INTEGRITY_KEY']
+
+#: ``custom_data`` key of the recorder's graph integrity findings: a JSON list of
+#: ``{topic, node, gid, why, first_seen_ns}`` (``[]``: watched, nothing found; absent: an older recorder)
+INTEGRITY_KEY = 'insar_metrology.integrity'
 
 
 @dataclass(frozen=True)
@@ -56,8 +61,9 @@ class RecorderConfig:
     discovery_period_s: float = spec(0.5, unit='s', range=(0.01, 60.0), read_only=True,
                                      doc='how often the graph is polled for topics/publishers')
     drain_timeout_s: float = spec(30.0, unit='s', range=(0.0, None), read_only=True,
-                                  doc='on SIGINT/SIGTERM, keep taking what the middleware holds '
-                                      'until quiet, at most this long')
+                                  doc='on SIGINT/SIGTERM, the longest the drain of what the middleware '
+                                      'holds may take (it ends by itself: quiet, or 3 periods of 0.2 s, '
+                                      'then a sweep of the queues)')
     include_hidden_topics: bool = spec(False, read_only=True,
                                        doc='with an empty topic list, record hidden topics too')
 
@@ -80,6 +86,7 @@ class RecordingSummary:
     segments: tuple[SegmentInfo, ...]
     topics: list[TopicStats] = field(default_factory=list)
     error: str = ''
+    integrity: list[str] = field(default_factory=list)     # graph integrity findings (text)
 
     @property
     def dropped(self) -> int:
@@ -100,6 +107,7 @@ class RecordingSummary:
                      f'{sum(t.lost for t in self.topics):>6}')
         lines.append('(dropped: writer queue full or writer failed; '
                      'lost: reported by the middleware)')
+        lines += [f'graph integrity: {text}' for text in self.integrity]
         if self.error:
             lines.append(f'ERROR: {self.error}')
         return '\n'.join(lines)
@@ -134,6 +142,7 @@ class BagRecorder:
         self._closing = False
         self._summary: RecordingSummary | None = None
         self._error: BaseException | None = None
+        self._close_custom: dict[str, str] = {}   # set by close() before the stop marker
         self._thread = threading.Thread(target=self._run, name='bag-writer', daemon=True)
         self._thread.start()
         atexit.register(self.close)
@@ -225,7 +234,7 @@ class BagRecorder:
                 next_flush = time.monotonic() + period
         try:
             dropped = {s.name: s.dropped + s.failed + s.lost for s in self._stats}
-            writer.close({DROPPED_KEY: json.dumps(dropped, sort_keys=True)})
+            writer.close({**self._close_custom, DROPPED_KEY: json.dumps(dropped, sort_keys=True)})
         except BaseException as err:  # noqa: BLE001
             self._fail(err)
 
@@ -236,11 +245,18 @@ class BagRecorder:
                                f'(counted as dropped): {err}')
 
     # ---------------------------------------------------------------- closing
-    def close(self, timeout_s: float | None = None) -> RecordingSummary:
-        """Drain the queue, close the bag, return the summary (idempotent, thread-safe)."""
+    def close(self, timeout_s: float | None = None, *, custom_data: dict[str, str] | None = None,
+              integrity: list[str] | tuple[str, ...] = ()) -> RecordingSummary:
+        """
+        Drain the queue, close the bag, return the summary (idempotent, thread-safe).
+
+        :param custom_data: more ``custom_data`` for the closed bag's ``metadata.yaml``.
+        :param integrity: graph integrity findings for the summary (text lines).
+        """
         with self._lock:
             if self._summary is not None:
                 return self._summary
+            self._close_custom = {str(k): str(v) for k, v in (custom_data or {}).items()}
             self._closing = True
             atexit.unregister(self.close)
             self._queue.put(_STOP)   # FIFO: every message queued before is written first
@@ -256,5 +272,5 @@ class BagRecorder:
                 self._stats[item[0]].dropped += 1
         self._summary = RecordingSummary(self.path, self.config.storage, self._writer.segments,
                                          self.stats(),
-                                         '' if self._error is None else str(self._error))
+                                         '' if self._error is None else str(self._error), list(integrity))
         return self._summary

@@ -201,6 +201,10 @@ def select_retained(cs: CampaignSpec, table: Any) -> list[int]:
 
 
 def _retain(client: Client, cs: CampaignSpec, out: Path, res: CampaignOutcome) -> None:
+    r = cs.config.retain
+    if not (r.indices or r.worst.k or r.percentile.q):       # nothing retained: the archive is not read back
+        res.retained = []
+        return
     table = read_cases(out)
     keep = select_retained(cs, table)
     todo = [i for i in keep if not (out / SERIES / f'case-{i:09d}.parquet').exists()]

@@ -16,14 +16,18 @@ only on the case and the accept / reject history, so runs share covariance group
 Riccati work is per group, the per-run work is vector-sized.  Per case one *main* group (its
 largest) is applied to all the case's runs as one ``(N, p) @ (p, q)`` product per case (the
 stacked matmul), and the few runs of its other groups (split off by a rejection or a lock-out
-re-initialisation) are redone one run at a time.
+re-initialisation) are redone one run at a time.  The NEES likewise: the inverse of the main
+group's Cholesky factor applied as one product, the other runs by forward substitution (no
+inverse per group); the variances and NEES of a block of steps are computed at its end.
 
 Determinism.  A case's result does not depend on which other cases share its batch, bit for
 bit: every random number comes from the case's own streams (:func:`insar_metrology.core.truth.stream`
 of its seed, drawn in the same order as a case alone: the draws are only split into blocks of
 steps), every product is a per-case (or per-group, or per-run) BLAS call of shapes that depend on
-the case alone (a stacked matmul calls the BLAS once per case), every decision (main group,
-split, re-initialisation) is taken per case, and the reductions of the metrics are per case.
+the case alone (a stacked matmul calls the BLAS once per case; the blocks of steps whose truth
+noise, measurements, variances and NEES are computed together have a length that depends on the
+runs and steps only, :func:`_block_steps`), every decision (main group, split,
+re-initialisation) is taken per case, and the reductions of the metrics are per case.
 Tested: a case in a batch equals the same case alone bit for bit (tests/core/test_batch.py).
 
 Structure.  Cases batch together when :func:`structure_key` agrees: the measurement model
@@ -49,7 +53,9 @@ from insar_metrology.core.truth import MastTruth, SensorTruth, draw_structural, 
 
 __all__ = ['batchable', 'structure_key', 'batch_groups', 'case_bytes', 'simulate_cases']
 
-_BLOCK_DOUBLES = 1 << 22          # normals drawn per block of steps (all cases): 32 MB
+_BLOCK_ROWS = 16384               # steps x runs of one case per block of the loop's vectorised parts
+_BLOCK_DOUBLES_PER_ROW = 104      # what a block holds per step and run: noise, truth, its products, NEES
+_NOISE_DOUBLES = 1 << 18          # normals drawn at a time (all cases) by the step-by-step loop: 2 MB, reused
 _FEW_RUNS = 8                     # below this many runs per case, NEES by substitution
 _ONES: dict[int, np.ndarray] = {}
 _EYE = np.eye(16)
@@ -83,7 +89,8 @@ def case_bytes(runs: int, steps: int, keep_runs: int = 10, predictions: bool = T
     n_keep = min(keep_runs, runs)
     per_step = (runs * (3 * 16 * 8 + 2 * 8 + 8 + 2) + n_keep * (16 * 16 + (16 * 16 + 16) * predictions) * 8
                 + 16 * 16 * 8)
-    return (steps + 1) * per_step
+    block = _block_steps(runs, max(1, steps)) * runs * _BLOCK_DOUBLES_PER_ROW * 8       # the loop's block arrays
+    return (steps + 1) * per_step + block
 
 
 def batch_groups(cfgs: Sequence[ScenarioConfig], duration_s: float | None = None) -> list[list[int]]:
@@ -195,14 +202,15 @@ class _Groups:
         first[1:] = self.gcase[order][1:] != self.gcase[order][:-1]
         self.main = order[first]                                   # (C,) in case order
         self.minority = np.flatnonzero(self.gid != self.main[self.run_case])
+        self.minor_case, self.minor_run = np.divmod(self.minority, self.N)
+        self.minor_gid = self.gid[self.minority]
 
     def apply(self, A: np.ndarray, V: np.ndarray) -> np.ndarray:
         """``V[c, i] @ A[group of run (c, i)]`` for every run: A (G, p, q), V (C, N, p) -> (C, N, q)."""
         out = V @ A[self.main]
         if self.minority.size:
-            Vf = V.reshape(self.C * self.N, -1)
-            part = np.matmul(Vf[self.minority][:, None, :], A[self.gid[self.minority]])[:, 0, :]
-            out.reshape(self.C * self.N, -1)[self.minority] = part
+            rows = V[self.minor_case, self.minor_run]
+            out[self.minor_case, self.minor_run] = np.matmul(rows[:, None, :], A[self.minor_gid])[:, 0, :]
         return out
 
     def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -226,15 +234,6 @@ class _Groups:
         self.X, self.Pg = self.predicted(t)
         self.t = float(t)
 
-    def nees(self, x_app: np.ndarray, Pg: np.ndarray, X: np.ndarray) -> np.ndarray:
-        """NEES (C, N) of the errors ``x_app - X`` under the group covariances ``Pg``."""
-        L = np.linalg.cholesky(Pg)
-        if self.N >= _FEW_RUNS:                     # one inverse per group, then products per run
-            w = self.apply(np.swapaxes(np.linalg.inv(L), -1, -2), x_app - X)
-        else:                                       # elementwise substitution (inverses cost more)
-            w = _forward(L[self.gid].reshape(self.C, self.N, 16, 16), x_app - X)
-        return _sum_last(w * w)
-
     def _gathered(self, sensor: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The sensor's ``H``, ``H^T`` and ``R`` of each group (cached until the groups change)."""
         hit = self._models.get(sensor)
@@ -243,15 +242,18 @@ class _Groups:
             hit = self._models[sensor] = (m['H'][g], m['HT'][g], m['R'][g])
         return hit
 
-    def update(self, sensor: str, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """One sensor's gated update of every run (raw ``z`` (C, N, m)): ``(nis, accepted)`` (C, N)."""
+    def update(self, sensor: str, dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        One sensor's gated update of every run, from ``dz = z - h(0)`` (C, N, m) (the raw
+        measurement less the filter's ``z0``): ``(nis, accepted)`` (C, N).
+        """
         m = self.cases.sensor[sensor]
         H, HT, R = self._gathered(sensor)
         HP = H @ self.Pg
         Sinv = np.linalg.inv(_sym(HP @ HT + R))
         Kt = Sinv @ HP                                             # K^T = S^-1 H P, (G, m, 16)
         K = np.swapaxes(Kt, -1, -2)
-        nu = (z - m['z0']) - self.X @ m['HT']
+        nu = dz - self.X @ m['HT']
         nis = _sum_last(self.apply(Sinv, nu) * nu)
         X_new = self.X + self.apply(Kt, nu)
         I_KH = _EYE - K @ H
@@ -261,14 +263,15 @@ class _Groups:
             return nis, np.ones(nis.shape, dtype=bool)
         thr = self.guard.thresholds(sensor, m['base'])
         accepted = nis.reshape(-1) <= thr
-        if accepted.all():
+        every = bool(accepted.all())
+        if every:
             self.X, self.Pg = X_new, P_post
         else:
             self.X = np.where(accepted.reshape(self.C, self.N, 1), X_new, self.X)
             G, g = self.Pg.shape[0], self.gcase
             self._new_groups(np.where(accepted, self.gid, self.gid + G), np.concatenate([P_post, self.Pg]),
                              np.concatenate([g, g]))
-        due = self.guard.record_runs(sensor, accepted)
+        due = self.guard.record_runs(sensor, True if every else accepted)
         if due is not None:
             G = self.Pg.shape[0]
             self._new_groups(np.where(due, G + self.run_case, self.gid), np.concatenate([self.Pg, self.cases.P0]),
@@ -329,99 +332,253 @@ class _Record:
             self.fired[s][1:] = np.arange(1, K1) % every[s] == 0
         self.z_run0 = {s: np.full((C, K1, width[s]), np.nan) for s in SENSORS}
         self.n_keep, self.n_pred = n_keep, n_pred
+        self._steps: list = []                # the covariance groups of the steps not flushed yet
+        self._first = 0
 
     def filter_state(self, k: int, grp: _Groups, X: np.ndarray, Pg: np.ndarray) -> None:
+        """Step ``k``'s estimate and kept covariances; its variances and NEES wait for :meth:`flush`."""
+        if not self._steps:
+            self._first = k
+        self.x_filt[:, k] = X
+        self.kept_P[:, k] = Pg[grp.gid.reshape(grp.C, grp.N)[:, :self.n_keep]]
+        self._steps.append((Pg, grp.main, grp.minor_case, grp.minor_run, grp.minor_gid, grp.gid))
+
+    def step_state(self, k: int, grp: _Groups, X: np.ndarray, Pg: np.ndarray) -> None:
+        """Step ``k``'s estimate, variances, kept covariances and NEES at once (:func:`_run_steps`)."""
         C, N = grp.C, grp.N
         self.x_filt[:, k] = X
-        self.P_diag[:, k] = np.diagonal(Pg, axis1=1, axis2=2)[grp.gid].reshape(C, N, 16)
+        diag = np.diagonal(Pg, axis1=1, axis2=2)
+        self.P_diag[:, k] = diag[grp.main][:, None, :]            # the main groups, then the others
+        if grp.minority.size:
+            self.P_diag[grp.minor_case, k, grp.minor_run] = diag[grp.minor_gid]
         self.kept_P[:, k] = Pg[grp.gid.reshape(C, N)[:, :self.n_keep]]
-        self.nees[:, k] = grp.nees(self.x_true[:, k], Pg, X)
+        L = np.linalg.cholesky(Pg)
+        e = self.x_true[:, k] - X
+        if N >= _FEW_RUNS:                     # the main groups: one inverse each, products per run
+            w = e @ np.swapaxes(np.linalg.inv(L[grp.main]), -1, -2)
+            if grp.minority.size:              # the others: substitution, run by run (no inverses)
+                w[grp.minor_case, grp.minor_run] = _forward(L[grp.minor_gid], e[grp.minor_case, grp.minor_run])
+        else:                                  # elementwise substitution (inverses cost more)
+            w = _forward(L[grp.gid].reshape(C, N, 16, 16), e)
+        self.nees[:, k] = _sum_last(w * w)
+
+    def flush(self, grp: _Groups) -> None:
+        """
+        Variances and NEES of the steps recorded since the last flush, all at once (the same
+        products as step by step: one Cholesky per group and step, the main group's inverse
+        applied to all its runs as one (N, 16) @ (16, 16) product per case and step, the other
+        runs by substitution).
+        """
+        steps, self._steps = self._steps, []
+        if not steps:
+            return
+        C, N, b, k0 = grp.C, grp.N, len(steps), self._first
+        sizes = np.array([st[0].shape[0] for st in steps])
+        offs = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        Pall = np.concatenate([st[0] for st in steps]) if b > 1 else steps[0][0]
+        mains = np.stack([st[1] for st in steps], axis=1) + offs[None, :]          # (C, b)
+        diag = np.diagonal(Pall, axis1=1, axis2=2)
+        blk = slice(k0, k0 + b)
+        self.P_diag[:, blk] = diag[mains][:, :, None, :]              # the main groups, then the others
+        counts = [st[2].size for st in steps]
+        mc = np.concatenate([st[2] for st in steps])
+        if mc.size:
+            mj = np.repeat(np.arange(b), counts)
+            mr = np.concatenate([st[3] for st in steps])
+            mg = np.concatenate([st[4] for st in steps]) + np.repeat(offs, counts)
+            self.P_diag[mc, k0 + mj, mr] = diag[mg]
+        L = np.linalg.cholesky(Pall)
+        e = self.x_true[:, blk] - self.x_filt[:, blk]                 # (C, b, N, 16)
+        if N >= _FEW_RUNS:                     # the main groups: one inverse each, products per run
+            w = e @ np.swapaxes(np.linalg.inv(L[mains]), -1, -2)
+            if mc.size:                        # the others: substitution, run by run (no inverses)
+                w[mc, mj, mr] = _forward(L[mg], e[mc, mj, mr])
+        else:                                  # elementwise substitution (inverses cost more)
+            gid = np.stack([st[5] for st in steps]).reshape(b, C, N) + offs[:, None, None]
+            w = _forward(L[np.swapaxes(gid, 0, 1)], e)
+        self.nees[:, blk] = _sum_last(w * w)
 
 
 class _Noise:
-    """The cases' random streams, drawn in blocks of steps in the order a case alone draws them."""
+    """The cases' random streams, drawn block by block of steps in the order a case alone draws them."""
 
-    def __init__(self, cases: _Cases, K: int, fired: dict) -> None:
+    def __init__(self, cases: _Cases, block: int, fired: dict) -> None:
         self.rng = {name: [stream(s, name) for s in cases.seeds] for name in ('truth', 'camera', 'laser')}
         C, N = len(cases.seeds), cases.N
-        self.fired, self.N, self.K = fired, N, K
+        self.fired = fired
         self.sigma = {s: cases.sensor[s]['sigma'][:, None] for s in SENSORS}     # (C, 1, 1, 1)
-        self.block = max(1, min(K, _BLOCK_DOUBLES // (C * N * 25)))
-        self.start = None
-        self.draws: dict = {}
+        # the block's arrays, allocated once and refilled (fresh ones cost their page faults)
+        self.truth = np.empty((C, block, N, 16))
+        self.sensor_buf = {s: np.empty((C, int(np.count_nonzero(fired[s][1:1 + block])), N, w))
+                           for s, w in (('camera', 6), ('laser', 3))}
 
     def initial(self, cases: _Cases) -> np.ndarray:
         """Initial truth states (C, N, 16) (:meth:`MastTruth.initial` of each case)."""
         out = []
         for c, mast in enumerate(cases.mast_truth):
-            out.append(mast.initial(self.rng['truth'][c], self.N, cases.P0[c]))
+            out.append(mast.initial(self.rng['truth'][c], cases.N, cases.P0[c]))
         return np.stack(out)
 
-    def at(self, k: int) -> dict:
-        """The draws of step ``k`` (1-based): ``truth`` (C, N, 16) and the sensors that fire (times sigma)."""
-        if self.start is None or k >= self.start + self.block:
-            self._draw(k, min(self.K + 1, k + self.block))
-        j = k - self.start
-        out = {'truth': self.draws['truth'][:, j]}
-        for s in SENSORS:
-            where, arr = self.draws[s]
-            if k in where:
-                out[s] = arr[:, where[k]]
-        return out
-
-    def _draw(self, k: int, stop: int) -> None:
-        """Steps ``k .. stop - 1``: each case's generators fill their part of the block arrays."""
-        self.start = k
-        C = len(self.rng['truth'])
-        truth = np.empty((C, stop - k, self.N, 16))
+    def draw(self, k: int, stop: int) -> tuple[np.ndarray, dict]:
+        """
+        Steps ``k .. stop - 1``: the truth's normals (C, b, N, 16) and, per sensor, its steps
+        there and its noise ``sigma U`` (C, steps, N, m) (views of the reused block arrays).
+        """
+        truth = self.truth[:, :stop - k]
         for c, g in enumerate(self.rng['truth']):
             g.standard_normal(out=truth[c])
-        self.draws = {'truth': truth}
-        for s, width in (('camera', 6), ('laser', 3)):
-            steps = np.flatnonzero(self.fired[s][k:stop]) + k
-            arr = np.empty((C, steps.size, self.N, width))
+        sensors = {}
+        for s in SENSORS:
+            steps = np.flatnonzero(self.fired[s][k:stop])
+            buf = self.sensor_buf[s]
+            if buf.shape[1] < steps.size:                         # (a decimation that is not periodic)
+                buf = self.sensor_buf[s] = np.empty((buf.shape[0], steps.size) + buf.shape[2:])
+            arr = buf[:, :steps.size]
             for c, g in enumerate(self.rng[s]):
                 g.standard_normal(out=arr[c])
-            arr *= self.sigma[s]                                  # sigma U, as the sensor adds it
-            self.draws[s] = (dict(zip(steps.tolist(), range(steps.size))), arr)
+            np.multiply(arr, self.sigma[s], out=arr)              # sigma U, as the sensor adds it
+            sensors[s] = (steps, arr)
+        return truth, sensors
+
+
+def _block_steps(N: int, K: int) -> int:
+    """
+    Steps per block of the loop's vectorised parts: at most ``_BLOCK_ROWS`` rows (steps x runs)
+    and an eighth of the steps (the block's arrays stay a fraction of the records), a function
+    of the runs and steps only, so a case's products have the same shapes alone and in any batch;
+    1 (the step-by-step loop) below ``_FEW_RUNS`` runs.
+    """
+    if N < _FEW_RUNS:                  # (few runs: step by step is faster, :func:`_run_steps`)
+        return 1
+    return max(1, min(-(-K // 8), _BLOCK_ROWS // N))
 
 
 def _run_loop(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[int, int], None] | None) -> None:
-    """Truth, measurements and filter, one step at a time for all runs of all cases."""
+    """
+    Truth, measurements and filter for all runs of all cases, by blocks of steps: per block the
+    truth's noise through its factor and the measurements from the truth are one product per
+    case, the truth's recursion and the filter go step by step, and the variances and NEES of
+    the block's steps are computed at its end (:meth:`_Record.flush`).
+    """
     K1 = t.size
-    noise = _Noise(cases, K1 - 1, rec.fired)
+    C, N = len(cases.cfgs), cases.N
+    B = _block_steps(N, K1 - 1)
+    if B == 1:
+        return _run_steps(cases, rec, t, progress)
+    noise = _Noise(cases, B, rec.fired)
     Xt = noise.initial(cases)
     rec.x_true[:, 0] = Xt - cases.offset
     grp = _Groups(cases)
     n_keep = rec.n_pred                              # (the predictions kept: 0 without them)
-    rec.kept_P_pred[:, 0] = grp.Pg[grp.gid.reshape(grp.C, grp.N)[:, :n_keep]]
+    rec.kept_P_pred[:, 0] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
     rec.filter_state(0, grp, grp.X, grp.Pg)
+    rec.flush(grp)
+    XT = np.empty((C, B, N, 16))                     # the block's true states (not the apparent ones)
+    width = {s: cases.sensor[s]['H'].shape[1] for s in SENSORS}
+    on = {s: rec.fired[s].tolist() for s in SENSORS}
+    fired_at = [tuple(s for s in SENSORS if on[s][k]) for k in range(K1)]
+    for k0 in range(1, K1, B):
+        k1 = min(K1, k0 + B)
+        b = k1 - k0
+        W, drawn = noise.draw(k0, k1)
+        WG = np.matmul(W.reshape(C, b * N, 16), cases.truth_GT).reshape(C, b, N, 16)     # w_k = G u_k
+        for j in range(b):
+            Xn = XT[:, j]
+            np.matmul(Xt, cases.truth_PhiT, out=Xn)
+            Xn += WG[:, j]
+            if cases.impulse_every and (k0 + j) % cases.impulse_every == 0:
+                Xn += cases.du
+            Xt = Xn
+        Xb = XT[:, :b]
+        np.subtract(Xb, cases.offset[:, None], out=rec.x_true[:, k0:k1])
+        dev = (Xb.reshape(C, b * N, 16) @ cases.TT).reshape(C, b, N, 6) - cases.s6[:, None]   # [dm; mu] - s6
+        dz, where = {}, {}
+        for s, (steps, U) in drawn.items():
+            if not steps.size:
+                continue
+            m = cases.sensor[s]
+            ds = dev if steps.size == b else dev[:, steps]
+            n = steps.size
+            z = (ds.reshape(C, n * N, 6) @ m['GSiT']).reshape(C, n, N, width[s])
+            z += m['z0_truth'][:, None]
+            z += U
+            rec.z_run0[s][:, k0 + steps] = z[:, :, 0]
+            z -= m['z0'][:, None]                    # (the filter's innovation starts from z - h(0))
+            dz[s], where[s] = z, dict(zip((k0 + steps).tolist(), range(n)))
+        for k in range(k0, k1):
+            fired = fired_at[k]
+            if fired:
+                grp.predict_to(t[k])
+                if n_keep:
+                    rec.kept_x_pred[:, k] = grp.X[:, :n_keep]
+                    rec.kept_P_pred[:, k] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
+                for s in fired:
+                    nis, ok = grp.update(s, dz[s][:, where[s][k]])
+                    rec.nis[:, k] += nis
+                    rec.nis_dof[:, k] += width[s]
+                    rec.accepted[s][:, k] = ok
+                rec.filter_state(k, grp, grp.X, grp.Pg)
+            else:
+                X, Pg = grp.predicted(t[k])
+                if n_keep:
+                    rec.kept_x_pred[:, k] = X[:, :n_keep]
+                    rec.kept_P_pred[:, k] = Pg[grp.gid.reshape(C, N)[:, :n_keep]]
+                rec.filter_state(k, grp, X, Pg)
+            if progress is not None and (k % 100 == 0 or k == K1 - 1):
+                progress(k, K1 - 1)
+        Xt = Xt.copy()                               # (XT is refilled by the next block)
+        rec.flush(grp)
+
+
+def _run_steps(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[int, int], None] | None) -> None:
+    """
+    :func:`_run_loop` one step at a time (few runs per case: the blocks' products and gathers
+    cost more than they save): truth, measurements, filter, variances and NEES at each step.
+    """
+    K1 = t.size
+    C, N = len(cases.cfgs), cases.N
+    block = max(1, min(K1 - 1, _NOISE_DOUBLES // (C * N * 25)))      # (the draws only: any blocking)
+    noise = _Noise(cases, block, rec.fired)
+    Xt = noise.initial(cases)
+    rec.x_true[:, 0] = Xt - cases.offset
+    grp = _Groups(cases)
+    n_keep = rec.n_pred                              # (the predictions kept: 0 without them)
+    rec.kept_P_pred[:, 0] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
+    rec.step_state(0, grp, grp.X, grp.Pg)
+    on = {s: rec.fired[s].tolist() for s in SENSORS}
+    fired_at = [tuple(s for s in SENSORS if on[s][k]) for k in range(K1)]
+    start, stop, W, drawn, where = 1, 1, None, {}, {}
     for k in range(1, K1):
-        d = noise.at(k)
-        Xt = Xt @ cases.truth_PhiT + d['truth'] @ cases.truth_GT
+        if k >= stop:
+            start, stop = k, min(K1, k + block)
+            W, drawn = noise.draw(start, stop)
+            where = {s: dict(zip((start + st).tolist(), range(st.size))) for s, (st, _) in drawn.items()}
+        Xt = Xt @ cases.truth_PhiT + W[:, k - start] @ cases.truth_GT
         if cases.impulse_every and k % cases.impulse_every == 0:
             Xt = Xt + cases.du
         x_app = rec.x_true[:, k] = Xt - cases.offset
-        fired = [s for s in SENSORS if rec.fired[s][k]]
+        fired = fired_at[k]
         if fired:
             grp.predict_to(t[k])
-            rec.kept_x_pred[:, k] = grp.X[:, :n_keep]
-            rec.kept_P_pred[:, k] = grp.Pg[grp.gid.reshape(grp.C, grp.N)[:, :n_keep]]
+            if n_keep:
+                rec.kept_x_pred[:, k] = grp.X[:, :n_keep]
+                rec.kept_P_pred[:, k] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
             dev = (Xt @ cases.TT) - cases.s6
             for s in fired:
                 m = cases.sensor[s]
-                z = m['z0_truth'] + dev @ m['GSiT'] + d[s]
+                z = m['z0_truth'] + dev @ m['GSiT'] + drawn[s][1][:, where[s][k]]
                 rec.z_run0[s][:, k] = z[:, 0]
-                nis, ok = grp.update(s, z)
+                nis, ok = grp.update(s, z - m['z0'])
                 rec.nis[:, k] += nis
                 rec.nis_dof[:, k] += z.shape[2]
                 rec.accepted[s][:, k] = ok
-            rec.filter_state(k, grp, grp.X, grp.Pg)
+            rec.step_state(k, grp, grp.X, grp.Pg)
         else:
             X, Pg = grp.predicted(t[k])
-            rec.kept_x_pred[:, k] = X[:, :n_keep]
-            rec.kept_P_pred[:, k] = Pg[grp.gid.reshape(grp.C, grp.N)[:, :n_keep]]
-            rec.filter_state(k, grp, X, Pg)
+            if n_keep:
+                rec.kept_x_pred[:, k] = X[:, :n_keep]
+                rec.kept_P_pred[:, k] = Pg[grp.gid.reshape(C, N)[:, :n_keep]]
+            rec.step_state(k, grp, X, Pg)
         del x_app
         if progress is not None and (k % 100 == 0 or k == K1 - 1):
             progress(k, K1 - 1)

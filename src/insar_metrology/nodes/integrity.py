@@ -13,6 +13,7 @@ callback only when :meth:`IntegrityMonitor.admit` says so.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any, Callable
 
 from rclpy.clock import Clock, ClockType
@@ -186,3 +187,154 @@ class NodeIntegrity:
         if self.timer is not None:
             self.node.destroy_timer(self.timer)
             self.timer = None
+
+
+# --------------------------------------------------------------------------- report-only watch
+# (issue #14 item 2 for the nodes that must not filter: the recorder records every sample, foreign
+# data being evidence, and the visualizer shows what arrives; added after NodeIntegrity, which is
+# the watch of the nodes that fuse or forward)
+
+__all__ += ['contract_publishers', 'PublisherFinding', 'PublisherWatch']
+
+_UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'     # rmw_dds_common: a participant whose node names are not discovered yet
+
+
+def contract_publishers(topic: str) -> tuple[frozenset[str], str] | None:
+    """
+    Who the contract lets publish on the absolute topic ``topic``: ``(node names, namespace)``.
+    A global name of the contract (``/clock``) matches exactly, its publisher in any namespace
+    (namespace ``''``); a relative one (``camera/led1``) matches the end of ``topic``, its
+    publisher expected in the namespace ``topic`` is in (``/side1`` for ``/side1/camera/led1``,
+    ``/`` for ``/camera/led1``).  Every list of the contract counts (one side's, the body's, the
+    dual-side launcher's: ``/clock`` is ``mast_dynamics``' or ``sim_clock``'s); the dual-side
+    launcher's relative topics are per side but published from anywhere (``sim_clock`` publishes
+    ``/side1/flow``): their publisher's namespace is not checked.  None: not a contract topic.
+    """
+    from insar_metrology.nodes.topics import SECTIONS
+
+    entries = [(section, t) for section in SECTIONS for t in load_contract(section)]
+    exact = {str(t.get('publisher', '')) for _, t in entries if t['name'] == topic} - {''}
+    if exact:
+        return frozenset(exact), ''
+    best = max((t['name'] for _, t in entries if not t['name'].startswith('/') and topic.endswith('/' + t['name'])),
+               key=len, default=None)
+    if best is None:
+        return None
+    matched = [(section, t) for section, t in entries if t['name'] == best]
+    names = {str(t.get('publisher', '')) for _, t in matched} - {''}
+    anywhere = all(section == 'dual_side_topics' for section, _ in matched)
+    return (frozenset(names), '' if anywhere else topic[:-len(best) - 1] or '/') if names else None
+
+
+@dataclass
+class PublisherFinding:
+    """One publisher flagged on one topic (kept after the publisher has gone: evidence)."""
+
+    topic: str
+    publisher: Endpoint
+    why: str
+    first_seen_ns: int              # [ns] the watching node's clock (a bag's receive-time axis)
+
+    def text(self) -> str:
+        """``/camera/led1: not the contract's publisher (camera in /): node /injector, gid 01..``"""
+        return f'{self.topic}: {self.why}: node {self.publisher.name}, gid {self.publisher.gid.hex()}'
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready: topic, node (fully qualified), gid (hex), why, first_seen_ns."""
+        return {'topic': self.topic, 'node': self.publisher.name, 'gid': self.publisher.gid.hex(),
+                'why': self.why, 'first_seen_ns': self.first_seen_ns}
+
+
+class PublisherWatch:
+    """
+    A report-only publisher watch: the publishers the graph lists on the node's contract topics
+    (``get_publishers_info_by_topic``: count, GIDs, node names) at every :meth:`refresh`, and a
+    :class:`PublisherFinding` for each publisher that is not the contract's (its node name, in
+    the topic's namespace, :func:`contract_publishers`) or is a second one (the first listed
+    publisher of the contract's node is the topic's publisher; any other, whatever its name, is
+    flagged).  Each finding is logged once (a warning naming topic, node and GID) and kept in
+    :attr:`findings`.  Nothing is filtered: this only reports (the recorder, the visualizer;
+    the nodes that fuse use :class:`NodeIntegrity`).
+
+    A publisher whose node the graph does not know yet (``_NODE_NAME_UNKNOWN_``) is decided at
+    a later look, unless a contract publisher is listed beside it (then it is a second one).
+
+    :param node: the node (its graph queries, its clock, its logger).
+    :param note: appended to each warning (what the node does with the data, e.g. "recorded").
+    """
+
+    def __init__(self, node: Node, *, note: str = '') -> None:
+        self.node = node
+        self.note = note
+        self.topics: dict[str, tuple[frozenset[str], str]] = {}    # topic -> contract (names, namespace)
+        self.publishers: dict[str, list[Endpoint]] = {}            # topic -> the last listing
+        self.findings: dict[tuple[str, bytes], PublisherFinding] = {}
+        self._order: dict[str, dict[bytes, int]] = {}              # topic -> gid -> order of first sight
+
+    def watch(self, topic: str) -> bool:
+        """Watch ``topic`` (resolved in the node's namespace) if it is a contract topic."""
+        name = self.node.resolve_topic_name(topic)
+        expected = contract_publishers(name)
+        if expected is None:
+            return False
+        self.topics.setdefault(name, expected)
+        return True
+
+    def refresh(self) -> list[PublisherFinding]:
+        """List the watched topics' publishers now; the new findings (each logged once)."""
+        new: list[PublisherFinding] = []
+        now_ns = self.node.get_clock().now().nanoseconds
+        for topic in list(self.topics):
+            listing = [Endpoint(bytes(i.endpoint_gid), i.node_name, i.node_namespace)
+                       for i in self.node.get_publishers_info_by_topic(topic)]
+            new += self.observe(topic, listing, now_ns)
+        for f in new:
+            self.node.get_logger().warning(f'graph integrity: {f.text()}{self.note}')
+        return new
+
+    def observe(self, topic: str, listing: list[Endpoint], now_ns: int) -> list[PublisherFinding]:
+        """The graph lists ``listing`` on watched ``topic`` at ``now_ns``: the new findings (not logged)."""
+        names, namespace = self.topics[topic]
+        order = self._order.setdefault(topic, {})
+        for e in listing:
+            order.setdefault(e.gid, len(order))
+        self.publishers[topic] = list(listing)
+
+        def contracts(e: Endpoint) -> bool:
+            return e.node in names and (not namespace or (e.namespace.rstrip('/') or '/') == namespace)
+
+        main = min((e for e in listing if contracts(e)), key=lambda e: order[e.gid], default=None)
+        expected = f'{" or ".join(sorted(names))}' + (f' in {namespace}' if namespace else '')
+
+        def why(e: Endpoint) -> str:
+            if not e.node:
+                return f'a second publisher (its node not known yet; the contract\'s is {main.label()})'
+            if contracts(e):
+                return f'a second publisher of the contract\'s node name (besides {main.label()})'
+            return f'not the contract\'s publisher ({expected})' + (f', besides {main.label()}' if main else '')
+
+        new = []
+        for e in listing:
+            if e.node.startswith(_UNKNOWN_NODE):
+                e = Endpoint(e.gid)                         # named '?' until the graph knows its node
+            old = self.findings.get((topic, e.gid))
+            if old is not None:
+                if e.node and not old.publisher.node:       # its node name, learnt since
+                    old.publisher, old.why = e, old.why if main is not None and main.gid == e.gid else why(e)
+                continue
+            if main is None and not e.node:
+                continue                                    # decided at a later look
+            if main is not None and e.gid == main.gid:
+                continue
+            finding = PublisherFinding(topic, e, why(e), int(now_ns))
+            self.findings[(topic, e.gid)] = finding
+            new.append(finding)
+        return new
+
+    def texts(self) -> list[str]:
+        """Every finding so far, as text (in the order found)."""
+        return [f.text() for f in self.findings.values()]
+
+    def as_dicts(self) -> list[dict[str, Any]]:
+        """Every finding so far (:meth:`PublisherFinding.as_dict`), in the order found."""
+        return [f.as_dict() for f in self.findings.values()]

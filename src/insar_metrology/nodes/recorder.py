@@ -12,8 +12,17 @@ segmented rosbag2 bag (MCAP by default, sqlite3 on request; layout in
 - The graph is polled every ``discovery_period_s``: topics and publishers appearing later are
   picked up.
 - Drops (writer queue full) are counted per topic, logged, and printed on exit with the counts.
-- SIGINT and SIGTERM both stop the recorder cleanly: subscriptions are destroyed, the queue is
-  drained, the bag is closed, and the process exits 0.  (rclpy's own SIGTERM handler makes
+- Graph integrity (issue #14 item 2), report only: the publishers of every contract topic it
+  records are listed at each discovery poll and at the close
+  (:class:`~insar_metrology.nodes.integrity.PublisherWatch`: GIDs, node names); a second
+  publisher, or one whose node is not the contract's, is logged once (topic, node, GID) and
+  written into the closed bag's ``custom_data`` under ``insar_metrology.integrity``
+  (:data:`~insar_metrology.bag.recording.INTEGRITY_KEY`, a JSON list; ``[]`` when clean) and the
+  closing table.  Its samples are recorded all the same: this is the flight recorder, and
+  foreign data is evidence.
+- SIGINT and SIGTERM both stop the recorder cleanly: the middleware's backlog is drained
+  (:meth:`RecorderNode.drain`, bounded: a live publisher cannot keep it going), subscriptions are
+  destroyed, the queue is written, the bag is closed, and the process exits 0.  (rclpy's own SIGTERM handler makes
   ``spin`` raise ``RCLError`` from a shut-down context in Jazzy, so :func:`main` installs its
   handlers instead.)  SIGKILL loses at most the open segment's last ``flush_period_s`` of data
   once ``insar-metrology bag salvage DIR`` has run.
@@ -30,6 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 import signal
 import sys
 import threading
@@ -58,9 +68,13 @@ from insar_metrology.bag import (
     adapt_to_publishers,
     qos_from_rmw,
 )
+from insar_metrology.bag.recording import INTEGRITY_KEY
 from insar_metrology.core.configtools import ConfigError, field_specs, from_mapping
+from insar_metrology.nodes.integrity import PublisherFinding, PublisherWatch
 
-__all__ = ['RecorderNode', 'main', 'default_output']
+__all__ = ['RecorderNode', 'DrainResult', 'main', 'default_output']
+
+DRAIN_PERIODS = 3        # the drain spins at most this many quiet periods before its final sweep
 
 _PARAM_TYPES = {
     bool: (ParameterType.PARAMETER_BOOL, Parameter.Type.BOOL),
@@ -102,6 +116,17 @@ class _Recorded:
     publishers: set = dataclasses.field(default_factory=set)   # endpoint gids seen
 
 
+@dataclasses.dataclass(frozen=True)
+class DrainResult:
+    """What :meth:`RecorderNode.drain` did."""
+
+    taken: int          # messages taken in all
+    swept: int          # of which by the final sweep (straight from the subscriptions' queues)
+    periods: float      # drain periods (``quiet_s``) spun before the sweep (at most DRAIN_PERIODS, + one spin)
+    quiet: bool         # the spin ended on a quiet period (else: on the period cap)
+    cut: bool           # max_s ran out (what the middleware still held is not recorded)
+
+
 class RecorderNode(Node):
     """
     The recorder node (module docstring).
@@ -128,6 +153,8 @@ class RecorderNode(Node):
         self._wanted = [self.resolve_topic_name(t) for t in topics]
         self._closed: RecordingSummary | None = None
         self._reported_drops = 0
+        self.drain_result: DrainResult | None = None
+        self._watch = PublisherWatch(self, note=' (recorded all the same: report only)')
         self._recorder = BagRecorder(
             output, cfg, log=self._log,
             custom_data={**(custom_data or {}),
@@ -185,6 +212,15 @@ class RecorderNode(Node):
                     self._subscribe(topic, types[0])
             except BagError as err:
                 self._skip(topic, str(err))
+        self._refresh_watch()
+
+    def _refresh_watch(self) -> None:
+        if not self.context.ok():
+            return                             # shut down: no graph to ask
+        try:
+            self._watch.refresh()
+        except Exception as err:  # noqa: BLE001  (a graph query failing must not stop the recording)
+            self.get_logger().error(f'graph integrity check failed: {type(err).__name__}: {err}')
 
     def _subscribe(self, topic: str, msgtype: str) -> None:
         pubs = [p for p in self.get_publishers_info_by_topic(topic) if p.topic_type == msgtype]
@@ -228,6 +264,7 @@ class RecorderNode(Node):
         self._recorded[topic] = _Recorded(handle, msgtype, adapted.reliable, sub,
                                           {bytes(p.endpoint_gid) for p in pubs})
         self._skipped.pop(topic, None)
+        self._watch.watch(topic)               # a contract topic: its publishers are watched
         self.get_logger().info(
             f'{topic}: recording {msgtype} ({len(pubs)} publisher(s), '
             f'{"reliable" if adapted.reliable else "best effort"}, '
@@ -277,30 +314,75 @@ class RecorderNode(Node):
 
     def drain(self, executor: Any, max_s: float | None = None, quiet_s: float = 0.2) -> int:
         """
-        Spin ``executor`` until no message has arrived for ``quiet_s`` (at most ``max_s``,
-        default the ``drain_timeout_s`` parameter), so that what the middleware had already
-        received when a stop was asked (a lagging recorder's backlog) is recorded too.
-        Returns the number of messages taken while draining.
+        Record what the middleware had received when a stop was asked: bounded, whatever the
+        publishers still do.
+
+        1. Spin ``executor`` until no message has arrived for one drain period ``quiet_s``, at most
+           :data:`DRAIN_PERIODS` periods: messages in flight at the stop come in (a publisher
+           still running keeps it from ever going quiet: hence the cap).
+        2. Sweep: take every sample waiting in each recording subscription's queue, straight from
+           it (no executor, no waiting), until each is empty.  What was queued at the stop is all
+           taken; a live publisher adds at most what it publishes during the sweep.
+
+        Both end by ``max_s`` (default the ``drain_timeout_s`` parameter) at the latest, with a
+        warning that the rest is not recorded.  Returns the number of messages taken
+        (:attr:`drain_result` has the details, also logged).
         """
         max_s = self.config.drain_timeout_s if max_s is None else max_s
         start = self.received_count()
-        deadline = time.monotonic() + max_s
-        last, quiet_since = start, time.monotonic()
-        while time.monotonic() < deadline and time.monotonic() - quiet_since < quiet_s:
-            executor.spin_once(timeout_sec=0.01)
+        t0 = time.monotonic()
+        deadline = t0 + max_s
+        cap = t0 + DRAIN_PERIODS * quiet_s
+        last, quiet_since = start, t0
+        quiet = False
+        while True:
+            now_t = time.monotonic()
+            if now_t - quiet_since >= quiet_s:
+                quiet = True
+                break
+            if now_t >= cap or now_t >= deadline:
+                break
+            executor.spin_once(timeout_sec=min(0.01, quiet_s))
             now = self.received_count()
             if now != last:
                 last, quiet_since = now, time.monotonic()
-        if time.monotonic() >= deadline:
+        periods = (time.monotonic() - t0) / quiet_s if quiet_s > 0 else 0.0
+        before_sweep = self.received_count()
+        cut = not self._sweep(deadline)
+        taken = self.received_count() - start
+        self.drain_result = DrainResult(taken, self.received_count() - before_sweep, periods, quiet, cut)
+        if cut:
             self.get_logger().warning(
                 f'drain stopped after {max_s} s with messages still arriving: what the '
                 f'middleware still held is not recorded (raise drain_timeout_s)')
-        if last > start:
-            self.get_logger().info(f'drained {last - start} message(s) received before the stop')
-        return last - start
+        if taken:
+            self.get_logger().info(
+                f'drained {taken} message(s) after the stop '
+                f'({self.drain_result.swept} by the final sweep; {periods:.2f} drain period(s) of '
+                f'{quiet_s:g} s, {"quiet" if quiet else "publishers still live"})')
+        return taken
+
+    def _sweep(self, deadline: float) -> bool:
+        """Take every sample waiting in the recording subscriptions (drain step 2); False if cut by ``deadline``."""
+        for rec in list(self._recorded.values()):
+            sub = rec.subscription
+            while True:
+                if time.monotonic() >= deadline:
+                    return False
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is None:
+                    break
+                sub.callback(taken[0])
+        return True
 
     def recorded_topics(self) -> list[str]:
         return list(self._recorded)
+
+    @property
+    def integrity_findings(self) -> list[PublisherFinding]:
+        """The graph integrity findings so far (each also logged once; the bag gets them at close)."""
+        return list(self._watch.findings.values())
 
     def close(self) -> RecordingSummary:
         """Stop subscribing, drain the queue, close the bag; returns the summary (idempotent)."""
@@ -308,10 +390,16 @@ class RecorderNode(Node):
             return self._closed
         for timer in (self._discovery_timer, self._drops_timer):
             self.destroy_timer(timer)
+        self._refresh_watch()                  # a last look: publishers alive at the stop
         for rec in self._recorded.values():
             self.destroy_subscription(rec.subscription)
-        summary = self._recorder.close()
+        findings = self._watch.as_dicts()
+        summary = self._recorder.close(custom_data={INTEGRITY_KEY: json.dumps(findings, sort_keys=True)},
+                                       integrity=self._watch.texts())
         self._closed = summary
+        if findings:
+            self.get_logger().warning(f'{len(findings)} graph integrity finding(s), in the bag\'s '
+                                      f'custom_data {INTEGRITY_KEY}')
         missing = [t for t in self._wanted if t not in self._recorded]
         if missing:
             self.get_logger().warning(f'never recorded (no publisher seen or unsupported): '

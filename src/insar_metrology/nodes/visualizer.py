@@ -17,6 +17,13 @@ the sensor samples of its stamp, and publishes one update (frames, scene, errors
 between are not drawn.  Every ``diagnostics`` message is sent at once: its fused sets' NIS on
 ``/view/nis`` and its state on ``/view/diagnostics``.  Every callback runs under
 :meth:`VisualizerNode._guard`: a failure is counted and logged, never raised out of ``spin()``.
+
+Graph integrity (issue #14 item 2), report only: every ``graph.integrity_poll_s`` (steady clock)
+the publishers of its contract topics are listed
+(:class:`~insar_metrology.nodes.integrity.PublisherWatch`: GIDs, node names); a second
+publisher, or one whose node is not the contract's, is logged once as a warning naming topic,
+node and GID, and kept in :attr:`VisualizerNode.integrity_findings`.  What arrives is shown all
+the same.
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ from insar_metrology.core.configtools import ConfigError, field_specs, from_mapp
 from insar_metrology.nodes.common import LED_TOPICS, TOPICS, reliable_qos, run_node
 from insar_metrology.nodes.convert import FRAME_ATT, FRAME_EDM, cdr_to_baseline, cdr_to_point, cdr_to_pose, stamp_ns
 from insar_metrology.nodes.estimator import parse_fused_sets
+from insar_metrology.nodes.integrity import PublisherFinding, PublisherWatch
 from insar_metrology.nodes.params import ParameterError, declare_scenario
 from insar_metrology.view.config import ViewConfig
 from insar_metrology.view.scene import ViewModel, diagnostics_message, nis_message
@@ -84,6 +92,12 @@ class VisualizerNode(Node):
                                  lambda msg: self._timed(self._on_diagnostics, msg), qos)
         self.create_timer(1.0 / self.view_cfg.rate_hz, lambda: self._timed(self.flush),
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # graph integrity, report only: the publishers of the topics above
+        self.publisher_watch = PublisherWatch(self, note=' (shown all the same: report only)')
+        for topic in (TOPICS['truth_pose'], *LED_TOPICS, TOPICS['laser'], TOPICS['baseline'], TOPICS['diagnostics']):
+            self.publisher_watch.watch(topic)
+        self.create_timer(self.cfg.graph.integrity_poll_s, lambda: self._guard(self.publisher_watch.refresh),
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
         # imported here: without foxglove-sdk the node stops with exit code 2 and ViewError's message
         from insar_metrology.view.server import FoxgloveView
         self.view = FoxgloveView(self.view_cfg, name=f'insar_metrology {self.get_fully_qualified_name()}')
@@ -121,6 +135,11 @@ class VisualizerNode(Node):
         t0 = time.perf_counter()
         self._guard(fn, *args)
         self.busy_s += time.perf_counter() - t0
+
+    @property
+    def integrity_findings(self) -> list[PublisherFinding]:
+        """The graph integrity findings so far (each logged once as a warning)."""
+        return list(self.publisher_watch.findings.values())
 
     def _on_baseline(self, data: bytes) -> None:
         self._baseline = data
