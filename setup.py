@@ -5,7 +5,8 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = 'insar_metrology'
-NODES = ['mast_dynamics', 'camera', 'laser_rangefinder', 'estimator', 'recorder', 'visualizer', 'star_sensor']
+NODES = ['mast_dynamics', 'camera', 'laser_rangefinder', 'estimator', 'recorder', 'visualizer', 'star_sensor',
+         'baseline_combiner']
 
 setup(
     name=PACKAGE,

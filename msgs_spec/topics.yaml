@@ -6,7 +6,9 @@
 # Three lists: `topics`, one side's graph (relative names: in the dual-side graph each side runs
 # them under its namespace, /side1/..., /side2/...); `body_topics`, the spacecraft body's, one per
 # graph in the root namespace; `dual_side_topics`, what the dual-side launcher adds on the
-# accelerated clock (topics.md, "Dual-side graph").
+# accelerated clock (topics.md, "Dual-side graph").  `dual_side_subscribers` (on a side's topic): the
+# root-namespace nodes of the dual-side graph that also subscribe it under each side's namespace
+# (sim_clock on the accelerated clock only; baseline_combiner).
 version: 1
 topics:
   - name: truth/outboard_pose
@@ -80,6 +82,7 @@ topics:
     units: {position: m, orientation: unit quaternion, covariance: "m^2, m rad, rad^2"}
     rate: one per fused measurement set (20 Hz)
     qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    dual_side_subscribers: [sim_clock, baseline_combiner]
     description: >-
       The estimated baseline: position = m_hat, orientation = orientation of OCS in ICS (M_hat),
       covariance = 6 x 6 row-major in REP-103 order (x, y, z, rot x, rot y, rot z), the rotation
@@ -90,6 +93,7 @@ topics:
     type: diagnostic_msgs/msg/DiagnosticArray
     publisher: estimator
     subscribers: []
+    dual_side_subscribers: [baseline_combiner]
     frame_id: ''
     units: {}
     rate: with every estimate
@@ -116,7 +120,7 @@ body_topics:
     key: attitude_body
     type: sensor_msgs/msg/Imu
     publisher: star_sensor
-    subscribers: []              # phase 2 of issue #16: baseline_combiner
+    subscribers: [baseline_combiner]
     frame_id: o
     units: {orientation: "unit quaternion (x, y, z, w)", orientation_covariance: "rad^2"}
     rate: star_sensor.rate_hz (10 Hz)
@@ -129,6 +133,43 @@ body_topics:
       linear_acceleration_covariance[0] = -1: not provided (REP-145, sensor_msgs/Imu), their
       values zero. header.frame_id = o names the reference frame of the orientation (the only
       data of the message). Stamp = sample time, k / star_sensor.rate_hz on the accelerated clock.
+  - name: dual/baseline
+    key: dual_baseline
+    type: geometry_msgs/msg/PoseWithCovarianceStamped
+    publisher: baseline_combiner
+    subscribers: []
+    frame_id: o
+    units: {position: m, orientation: "unit quaternion (identity)", covariance: "m^2 (position block only)"}
+    rate: one per paired side1/side2/attitude triple (10 Hz with the 10 Hz star sensor and 20 Hz sides)
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    description: >-
+      The dual-side baseline of paper B (issue #16): position = T_A1A2 = T_OA1 - T_OA2 in O axes [m]
+      (eqs 1-2), composed from /side1/baseline, /side2/baseline and attitude/body (budget.live.Combiner);
+      orientation = identity (0, 0, 0, 1): the baseline is a vector, nothing is estimated about a
+      rotation; covariance = 6 x 6 row-major, [0:3, 0:3] the combined position covariance [m^2] (both
+      estimators' covariances through the chain's Jacobians, the attitude's, and the static terms of
+      the allocation without its B-T measurement column), every other entry 0 (rotation not
+      estimated). L = |position| and J = atan(z / hypot(x, y)) (eqs 3-4), their sigma and margins in
+      dual/diagnostics. Stamp = the side-1 stamp of the triple; the three stamps lie within
+      combiner.pair_tolerance_s. Nothing is published while a side or the attitude is stale.
+  - name: dual/diagnostics
+    key: dual_diagnostics
+    type: diagnostic_msgs/msg/DiagnosticArray
+    publisher: baseline_combiner
+    subscribers: []
+    frame_id: ''
+    units: {length_m: m, angle_rad: rad, stamps: ns}
+    rate: with every dual/baseline, at every change of state and every combiner.diagnostics_period_s (0.5 s)
+    qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
+    description: >-
+      One status, name baseline_combiner, level 0 OK (INITIALISING, OK), 1 WARN (DEGRADED, COASTING),
+      2 ERROR (SAFE), message = the state; values: state, reason (e.g. 'side1 stale', 'attitude
+      stale'), length_m, sigma_length_m, margin_length_m (requirement - k_sigma sigma), angle_rad,
+      sigma_angle_rad, margin_angle_rad, k_sigma, requirement_length_m, requirement_angle_rad,
+      pair_tolerance_s, stamp_side1_ns, stamp_side2_ns, stamp_attitude_ns (the last output's
+      triple; -1 before), published, received_* and rejected_* per input, not_paired_side* (estimates
+      of a COASTING or SAFE side estimator, not paired), rejected, callback_errors, and the graph
+      integrity values. header.stamp = the last output's stamp (the clock before the first).
 dual_side_topics:
   - name: clock
     key: side_clock
@@ -162,7 +203,7 @@ dual_side_topics:
     key: clock
     type: rosgraph_msgs/msg/Clock
     publisher: sim_clock
-    subscribers: [estimator, star_sensor]
+    subscribers: [estimator, star_sensor, baseline_combiner]
     frame_id: ''
     units: {clock: s}
     rate: with every step of the side furthest ahead, accelerated clock only

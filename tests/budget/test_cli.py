@@ -84,3 +84,69 @@ def test_usage_errors_name_the_program_and_command(capsys):
                    '--iterate', '--verify-samples', '1'], capsys)
     assert rc == 2 and out.err == ('insar-metrology budget allocate: error: --verify-samples must '
                                    'be >= 2\n')
+
+
+# -- budget covariance --measurement-from BAG (issue #16 phase 2) ----------------------------------
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope='module')
+def dual_bag(tmp_path_factory):
+    """A dual-side bag written with the project's bag writer from a seeded offline run (6 s)."""
+    from pathlib import Path
+
+    from insar_metrology.offline.dual import dual_setup, simulate_dual, write_dual_bag
+
+    setup = dual_setup(Path(__file__).resolve().parents[2] / 'config' / 'dual_side_live.yaml')
+    run = simulate_dual(setup, duration_s=6.0)
+    return write_dual_bag(tmp_path_factory.mktemp('dual') / 'bag', run), setup, run
+
+
+def test_covariance_measurement_from_a_bag(capsys, dual_bag):
+    from insar_metrology.budget.chain import Chain
+    from insar_metrology.budget.live import live_budget
+    from insar_metrology.budget.montecarlo import linear_budget
+
+    path, setup, dual = dual_bag
+    rc, out = run(['budget', 'covariance', '--measurement-from', str(path), '--json'], capsys)
+    d = json.loads(out.out)
+    assert rc == 0
+    k = len(dual.series['side1'][0]) - 1
+    s1, s2, att = dual.series['side1'], dual.series['side2'], dual.series['attitude']
+    ref = live_budget(setup.geometry, setup.placements, setup.static, setup.settings, s1[3][k], s2[3][k], att[2][-1],
+                      at=((s1[1][k], s1[2][k]), (s2[1][k], s2[2][k]), att[1][-1])).summary()   # at the last triple
+    for key in ('length_k_sigma_mm', 'angle_k_sigma_arcsec', 'margin_length_mm', 'margin_angle_arcsec', 'holds'):
+        assert d[key] == ref[key]
+    last = dual.outputs[-1]                        # what the combiner published for that triple
+    assert d['length_k_sigma_mm'] == pytest.approx(1.6 * last.sigma_length_m * 1e3, rel=1e-9)
+    # beside it, paper B's allocation: the linear budget of Table 5 (300 um / 50 arcsec, 3 sigma)
+    lin = linear_budget(Chain(setup.geometry), setup.static, 1.6)
+    assert d['allocation_length_k_sigma_mm'] == pytest.approx(lin.length_k_sigma_mm, rel=1e-9)
+    assert d['allocation_angle_k_sigma_arcsec'] == pytest.approx(lin.angle_k_sigma_arcsec, rel=1e-9)
+    assert d['allocation_measurement_3sigma_um_arcsec']['side1'] == pytest.approx([300.0] * 3 + [50.0] * 3)
+    assert d['margin_length_mm'] == pytest.approx(1.0 - d['length_k_sigma_mm'])
+    assert d['holds'] is False and d['margin_length_mm'] < 0 < d['margin_angle_arcsec']
+    assert d['stamps_s'] == pytest.approx([6.0, 6.0, 6.0]) and d['posterior'] == 'last paired triple'
+    assert d['dual_side_config'] == 'config/dual_side_live.yaml'
+    rc, out = run(['budget', 'covariance', '--measurement-from', str(path)], capsys)
+    assert rc == 0
+    text = out.out
+    assert f"baseline length error: {ref['length_k_sigma_mm']:.4f} mm (1.6 sigma)" in text
+    assert f"allocation (paper B Table 5: 300 um / 50 arcsec, 3 sigma) {lin.length_k_sigma_mm:.4f} mm" in text
+    assert ('requirement 1 mm / 2 arcsec at 1.6 sigma: does NOT hold; margin length '
+            f"{ref['margin_length_mm']:+.4f} mm, angle {ref['margin_angle_arcsec']:+.4f} arcsec") in text
+
+
+def test_covariance_measurement_from_errors_name_the_bag_and_topic(capsys, tmp_path, dual_bag):
+    from insar_metrology.bag import SegmentedBagWriter
+
+    with SegmentedBagWriter(tmp_path / 'empty'):
+        pass
+    rc, out = run(['budget', 'covariance', '--measurement-from', str(tmp_path / 'empty')], capsys)
+    assert rc == 2
+    assert out.err == (f'insar-metrology budget covariance: error: {tmp_path / "empty"}: no /side1/baseline messages '
+                       'in the bag (the live budget needs /side1/baseline, /side2/baseline, /attitude/body; '
+                       'topics: none)\n')
+    rc, out = run(['budget', 'covariance', '--live-config', 'x.yaml'], capsys)
+    assert rc == 2 and out.err == ('insar-metrology budget covariance: error: --live-config applies to '
+                                   '--measurement-from only\n')

@@ -28,7 +28,9 @@ ALLOWED = {
     'budget': {'core'},
     'metrics': {'core'},
     'view': {'core'},
-    'nodes': {'core', 'bag', 'view'},
+    # nodes -> budget: the baseline_combiner node is thin glue over budget.live.Combiner (paper B's
+    # chain, ROS-free; issue #16)
+    'nodes': {'core', 'bag', 'budget', 'view'},
     'plots': {'core', 'budget'},
     # graph -> budget: the dual-side launcher reads paper B's geometry file (budget.geometry, its one
     # home) for the star sensor's true attitude s_in_o (issue #16)

@@ -121,3 +121,45 @@ def test_the_nodes_use_the_contract_names():
     names = topic_names()
     assert names['laser'] == 'laser/reflector' and names['led3'] == 'camera/led3'
     assert sorted(names.values()) == sorted(t['name'] for t in load_contract())
+
+
+def _function_definitions(name: str) -> list[str]:
+    """Files (relative to the package) that define a module-level function ``name``."""
+    return [str(p.relative_to(SRC)) for p in sorted(SRC.rglob('*.py'))
+            if any(isinstance(n, ast.FunctionDef) and n.name == name
+                   for n in ast.parse(p.read_text(encoding='utf-8')).body)]
+
+
+def test_the_static_draw_seed_has_one_home():
+    """The dual-side static errors' seed rule (issue #16): core/config.py, beside the file's ``seed``."""
+    from insar_metrology.core.config import STATIC_STREAM, static_rng
+    import numpy as np
+
+    assert _module_level_definitions('STATIC_STREAM') == ['core/config.py']
+    assert _function_definitions('static_rng') == ['core/config.py'] and STATIC_STREAM == 16
+    ref = np.random.default_rng(np.random.SeedSequence([2016, 16])).standard_normal(4)
+    assert np.array_equal(static_rng(2016).standard_normal(4), ref)
+
+
+#: keys only the dual-side figures carry (issue #16): built in metrics.dual_figures and nowhere else
+DUAL_FIGURE_KEYS = ('length_k_sigma_empirical_mm', 'angle_k_sigma_empirical_arcsec', 'requirement_holds',
+                    'inside_3sigma_fraction_length', 'inside_3sigma_fraction_angle')
+
+
+def test_the_dual_side_figures_are_computed_in_one_function():
+    """A figure key is *made* (a dict literal's key or a ``dict(key=...)`` keyword) in metrics.py only;
+    elsewhere it is read (``d['key']``)."""
+    makers = set()
+    for path in sorted(SRC.rglob('*.py')):
+        for node in ast.walk(ast.parse(path.read_text(encoding='utf-8'))):
+            keys = []
+            if isinstance(node, ast.Dict):
+                keys = [k.value for k in node.keys if isinstance(k, ast.Constant)]
+            elif isinstance(node, ast.Call):
+                keys = [kw.arg for kw in node.keywords]
+            elif isinstance(node, ast.Assign):          # out['key'] = ...
+                keys = [t.slice.value for t in node.targets
+                        if isinstance(t, ast.Subscript) and isinstance(t.slice, ast.Constant)]
+            if set(keys) & set(DUAL_FIGURE_KEYS):
+                makers.add(str(path.relative_to(SRC)))
+    assert makers == {'metrics.py'}

@@ -39,10 +39,12 @@ CONFIG_DIR = REPO / 'config'
 PAPER_A = CONFIG_DIR / 'paper_a.yaml'
 SRTM = CONFIG_DIR / 'srtm.yaml'
 CONTRACT = REPO / 'msgs_spec' / 'topics.yaml'
-# the seven executables of `ros2 run insar_metrology <node>` (setup.py NODES); test_ros2_run.py stops
-# them in this order: the star sensor (10 Hz on the wall clock) before the recorder, whose drain on
-# SIGINT waits for 0.2 s without a message (of any topic: it records all of them by default)
-NODE_NAMES = ('mast_dynamics', 'camera', 'laser_rangefinder', 'estimator', 'star_sensor', 'recorder', 'visualizer')
+# the eight executables of `ros2 run insar_metrology <node>` (setup.py NODES); test_ros2_run.py stops
+# them in this order: the star sensor (10 Hz on the wall clock) and the combiner (its diagnostics
+# timer) before the recorder, whose drain on SIGINT waits for 0.2 s without a message (of any
+# topic: it records all of them by default)
+NODE_NAMES = ('mast_dynamics', 'camera', 'laser_rangefinder', 'estimator', 'star_sensor', 'baseline_combiner',
+              'recorder', 'visualizer')
 
 
 @pytest.fixture

@@ -1,6 +1,6 @@
 """
-The dual-side graph, phase 1 of issue #16 (``config/dual_side_live.yaml``; ``graph.launch`` with
-several sides, ``graph.sync``, the ``star_sensor`` node):
+The dual-side graph of issue #16 (``config/dual_side_live.yaml``; ``graph.launch`` with several
+sides, ``graph.sync``, the ``star_sensor`` and ``baseline_combiner`` nodes):
 
 - the dual-side file and its typed blocks (sides, seeds, star sensor, combiner), errors by key;
 - two sides of the existing nodes under ``/side1`` and ``/side2`` in one process, accelerated:
@@ -8,7 +8,13 @@ several sides, ``graph.sync``, the ``star_sensor`` node):
   simulation of its own seed (the shared clock and the joint flow control fuse no set early);
   the star sensor's attitudes are its seeded draws around paper B's ``s_in_o``;
 - the live graph against the contract: each side's topics under its namespace, published and
-  subscribed within it, ``/clock`` from ``sim_clock`` only, ``attitude/body`` from the star sensor;
+  subscribed within it (and by the root's sim_clock and baseline_combiner as the contract's
+  ``dual_side_subscribers`` say), ``/clock`` from ``sim_clock`` only, ``attitude/body`` from the
+  star sensor, ``dual/baseline`` and ``dual/diagnostics`` from the combiner;
+- the combiner: one output per paired triple, each equal to the offline composition of the
+  recorded side estimates and attitudes (``budget.live.compose_offline``) to 1e-9, the ``run``
+  summary's ``dual`` block; faults, live: a side's sensors stop -> DEGRADED naming it, nothing
+  published after, never paired beyond the tolerance; the attitude stops -> COASTING;
 - a message on ``/side1/laser/reflector`` never reaches ``/side2``'s estimator;
 - integrity: the same node names in two namespaces do not clash, a second estimator in one side's
   namespace does; lock-on prefers the contract's publisher in the subscriber's own namespace;
@@ -190,6 +196,12 @@ def test_two_sides_run_complete_under_their_namespaces(dual):
         assert out['values'][name]['domain_clashes'] == 0
         assert out['values'][name]['other_publishers_baseline'] == 0      # keys as in one side's graph
     assert run.integrity == []                  # the same node names in two namespaces: no clash
+    # the combiner: every triple paired (20 Hz sides, 10 Hz attitude: every second side-1 stamp)
+    c = run.combiner
+    assert c['published'] == STEPS // 2 and len(c['estimates']) == STEPS // 2, c['published']
+    assert c['state'] == 'OK' and c['reason'] == '' and c['callback_errors'] == 0
+    assert c['rejected'] == {'side1': 0, 'side2': 0, 'attitude': 0} and c['not_paired'] == {'side1': 0, 'side2': 0}
+    assert all(v == 0 for v in c['drops'].values()), c['drops']
     assert out['stalled_steps'] == {'side1': 0, 'side2': 0} and run.sim_clock['stall_releases'] == 0
     # the flow control waits for both estimators: no mast more than window + 1 steps ahead of the
     # slower estimator's last fused step, nor of the other mast (window: one step below max_wait_s's)
@@ -221,6 +233,74 @@ def test_run_summary_has_per_side_figures(dual):
     assert m['star_sensor']['published'] >= 90 and m['sim_clock']['forwarded'] == {'side1': STEPS, 'side2': STEPS}
     lines = summary_lines(m)
     assert any(line.startswith('  [side2] length RMSE') for line in lines), lines
+    d = m['dual']
+    assert d['published'] == STEPS // 2 and d['final_state'] == 'OK' and d['rejected'] == 0
+    assert d['static_seed'] == [2016, 16] and d['k_sigma'] == 1.6
+    assert d['settled_steps'] == sum(1 for k in range(1, STEPS // 2 + 1) if k * 0.1 >= 5.0)
+    for key in ('length_rmse_mm', 'angle_rmse_arcsec', 'length_k_sigma_mm', 'angle_k_sigma_arcsec',
+                'length_k_sigma_empirical_mm', 'angle_k_sigma_empirical_arcsec'):
+        assert 0 < d[key] < 10, (key, d[key])
+    assert d['margin_length_mm'] == pytest.approx(1.0 - d['length_k_sigma_mm'], abs=1e-12)
+    assert d['margin_angle_arcsec'] == pytest.approx(2.0 - d['angle_k_sigma_arcsec'], abs=1e-9)
+    assert 0.0 <= d['nees_fraction_in_band'] <= 1.0 and d['nees_band'][0] < 3 < d['nees_band'][1]
+    assert 0.9 <= d['inside_3sigma_fraction_length'] <= 1.0 and 0.9 <= d['inside_3sigma_fraction_angle'] <= 1.0
+    assert any(line.startswith('  [dual] length RMSE') for line in lines), lines
+    assert any(line.startswith('  [dual] NEES (3 dof) in band') for line in lines), lines
+
+
+def test_run_dual_figures_equal_the_offline_run_of_the_same_seed(dual):
+    """One definition (metrics.dual_figures), one static draw (core.config.static_rng): the live run's
+    ``dual`` block equals the offline dual-side run of the file's seed (offline.dual.simulate_dual), 1e-9."""
+    from insar_metrology.graph.dual import dual_metrics
+    from insar_metrology.offline.dual import simulate_dual
+
+    run, _ = dual
+    d = dual_metrics(run)
+    ref = simulate_dual(str(DUAL), duration_s=DURATION_S).metrics()
+    assert d['static_seed'] == ref['static_seed'] == [2016, 16]
+    for key in ('steps', 'settled_steps', 'settle_s', 'length_rmse_mm', 'angle_rmse_arcsec', 'length_sigma_mm',
+                'angle_sigma_arcsec', 'length_k_sigma_mm', 'angle_k_sigma_arcsec', 'margin_length_mm',
+                'margin_angle_arcsec', 'length_k_sigma_empirical_mm', 'angle_k_sigma_empirical_arcsec', 'nees_mean',
+                'nees_fraction_in_band', 'inside_3sigma_fraction_length', 'inside_3sigma_fraction_angle'):
+        assert d[key] == pytest.approx(ref[key], rel=1e-9, abs=1e-12), (key, d[key], ref[key])
+    assert d['requirement_holds'] == ref['requirement_holds'] and d['nees_band'] == ref['nees_band']
+
+
+def test_the_combiner_equals_the_offline_composition_of_the_recorded_streams(dual):
+    """Every dual/baseline is compose_offline of the side estimates and attitudes the monitors and the
+    probe received (the same pairing rule, the same composition), to 1e-9 m and 1e-9 relative; each
+    triple's stamps lie within the tolerance and the output carries the side-1 stamp."""
+    from insar_metrology.budget.live import compose_offline
+    from insar_metrology.core.frames import quat_from_dcm
+
+    run, out = dual
+    comb = run.combiner
+    comp = comb['composer']
+
+    def side(name):
+        est = run.sides[name].estimates
+        ts = sorted(est)
+        return (np.array(ts) * 1e-9, np.array([est[t][0] for t in ts]),
+                np.array([quat_from_dcm(est[t][1].T) for t in ts]), np.array([est[t][2] for t in ts]))
+
+    msgs = out['star_messages'][0]
+    att = (np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in msgs]),
+           np.array([[m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w] for m in msgs]),
+           np.array([np.reshape(m.orientation_covariance, (3, 3)) for m in msgs]))
+    offline = compose_offline(comp.geometry, comp.placements, comp.static, comb['settings'],
+                              side('side1'), side('side2'), att)
+    assert len(offline) == len(comb['estimates']) == STEPS // 2
+    for o in offline:
+        t_ns = int(round(o.stamp_s * 1e9))
+        b, P, C = comb['estimates'][t_ns]
+        assert np.abs(b - o.baseline_o_m).max() <= 1e-9
+        assert np.abs(P - o.covariance_o_m2).max() <= 1e-9 * np.abs(o.covariance_o_m2).max()
+        assert np.all(C[3:, :] == 0) and np.all(C[:, 3:] == 0)
+        assert max(o.stamps_s) - min(o.stamps_s) <= comb['settings'].pair_tolerance_s
+    for d in comb['diagnostics']:
+        stamps = [int(d[f'stamp_{k}_ns']) for k in ('side1', 'side2', 'attitude')]
+        if stamps[0] > 0:
+            assert max(stamps) - min(stamps) <= 25_000_000, stamps
 
 
 @pytest.mark.parametrize('side', SIDES)
@@ -309,14 +389,19 @@ def test_live_dual_graph_matches_the_contract_per_namespace(ros):
                 continue
             subs = set(t['subscribers']) - {'mast_dynamics'}    # its flow input is remapped onto sim_clock's
             expect[f'/{s}/{t["name"]}'] = ({(f'/{s}', t['publisher'])}, {(f'/{s}', n) for n in subs})
-        expect[f'/{s}/baseline'][1].add(('/', 'sim_clock'))
+        for t in contract['topics']:                      # the root's nodes on the side's topics
+            for n in t.get('dual_side_subscribers', ()):
+                expect[f'/{s}/{t["name"]}'][1].add(('/', n))
         for key in ('side_clock', 'flow'):
             t = dual_topics[key]
             owner = lambda n: ('/', n) if n == 'sim_clock' else (f'/{s}', n)   # noqa: E731
             expect[f'/{s}/{t["name"]}'] = ({owner(t['publisher'])}, {owner(n) for n in t['subscribers']})
-    expect['/clock'] = ({('/', 'sim_clock')}, {(f'/{s}', 'estimator') for s in SIDES} | {('/', 'star_sensor')})
-    body = contract['body_topics'][0]
-    expect[f"/{body['name']}"] = ({('/', body['publisher'])}, set(body['subscribers']))
+    clock = dual_topics['clock']
+    expect['/clock'] = ({('/', clock['publisher'])}, {(f'/{s}', 'estimator') for s in SIDES}
+                        | {('/', n) for n in clock['subscribers'] if n != 'estimator'})
+    assert {t['name'] for t in contract['body_topics']} == {'attitude/body', 'dual/baseline', 'dual/diagnostics'}
+    for body in contract['body_topics']:
+        expect[f"/{body['name']}"] = ({('/', body['publisher'])}, {('/', n) for n in body['subscribers']})
     ignore = {'run_monitor', 'contract_probe'}
     stop, result = threading.Event(), {}
     ctx = ros.init_context()
@@ -348,6 +433,11 @@ def test_live_dual_graph_matches_the_contract_per_namespace(ros):
         for t, (pubs, subs) in snap.items():
             assert {e for e in pubs if e[1] not in ignore} == expect[t][0], t
             assert {e for e in subs if e[1] not in ignore} == expect[t][1], (t, subs)
+        allowed = set(expect) | {'/rosout', '/parameter_events'}     # the root's nodes: the contract's topics only
+        for node in ('baseline_combiner', 'star_sensor', 'sim_clock'):
+            for names in (probe.get_publisher_names_and_types_by_node(node, '/'),
+                          probe.get_subscriber_names_and_types_by_node(node, '/')):
+                assert {topic for topic, _ in names} <= allowed, (node, names)
         for s in SIDES:                                  # the other way: nothing outside the namespace
             for node in ('mast_dynamics', 'camera', 'laser_rangefinder', 'estimator'):
                 for names in (probe.get_publisher_names_and_types_by_node(node, f'/{s}'),
@@ -434,6 +524,134 @@ def test_a_second_estimator_in_one_sides_namespace_is_a_clash():
     assert all(v >= 0 for s in run.sides.values() for v in s.drops.values())
 
 
+def _fault_run(fault: str, *, duration: float, fault_step: int = 40, after_s: float = 1.5):
+    """
+    A dual-side run (SingleThreadedExecutor) in which, once side 1's mast reached ``fault_step`` and
+    the combiner published, ``fault`` happens: ``'sensors'`` (side 1's camera and laser leave the
+    executor: its estimator gets nothing more) or ``'attitude'`` (the star sensor's timer is
+    cancelled).  Stopped ``after_s`` of sim time later (a dead side never finishes its run), or at
+    the end of the run.  Returns (run, what the observer saw).
+    """
+    from rclpy.clock import Clock, ClockType
+    from rclpy.node import Node
+
+    from insar_metrology.graph.launch import Graph, run_dual_config
+
+    live = run_dual_config(str(DUAL), duration=duration, params={'graph.flow_stall_s': 0.1,
+                                                                 'simulation.settle_s': 1.0})
+    stop = threading.Event()
+    seen = {}
+    with Graph(live, executor_kind='single') as g:
+        side1, comb = g.sides[0], g.combiner
+        obs = Node('fault_observer', context=g.context, parameter_overrides=[])
+
+        def look() -> None:
+            now = comb.get_clock().now().nanoseconds
+            if 'fault_ns' not in seen:
+                if side1.mast.k >= fault_step and comb.published >= 5:
+                    seen.update(fault_ns=now, published_at_fault=comb.published,
+                                fused_at_fault=side1.estimator.last_fused_ns,
+                                attitude_at_fault=g.star_sensor.last_stamp_ns)
+                    if fault == 'sensors':
+                        g.executor.remove_node(side1.camera)
+                        g.executor.remove_node(side1.laser)
+                    else:
+                        g.star_sensor.timer.cancel()
+            elif now - seen['fault_ns'] >= after_s * 1e9 and comb.combiner.state != 'OK':
+                stop.set()
+
+        obs.create_timer(0.001, look, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        g.nodes.append(obs)
+        g.executor.add_node(obs)
+        run = g.run(stop=stop, timeout_s=240.0)
+        seen.update(coasted_side1=side1.estimator.coasted, fused_side1=side1.estimator.last_fused_ns,
+                    side2_published=g.sides[1].estimator.published, stall_releases=g.sync.stall_releases,
+                    attitude_last=g.star_sensor.last_stamp_ns)
+    return run, seen
+
+
+def _states(comb):
+    return [(d['state'], d['reason'], d['level']) for d in comb['diagnostics']]
+
+
+def test_a_side_whose_sensors_stop_makes_the_combiner_degraded_by_name():
+    """Side 1's sensors stop: its estimator fuses nothing more, then coasts (predictions stamped at
+    publication); the combiner goes DEGRADED 'side1 stale' (level WARN), publishes nothing with a
+    stamp after side 1's last fused set, leaves the coasted predictions unpaired, and never pairs
+    stamps further apart than the tolerance; side 2 goes on (the flow control does not wait for the
+    dead side)."""
+    run, seen = _fault_run('sensors', duration=30.0)
+    assert 'fault_ns' in seen, seen
+    comb = run.combiner
+    assert comb['state'] == 'DEGRADED' and comb['reason'] == 'side1 stale', (comb['state'], comb['reason'])
+    assert ('DEGRADED', 'side1 stale', 1) in _states(comb)
+    assert max(comb['estimates']) <= seen['fused_side1'], (max(comb['estimates']), seen)
+    assert comb['published'] <= seen['published_at_fault'] + 3, (comb['published'], seen)
+    assert seen['coasted_side1'] > 0 and comb['not_paired']['side1'] > 0, (seen, comb['not_paired'])
+    for d in comb['diagnostics']:
+        stamps = [int(d[f'stamp_{k}_ns']) for k in ('side1', 'side2', 'attitude')]
+        if stamps[0] > 0:
+            assert max(stamps) - min(stamps) <= 25_000_000, stamps
+    assert seen['side2_published'] >= seen['fault_ns'] // 50_000_000 + 10      # side 2 went on
+    assert run.integrity == []
+
+
+def test_the_attitude_stopping_makes_the_combiner_coast():
+    """The star sensor stops: COASTING 'attitude stale' (level WARN), nothing published after the
+    last attitude sample (beyond the tolerance); both sides run to their end."""
+    run, seen = _fault_run('attitude', duration=5.0, after_s=100.0)
+    assert 'fault_ns' in seen and not run.interrupted, seen
+    comb = run.combiner
+    assert comb['state'] == 'COASTING' and comb['reason'] == 'attitude stale', (comb['state'], comb['reason'])
+    assert ('COASTING', 'attitude stale', 1) in _states(comb)
+    assert max(comb['estimates']) <= seen['attitude_last'] + 25_000_000, (max(comb['estimates']), seen)
+    assert all(len(s.estimates) == 100 for s in run.sides.values())
+    assert run.integrity == []
+
+
+def test_run_bag_records_both_sides_the_attitude_and_the_combiner(tmp_path):
+    """``run --config config/dual_side_live.yaml --bag DIR``: every side's contract topics under its
+    namespace, attitude/body and dual/*, each with the count its publisher sent; the custom_data carry
+    the run (the whole dual-side configuration and each side's scenario)."""
+    import yaml
+
+    from insar_metrology.bag.layout import CONFIG_KEY, SCENARIO_KEY, SEED_KEY
+    from insar_metrology.core.configtools import from_mapping, parse_yaml
+    from insar_metrology.core.config import ScenarioConfig
+    from insar_metrology.graph.launch import run_graph
+
+    bag = tmp_path / 'dual'
+    run = run_graph(str(DUAL), duration=3.0, bag=str(bag), params={'simulation.settle_s': 1.0}, timeout_s=120.0)
+    assert run.bag == str(bag) and run.drops == {'recorder': 0} and run.integrity == []
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    counts = {t['topic_metadata']['name']: t['message_count'] for t in meta['topics_with_message_count']}
+    want = {f'/{s}/{t}' for s in SIDES for t in ('truth/outboard_pose', 'camera/led1', 'camera/led2', 'camera/led3',
+                                                  'laser/reflector', 'baseline', 'diagnostics')}
+    assert set(counts) == want | {'/attitude/body', '/dual/baseline', '/dual/diagnostics'}, sorted(counts)
+    for s in SIDES:
+        assert counts[f'/{s}/baseline'] == counts[f'/{s}/truth/outboard_pose'] == 60
+    assert counts['/dual/baseline'] == run.combiner['published'] == 30
+    assert counts['/dual/diagnostics'] == run.combiner['diagnostics_published']
+    assert counts['/attitude/body'] == run.star_sensor['published']
+    custom = meta['custom_data']
+    assert custom[SCENARIO_KEY] == 'dual_side_live' and custom[SEED_KEY] == '2016'
+    whole = parse_yaml(custom[CONFIG_KEY])
+    assert set(whole) == {'dual_side_live', 'geometry', 'sides'} and list(whole['sides']) == list(SIDES)
+    for i, s in enumerate(SIDES, start=1):
+        cfg = from_mapping(ScenarioConfig, parse_yaml(custom[f'{CONFIG_KEY}.{s}']))
+        assert cfg == run.live.side(s) and cfg.simulation.seed == 2016 + i
+
+
+def test_bench_graph_dual_reports_the_ratio():
+    """``bench graph --dual`` (smoke, tiny: no timing is asserted): one run of each kind, every figure."""
+    from insar_metrology.bench.graph import dual_cost
+
+    v = dual_cost(2.0, 1)
+    assert len(v['wall_single_s']) == len(v['wall_dual_s']) == len(v['wall_dual_no_combiner_s']) == 1
+    assert v['ratio'] == v['ratios'][0] == v['wall_dual_s'][0] / v['wall_single_s'][0] > 0
+    assert v['combiner_published'] == [20] and v['drops'] == 0 and v['ratio_goal'] == 2.2
+
+
 def test_realtime_dual_side_runs_both_sides_and_the_star_sensor():
     run, out = _dual_run(lambda g: [_attitude_probe(g)], realtime=True, duration=2.0,
                          params={'simulation.settle_s': 1.0})
@@ -446,16 +664,30 @@ def test_realtime_dual_side_runs_both_sides_and_the_star_sensor():
     stamps = np.diff([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs])
     assert np.all(stamps % 100_000_000 == 0) and np.all(stamps > 0)   # whole periods apart
     assert run.integrity == []
+    # the combiner runs on the wall clock too: it hears every input and reports its state; each
+    # side's and the star sensor's stamps keep their own phase (each starts its schedule at its
+    # first timer call), so whether triples fall within 0.025 s depends on the phases: every
+    # output it did publish lies within the tolerance
+    comb = run.combiner
+    assert comb['diagnostics'] and comb['received']['attitude'] >= 10 and comb['callback_errors'] == 0
+    assert min(comb['received']['side1'], comb['received']['side2']) >= 0.8 * 40, comb['received']
+    assert sum(comb['rejected'].values()) == 0
+    for d in comb['diagnostics']:
+        stamps = [int(d[f'stamp_{k}_ns']) for k in ('side1', 'side2', 'attitude')]
+        if stamps[0] > 0:
+            assert max(stamps) - min(stamps) <= 25_000_000, stamps
 
 
 # ------------------------------------------------------------------------- ros2 run
 def test_ros2_run_with_a_namespace(ros, procs):
-    """``ros2 run insar_metrology <node> --ros-args ... -r __ns:=/side1`` for the four side nodes and the
-    star sensor (root namespace): the nodes are in /side1, /side1/baseline carries /side1/estimator's
-    estimates, /attitude/body the star sensor's; SIGINT ends each with exit code 0."""
+    """``ros2 run insar_metrology <node> --ros-args ... -r __ns:=/side1`` for the four side nodes, the
+    star sensor and the combiner (root namespace): the nodes are in /side1, /side1/baseline carries /side1/estimator's
+    estimates, /attitude/body the star sensor's, /dual/diagnostics the combiner's (waiting for side2); SIGINT ends
+    each with exit code 0."""
     import sys
 
     ament = pytest.importorskip('ament_index_python.packages')
+    from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
@@ -465,26 +697,35 @@ def test_ros2_run_with_a_namespace(ros, procs):
 
     lib = Path(ament.get_package_prefix('insar_metrology')) / 'lib' / 'insar_metrology'
     started = {}
-    for name in ('mast_dynamics', 'camera', 'laser_rangefinder', 'estimator', 'star_sensor'):
+    # the combiner and the star sensor first, up before the mast starts its accelerated clock: their
+    # timers run on that clock, and the mast does not wait for late subscribers (the star sensor
+    # started last missed the clock in some runs: 0 attitudes)
+    for name in ('baseline_combiner', 'star_sensor', 'mast_dynamics', 'camera', 'laser_rangefinder', 'estimator'):
         # the installed launcher, as test_ros2_run.py (not installed yet: the module from src)
         installed = (lib / name).exists()
         exe = [lib / name] if installed else [sys.executable, '-m', f'insar_metrology.nodes.{name}']
         env = {} if installed else {'PYTHONPATH': str(REPO / 'src')}
-        args = exe + ['--ros-args', '--params-file', ros.paper_a, '-p', 'simulation.duration_s:=60.0']
-        if name != 'star_sensor':
+        args = exe + ['--ros-args', '--params-file', ros.paper_a, '-p', 'simulation.duration_s:=600.0']
+        if name not in ('star_sensor', 'baseline_combiner'):
             args += ['-r', '__ns:=/side1']
-        if name in ('estimator', 'star_sensor'):
+        if name in ('estimator', 'star_sensor', 'baseline_combiner'):
             args += ['-p', 'use_sim_time:=true']
         started[name] = procs(args, name, **env)
+        if name == 'baseline_combiner':
+            assert started[name].wait_output('combining /side1 and /side2', 60.0), started[name].report()
+        if name == 'star_sensor':
+            assert started[name].wait_output('attitude at', 60.0), started[name].report()
     ctx = ros.init_context()
     probe = Node('ns_probe', context=ctx)
-    got = {'baseline': [], 'attitude': []}
+    got = {'baseline': [], 'attitude': [], 'dual': []}
     probe.create_subscription(PoseWithCovarianceStamped, '/side1/baseline', got['baseline'].append, reliable_qos(1000))
     probe.create_subscription(Imu, '/attitude/body', got['attitude'].append, reliable_qos(1000))
+    probe.create_subscription(DiagnosticArray, '/dual/diagnostics', got['dual'].append, reliable_qos(1000))
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(probe)
     try:
-        want = {('/side1', n) for n in ('mast_dynamics', 'camera', 'laser_rangefinder', 'estimator')} | {('/', 'star_sensor')}
+        want = ({('/side1', n) for n in ('mast_dynamics', 'camera', 'laser_rangefinder', 'estimator')}
+                | {('/', 'star_sensor'), ('/', 'baseline_combiner')})
 
         def up():
             return want <= {(ns, n) for n, ns in probe.get_node_names_and_namespaces()}
@@ -501,6 +742,17 @@ def test_ros2_run_with_a_namespace(ros, procs):
         assert not probe.get_publishers_info_by_topic('/baseline')          # nothing left in the root namespace
         assert got['attitude'][0].header.frame_id == 'o'
         assert got['baseline'][0].header.frame_id == 'ics'
+        # the combiner hears side 1 and the attitude; side 2 is not running: it waits for it, by name
+        subs = {(i.node_namespace, i.node_name) for i in probe.get_subscriptions_info_by_topic('/side1/baseline')}
+        assert ('/', 'baseline_combiner') in subs
+        def dual_values():
+            return {kv.key: kv.value for kv in got['dual'][-1].status[0].values} if got['dual'] else {}
+
+        assert ros.spin_until(executor, lambda: dual_values().get('reason') == 'waiting for side2', 30.0), \
+            (dual_values(), started['baseline_combiner'].report())
+        values = {kv.key: kv.value for kv in got['dual'][-1].status[0].values}
+        assert got['dual'][-1].status[0].name == 'baseline_combiner'
+        assert values['state'] == 'INITIALISING' and values['reason'] == 'waiting for side2', values
     finally:
         executor.shutdown(timeout_sec=1.0)
         probe.destroy_node()

@@ -19,6 +19,12 @@
 
 ``bench graph --view`` measures only the cost of the live view (:func:`view_cost`): the
 accelerated real-time factor without and with the ``visualizer`` node, alternating, and its ratio.
+
+``bench graph --dual`` measures only the cost of the dual-side graph (:func:`dual_cost`, issue #16):
+the accelerated wall time of ``config/dual_side_live.yaml`` (ten nodes: two sides of four, the star
+sensor, the combiner, plus sim_clock) against one side's graph alone (side 1's scenario, its own
+flow-control window), the same duration, in this process, alternating; the median of the per-pair
+ratios (goal <= 2.2).
 """
 
 from __future__ import annotations
@@ -270,6 +276,73 @@ def view_cost(duration: float, repeats: int) -> dict:
             'updates': updates, 'nis_messages': nis}
 
 
+def dual_cost(duration: float, repeats: int, executor: str | None = None) -> dict:
+    """
+    The dual-side graph's cost: ``repeats`` pairs of accelerated runs of the same duration, one
+    side's graph (side 1's scenario of ``config/dual_side_live.yaml`` in a single-side graph, its own
+    window, :func:`~insar_metrology.core.config.allowed_inflight_steps`), the dual-side graph, and the
+    dual-side graph without the combiner (its share), alternating (the order reversed every
+    repeat, so all see the same machine).  ``ratio`` = the
+    median of the per-pair wall-time ratios dual / single (goal <= 2.2); also each run's wall time,
+    the combiner's outputs, and the drops.
+    """
+    import dataclasses
+
+    from insar_metrology.core.config import allowed_inflight_steps
+    from insar_metrology.graph.launch import Graph, run_dual_config
+
+    path = str(config_path('dual_side_live.yaml'))
+    params = {} if duration > 10.0 else {'simulation.settle_s': 0.5 * duration}
+    live = run_dual_config(path, duration=duration, params=params)
+    single = live.side(live.side_names[0])
+    single = dataclasses.replace(single, graph=dataclasses.replace(single.graph,
+                                                                   max_inflight_steps=allowed_inflight_steps(single)))
+    wall: dict[str, list[float]] = {'single': [], 'dual': [], 'dual_no_combiner': []}
+    published, drops = [], []
+    order = ('single', 'dual', 'dual_no_combiner')
+    for i in range(repeats):
+        for mode in (order if i % 2 == 0 else order[::-1]):
+            with Graph(single if mode == 'single' else live, executor_kind=executor,
+                       combiner=mode == 'dual') as graph:
+                run = graph.run()
+            wall[mode].append(run.wall_s)
+            if mode == 'dual_no_combiner':
+                drops.append(sum(sum(r.drops.values()) for r in run.sides.values()))
+            elif mode == 'dual':
+                published.append(run.combiner['published'])
+                drops.append(sum(sum(r.drops.values()) for r in run.sides.values())
+                             + sum(run.combiner['drops'].values()))
+            else:
+                drops.append(sum(run.drops.values()))
+    ratios = [d / s for s, d in zip(wall['single'], wall['dual'])]
+    ratio = float(np.median(ratios))
+    ratios_nc = [d / s for s, d in zip(wall['single'], wall['dual_no_combiner'])]
+    return {'sim_s': duration, 'repeats': repeats, 'executor': executor or 'events',
+            'wall_single_s': wall['single'], 'wall_dual_s': wall['dual'], 'ratios': ratios,
+            'wall_single_median_s': float(np.median(wall['single'])),
+            'wall_dual_median_s': float(np.median(wall['dual'])),
+            'wall_dual_no_combiner_s': wall['dual_no_combiner'],
+            'wall_dual_no_combiner_median_s': float(np.median(wall['dual_no_combiner'])),
+            'ratios_no_combiner': ratios_nc, 'ratio_no_combiner': float(np.median(ratios_nc)),
+            'ratio': ratio, 'ratio_goal': 2.2, 'ratio_goal_met': ratio <= 2.2,
+            'combiner_published': published, 'drops': int(sum(drops))}
+
+
+def _print_dual_cost(v: dict) -> None:
+    print(f"bench graph --dual (config/dual_side_live.yaml vs side 1 alone, accelerated, {v['sim_s']:.0f} s "
+          f"simulated, {v['repeats']} pairs, alternating, {v['executor']} executor)")
+    print(f"  one side (4 nodes):       wall median {v['wall_single_median_s']:.2f} s "
+          f"({', '.join(f'{w:.2f}' for w in v['wall_single_s'])})")
+    print(f"  dual side (10 nodes):     wall median {v['wall_dual_median_s']:.2f} s "
+          f"({', '.join(f'{w:.2f}' for w in v['wall_dual_s'])}); combiner outputs per run "
+          f"{', '.join(str(n) for n in v['combiner_published'])}; drops {v['drops']}")
+    print(f"  dual side without the combiner (8 nodes + star sensor): wall median "
+          f"{v['wall_dual_no_combiner_median_s']:.2f} s ({', '.join(f'{w:.2f}' for w in v['wall_dual_no_combiner_s'])})")
+    print(f"  dual / one side: median x{v['ratio']:.2f} (pairs {', '.join(f'{r:.2f}' for r in v['ratios'])}); "
+          f"goal <= x{v['ratio_goal']}: {'met' if v['ratio_goal_met'] else 'NOT met'}; without the combiner "
+          f"x{v['ratio_no_combiner']:.2f} (pairs {', '.join(f'{r:.2f}' for r in v['ratios_no_combiner'])})")
+
+
 def _print_view_cost(v: dict) -> None:
     print(f"bench graph --view (paper_a, accelerated, {v['sim_s']:.0f} s simulated, {v['repeats']} runs each, "
           "alternating; the view writing every channel to MCAP)")
@@ -294,6 +367,13 @@ def bench_graph(args: argparse.Namespace) -> int:
             print(json.dumps({'view': v}, indent=2))
         else:
             _print_view_cost(v)
+        return 0
+    if args.dual:
+        v = dual_cost(args.duration, args.dual_repeats)
+        if args.json:
+            print(json.dumps({'dual': v}, indent=2))
+        else:
+            _print_dual_cost(v)
         return 0
     if args.refilter:
         r = refilter_cost()
@@ -361,5 +441,8 @@ def add_bench_graph(bench_subparsers: SubParsers) -> None:
     b.add_argument('--refilter', action='store_true',
                    help='only the out-of-sequence figures (the fusion engine alone, no ROS)')
     b.add_argument('--view-repeats', type=int, default=5, help='--view: runs of each kind (alternating)')
+    b.add_argument('--dual', action='store_true',
+                   help="only the dual-side graph's cost: its accelerated wall time over one side's (issue #16)")
+    b.add_argument('--dual-repeats', type=int, default=5, help='--dual: pairs of runs (alternating)')
     b.add_argument('--json', action='store_true')
     b.set_defaults(func=bench_graph)

@@ -87,7 +87,10 @@ def _side(cfg: SideConfig, dcm_o_from_s: np.ndarray) -> _Side:
 def _euler_axes(M: tuple[np.ndarray, ...]) -> np.ndarray:
     """(3, 3): columns are the parent-axes rotation axes of the three install angles (x, y', z'')."""
     m0, m1, m2 = M
-    return np.column_stack([m0[:, 0], (m0 @ m1)[:, 1], (m0 @ m1 @ m2)[:, 2]])
+    m01 = m0 @ m1
+    out = np.empty((3, 3))
+    out[:, 0], out[:, 1], out[:, 2] = m0[:, 0], m01[:, 1], m01 @ m2[:, 2]
+    return out
 
 
 class Chain:

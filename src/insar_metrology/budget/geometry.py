@@ -29,6 +29,7 @@ convention.  For S-B this is exactly the paper's ``mu`` (eq. 10); see ``docs/bud
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +38,8 @@ import numpy as np
 
 from insar_metrology.core.configtools import ConfigError, load_dataclass, spec
 from insar_metrology.core.frames import dcm_from_rotvec
+
+_DCM_CACHE = 256             # distinct install-angle triples kept (the static links, a few live ones)
 
 __all__ = ['LinkPose', 'Offset', 'SideConfig', 'DualSideConfig', 'load_dual_side', 'dump_dual_side',
            'dcm_from_angles_xyz', 'LINKS', 'LINK_LABELS', 'DOFS', 'N_DOF', 'Dof', 'dof_index', 'ConfigError',
@@ -62,8 +65,30 @@ def dcm_from_angles_xyz(angles_rad: np.ndarray) -> np.ndarray:
     :return: DCM, shape (3, 3).
     """
     ax, ay, az = (float(a) for a in angles_rad)
-    return (dcm_from_rotvec(np.array([0.0, 0.0, az])) @ dcm_from_rotvec(np.array([0.0, ay, 0.0]))
-            @ dcm_from_rotvec(np.array([ax, 0.0, 0.0])))
+    return _angles_dcm(ax, ay, az).copy()
+
+
+def _turn(axis: int, angle: float) -> np.ndarray:
+    """``dcm_from_rotvec(angle e_axis)`` (a frame turned about one axis: I - [theta x] to first order), directly."""
+    c, s = math.cos(angle), math.sin(angle)
+    i, j = (axis + 1) % 3, (axis + 2) % 3
+    out = np.zeros((3, 3))
+    out[axis, axis] = 1.0
+    out[i, i] = out[j, j] = c
+    out[i, j], out[j, i] = s, -s
+    return out
+
+
+@functools.lru_cache(maxsize=_DCM_CACHE)
+def _angles_dcm(ax: float, ay: float, az: float) -> np.ndarray:
+    """C(az e_z) C(ay e_y) C(ax e_x) (cached: the live combiner rebuilds the static links' chain per output)."""
+    return _turn(2, az) @ _turn(1, ay) @ _turn(0, ax)
+
+
+@functools.lru_cache(maxsize=_DCM_CACHE)
+def _euler_factors(ax: float, ay: float, az: float, yaw: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    y = _turn(2, yaw)
+    return y.T @ _turn(0, ax).T, _turn(1, ay).T, _turn(2, az).T
 
 
 @dataclass(frozen=True)
@@ -91,8 +116,8 @@ class LinkPose:
 
     def dcm_child_from_parent(self) -> np.ndarray:
         """``dcm_child_from_parent``, shape (3, 3), from the reference yaw and the install angles."""
-        yaw = dcm_from_rotvec(np.array([0.0, 0.0, math.radians(self.reference_yaw_deg)]))
-        return dcm_from_angles_xyz(np.radians(self.angles_xyz_deg)) @ yaw
+        ax, ay, az = (math.radians(float(a)) for a in self.angles_xyz_deg)
+        return _angles_dcm(ax, ay, az) @ _turn(2, math.radians(self.reference_yaw_deg))
 
     def euler_factors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """
@@ -100,10 +125,8 @@ class LinkPose:
         ``M2 = R_z(az)`` (active elementary rotations, each (3, 3)); the factors between which an
         ``'euler'`` rotation error enters.
         """
-        ax, ay, az = np.radians(self.angles_xyz_deg)
-        yaw = dcm_from_rotvec(np.array([0.0, 0.0, math.radians(self.reference_yaw_deg)]))
-        return (yaw.T @ dcm_from_rotvec(np.array([ax, 0.0, 0.0])).T,
-                dcm_from_rotvec(np.array([0.0, ay, 0.0])).T, dcm_from_rotvec(np.array([0.0, 0.0, az])).T)
+        ax, ay, az = (math.radians(float(a)) for a in self.angles_xyz_deg)
+        return tuple(m.copy() for m in _euler_factors(ax, ay, az, math.radians(self.reference_yaw_deg)))
 
 
 @dataclass(frozen=True)

@@ -530,9 +530,14 @@ class Composer:
         """The live :class:`~.chain.Chain` of side poses ``(m, q)`` and the attitude ``q_os``."""
         return Chain(live_geometry(self.geometry, self.placements, side1, side2, q_os))
 
-    def jacobian(self, chain: Chain, side1: SidePose, side2: SidePose) -> np.ndarray:
-        """``d b / d e`` (3, 15) at the live chain: side 1 ``[dm; theta]``, side 2, attitude ``phi``."""
-        jb = chain.baseline_jacobian()
+    def jacobian(self, chain: Chain, side1: SidePose, side2: SidePose,
+                 jb: np.ndarray | None = None) -> np.ndarray:
+        """
+        ``d b / d e`` (3, 15) at the live chain: side 1 ``[dm; theta]``, side 2, attitude ``phi``
+        (``jb``: the chain's :meth:`~.chain.Chain.baseline_jacobian`, if the caller has it).
+        """
+        if jb is None:
+            jb = chain.baseline_jacobian()
         out = np.empty((3, N_ERROR))
         for i, pose in ((1, side1), (2, side2)):
             out[:, 6 * (i - 1): 6 * i] = jb[:, self._cols[i]] @ self.placements[i].bt_link_jacobian(*pose)
@@ -551,10 +556,10 @@ class Composer:
         """
         p1, p2 = (side1[0], side1[1]), (side2[0], side2[1])
         chain = self.chain(p1, p2, attitude[0])
-        jac = self.jacobian(chain, p1, p2)
+        jx = chain.baseline_jacobian()
+        jac = self.jacobian(chain, p1, p2, jx)
         cov_e = np.zeros((N_ERROR, N_ERROR))
         cov_e[:6, :6], cov_e[6:12, 6:12], cov_e[12:, 12:] = side1[2], side2[2], attitude[1]
-        jx = chain.baseline_jacobian()
         c_l, c_j = chain.output_gradients()
         with np.errstate(over='ignore', invalid='ignore'):      # an overflow fails the integrity check
             P = jac @ cov_e @ jac.T + (jx * self.static_var) @ jx.T
@@ -902,10 +907,13 @@ class LiveBudget:
 def live_budget(geometry: DualSideConfig, placements: dict[int, SidePlacement], static: Allocation | None,
                 settings: CombinerSettings, cov6_side1: ArrayLike, cov6_side2: ArrayLike,
                 cov3_attitude: ArrayLike | None = None, *,
-                reference: Allocation | None = None) -> LiveBudget:
+                reference: Allocation | None = None,
+                at: tuple[SidePose, SidePose, ArrayLike] | None = None) -> LiveBudget:
     """
     The budget the flying system achieves: the linear budget at the nominal geometry (the nominal
-    side poses and ``R_OS``, through the same :class:`Composer` as the combiner) with each B-T
+    side poses and ``R_OS``; or ``at = (side1 (m, q), side2 (m, q), q_os)``, the live poses of a
+    triple, where the combiner evaluates it: then equal to its sigma_L, sigma_J; through the same
+    :class:`Composer` as the combiner) with each B-T
     measurement term taken from the side's posterior covariance ``cov6_side*`` (6, 6; the
     ``baseline`` topic's convention), the attitude's ``cov3_attitude`` (3, 3; default zero: paper B
     has no attitude term) and ``static`` without its B-T measurement column.
@@ -919,8 +927,11 @@ def live_budget(geometry: DualSideConfig, placements: dict[int, SidePlacement], 
     c1 = _covariance(cov6_side1, 6, 'cov6_side1')
     c2 = _covariance(cov6_side2, 6, 'cov6_side2')
     ca = np.zeros((3, 3)) if cov3_attitude is None else _covariance(cov3_attitude, 3, 'cov3_attitude')
-    poses = {i: (p.nominal_m_ics, quat_from_dcm(p.nominal_dcm_ocs_from_ics.T)) for i, p in placements.items()}
-    q_os = comp.nominal_attitude()
+    if at is None:
+        poses = {i: (p.nominal_m_ics, quat_from_dcm(p.nominal_dcm_ocs_from_ics.T)) for i, p in placements.items()}
+        q_os = comp.nominal_attitude()
+    else:
+        poses, q_os = {1: at[0], 2: at[1]}, at[2]
     chain = comp.chain(poses[1], poses[2], q_os)
     jac = comp.jacobian(chain, poses[1], poses[2])
     jx = chain.baseline_jacobian()
@@ -935,7 +946,9 @@ def live_budget(geometry: DualSideConfig, placements: dict[int, SidePlacement], 
     var = sum(contrib.values())
     ref = reference if reference is not None else (static if static is not None else paper_b_allocation())
     inp = error_inputs(ref, settings.rule)
-    var_ref = out2(jx, np.diag(inp.sigma_si ** 2 + inp.systematic_si ** 2))
+    nominal = Chain(geometry)                              # the allocation's budget: at the nominal geometry
+    g_ref = np.vstack(nominal.output_gradients()) @ nominal.baseline_jacobian()
+    var_ref = np.diag(g_ref @ np.diag(inp.sigma_si ** 2 + inp.systematic_si ** 2) @ g_ref.T).copy()
     meas = {i: 3.0 * np.sqrt(np.clip(np.diag(placements[i].bt_link_covariance(c)), 0.0, None))
             for i, c in ((1, c1), (2, c2))}
     face = 3.0 * sigma_by_source(ref)['measurement']       # the 3-sigma values as the file prints them

@@ -258,9 +258,48 @@ def _cmd_montecarlo(args) -> int:
     return 0
 
 
+def _cmd_live_budget(args) -> int:
+    """``budget covariance --measurement-from BAG``: the B-T measurement column from the recorded posteriors."""
+    from insar_metrology.budget.geometry import load_dual_side
+    from insar_metrology.core.resources import config_path
+    from insar_metrology.offline.dual import (DualBagError, bag_live_budget, dual_setup, format_live_budget,
+                                              recorded_dual_scenario)
+
+    try:
+        alloc = _load_alloc(args.allocation)
+        geometry = load_dual_side(args.config) if args.config else None
+        if args.live_config:
+            scenario, source = args.live_config, args.live_config
+        else:
+            scenario = recorded_dual_scenario(args.measurement_from) if _is_bag(args.measurement_from) else None
+            source = 'recorded in the bag'
+            if scenario is None:
+                scenario, source = config_path('dual_side_live.yaml'), 'config/dual_side_live.yaml'
+        setup = dual_setup(scenario, static=alloc, geometry=geometry, rule=args.rule, k_sigma=args.confidence)
+        lb, info = bag_live_budget(args.measurement_from, setup)
+    except (ConfigError, DualBagError, ValueError) as e:
+        return _err(args, str(e))
+    info['dual_side_config'] = str(source)
+    if args.json:
+        print(json.dumps(dict(lb.summary(), **info, allocation=alloc.description), indent=1))
+        return 0
+    print(format_live_budget(lb, info, alloc.description))
+    return 0
+
+
+def _is_bag(path) -> bool:
+    from pathlib import Path
+
+    return (Path(path) / 'metadata.yaml').is_file()
+
+
 def _cmd_covariance(args) -> int:
     from insar_metrology.budget.montecarlo import linear_budget
 
+    if getattr(args, 'measurement_from', None):
+        return _cmd_live_budget(args)
+    if getattr(args, 'live_config', None):
+        return _err(args, '--live-config applies to --measurement-from only')
     try:
         chain = _load_chain(args.config)
         alloc = _load_alloc(args.allocation)
@@ -529,6 +568,14 @@ def _add_synthesis_parsers(sub) -> None:
                             'drawn per sample; paper: section 5 as written, sigma = sum of the random terms '
                             '(measurement + thermal + drift) as printed, calibration one offset per run')
         p.add_argument('--json', action='store_true')
+        if name == 'covariance':
+            p.add_argument('--measurement-from', metavar='BAG',
+                           help="a dual-side recording (run --config config/dual_side_live.yaml --bag DIR): each "
+                                "side's B-T measurement error from its estimator's posterior covariance (the last "
+                                'paired side1/side2/attitude triple) instead of the allocation\'s measurement column')
+            p.add_argument('--live-config', metavar='FILE',
+                           help='--measurement-from: the dual-side file (placement, combiner settings); default: '
+                                'the one recorded in the bag, else config/dual_side_live.yaml')
         if name == 'montecarlo':
             p.add_argument('--repeat', type=int, default=None, metavar='K',
                            help='also K seeded runs (seeds SEED..SEED+K-1) of --repeat-samples: mean +- std')

@@ -13,8 +13,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from insar_metrology.core.configtools import ConfigError, from_mapping, load_yaml_mapping, spec
+
+if TYPE_CHECKING:
+    import numpy as np
 
 Vec3 = tuple[float, float, float]
 
@@ -22,7 +26,7 @@ __all__ = ['GeometryConfig', 'StructuralConfig', 'MastConfig', 'CameraConfig', '
            'InitialConfig', 'FilterConfig', 'SimulationConfig', 'GraphConfig', 'ScenarioConfig', 'load_scenario',
            'allowed_inflight_steps', 'sensor_decimation', 'ConfigError',
            'StarSensorConfig', 'CombinerConfig', 'DualSideLiveConfig', 'DualSideScenario', 'is_dual_side_live',
-           'load_dual_side_live', 'SIDE_NAME_CHARS']
+           'load_dual_side_live', 'SIDE_NAME_CHARS', 'STATIC_STREAM', 'static_rng']
 
 _POS = dict(unit='m', length=3)
 _ANG = dict(unit='rad', length=3, range=(-3.15, 3.15))
@@ -450,12 +454,32 @@ class DualSideLiveConfig:
     name: str = spec('dual_side_live', doc='scenario name, written into every output')
     seed: int = spec(0, unit='1', range=(0, 2**62),
                      doc='run seed: side i (1, 2, ... in file order) runs simulation.seed = seed + i, '
-                         'the star sensor star_sensor.seed = seed')
+                         'the star sensor star_sensor.seed = seed, the static errors of the truth '
+                         'static_rng(seed) = default_rng(SeedSequence([seed, 16]))')
     geometry: str = spec('dual_side.yaml',
                          doc="paper B's dual-side geometry file (budget.geometry.load_dual_side), "
                              'relative to this file; its s_in_o is the star sensor\'s true attitude')
     star_sensor: StarSensorConfig = spec(StarSensorConfig())
     combiner: CombinerConfig = spec(CombinerConfig())
+
+
+#: the second word of the static-error draw's seed sequence, ``SeedSequence([seed, STATIC_STREAM])``
+#: (16: issue #16's number)
+STATIC_STREAM = 16
+
+
+def static_rng(seed: int) -> np.random.Generator:
+    """
+    The generator of a dual-side run's static errors (``budget.live.draw_static(composer,
+    static_rng(seed))``: the S-B installation, T-A' calibration, A'-A deformation and B-T link
+    errors, drawn once per run, in the truth only): ``numpy.random.default_rng(SeedSequence([seed,
+    STATIC_STREAM]))`` with ``seed`` the dual-side file's run seed (:attr:`DualSideLiveConfig.seed`).
+    The one rule of the live run report (``graph.dual``) and the offline run / ``analyze``
+    (``offline.dual``).
+    """
+    import numpy as np
+
+    return np.random.default_rng(np.random.SeedSequence([int(seed), STATIC_STREAM]))
 
 
 #: characters of a side name (it is the side's ROS namespace: ``side1`` -> ``/side1``)

@@ -12,6 +12,7 @@ import sys
 import threading
 
 from insar_metrology.core.configtools import SubParsers
+from insar_metrology.graph.dual import dual_metrics
 from insar_metrology.graph.launch import DualRun, run_graph
 from insar_metrology.metrics import GraphRun, graph_metrics, latency_metrics
 from insar_metrology.view.config import add_view_arguments, view_config
@@ -84,7 +85,9 @@ def dual_summary(run: DualRun) -> dict:
             'star_sensor': dict(run.star_sensor), 'sim_clock': dict(run.sim_clock),
             'wall_s': run.wall_s, 'sim_s': run.sim_s,
             'real_time_factor': run.sim_s / run.wall_s if run.wall_s > 0 else 0.0,
-            'interrupted': run.interrupted, 'integrity': list(run.integrity)}
+            'interrupted': run.interrupted, 'integrity': list(run.integrity),
+            **({'dual': dual_metrics(run), 'combiner_drops': run.combiner['drops']} if run.combiner else {}),
+            **({'bag': run.bag, 'drops': dict(run.drops)} if run.bag else {})}
 
 
 def summary_lines(m: dict) -> list[str]:
@@ -97,11 +100,14 @@ def summary_lines(m: dict) -> list[str]:
                     if not line.strip().startswith(('integrity', 'wall'))]
         star = m['star_sensor']
         out.append(f"  star sensor        {star['published']} attitudes at {star['rate_hz']} Hz")
+        out += dual_lines(m.get('dual'))
         if m['sim_clock']:
             out.append(f"  sim_clock          {m['sim_clock']['clocks_published']} clock messages, forwarded "
                        + ', '.join(f'{k} {v}' for k, v in m['sim_clock']['forwarded'].items()))
         out.append(f"  wall {m['wall_s']:.2f} s for {m['sim_s']:.2f} s simulated: real-time factor "
                    f"{m['real_time_factor']:.1f}")
+        if m.get('bag'):
+            out.append(f"  bag                {m['bag']} (recorder drops {m['drops'].get('recorder', 0)})")
         out += [f"  integrity          {r}" for r in m['integrity']]
         return out
     out = [f"run {m['scenario']} ({m['measurement_model']} model, {m['filter']}), seed {m['seed']}, "
@@ -126,6 +132,28 @@ def summary_lines(m: dict) -> list[str]:
         if f'{key}_p50' in m:
             out.append(f"  {what}: p50 {m[f'{key}_p50']:.3f} ms, p99 {m[f'{key}_p99']:.3f} ms")
     return out
+
+
+def dual_lines(d: dict | None) -> list[str]:
+    """The printed lines of the dual-side figures (:func:`~insar_metrology.graph.dual.dual_metrics`,
+    their definitions: :func:`insar_metrology.metrics.dual_figures`)."""
+    if not d:
+        return []
+    head = (f"  [dual] combiner   {d['published']} baselines published, final state {d['final_state']}"
+            f"{' (' + d['final_reason'] + ')' if d['final_reason'] else ''}; rejected inputs {d['rejected']}")
+    if 'error' in d:
+        return [head, f"  [dual] {d['error']}"]
+    k = d['k_sigma']
+    return [head,
+            f"  [dual] length RMSE {d['length_rmse_mm']:.4f} mm; {k:g} sigma {d['length_k_sigma_mm']:.4f} mm "
+            f"(RMS published sigma), {d['length_k_sigma_empirical_mm']:.4f} mm ({k:g} x RMSE); requirement "
+            f"{d['requirement_length_mm']:g} mm: margin {d['margin_length_mm']:+.4f} mm",
+            f"  [dual] angle J RMSE {d['angle_rmse_arcsec']:.4f} arcsec; {k:g} sigma {d['angle_k_sigma_arcsec']:.4f} "
+            f"arcsec (RMS published sigma), {d['angle_k_sigma_empirical_arcsec']:.4f} arcsec ({k:g} x RMSE); "
+            f"requirement {d['requirement_angle_arcsec']:g} arcsec: margin {d['margin_angle_arcsec']:+.4f} arcsec",
+            f"  [dual] NEES (3 dof) in band {d['nees_fraction_in_band']:.3f} of {d['settled_steps']} (mean "
+            f"{d['nees_mean']:.2f}); inside 3 sigma: L {d['inside_3sigma_fraction_length']:.3f}, "
+            f"J {d['inside_3sigma_fraction_angle']:.3f}; requirement {'holds' if d['requirement_holds'] else 'not met'}"]
 
 
 def add_graph_commands(subparsers: SubParsers) -> None:

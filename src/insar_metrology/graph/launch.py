@@ -12,13 +12,17 @@ messages; the nodes keep no history, only counters (the message counts and drops
 
 **Several sides** (issue #16: ``config/dual_side_live.yaml``, :func:`run_dual_config`): each side
 is the same four nodes, unchanged, under its own namespace (``/side1``, ``/side2``; the side's
-scenario as its typed parameters), with its own run monitor, plus the ``star_sensor`` (root
-namespace) and, on the accelerated clock, ``sim_clock`` (:mod:`.sync`): the one ``/clock``
+scenario as its typed parameters), with its own run monitor, plus the ``star_sensor`` and the
+``baseline_combiner`` (root namespace; :func:`combiner_parameters`; with its own monitor,
+:class:`~.monitor.DualMonitor`) and, on the accelerated clock, ``sim_clock`` (:mod:`.sync`): the one ``/clock``
 source and the joint flow control (each mast's ``/clock`` and flow input are remapped onto it,
 so every mast waits for every side's estimator).  Graph integrity pins every input onto the
 publishers of its own side; node names repeat across namespaces, never within one
 (:func:`~insar_metrology.core.integrity.node_clashes` compares fully qualified names).  The run
-is a :class:`DualRun`: one :class:`~insar_metrology.metrics.GraphRun` per side.
+is a :class:`DualRun`: one :class:`~insar_metrology.metrics.GraphRun` per side and the combiner's
+outputs (:meth:`Graph.combiner_report`; the figures against the truth: :mod:`.dual`).  ``--bag``
+records every side's contract topics, ``attitude/body`` and ``dual/*``
+(:func:`~insar_metrology.nodes.topics.dual_contract_topics`), with :func:`dual_custom_data`.
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ if TYPE_CHECKING:
     from insar_metrology.core.config import ScenarioConfig
     from insar_metrology.view.config import ViewConfig
 
-__all__ = ['Graph', 'Side', 'DualRun', 'default_executor', 'make_executor', 'run_config', 'run_dual_config',
+__all__ = ['Graph', 'Side', 'DualRun', 'combiner_parameters', 'dual_custom_data', 'default_executor', 'make_executor', 'run_config', 'run_dual_config',
            'run_graph', 'scenario_parameters', 'star_sensor_parameters', 'split_param_args']
 
 _DRAIN_S = 2.0                 # [s, wall] at most, for the last messages to reach the monitor
@@ -190,6 +194,60 @@ def star_sensor_parameters(star: Any) -> list[Parameter]:
     return out
 
 
+def combiner_parameters(live: DualSideScenario) -> list[Parameter]:
+    """
+    The ``combiner.*`` parameters of the dual-side graph's ``baseline_combiner``: the file's
+    ``combiner:`` block (:class:`~insar_metrology.core.config.CombinerConfig`), its geometry file,
+    the two sides' namespaces (the side names, file order: side 1 is the +Y arm) and nominal
+    baseline lengths (each side's ``|geometry.m_ics_m|``; the nominal ``M`` must agree).  The node's other settings keep their defaults
+    (:class:`~insar_metrology.nodes.baseline_combiner.CombinerNodeConfig`).
+    """
+    from rclpy.parameter import Parameter
+
+    from insar_metrology.core.configtools import field_specs
+    from insar_metrology.nodes.baseline_combiner import PREFIX
+
+    kinds = {bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER, float: Parameter.Type.DOUBLE,
+             str: Parameter.Type.STRING}
+    comb = live.config.combiner
+    out = [Parameter(f'{PREFIX}.{name}', kinds[tp], getattr(comb, name)) for name, tp, _, _ in field_specs(type(comb))]
+    import numpy as np
+
+    from insar_metrology.core.configtools import ConfigError
+    from insar_metrology.core.estimator import FilterModel
+
+    (n1, c1), (n2, c2) = live.sides
+    g1, g2 = FilterModel.from_config(c1).geom, FilterModel.from_config(c2).geom
+    if np.max(np.abs(np.asarray(g1.M) - np.asarray(g2.M))) > 1e-12:
+        raise ConfigError(f'{live.source}: sides.{n2}.geometry: its nominal M differs from side {n1}\'s (the '
+                          'combiner takes one nominal M from the scenario parameters)')
+    S, D = Parameter.Type.STRING, Parameter.Type.DOUBLE
+    out += [Parameter(f'{PREFIX}.geometry_file', S, live.geometry_path),
+            Parameter(f'{PREFIX}.side1_namespace', S, n1), Parameter(f'{PREFIX}.side2_namespace', S, n2),
+            Parameter(f'{PREFIX}.side1_mast_length_m', D, float(np.linalg.norm(g1.m))),
+            Parameter(f'{PREFIX}.side2_mast_length_m', D, float(np.linalg.norm(g2.m)))]
+    return out
+
+
+def dual_custom_data(live: DualSideScenario) -> dict[str, str]:
+    """
+    The bag ``custom_data`` of a dual-side run: ``insar_metrology.scenario`` (the file's name),
+    ``insar_metrology.seed`` (the run seed), ``insar_metrology.config``: YAML of ``{dual_side_live:
+    <the typed top level, with the star sensor's true attitude and seed>, geometry: <the geometry
+    file's path>, sides: {<name>: <that side's whole validated scenario>}}``, and per side
+    ``insar_metrology.config.<name>``: the side's scenario alone (as a single side's bag carries it).
+    """
+    from insar_metrology.bag.layout import CONFIG_KEY, SCENARIO_KEY, SEED_KEY
+    from insar_metrology.core.configtools import dump_yaml, to_mapping
+
+    out = {CONFIG_KEY: dump_yaml({'dual_side_live': to_mapping(live.config), 'geometry': live.geometry_path,
+                                  'sides': {name: to_mapping(c) for name, c in live.sides}}),
+           SEED_KEY: str(live.config.seed), SCENARIO_KEY: live.config.name}
+    for name, c in live.sides:
+        out[f'{CONFIG_KEY}.{name}'] = dump_yaml(to_mapping(c))
+    return out
+
+
 def default_executor(realtime: bool) -> str:
     """
     ``'events'`` (rclpy's EventsExecutor) for both clocks.  The EventsExecutor of these wheels can
@@ -268,6 +326,10 @@ class DualRun:
     star_sensor: dict = field(default_factory=dict)
     sim_clock: dict = field(default_factory=dict)
     integrity: list = field(default_factory=list)
+    combiner: dict = field(default_factory=dict)         # Graph.combiner_report (empty: no combiner)
+    bag: str | None = None
+    recording: object = None                             # the recorder's summary (run --bag)
+    drops: dict = field(default_factory=dict)            # the graph's own: 'recorder' with --bag
 
     @property
     def cfg(self) -> DualSideScenario:
@@ -288,11 +350,13 @@ class Graph:
     :param pin: pin every node's inputs (and the monitor) onto the publishers of this graph
         (:meth:`_pin_inputs`); False: the nodes lock on by the rules of
         :mod:`insar_metrology.core.integrity`, as separate processes (``ros2 run``) do.
+    :param combiner: a dual-side graph (two sides) runs the ``baseline_combiner`` (and its monitor);
+        False: without it (``bench graph --dual`` measures its share).
     """
 
     def __init__(self, cfg: ScenarioConfig | DualSideScenario, *, bag: str | None = None,
                  executor_kind: str | None = None, ros_args: list[str] | None = None,
-                 view: ViewConfig | None = None, pin: bool = True) -> None:
+                 view: ViewConfig | None = None, pin: bool = True, combiner: bool = True) -> None:
         import rclpy
 
         from insar_metrology.nodes.common import check_security
@@ -301,10 +365,10 @@ class Graph:
         self.cfg = cfg
         self.live = cfg if isinstance(cfg, DualSideScenario) else None
         if self.live is not None:
-            if bag is not None or view is not None:
+            if view is not None:
                 from insar_metrology.core.configtools import ConfigError
-                raise ConfigError(f'{cfg.source}: a dual-side run records no bag and serves no view yet '
-                                  '(--bag, --view: issue #16 phase 2)')
+                raise ConfigError(f'{cfg.source}: a dual-side run serves no live view yet (--view: one side\'s '
+                                  'visualizer; issue #16)')
             self.sides = [Side(name, c, f'/{name}') for name, c in self.live.sides]
         else:
             self.sides = [Side('', cfg)]
@@ -318,8 +382,11 @@ class Graph:
         self.view_cfg = view
         self.visualizer = None
         self.star_sensor = None
+        self.combiner = None
+        self.dual_monitor = None
         self.sync = None
         self.pin = pin
+        self.with_combiner = combiner
         self.executor = make_executor(executor_kind or default_executor(self.realtime), self.context)
         try:
             self._create_nodes()
@@ -375,6 +442,12 @@ class Graph:
                 star_sensor_parameters(self.live.config.star_sensor)
                 + scenario_parameters(dataclasses.replace(first, name=self.live.config.name)) + sim_time))
             self.nodes.append(self.star_sensor)
+            if len(self.sides) == 2 and self.with_combiner:
+                from insar_metrology.nodes.baseline_combiner import BaselineCombinerNode
+                self.combiner = BaselineCombinerNode(context=ctx, parameter_overrides=(
+                    combiner_parameters(self.live)
+                    + scenario_parameters(dataclasses.replace(first, name=self.live.config.name)) + sim_time))
+                self.nodes.append(self.combiner)
             if not self.realtime:
                 from insar_metrology.graph.sync import SideSync
                 self.sync = SideSync([s.namespace for s in self.sides], first.graph.qos_depth,
@@ -386,16 +459,26 @@ class Graph:
             side.monitor = RunMonitor(side.cfg.graph.qos_depth, receipt_times=self.realtime, context=ctx,
                                       pins=pins, **where)
             self.nodes.append(side.monitor)
+        if self.combiner is not None:
+            from insar_metrology.graph.monitor import DualMonitor
+            from insar_metrology.nodes.attributed import publisher_gid
+            pins = ({'baseline': publisher_gid(self.combiner.pub), 'diagnostics': publisher_gid(self.combiner.diag_pub)}
+                    if self.pin else None)
+            self.dual_monitor = DualMonitor(self.sides[0].cfg.graph.qos_depth, pins=pins, context=ctx)
+            self.nodes.append(self.dual_monitor)
         if self.pin:
             self._pin_shared()
         if self.bag:
             from insar_metrology.bag import RecorderConfig
             from insar_metrology.bag.layout import scenario_custom_data
             from insar_metrology.nodes.recorder import RecorderNode
-            from insar_metrology.nodes.topics import contract_topics
-            self.recorder = RecorderNode(RecorderConfig(output=self.bag, topics=tuple(contract_topics())),
-                                         context=ctx, node_name='recorder',
-                                         custom_data=scenario_custom_data(self.cfg))
+            from insar_metrology.nodes.topics import contract_topics, dual_contract_topics
+            if self.live is None:
+                topics, custom = contract_topics(), scenario_custom_data(self.cfg)
+            else:
+                topics, custom = dual_contract_topics([s.namespace for s in self.sides]), dual_custom_data(self.live)
+            self.recorder = RecorderNode(RecorderConfig(output=self.bag, topics=tuple(topics)),
+                                         context=ctx, node_name='recorder', custom_data=custom)
             self.nodes.append(self.recorder)
         if self.view_cfg is not None:
             from insar_metrology.nodes.visualizer import VisualizerNode
@@ -440,10 +523,18 @@ class Graph:
         from insar_metrology.nodes.attributed import publisher_gid
         from insar_metrology.nodes.common import DUAL_SIDE_TOPICS, TOPICS
 
+        if self.combiner is not None:
+            c = self.combiner
+            for i, side in enumerate(self.sides, start=1):
+                c.integrity.pin(c.topics[f'side{i}'], publisher_gid(side.estimator.pub))
+                c.integrity.pin(c.topics[f'side{i}_diagnostics'], publisher_gid(side.estimator.diag_pub))
+            c.integrity.pin(c.topics['attitude'], publisher_gid(self.star_sensor.pub))
         if self.sync is None:
             return
         clock = publisher_gid(self.sync.clock_pub)
         self.star_sensor.integrity.pin(DUAL_SIDE_TOPICS['clock'], clock)
+        if self.combiner is not None:
+            self.combiner.integrity.pin(DUAL_SIDE_TOPICS['clock'], clock)
         for side in self.sides:
             side.estimator.integrity.pin(DUAL_SIDE_TOPICS['clock'], clock)
             if side.mast.integrity.monitor.inputs:
@@ -489,6 +580,13 @@ class Graph:
             out += self.side_findings(side)
         if self.star_sensor is not None:
             out += self._node_findings(self.star_sensor)
+        if self.combiner is not None:
+            out += self._node_findings(self.combiner)
+        if self.dual_monitor is not None:
+            for stream, n in sorted(self.dual_monitor.foreign.items()):
+                if n:
+                    out.append(f'/run_monitor: {self.dual_monitor.topics[stream]}: {n} messages of publishers '
+                               'not of this graph: not used')
         if self.sync is not None:
             for topic, n in sorted(self.sync.foreign.items()):
                 if n:
@@ -549,6 +647,9 @@ class Graph:
                 side.mast.timer.cancel()
         for side in self.sides:
             side.estimator.flush_diagnostics()        # the last sets' fused_sets
+        if self.combiner is not None:
+            self._drain_sides_to_combiner(wait_attitude=outcome != 'stopped')
+            self.combiner.flush_diagnostics()
         self._drain()
         if self.visualizer is not None:
             self._drain_view()
@@ -599,11 +700,35 @@ class Graph:
             self.monitor.destroy_timer(timer)
         return finished.result() if finished.done() else 'stopped'
 
+    def _drain_sides_to_combiner(self, wait_attitude: bool = True) -> None:
+        """
+        Spin until the combiner has every side estimate published and, on the accelerated clock, the
+        star sensor has published its samples up to the last step (its timer may run after the
+        estimators' last fuse) and the combiner has them: its last outputs.  At most _DRAIN_S.
+        """
+        c, star = self.combiner, self.star_sensor
+        last_ns = max(s.mast.last_stamp_ns for s in self.sides)
+        due_ns = (-1 if self.realtime or last_ns < 0 or not wait_attitude
+                  else last_ns // star.period_ns * star.period_ns)
+
+        def pending() -> bool:
+            return (any(c.received[f'side{i}'] < s.estimator.published for i, s in enumerate(self.sides, start=1))
+                    or star.last_stamp_ns < due_ns or c.received['attitude'] < star.published)
+
+        t_end = time.perf_counter() + _DRAIN_S
+        while pending() and time.perf_counter() < t_end and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def _dual_drained(self) -> bool:
+        mon, c = self.dual_monitor, self.combiner
+        return mon is None or (mon.estimates_received >= c.published
+                               and mon.diagnostics_received >= c.diagnostics_published)
+
     def _drain(self) -> None:
         """Spin until every monitor has every message the nodes' counters say was published."""
         t_end = time.perf_counter() + _DRAIN_S
-        while not all(side.drained() for side in self.sides) and time.perf_counter() < t_end \
-                and self.context.ok():
+        while not (all(side.drained() for side in self.sides) and self._dual_drained()) \
+                and time.perf_counter() < t_end and self.context.ok():
             self.executor.spin_once(timeout_sec=0.02)
 
     def _drain_view(self) -> None:
@@ -629,16 +754,44 @@ class Graph:
             sides[side.name] = self.side_report(side, interrupted=interrupted, wall_s=wall_s)
             sides[side.name].integrity = self.side_findings(side)
         star = self.star_sensor
-        out = DualRun(live=self.live, sides=sides, wall_s=wall_s, interrupted=interrupted,
+        out = DualRun(live=self.live, sides=sides, wall_s=wall_s, interrupted=interrupted, bag=self.bag,
                       sim_s=min(r.sim_s for r in sides.values()),
                       star_sensor={'published': star.published, 'last_stamp_ns': star.last_stamp_ns,
                                    'skipped': star.skipped, 'rate_hz': star.star.rate_hz},
                       integrity=self.integrity_findings())
+        if self.combiner is not None:
+            out.combiner = self.combiner_report()
         if self.sync is not None:
             out.sim_clock = {'clocks_published': self.sync.clocks_published, 'clock_ns': self.sync.clock_ns,
                              'forwarded': {k.strip('/'): v for k, v in self.sync.forwarded.items()},
                              'stall_releases': self.sync.stall_releases}
         return out
+
+    def combiner_report(self) -> dict:
+        """
+        What the dual monitor received from the combiner and the combiner's counters: ``estimates``
+        (stamp [ns] -> (T_A1A2 [m] (3,), its 3x3 covariance [m^2], the 6x6 published)), ``diagnostics``
+        (the values of every dual/diagnostics message, in order), ``published``, ``rejected``,
+        ``not_paired``, ``callback_errors``, ``state`` and ``reason`` (the last), and what the run needs
+        to compute the truth (:func:`insar_metrology.graph.dual.dual_metrics`): the placements and
+        the composer.
+        """
+        from insar_metrology.core.integrity import shortfall
+
+        c, mon = self.combiner, self.dual_monitor
+        return {'estimates': mon.estimates(), 'diagnostics': list(mon.diagnostics), 'published': c.published,
+                'diagnostics_published': c.diagnostics_published, 'rejected': dict(c.rejected),
+                'not_paired': dict(c.not_paired), 'received': dict(c.received), 'callback_errors': c.callback_errors,
+                'state': c.combiner.state, 'reason': c.combiner.reason, 'composer': c.combiner.composer,
+                'settings': c.settings,
+                'drops': {**{f'{c.topics[f"side{i}"]}->baseline_combiner':
+                             shortfall(s.estimator.published, c.received[f'side{i}'])
+                             for i, s in enumerate(self.sides, start=1)},
+                          f'{c.topics["attitude"]}->baseline_combiner':
+                              shortfall(self.star_sensor.published, c.received['attitude']),
+                          f'{c.pub.topic_name.lstrip("/")}->run_monitor': shortfall(c.published, mon.estimates_received),
+                          f'{c.diag_pub.topic_name.lstrip("/")}->run_monitor':
+                              shortfall(c.diagnostics_published, mon.diagnostics_received)}}
 
     def side_report(self, side: Side, *, interrupted: bool, wall_s: float) -> GraphRun:
         """``side``'s :class:`GraphRun`: what its monitor received, and its nodes' message counters."""

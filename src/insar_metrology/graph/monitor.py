@@ -28,7 +28,7 @@ from insar_metrology.nodes.common import TOPICS, reliable_qos
 from insar_metrology.nodes.convert import cdr_to_pose, msg_to_baseline
 from insar_metrology.nodes.estimator import parse_fused_sets
 
-__all__ = ['Recorded', 'RunMonitor', 'baseline_from_cdr']
+__all__ = ['Recorded', 'RunMonitor', 'DualMonitor', 'baseline_from_cdr']
 
 
 def baseline_from_cdr(data: bytes) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
@@ -163,3 +163,75 @@ class RunMonitor(Node):
             if timing:
                 rec.latency_ns[t], rec.processing_ns[t] = timing
         return rec
+
+
+class DualMonitor(Node):
+    """
+    ``run_monitor`` of the root namespace of a dual-side graph: keeps the bytes of ``dual/baseline``
+    and the values of every ``dual/diagnostics`` message (the combiner keeps no history).
+
+    :param pins: ``{'baseline': gid, 'diagnostics': gid}``, the combiner's publishers (graph
+        integrity: others are counted in :attr:`foreign`, not kept); None: every message is kept.
+    """
+
+    def __init__(self, qos_depth: int, *, pins: dict[str, bytes] | None = None, **kwargs: Any) -> None:
+        from insar_metrology.nodes.common import BODY_TOPICS
+
+        super().__init__('run_monitor', parameter_overrides=[], **kwargs)
+        qos = reliable_qos(qos_depth)
+        self._baseline: list[bytes] = []
+        self.diagnostics: list[dict] = []
+        self.pins = dict(pins or {})
+        self.foreign = {'baseline': 0, 'diagnostics': 0}
+        self.topics = {'baseline': BODY_TOPICS['dual_baseline'], 'diagnostics': BODY_TOPICS['dual_diagnostics']}
+        self._attributed = [
+            AttributedSubscription(self, PoseWithCovarianceStamped, self.topics['baseline'], qos,
+                                   lambda data, gid: self._take('baseline', self._baseline.append, data, gid)),
+            AttributedSubscription(self, DiagnosticArray, self.topics['diagnostics'], qos,
+                                   lambda data, gid: self._take('diagnostics', self._on_diagnostics, data, gid))]
+
+    def _take(self, stream: str, callback: Any, data: bytes, gid: bytes) -> None:
+        pin = self.pins.get(stream)
+        if pin is None or gid == pin:
+            callback(data)
+        else:
+            self.foreign[stream] += 1
+
+    def _on_diagnostics(self, data: bytes) -> None:
+        from rclpy.serialization import deserialize_message
+        msg = deserialize_message(data, DiagnosticArray)
+        for st in msg.status:
+            self.diagnostics.append({'level': int.from_bytes(st.level, 'little') if isinstance(st.level, bytes)
+                                     else int(st.level), 'name': st.name, 'message': st.message,
+                                     **{kv.key: kv.value for kv in st.values}})
+
+    def destroy_node(self) -> None:
+        for sub in self._attributed:
+            sub.destroy()
+        self._attributed = []
+        super().destroy_node()
+
+    @property
+    def estimates_received(self) -> int:
+        return len(self._baseline)
+
+    @property
+    def diagnostics_received(self) -> int:
+        return len(self.diagnostics)
+
+    def estimates(self) -> dict:
+        """stamp [ns] -> (T_A1A2 in O [m] (3,), its 3x3 covariance [m^2], the 6x6 as published)."""
+        out = {}
+        for data in self._baseline:
+            dec = cdr.POSE_WITH_COVARIANCE_STAMPED.decode(data)
+            if dec is None:
+                from rclpy.serialization import deserialize_message
+                msg = deserialize_message(data, PoseWithCovarianceStamped)
+                p = msg.pose.pose.position
+                t_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+                v = (p.x, p.y, p.z, 0.0, 0.0, 0.0, 1.0, *msg.pose.covariance)
+            else:
+                t_ns, _, v = dec
+            C = np.array(v[7:], dtype=float).reshape(6, 6)
+            out[t_ns] = (np.array(v[:3], dtype=float), C[:3, :3].copy(), C)
+        return out

@@ -5,6 +5,7 @@ rclpy: offline tools (replay, analyze) use it too.
 
 from __future__ import annotations
 
+import copy
 from functools import lru_cache
 
 from insar_metrology.core.configtools import load_yaml_mapping
@@ -21,7 +22,14 @@ def load_contract(section: str = 'topics') -> list[dict]:
     """
     if section not in SECTIONS:
         raise ValueError(f'contract section {section!r}: expected one of {", ".join(SECTIONS)}')
-    return load_yaml_mapping(spec_path('topics.yaml')).get(section, [])
+    return copy.deepcopy(_contract()[section])
+
+
+@lru_cache(maxsize=1)
+def _contract() -> dict[str, list]:
+    """The contract file, parsed once per process (48 ms a parse: every node's integrity watch asks)."""
+    data = load_yaml_mapping(spec_path('topics.yaml'))
+    return {section: data.get(section, []) for section in SECTIONS}
 
 
 @lru_cache(maxsize=None)
@@ -56,3 +64,13 @@ def contract_topics(namespace: str = '/', include_clock: bool = False) -> list[s
             continue
         out.append(f'{ns}/{name}')
     return out
+
+
+def dual_contract_topics(namespaces: list[str] | tuple[str, ...]) -> list[str]:
+    """
+    Absolute topic names of a dual-side graph's contract: every side's (:func:`contract_topics` under
+    each namespace) and the body's (``body_topics``: ``/attitude/body``, ``/dual/baseline``,
+    ``/dual/diagnostics``), in that order.
+    """
+    out = [t for ns in namespaces for t in contract_topics(ns)]
+    return out + ['/' + t['name'].lstrip('/') for t in load_contract('body_topics')]

@@ -15,6 +15,10 @@ replaying* the recorded sensor topics through the estimator core with the record
 checked against the recorded estimates first; only if it does not reproduce them (to 1e-9) or the
 bag has no sensor topics, the NIS falls back to the 1 Hz diagnostics.  ``nis_source`` says which.
 
+A dual-side recording (``run --config config/dual_side_live.yaml --bag DIR``, issue #16) without
+``--namespace``: each side as above (its namespace, its own recorded scenario, outputs in
+``--out/<side>``) and the combiner's block (:func:`insar_metrology.offline.dual.analyze_dual`).
+
 Outputs, in ``--out`` (default ``<BAG>_analysis`` next to the bag): paper A's figures 3-6 for the
 recorded run (``fig3_x_error_before.png``, ``fig4_x_error_after.png``, ``fig5_length_error.png``,
 ``fig6_pointing_error.png``), ``length_angle_error.png`` (paper B's L and J) and ``nees_nis.png``,
@@ -287,7 +291,8 @@ def analyze_bag(bag: str | Path, out: str | Path | None = None, *, config: str |
                  f'seed {cfg.simulation.seed}, {rec.path.name}')
         paths = plot_bag(d, outdir, title, nis_source=source.split(' (')[0])
         m['plots'] = [str(p) for p in paths]
-        config_text = rec.custom_data.get(CONFIG_KEY) or dump_yaml(to_mapping(cfg))
+        config_text = (rec.custom_data.get(f'{CONFIG_KEY}.{rec.namespace.strip("/")}')
+                       or rec.custom_data.get(CONFIG_KEY) or dump_yaml(to_mapping(cfg)))
         m['report'] = str(write_report(outdir / REPORT_FILE, m, paths, config_text))
     return m
 
@@ -316,9 +321,18 @@ def format_metrics(m: dict) -> str:
 def _analyze_cmd(args: argparse.Namespace) -> int:
     from insar_metrology.bag import BagError
 
+    from insar_metrology.offline.dual import DualBagError, analyze_dual, format_dual_analysis, is_dual_bag
+
     try:
+        if args.namespace is None and is_dual_bag(args.bag):      # issue #16: each side and the combiner
+            if args.config:
+                raise ConfigError('--config: a dual-side bag carries each side\'s scenario; analyse one side '
+                                  'with another scenario with --namespace')
+            m = analyze_dual(args.bag, args.out)
+            print(json.dumps(m, indent=2) if args.json else format_dual_analysis(m))
+            return 0
         m = analyze_bag(args.bag, args.out, config=args.config, namespace=args.namespace)
-    except (RecordingError, BagError, ConfigError) as err:
+    except (RecordingError, BagError, ConfigError, DualBagError) as err:
         print(f'insar-metrology analyze: error: {err}', file=sys.stderr)
         return 2
     print(json.dumps(m, indent=2) if args.json else format_metrics(m))
@@ -335,7 +349,8 @@ def add_analysis_commands(subparsers: SubParsers) -> None:
     p.add_argument('--out', metavar='DIR', help='output directory (default: <BAG>_analysis)')
     p.add_argument('--config', metavar='FILE',
                    help='scenario, only for a bag that does not store its own')
-    p.add_argument('--namespace', help="the mast's namespace (default: the only one in the bag)")
+    p.add_argument('--namespace', help="the mast's namespace (default: the only one in the bag; a dual-side "
+                                       'bag: each side and the combiner)')
     p.add_argument('--json', action='store_true')
     p.set_defaults(func=_analyze_cmd)
     add_replay_command(subparsers)

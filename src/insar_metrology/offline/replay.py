@@ -20,6 +20,10 @@ the node's fusion rules: filter time ``t = (stamp_ns - origin_ns) * 1e-9`` with
 first accepted update; a non-finite estimate or a covariance that is not positive definite
 re-initialises the filter.  Everything is deterministic (no clock, no randomness).
 
+A dual-side recording (issue #16) without ``--namespace``: both sides' estimators and the combiner
+(:func:`insar_metrology.offline.dual.replay_dual`), compared with the recorded ``<side>/baseline``
+and ``dual/baseline``.
+
 With the recording's own config it reproduces the live ``baseline`` (position, orientation and
 published covariance) to round-off; with ``--config`` / ``--set`` it re-runs other filter settings
 on the same data and prints the metrics against the recorded truth.  What the replay cannot see:
@@ -50,7 +54,7 @@ import numpy as np
 from insar_metrology.bag.layout import CONFIG_KEY, SCENARIO_KEY, SEED_KEY
 from insar_metrology.core.configtools import ConfigError, SubParsers
 from insar_metrology.view.config import ViewConfig, add_view_arguments, view_config
-from insar_metrology.nodes.topics import load_contract, topic_names
+from insar_metrology.nodes.topics import body_topic_names, dual_side_topic_names, load_contract, topic_names
 
 if TYPE_CHECKING:
     from insar_metrology.core.config import ScenarioConfig
@@ -65,6 +69,8 @@ _TOPICS = topic_names()
 TRUTH, BASELINE, DIAGNOSTICS = _TOPICS['truth_pose'], _TOPICS['baseline'], _TOPICS['diagnostics']
 LEDS = tuple(_TOPICS[f'led{j}'] for j in (1, 2, 3))
 LASER = _TOPICS['laser']
+# the dual-side combiner's output (issue #16): a baseline of the two masts, not a mast's own
+_DUAL_BASELINE = '/' + {**dual_side_topic_names(), **body_topic_names()}.get('dual_baseline', 'dual/baseline')
 
 
 class RecordingError(ValueError):
@@ -145,7 +151,7 @@ def _find_namespace(path: Path, topics: dict, namespace: str | None) -> str:
                                  f'{", ".join(sorted(topics)) or "none"})')
         return ns
     found = sorted(t[:-len(BASELINE) - 1] for t in topics
-                   if t == f'/{BASELINE}' or t.endswith(f'/{BASELINE}'))
+                   if (t == f'/{BASELINE}' or t.endswith(f'/{BASELINE}')) and t != _DUAL_BASELINE)
     if not found:
         raise RecordingError(f'{path}: no /{BASELINE} topic in the bag (the estimates; topics: '
                              f'{", ".join(sorted(topics)) or "none"})')
@@ -254,8 +260,9 @@ def _file_message(rec: Recording, kinds: dict, topic: str, receive_ns: int, msg:
 
 def recorded_config(rec: Recording, fallback: str | Path | None = None) -> ScenarioConfig:
     """
-    The scenario stored in the bag (``custom_data['insar_metrology.config']``), validated; or,
-    if the bag has none, the one of ``fallback`` (a config file).
+    The scenario stored in the bag (``custom_data['insar_metrology.config']``; in a dual-side
+    recording the side's own, ``insar_metrology.config.<namespace>``), validated; or, if the bag
+    has none, the one of ``fallback`` (a config file).
 
     :raises RecordingError: neither is available; ConfigError: the stored config is invalid.
     """
@@ -264,9 +271,11 @@ def recorded_config(rec: Recording, fallback: str | Path | None = None) -> Scena
     from insar_metrology.core.config import ScenarioConfig, load_scenario
     from insar_metrology.core.configtools import from_mapping, parse_yaml
 
-    text = rec.custom_data.get(CONFIG_KEY)
+    key = f'{CONFIG_KEY}.{rec.namespace.strip("/")}'
+    key = key if rec.namespace.strip('/') and rec.custom_data.get(key) else CONFIG_KEY
+    text = rec.custom_data.get(key)
     if text:
-        source = f'{rec.path}/metadata.yaml custom_data {CONFIG_KEY}'
+        source = f'{rec.path}/metadata.yaml custom_data {key}'
         try:
             data = parse_yaml(text)
         except yaml.YAMLError as err:
@@ -491,10 +500,18 @@ def format_replay(m: dict) -> str:
 def _replay_cmd(args: argparse.Namespace) -> int:
     from insar_metrology.bag import BagError
 
+    from insar_metrology.offline.dual import DualBagError, format_dual_replay, is_dual_bag, replay_dual
+
     try:
+        if args.namespace is None and is_dual_bag(args.bag):      # issue #16: both sides and the combiner
+            if args.config or args.set or view_config(args) is not None:
+                raise ConfigError('--config, --set, --view: per side on a dual-side bag (--namespace SIDE)')
+            m = replay_dual(args.bag, now=args.now)
+            print(json.dumps(m, indent=2) if args.json else format_dual_replay(m))
+            return 0
         m = run_replay(args.bag, args.config, args.set or (), args.now, args.namespace,
                        view=view_config(args), view_speed=args.view_speed, view_wait_s=args.view_wait)
-    except (RecordingError, BagError, ConfigError) as err:
+    except (RecordingError, BagError, ConfigError, DualBagError) as err:
         print(f'insar-metrology replay: error: {err}', file=sys.stderr)
         return 2
     print(json.dumps(m, indent=2) if args.json else format_replay(m))

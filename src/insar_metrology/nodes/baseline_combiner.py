@@ -1,0 +1,387 @@
+"""
+``baseline_combiner``: paper B's dual-side baseline, live (issue #16), thin glue over the ROS-free
+:class:`insar_metrology.budget.live.Combiner` (pairing, eqs 1-4, the covariance, the states).
+
+Root namespace.  Subscribes ``<side>/baseline`` of both sides (``PoseWithCovarianceStamped``: each
+side's estimator, ``m_hat`` in ICS, the orientation of OCS in ICS, the 6x6 covariance), their
+``<side>/diagnostics`` (only the estimator's ``state``: while a side's estimator is ``COASTING`` its
+``baseline`` messages are predictions stamped at their publication, not measurements, and are not
+paired; ``SAFE`` likewise) and ``attitude/body`` (``sensor_msgs/Imu``, the star sensor's ``R_OS``).
+Each side is placed on paper B's fitted B-T link by :func:`~insar_metrology.budget.live.placement`
+(the side's nominal baseline length ``|m|`` and nominal ``M``, of the estimator's nominal geometry:
+``geometry.m_ics_m`` along ICS +y, as ``offline.dual`` places them).  Publishes (``msgs_spec/topics.yaml``, ``body_topics``):
+
+- ``dual/baseline`` (``PoseWithCovarianceStamped``, frame ``o``): position = ``T_A1A2`` in O axes
+  [m], orientation identity, covariance 6x6 row-major with the position block the combined 3x3
+  [m^2] and the rotation block zero (not estimated: the baseline is a vector); stamp = the side-1
+  stamp of the triple;
+- ``dual/diagnostics`` (``DiagnosticArray``, one status ``baseline_combiner``): level OK
+  (INITIALISING, OK), WARN (DEGRADED, COASTING), ERROR (SAFE); message = the state; values: state,
+  reason, L, J with their sigma and margins, the requirement, the three stamps of the last output,
+  counts.  With every output and every ``combiner.diagnostics_period_s`` of the node's clock, so a
+  stale side shows (DEGRADED, naming it) while nothing is published.
+
+A stale side (no estimate for ``combiner.stale_after_s``): DEGRADED naming it, **nothing is
+published** (no propagated estimate); both sides or the attitude stale: COASTING, nothing published
+(:mod:`insar_metrology.budget.live`, "Pairing and states").  Never paired further apart than
+``combiner.pair_tolerance_s``.
+
+A bad input message (wrong frame, NaN, a non-unit quaternion, a covariance not PSD, a zero stamp)
+is counted (``rejected_*``) and logged, never raised; every callback runs under a guard
+(``callback_errors``), like the estimator's.
+
+Parameters: ``combiner.*`` of :class:`~insar_metrology.core.config.CombinerConfig` (the dual-side
+file's ``combiner:`` block, the one home of those defaults) and of :class:`CombinerNodeConfig` (what
+only the node needs: the geometry and allocation files, the rule, the sides' namespaces and mast
+lengths, the diagnostics period), and the scenario parameters (``graph.qos_depth``, graph
+integrity; the nominal geometry of the sides: ``geometry.*``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.node import Node
+from sensor_msgs.msg import Imu
+
+from insar_metrology.budget.allocation import DEFAULT_RULE, RULES, load_allocation
+from insar_metrology.budget.geometry import load_dual_side
+from insar_metrology.budget.live import Combiner, CombinerSettings, placement
+from insar_metrology.core.config import CombinerConfig
+from insar_metrology.core.configtools import ConfigError, field_specs, from_mapping, spec
+from insar_metrology.core.estimator import FilterModel
+from insar_metrology.core.health import STATE_COASTING, STATE_DEGRADED, STATE_INIT, STATE_OK, STATE_SAFE
+from insar_metrology.core.integrity import InputLock
+from insar_metrology.core.resources import config_path
+from insar_metrology.nodes import cdr
+from insar_metrology.nodes.common import BODY_TOPICS, TOPICS, reliable_qos, run_node
+from insar_metrology.nodes.convert import FRAME_ICS, time_msg
+from insar_metrology.nodes.integrity import NodeIntegrity
+from insar_metrology.nodes.params import ParameterError, _descriptor, _nest, _ros_default, declare_scenario
+
+__all__ = ['BaselineCombinerNode', 'CombinerNodeConfig', 'PREFIX', 'STATUS_NAME', 'FRAME_O',
+           'declare_combiner', 'dual_baseline_values', 'main']
+
+PREFIX = 'combiner'              # parameter prefix of CombinerConfig and CombinerNodeConfig
+STATUS_NAME = 'baseline_combiner'
+FRAME_O = 'o'                    # the orbit frame (as attitude/body's)
+_LEVEL = {STATE_INIT: DiagnosticStatus.OK, STATE_OK: DiagnosticStatus.OK,
+          STATE_DEGRADED: DiagnosticStatus.WARN, STATE_COASTING: DiagnosticStatus.WARN,
+          STATE_SAFE: DiagnosticStatus.ERROR}
+_NOT_PAIRED_STATES = (STATE_COASTING, STATE_SAFE)     # a side estimator's states whose output is no measurement
+_STAMPS_KEPT = 256               # stamp [s] -> [ns] entries kept per stream (exact stamps in the output)
+
+
+@dataclass(frozen=True)
+class CombinerNodeConfig:
+    """What only the node needs (``combiner.*`` parameters beside :class:`CombinerConfig`'s)."""
+
+    geometry_file: str = spec('dual_side.yaml',
+                              doc="paper B's dual-side geometry (budget.geometry): a path, or a file of "
+                                  "the package's config/ directory")
+    allocation_file: str = spec('budget_paper_b.yaml',
+                                doc='the static allocation (budget.allocation; its B-T measurement column '
+                                    'is dropped: the estimators supply it): a path or a file of config/')
+    rule: str = spec(DEFAULT_RULE, choices=RULES, doc='how the allocation becomes variances (budget.allocation)')
+    side1_namespace: str = spec('side1', doc='namespace of side 1 (+Y arm): its baseline is <ns>/baseline')
+    side2_namespace: str = spec('side2', doc='namespace of side 2 (-Y arm)')
+    side1_mast_length_m: float = spec(0.0, unit='m', range=(0.0, 1000.0),
+                                      doc="side 1's nominal baseline length |m| for its placement; 0: the "
+                                          "scenario's (|geometry.m_ics_m|)")
+    side2_mast_length_m: float = spec(0.0, unit='m', range=(0.0, 1000.0),
+                                      doc="side 2's nominal baseline length; 0: the scenario's")
+    diagnostics_period_s: float = spec(0.5, unit='s', range=(0.0, 1e6), lo_open=True,
+                                       doc='dual/diagnostics at least this often (node clock)')
+
+
+def declare_combiner(node: Node) -> tuple[CombinerConfig, CombinerNodeConfig]:
+    """Declare the ``combiner.*`` parameters on ``node``; both blocks validated (errors name the key)."""
+    out = []
+    for cls in (CombinerConfig, CombinerNodeConfig):
+        flat = {}
+        for name, tp, default, meta in field_specs(cls):
+            full = f'{PREFIX}.{name}'
+            try:
+                flat[name] = node.declare_parameter(full, _ros_default(tp, default), _descriptor(full, tp, meta)).value
+            except InvalidParameterTypeException as err:
+                raise ParameterError(f'parameter: {full}: wrong type: {err}') from None
+            except InvalidParameterValueException as err:
+                raise ParameterError(f'parameter: {full}: invalid value: {err}') from None
+        try:
+            out.append(from_mapping(cls, _nest(flat), source='parameter', prefix=PREFIX))
+        except ConfigError as err:
+            raise ParameterError(str(err)) from None
+    return out[0], out[1]
+
+
+def _data_file(name: str, key: str) -> Path:
+    p = Path(name)
+    if p.is_file():
+        return p
+    try:
+        return config_path(name)
+    except FileNotFoundError:
+        raise ParameterError(f'parameter: {PREFIX}.{key}: {name}: no such file (a path, or a file of the '
+                             "package's config/)") from None
+
+
+def dual_baseline_values(out: Any) -> tuple[float, ...]:
+    """The 43 values of ``dual/baseline`` (position, identity orientation, 6x6 covariance) of a
+    :class:`~insar_metrology.budget.live.CombinedBaseline`."""
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = out.covariance_o_m2
+    return (*(float(v) for v in out.baseline_o_m), 0.0, 0.0, 0.0, 1.0, *(float(v) for v in cov.ravel()))
+
+
+class BaselineCombinerNode(Node):
+    """The combiner; see the module docstring.  Keeps counters and the pairing buffers only."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__('baseline_combiner', **kwargs)
+        base, own = declare_combiner(self)                # before the scenario: its keys are known then
+        self.cfg = declare_scenario(self)
+        self.own = own
+        try:
+            self.settings = CombinerSettings.from_attributes(base, rule=own.rule)
+        except ValueError as err:
+            raise ParameterError(f'parameter: {PREFIX}: {err}') from None
+        try:
+            geometry = load_dual_side(_data_file(own.geometry_file, 'geometry_file'))
+            static = load_allocation(_data_file(own.allocation_file, 'allocation_file'))
+        except ParameterError:
+            raise
+        except (ConfigError, ValueError, OSError) as err:
+            raise ParameterError(f'parameter: {PREFIX}: {err}') from None
+        # the sides' nominal pose (the estimator's: geometry.m_ics_m along ICS +y, and M) lands on the link
+        nominal = FilterModel.from_config(self.cfg).geom
+        m_nom = np.asarray(nominal.m, dtype=float)
+        length = float(np.linalg.norm(m_nom))
+        if abs(m_nom[0]) > 1e-12 * length or abs(m_nom[2]) > 1e-12 * length or m_nom[1] <= 0:
+            raise ParameterError(f'parameter: geometry.m_ics_m: {tuple(m_nom)}: a side must have its nominal '
+                                 'baseline along ICS +y to sit on a B-T link (budget.live.placement)')
+        lengths = [own.side1_mast_length_m or length, own.side2_mast_length_m or length]
+        self.placements = {i: placement(geometry, i, lengths[i - 1], dcm_ocs_from_ics=np.asarray(nominal.M, dtype=float))
+                           for i in (1, 2)}
+        self.combiner = Combiner(geometry, self.placements, static, self.settings)
+        self.namespaces = {1: own.side1_namespace.strip('/'), 2: own.side2_namespace.strip('/')}
+        if not all(self.namespaces.values()) or self.namespaces[1] == self.namespaces[2]:
+            raise ParameterError(f'parameter: {PREFIX}.side1_namespace, side2_namespace: two different '
+                                 f'namespaces expected, got {self.namespaces[1]!r}, {self.namespaces[2]!r}')
+        self.published = 0
+        self.diagnostics_published = 0
+        self.rejected = {'side1': 0, 'side2': 0, 'attitude': 0}
+        self.not_paired = {'side1': 0, 'side2': 0}      # estimates of a COASTING / SAFE side estimator
+        self.received = {'side1': 0, 'side2': 0, 'attitude': 0}
+        self.side_state = {1: '', 2: ''}                # the side estimators' last reported state
+        self.callback_errors = 0
+        self._ns_of: dict[str, dict[float, int]] = {'side1': {}, 'side2': {}, 'attitude': {}}
+        qos = reliable_qos(self.cfg.graph.qos_depth)
+        self.pub = self.create_publisher(PoseWithCovarianceStamped, BODY_TOPICS['dual_baseline'], qos)
+        self.diag_pub = self.create_publisher(DiagnosticArray, BODY_TOPICS['dual_diagnostics'], qos)
+        g = self.cfg.graph
+        self.integrity = NodeIntegrity(self, relock_after_s=g.relock_after_s, hold_s=g.integrity_hold_s,
+                                       poll_s=g.integrity_poll_s, outputs=(self.pub, self.diag_pub))
+        self.topics = {}
+        for i, ns in self.namespaces.items():
+            # the diagnostics first: an executor that finds both ready takes the state before the estimate
+            diag = f"{ns}/{TOPICS['diagnostics']}"
+            self._subscribe(DiagnosticArray, diag, qos, lambda data, i=i: self._on_side_diagnostics(i, data), ns)
+            topic = f"{ns}/{TOPICS['baseline']}"
+            self._subscribe(PoseWithCovarianceStamped, topic, qos, lambda data, i=i: self._on_side(i, data), ns)
+            self.topics[f'side{i}'] = topic
+            self.topics[f'side{i}_diagnostics'] = diag
+        self._subscribe(Imu, BODY_TOPICS['attitude_body'], qos, self._on_attitude, None)
+        self.topics['attitude'] = BODY_TOPICS['attitude_body']
+        self.timer = self.create_timer(own.diagnostics_period_s, lambda: self._guard(self._on_timer))
+        self.get_logger().info(
+            f"scenario {self.cfg.name}: combining /{self.namespaces[1]} and /{self.namespaces[2]} with "
+            f"{BODY_TOPICS['attitude_body']}, tolerance {self.settings.pair_tolerance_s:g} s, "
+            f'rule {self.settings.rule}, static {own.allocation_file}')
+
+    def _subscribe(self, msg_type: Any, topic: str, qos: Any, callback: Any, namespace: str | None) -> None:
+        self.integrity.subscribe(msg_type, topic, qos, callback, guard=self._guard)
+        if namespace is not None:        # a side's topic: its contract publisher is the side's estimator
+            name = self.resolve_topic_name(topic)
+            old = self.integrity.monitor.inputs[name]
+            self.integrity.monitor.inputs[name] = InputLock(name, 'estimator', old.relock_after_ns, old.hold_ns,
+                                                            expected_namespace=f'/{namespace}')
+
+    def destroy_node(self) -> None:
+        self.integrity.destroy()
+        super().destroy_node()
+
+    # ------------------------------------------------------------------ helpers
+    def _guard(self, fn, *args) -> None:
+        """Run a callback; an exception is counted and logged, never raised out of spin()."""
+        try:
+            fn(*args)
+        except Exception as err:  # noqa: BLE001  (the node must survive any callback failure)
+            self.callback_errors += 1
+            self.get_logger().error(f'callback {getattr(fn, "__name__", fn)} failed: {type(err).__name__}: {err}')
+
+    def _now_s(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _reject(self, stream: str, err: Exception) -> None:
+        self.rejected[stream] += 1
+        n = self.rejected[stream]
+        if n <= 10 or n % 1000 == 0:
+            self.get_logger().warning(f'rejected {self.topics[stream]} message ({n} so far): {err}')
+
+    def _keep_ns(self, stream: str, t_ns: int) -> float:
+        t_s = t_ns * 1e-9
+        kept = self._ns_of[stream]
+        kept[t_s] = t_ns
+        if len(kept) > _STAMPS_KEPT:
+            for key in sorted(kept)[: len(kept) - _STAMPS_KEPT]:
+                del kept[key]
+        return t_s
+
+    def _ns(self, stream: str, t_s: float) -> int:
+        return self._ns_of[stream].get(t_s, int(round(t_s * 1e9)))
+
+    # ------------------------------------------------------------------ inputs
+    def _on_side(self, i: int, data: bytes) -> None:
+        stream = f'side{i}'
+        self.received[stream] += 1
+        try:
+            t_ns, frame, v = _decode_baseline(data)
+            if frame != FRAME_ICS:
+                raise ValueError(f"frame_id {frame!r}, expected '{FRAME_ICS}'")
+            if t_ns <= 0:
+                raise ValueError('zero stamp')
+            if self.side_state[i] in _NOT_PAIRED_STATES:
+                self.not_paired[stream] += 1
+                return
+            self.combiner.add_side(i, self._keep_ns(stream, t_ns), v[:3], v[3:7], v[7:])
+        except ValueError as err:
+            self._reject(stream, err)
+            return
+        self._step()
+
+    def _on_side_diagnostics(self, i: int, data: bytes) -> None:
+        from rclpy.serialization import deserialize_message
+
+        msg = deserialize_message(data, DiagnosticArray)
+        for status in msg.status:
+            for kv in status.values:
+                if kv.key == 'state':
+                    self.side_state[i] = kv.value
+                    return
+
+    def _on_attitude(self, data: bytes) -> None:
+        from rclpy.serialization import deserialize_message
+
+        self.received['attitude'] += 1
+        try:
+            msg = deserialize_message(data, Imu)
+            if msg.header.frame_id != FRAME_O:
+                raise ValueError(f"frame_id {msg.header.frame_id!r}, expected '{FRAME_O}'")
+            t_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            if t_ns <= 0:
+                raise ValueError('zero stamp')
+            o = msg.orientation
+            cov = np.array(msg.orientation_covariance, dtype=float)
+            if cov[0] == -1.0:
+                raise ValueError('orientation not provided (orientation_covariance[0] = -1)')
+            self.combiner.add_attitude(self._keep_ns('attitude', t_ns), (o.x, o.y, o.z, o.w), cov)
+        except ValueError as err:
+            self._reject('attitude', err)
+            return
+        self._step()
+
+    # ------------------------------------------------------------------ output
+    def _step(self) -> None:
+        before = self.combiner.state
+        out = self.combiner.combine(self._now_s())
+        if out is not None:
+            t_ns = self._ns('side1', out.stamp_s)
+            self.pub.publish(cdr.POSE_WITH_COVARIANCE_STAMPED.encode(t_ns, FRAME_O, dual_baseline_values(out)))
+            self.published += 1
+            self._publish_diagnostics()
+        elif self.combiner.state != before:
+            self._publish_diagnostics()
+
+    def _on_timer(self) -> None:
+        self.combiner.status(self._now_s())
+        self._publish_diagnostics()
+
+    def diagnostics_values(self) -> dict:
+        c, st = self.combiner, self.settings
+        last = c.last
+        nan = float('nan')
+        stamps = last.stamps_s if last is not None else (nan, nan, nan)
+        values = {
+            'state': c.state, 'reason': c.reason,
+            'length_m': last.length_m if last else nan, 'sigma_length_m': last.sigma_length_m if last else nan,
+            'margin_length_m': last.margin_length_m if last else nan,
+            'angle_rad': last.angle_rad if last else nan, 'sigma_angle_rad': last.sigma_angle_rad if last else nan,
+            'margin_angle_rad': last.margin_angle_rad if last else nan,
+            'k_sigma': st.k_sigma, 'requirement_length_m': st.requirement_length_m,
+            'requirement_angle_rad': st.requirement_angle_rad, 'pair_tolerance_s': st.pair_tolerance_s,
+        }
+        for stream, t in zip(('side1', 'side2', 'attitude'), stamps):
+            values[f'stamp_{stream}_ns'] = self._ns(stream, t) if math.isfinite(t) else -1
+        values['published'] = self.published
+        for stream in ('side1', 'side2', 'attitude'):
+            values[f'received_{stream}'] = self.received[stream]
+            values[f'rejected_{stream}'] = self.rejected[stream]
+        for stream in ('side1', 'side2'):
+            values[f'not_paired_{stream}'] = self.not_paired[stream]
+        values['rejected'] = sum(self.rejected.values())
+        values['callback_errors'] = self.callback_errors
+        values.update(self.integrity.values({'side1': (self.topics['side1'],), 'side2': (self.topics['side2'],),
+                                             'attitude': (self.topics['attitude'],)}))
+        return values
+
+    def flush_diagnostics(self) -> None:
+        """Publish the diagnostics now, the state evaluated at the clock now (a runner ending a run)."""
+        self.combiner.status(self._now_s())
+        self._publish_diagnostics()
+
+    def _publish_diagnostics(self) -> None:
+        values = self.diagnostics_values()
+        state = values['state']
+        msg = DiagnosticArray()
+        last = self.combiner.last
+        t_ns = self._ns('side1', last.stamp_s) if last is not None else self.get_clock().now().nanoseconds
+        msg.header.stamp = time_msg(max(t_ns, 0))
+        msg.status = [DiagnosticStatus(
+            level=_LEVEL.get(state, DiagnosticStatus.ERROR), name=STATUS_NAME, message=state,
+            hardware_id='', values=[KeyValue(key=k, value=repr(v) if isinstance(v, float) else str(v))
+                                    for k, v in values.items()])]
+        self.diag_pub.publish(msg)
+        self.diagnostics_published += 1
+
+
+def _decode_baseline(data: bytes) -> tuple[int, str, tuple[float, ...]]:
+    """``(t_ns, frame_id, 43 values)`` of a serialized ``PoseWithCovarianceStamped``; ValueError if unreadable."""
+    try:
+        out = cdr.POSE_WITH_COVARIANCE_STAMPED.decode(data)
+    except cdr.CdrError as err:
+        raise ValueError(str(err)) from None
+    if out is not None:
+        return out
+    from rclpy.serialization import deserialize_message
+    try:
+        msg = deserialize_message(data, PoseWithCovarianceStamped)
+    except Exception as err:  # noqa: BLE001
+        raise ValueError(f'cannot deserialise: {err}') from None
+    p, o = msg.pose.pose.position, msg.pose.pose.orientation
+    return (msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, msg.header.frame_id,
+            (p.x, p.y, p.z, o.x, o.y, o.z, o.w, *msg.pose.covariance))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(BaselineCombinerNode, 'baseline_combiner', argv)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
