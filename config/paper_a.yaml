@@ -57,7 +57,7 @@
       bias_att_var_rad2: 1.0e-10
       modal_var: 1.0e-10
       truth_from_prior: true   # the estimate starts at X0 = 0 as in the paper; the truth ~ N(0, P0)
-estimator:
+/**/estimator:               # any namespace (/side1/estimator too): rcl's wildcard
   ros__parameters:
     filter:
       kind: kf

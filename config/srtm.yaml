@@ -40,7 +40,7 @@
       bias_att_var_rad2: 1.0e-8
       modal_var: 1.0e-6
       truth_from_prior: true
-estimator:
+/**/estimator:               # any namespace (/side1/estimator too): rcl's wildcard
   ros__parameters:
     filter:
       kind: ekf

@@ -43,7 +43,7 @@
       bias_att_var_rad2: 2.778e-6        # (2 A / L)^2 = (1.667e-3 rad)^2
       modal_var: 1.0e-6
       truth_from_prior: true
-estimator:
+/**/estimator:               # any namespace (/side1/estimator too): rcl's wildcard
   ros__parameters:
     filter:
       kind: ekf

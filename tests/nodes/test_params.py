@@ -8,6 +8,7 @@ run-time tunables are validated by the same rules through the real parameter ser
 from __future__ import annotations
 
 import math
+import signal
 import sys
 
 import pytest
@@ -96,6 +97,24 @@ def test_bad_params_file_stops_node_with_exit_code_2(procs, tmp_path, line, matc
     assert p.popen.wait(timeout=60) == 2, p.report()
     assert match in p.stderr, p.report()
     assert 'Traceback' not in p.stderr, p.report()
+
+
+@pytest.mark.parametrize('ns', ['/', '/side1'])
+def test_the_estimator_block_reaches_a_namespaced_estimator(procs, ns):
+    """
+    srtm's per-node block (``/**/estimator:``, rcl's wildcard) selects the EKF for an estimator in
+    any namespace: written ``estimator:`` it matched ``/estimator`` only, and ``-r __ns:=/side1``
+    silently ran the KF.
+    """
+    from pathlib import Path
+
+    srtm = Path(__file__).resolve().parents[2] / 'config' / 'srtm.yaml'
+    assert load_scenario(srtm).filter.kind == 'ekf'
+    p = procs([sys.executable, '-m', 'insar_metrology.nodes.estimator', '--ros-args', '--params-file', srtm,
+               '-r', f'__ns:={ns}'], 'estimator')
+    assert p.wait_output('scenario srtm: ekf on the', 60.0), p.report()
+    rc, _ = p.stop(signal.SIGINT, timeout_s=15.0)
+    assert rc == 0 and 'Traceback' not in p.stderr, p.report()
 
 
 # ------------------------------------------------------------------------- run time

@@ -658,7 +658,7 @@ def reading_yaml(reading: Reading, row: dict, base: ScenarioConfig | None = None
       bias_att_var_rad2: {_yaml_float(v['initial.bias_att_var_rad2'])}
       modal_var: {_yaml_float(v['initial.modal_var'])}
       truth_from_prior: {str(cfg.initial.truth_from_prior).lower()}   # the estimate starts at X0 = 0 as in the paper; the truth ~ N(0, P0)
-estimator:
+/**/estimator:               # any namespace (/side1/estimator too): rcl's wildcard
   ros__parameters:
     filter:
       kind: {cfg.filter.kind}
