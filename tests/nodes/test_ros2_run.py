@@ -141,8 +141,12 @@ def test_ros2_run_bad_params_file_exits_2(ros, prefix, procs, tmp_path):
 def test_graph_run_stops_on_signal(ros, prefix, procs, sig, how):
     cmd = ([sys.executable, '-m', 'insar_metrology.cli'] if how == 'module'
            else [prefix / 'bin' / 'insar-metrology'])
-    # 1000 s simulated: still running when the signal comes
-    p = procs(cmd + ['run', '--config', ros.paper_a, '--duration', '1000'], f'run_{how}_{int(sig)}')
+    # 1000 s simulated: still running when the signal comes.  On a domain of its own: the nodes the
+    # tests above started by hand can stay listed until their DDS lease runs out (a `camera` was, in
+    # one CI run), and `run` rightly exits 4 on another node of the same name on its domain
+    domain = str(ros.domain_id + 101)
+    p = procs(cmd + ['run', '--config', ros.paper_a, '--duration', '1000'], f'run_{how}_{int(sig)}',
+              ROS_DOMAIN_ID=domain)
     assert p.wait_output('[run] step', 60.0), p.report()
     time.sleep(0.5)                                 # well inside the run
     assert p.popen.poll() is None, p.report()
