@@ -441,6 +441,19 @@ class _Noise:
         return truth, sensors
 
 
+def _predict_only(rec: '_Record', grp: '_Groups', t: float, k: int, n_keep: int, C: int, N: int) -> tuple:
+    """
+    A step with no measurement fired: the groups' prediction to ``t`` (not stored in the groups),
+    the kept runs' prediction recorded at step ``k``; :return: ``(X, Pg)`` for the step's record
+    (both loops: blocks and step by step).
+    """
+    X, Pg = grp.predicted(t)
+    if n_keep:
+        rec.kept_x_pred[:, k] = X[:, :n_keep]
+        rec.kept_P_pred[:, k] = Pg[grp.gid.reshape(C, N)[:, :n_keep]]
+    return X, Pg
+
+
 def _block_steps(N: int, K: int) -> int:
     """
     Steps per block of the loop's vectorised parts: at most ``_BLOCK_ROWS`` rows (steps x runs)
@@ -519,11 +532,7 @@ def _run_loop(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[in
                     rec.accepted[s][:, k] = ok
                 rec.filter_state(k, grp, grp.X, grp.Pg)
             else:
-                X, Pg = grp.predicted(t[k])
-                if n_keep:
-                    rec.kept_x_pred[:, k] = X[:, :n_keep]
-                    rec.kept_P_pred[:, k] = Pg[grp.gid.reshape(C, N)[:, :n_keep]]
-                rec.filter_state(k, grp, X, Pg)
+                rec.filter_state(k, grp, *_predict_only(rec, grp, t[k], k, n_keep, C, N))
             if progress is not None and (k % 100 == 0 or k == K1 - 1):
                 progress(k, K1 - 1)
         Xt = Xt.copy()                               # (XT is refilled by the next block)
@@ -574,11 +583,7 @@ def _run_steps(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[i
                 rec.accepted[s][:, k] = ok
             rec.step_state(k, grp, grp.X, grp.Pg)
         else:
-            X, Pg = grp.predicted(t[k])
-            if n_keep:
-                rec.kept_x_pred[:, k] = X[:, :n_keep]
-                rec.kept_P_pred[:, k] = Pg[grp.gid.reshape(C, N)[:, :n_keep]]
-            rec.step_state(k, grp, X, Pg)
+            rec.step_state(k, grp, *_predict_only(rec, grp, t[k], k, n_keep, C, N))
         del x_app
         if progress is not None and (k % 100 == 0 or k == K1 - 1):
             progress(k, K1 - 1)
