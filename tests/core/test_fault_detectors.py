@@ -13,8 +13,9 @@ from scipy.stats import chi2
 
 from insar_metrology.core.config import FilterConfig
 from insar_metrology.core.kalman import ChiSquareGate
+from insar_metrology.core import faults
 from insar_metrology.core.faults import (Cusum, FaultSettings, SensorMonitor, WindowedNis, cusum_threshold,
-                                         siegmund_arl, whiten)
+                                         ramp_onset, siegmund_arl, whiten)
 from insar_metrology.offline.faults import false_alarm_rate
 
 SETTINGS = FaultSettings.from_config(FilterConfig())
@@ -298,3 +299,74 @@ def test_hold_keeps_the_sensor_in_as_suspect_until_its_recovery_test_passes():
         events.append(mon.observe(e, None, e @ e <= GATE[3]))
     assert events[-1] == 'cleared' and 'fault' not in events and mon.suspect == ''
     assert events.count('cleared') == 1 and mon.recoveries == 0
+
+
+# ---------------------------------------------------------------------------------------------- ramp onset
+def _glr_brute(x):
+    """ramp_onset written out: every onset j back, the step and ramp GLRs from their definitions."""
+    n = len(x)
+    step, ramp = [], []
+    for j in range(1, n + 1):
+        seg = [(m + 1, v) for m, v in enumerate(x[n - j:]) if v is not None]
+        s = sum(v for _, v in seg)
+        a = sum(w * v for w, v in seg)
+        step.append(s * s / len(seg) if seg and s > 0 else 0.0)
+        ramp.append(a * a / sum(w * w for w, _ in seg) if seg and a > 0 else 0.0)
+    j_step = int(np.argmax(step)) + 1 if max(step) > 0 else 0
+    j_ramp = int(np.argmax(ramp)) + 1 if max(ramp) > max(step) else 0
+    return j_step, j_ramp
+
+
+def test_ramp_onset_reference_values():
+    """Noiseless: a ramp from zero 30 samples back is placed there; a step 30 back is a step."""
+    assert ramp_onset([0.0] * 10 + [0.1 * i for i in range(1, 31)])[1] == 30
+    assert ramp_onset([0.0] * 10 + [3.0] * 30) == (30, 0)
+    assert ramp_onset([-1.0] * 5) == (0, 0)                 # nothing on the alarm's side
+    assert ramp_onset([]) == (0, 0)
+
+
+def test_ramp_onset_equals_the_glrs_written_out():
+    """The one-pass sums against the definitions, with skipped (None) samples, 200 seeded series."""
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        n = int(rng.integers(1, 60))
+        x = rng.standard_normal(n) + np.where(np.arange(n) > n // 2, rng.uniform(0, 0.3) * np.arange(n), 0.0)
+        x = [None if rng.random() < 0.15 else float(v) for v in x]
+        got, want = ramp_onset(x), _glr_brute(x)
+        assert got[1] == want[1] and (want[0] == 0 or got[0] == want[0]), (x, got, want)
+
+
+def _onset_ratio(step, ramp, seed):
+    """An alarm's onset estimate over the true samples since the change (laser y, 200 clean first)."""
+    rng = np.random.default_rng(seed)
+    mon = SensorMonitor('laser', SETTINGS)
+    for _ in range(200):
+        e = rng.standard_normal(3)
+        mon.observe(e, None, e @ e <= GATE[3])
+    for n in range(5000):
+        e = rng.standard_normal(3)
+        e[1] += step + ramp * n
+        if mon.observe(e, None, e @ e <= GATE[3]) == 'fault':
+            assert mon.rollback_samples >= mon.onset_samples
+            return mon.rollback_samples / (n + 1)
+    raise AssertionError('not flagged')
+
+
+@pytest.mark.parametrize('rate', [0.01, 0.05, 0.2])
+def test_a_ramp_alarm_places_its_onset_near_the_ramp_start(rate, monkeypatch):
+    """
+    The CUSUM's last zero is late for a ramp (its mean crosses k only later): the onset moves
+    back to the ramp's.  Median over 40 seeds of onset / true samples since the start >= 0.75
+    (measured 0.85-0.93), where the CUSUM's age alone gives <= 0.6 (measured 0.21-0.60).
+    """
+    ratios = [_onset_ratio(0.0, rate, seed) for seed in range(40)]
+    assert np.median(ratios) >= 0.75, np.median(ratios)
+    monkeypatch.setattr(faults, 'ramp_onset', lambda x: (0, 0))
+    ages = [_onset_ratio(0.0, rate, seed) for seed in range(40)]
+    assert np.median(ages) <= 0.65, np.median(ages)
+
+
+def test_a_step_alarm_keeps_its_onset_at_the_step():
+    """Steps of 3 sigma: the onset is the CUSUM's (median ratio 1, never ahead of it)."""
+    ratios = [_onset_ratio(3.0, 0.0, seed) for seed in range(40)]
+    assert 0.9 <= np.median(ratios) <= 1.1 and min(ratios) >= 0.5, ratios

@@ -18,6 +18,7 @@ rclpy = pytest.importorskip('rclpy')
 
 from insar_metrology.core.config import load_scenario  # noqa: E402
 from insar_metrology.core.configtools import ConfigError  # noqa: E402
+from insar_metrology.core.faults import _ONSET_SPAN  # noqa: E402
 from insar_metrology.graph.launch import Graph, run_config, scenario_parameters, split_param_args  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -135,7 +136,9 @@ def test_nodes_hold_no_per_step_containers():
     # last filter.fault_rollback_window sets and each sensor monitor's last samples (a deque)
     f = load_scenario(PAPER_A).filter
     bounded = {'estimator.engine._history': f.fault_rollback_window,
-               **{f'estimator.engine.monitors[{i}].recent': 512 + f.fault_recovery_window for i in (0, 1)}}
+               **{f'estimator.engine.monitors[{i}].recent': 512 + f.fault_recovery_window for i in (0, 1)},
+               # and the values each statistic took since it last restarted (the ramp onset's)
+               **{f'estimator.engine.monitors[{i}].{h}': _ONSET_SPAN for i in (0, 1) for h in ('_hist', '_mhist')}}
     grown = {k: (short[k], long[k]) for k in long
              if long[k] > short[k] + 4 and not long[k] <= bounded.get(k, -1)}
     assert not grown, grown

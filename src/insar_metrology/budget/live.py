@@ -99,6 +99,7 @@ Units SI throughout (m, rad, s; m^2, rad^2); rotations :mod:`insar_metrology.cor
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -279,7 +280,10 @@ class SidePlacement:
         rad)]``.  ``blkdiag(P^T C, Q C)`` with ``P = I`` (parent) or ``R_BT`` (child) and
         ``Q = I`` (parent), ``R_BT^T`` (child), ``A_e^-1`` (euler, :func:`euler_rate_axes`).
         """
-        link = self.link if m_hat_ics is None else self.live_link(m_hat_ics, q_ocs_in_ics_xyzw)
+        return self.link_jacobian(self.link if m_hat_ics is None else self.live_link(m_hat_ics, q_ocs_in_ics_xyzw))
+
+    def link_jacobian(self, link: LinkPose) -> np.ndarray:
+        """:meth:`bt_link_jacobian` at the B-T link ``link`` (:meth:`live_link` of the pose), (6, 6)."""
         c = self.dcm_b_from_ics
         r = link.dcm_child_from_parent().T
         g = np.zeros((6, 6))
@@ -338,16 +342,20 @@ def placement(geometry: DualSideConfig, side: int, side_length_m: float, *,
 # ---------------------------------------------------------------------------------------------
 def live_geometry(geometry: DualSideConfig, placements: dict[int, SidePlacement],
                   side1: tuple[np.ndarray, np.ndarray], side2: tuple[np.ndarray, np.ndarray],
-                  q_os_xyzw: np.ndarray | None = None) -> DualSideConfig:
+                  q_os_xyzw: np.ndarray | None = None,
+                  links: dict[int, LinkPose] | None = None) -> DualSideConfig:
     """
     ``geometry`` with both B-T links at the live side poses ``(m_hat_ics, q_ocs_in_ics_xyzw)`` and,
     if given, ``R_OS`` at the star sensor's ``q_os_xyzw`` (orientation of S in O); the static links
-    stay nominal.
+    stay nominal.  ``links``: the live B-T links of the poses if the caller has them
+    (:meth:`SidePlacement.live_link`).
     """
+    if links is None:
+        links = {1: placements[1].live_link(*side1), 2: placements[2].live_link(*side2)}
     out = dataclasses.replace(
         geometry,
-        side1=dataclasses.replace(geometry.side1, b_t=placements[1].live_link(*side1)),
-        side2=dataclasses.replace(geometry.side2, b_t=placements[2].live_link(*side2)))
+        side1=dataclasses.replace(geometry.side1, b_t=links[1]),
+        side2=dataclasses.replace(geometry.side2, b_t=links[2]))
     if q_os_xyzw is not None:
         s = geometry.s_in_o
         out = dataclasses.replace(out, s_in_o=_link_with(s, s.translation_m, dcm_from_quat(np.asarray(q_os_xyzw))))
@@ -447,9 +455,12 @@ def _covariance(c, n: int, name: str) -> np.ndarray:
     if np.max(np.abs(a - a.T)) > _PSD_TOL * scale:
         raise ValueError(f'{name} is not symmetric')
     a = 0.5 * (a + a.T)
-    low = float(np.min(np.linalg.eigvalsh(a)))
-    if low < -_PSD_TOL * scale:
-        raise ValueError(f'{name} is not positive semi-definite (smallest eigenvalue {low:.3g})')
+    try:
+        np.linalg.cholesky(a)                  # positive definite (an estimator's covariance): PSD, cheaply
+    except np.linalg.LinAlgError:
+        low = float(np.min(np.linalg.eigvalsh(a)))
+        if low < -_PSD_TOL * scale:
+            raise ValueError(f'{name} is not positive semi-definite (smallest eigenvalue {low:.3g})') from None
     return a
 
 
@@ -531,16 +542,19 @@ class Composer:
         return Chain(live_geometry(self.geometry, self.placements, side1, side2, q_os))
 
     def jacobian(self, chain: Chain, side1: SidePose, side2: SidePose,
-                 jb: np.ndarray | None = None) -> np.ndarray:
+                 jb: np.ndarray | None = None, links: dict[int, LinkPose] | None = None) -> np.ndarray:
         """
         ``d b / d e`` (3, 15) at the live chain: side 1 ``[dm; theta]``, side 2, attitude ``phi``
-        (``jb``: the chain's :meth:`~.chain.Chain.baseline_jacobian`, if the caller has it).
+        (``jb``: the chain's :meth:`~.chain.Chain.baseline_jacobian`, ``links``: the live B-T links
+        of the poses, if the caller has them).
         """
         if jb is None:
             jb = chain.baseline_jacobian()
         out = np.empty((3, N_ERROR))
         for i, pose in ((1, side1), (2, side2)):
-            out[:, 6 * (i - 1): 6 * i] = jb[:, self._cols[i]] @ self.placements[i].bt_link_jacobian(*pose)
+            pl = self.placements[i]
+            g = pl.bt_link_jacobian(*pose) if links is None else pl.link_jacobian(links[i])
+            out[:, 6 * (i - 1): 6 * i] = jb[:, self._cols[i]] @ g
         out[:, 12:] = attitude_jacobian(chain.baseline_o_m)
         return out
 
@@ -555,9 +569,10 @@ class Composer:
         :param stamps_s: (side 1, side 2, attitude) stamps [s]; the output stamp is the first.
         """
         p1, p2 = (side1[0], side1[1]), (side2[0], side2[1])
-        chain = self.chain(p1, p2, attitude[0])
+        links = {1: self.placements[1].live_link(*p1), 2: self.placements[2].live_link(*p2)}
+        chain = Chain(live_geometry(self.geometry, self.placements, p1, p2, attitude[0], links=links))
         jx = chain.baseline_jacobian()
-        jac = self.jacobian(chain, p1, p2, jx)
+        jac = self.jacobian(chain, p1, p2, jx, links=links)
         cov_e = np.zeros((N_ERROR, N_ERROR))
         cov_e[:6, :6], cov_e[6:12, 6:12], cov_e[12:, 12:] = side1[2], side2[2], attitude[1]
         c_l, c_j = chain.output_gradients()
@@ -587,13 +602,16 @@ def static_variances(static: Allocation | None, rule: str = DEFAULT_RULE) -> np.
 
 
 def _nearest(stamps: Sequence[float], t: float) -> int | None:
-    """Index of the stamp nearest to ``t`` (ties: the earlier), None for an empty sequence."""
-    best, best_d = None, math.inf
-    for k, s in enumerate(stamps):
-        d = abs(s - t)
-        if d < best_d:
-            best, best_d = k, d
-    return best
+    """Index of the stamp nearest to ``t`` in ascending ``stamps`` (ties: the earlier), None for an empty sequence."""
+    n = len(stamps)
+    if n == 0:
+        return None
+    k = bisect.bisect_left(stamps, t)          # stamps[k - 1] < t <= stamps[k]
+    if k == n:
+        return n - 1
+    if k > 0 and t - stamps[k - 1] <= stamps[k] - t:
+        return k - 1
+    return k
 
 
 def pair_index(t1: float, stamps2: Sequence[float], stamps_att: Sequence[float],
@@ -625,6 +643,7 @@ class Combiner:
         self.composer = Composer(geometry, placements, static, settings)
         self.settings = settings
         self._buf: dict[str, list] = {name: [] for name in STREAMS}
+        self._stamps: dict[str, list[float]] = {name: [] for name in STREAMS}   # of _buf, ascending
         self.state = STATE_INIT
         self.reason = 'waiting for ' + ', '.join(STREAMS)
         self.last: CombinedBaseline | None = None
@@ -663,21 +682,21 @@ class Combiner:
         self._insert('attitude', sample)
 
     def _insert(self, name: str, sample) -> None:
-        buf = self._buf[name]
-        stamps = [s.stamp_s for s in buf]
-        k = int(np.searchsorted(stamps, sample.stamp_s))
-        if k < len(buf) and buf[k].stamp_s == sample.stamp_s:
+        buf, stamps = self._buf[name], self._stamps[name]
+        k = bisect.bisect_left(stamps, sample.stamp_s)
+        if k < len(buf) and stamps[k] == sample.stamp_s:
             buf[k] = sample                    # the same stamp again: the newer message wins
         else:
             buf.insert(k, sample)
-        horizon = buf[-1].stamp_s - self.settings.history_s
-        while buf and buf[0].stamp_s < horizon:
-            buf.pop(0)
+            stamps.insert(k, sample.stamp_s)
+        cut = bisect.bisect_left(stamps, stamps[-1] - self.settings.history_s)
+        if cut:                                # older than history_s before the newest
+            del buf[:cut], stamps[:cut]
 
     # -- state -------------------------------------------------------------------------------
     def newest_stamps(self) -> dict[str, float | None]:
         """stream -> its newest stamp [s] (None before the first)."""
-        return {n: (b[-1].stamp_s if b else None) for n, b in self._buf.items()}
+        return {n: (b[-1] if b else None) for n, b in self._stamps.items()}
 
     def stale_streams(self, now_s: float) -> list[str]:
         """The streams (:data:`STREAMS` order) whose newest stamp is older than ``stale_after_s``."""
@@ -722,7 +741,7 @@ class Combiner:
         if self.stale_streams(now_s):          # DEGRADED, COASTING (or INITIALISING, SAFE): publish nothing
             return None
         b1, b2, ba = self._buf['side1'], self._buf['side2'], self._buf['attitude']
-        s2, sa = [s.stamp_s for s in b2], [s.stamp_s for s in ba]
+        s2, sa = self._stamps['side2'], self._stamps['attitude']
         last_t = -math.inf if self.last is None else self.last.stamp_s
         for s1 in reversed(b1):
             if s1.stamp_s <= last_t:

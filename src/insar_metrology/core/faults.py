@@ -64,6 +64,19 @@ of the exact sensors).  Its alarm is the row's sensor's,
 with the same exclusion, onset (its last zero) and roll-back.  (:func:`matched_signatures`,
 :class:`MatchedRows`.)
 
+**Onset of a ramp.**  An alarm places the fault's onset where its CUSUM was last zero (or at the
+start of the rejection run, or of the window): right for a step, late for a slow ramp, whose
+mean crosses the drift ``k`` only some time after it began (srtm's laser range at 0.5 sigma/s:
+the roll-back from there left the absorbed start of the ramp in, and the estimate outside its
+3 sigma at every step after the fault).  So at an alarm the alarming statistic's own recent
+values (signed by the alarm, a gate-rejected sample clipped as the CUSUM takes it) are also fitted
+by the two one-parameter change models of Willsky and Jones' generalised likelihood ratio, over
+every onset ``j`` samples back: a step (``GLR = (sum x)^2 / j``) and a ramp from zero
+(``(sum_m (m + 1) x_m)^2 / sum (m + 1)^2``, ``m`` counted from the onset).  If the ramp explains
+the data better than any step, the onset moves back to the ramp's (never forward):
+:func:`ramp_onset`.  A roll-back that reaches too far only re-fuses clean sets without the
+sensor (an honest, slightly larger covariance).
+
 **Exclusion and recovery.**  On an alarm the sensor is *faulted* (the caller stops fusing it) and
 its statistics restart from zero.  Its innovations against the prediction still feed the same
 tests, and the **recovery test** counts the samples inside the base gate: ``recovery_window`` of
@@ -89,7 +102,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from scipy.optimize import brentq
@@ -99,11 +112,12 @@ if TYPE_CHECKING:
     from insar_metrology.core.config import FilterConfig
 
 __all__ = ['FaultSettings', 'siegmund_arl', 'cusum_threshold', 'Cusum', 'WindowedNis', 'SensorMonitor',
-           'whiten', 'matched_signatures', 'component_sees', 'MatchedRows', 'COMPONENTS']
+           'whiten', 'matched_signatures', 'component_sees', 'MatchedRows', 'COMPONENTS', 'ramp_onset']
 
 _SIEGMUND = 1.166            # Siegmund's correction of the threshold (2 * 0.583, Gaussian overshoot)
 _REJECTED_CLIP = 0.5         # a gate-rejected sample adds at most this to a CUSUM statistic [sigma]
 _RECENT = 512                # samples kept per sensor (times, NIS) besides the isolation test's
+_ONSET_SPAN = 512            # samples of each statistic kept for the ramp onset (ramp_onset)
 _MATCHED_MIN_SHIFT = 1e-3    # a matched test's steady shift at the design bias below this: no test [1]
 _MATCHED_CLIP = 2.0          # a matched statistic grows by at most this per sample [sigma]
 _MATCHED_HORIZON = 400       # samples of the expected response the component CUSUMs are checked on
@@ -175,6 +189,38 @@ class FaultSettings:
                    recovery_window=f.fault_recovery_window, run_length=f.lockout_count,
                    isolation_pfa=f.fault_isolation_pfa, matched_sigma=f.fault_matched_sigma,
                    gate_pfa=(1.0 - f.gate_probability) if f.gate_enabled else 0.0)
+
+
+def ramp_onset(x: Sequence[float | None]) -> tuple[int, int]:
+    """
+    The change models of the module docstring (*Onset of a ramp*) on ``x``, a statistic's recent
+    values signed by the alarm (oldest first, ``N(0, 1)`` before a change; None: a sample the
+    statistic did not see, skipped).
+
+    :return: ``(j_step, j_ramp)``: the number of samples back (the newest is 1; skipped ones
+        counted) where the best step and the best ramp from zero began; ``j_ramp`` is 0 unless the
+        ramp's GLR exceeds the step's (the data look like a ramp).
+    """
+    best_step = best_ramp = 0.0
+    j_step = j_ramp = 0
+    # over the present samples of the last j: their number, sum x, sum w x, sum w, sum w^2, with
+    # w = the ramp's weight (m + 1, m the samples since the onset, skipped ones counted)
+    n, s, a, w1, w2 = 0, 0.0, 0.0, 0, 0
+    j = 0
+    for v in reversed(x):      # one sample further back: every weight grows by one
+        j += 1
+        a += s
+        w2 += 2 * w1 + n
+        w1 += n
+        if v is not None:
+            n, s, a, w1, w2 = n + 1, s + v, a + v, w1 + 1, w2 + 1   # the new oldest: weight 1
+        if n == 0:
+            continue
+        if s > 0.0 and s * s / n > best_step:
+            best_step, j_step = s * s / n, j
+        if a > 0.0 and a * a / w2 > best_ramp:
+            best_ramp, j_ramp = a * a / w2, j
+    return j_step, (j_ramp if best_ramp > best_step else 0)
 
 
 class Cusum:
@@ -314,6 +360,9 @@ class SensorMonitor:
         #: at a fault: how many samples back (this one included) the test places its onset (the
         #: alarming CUSUM's time since it was last zero, the rejection run, or the window)
         self.onset_samples = 0
+        #: at a fault: how many samples back the roll-back starts: :attr:`onset_samples`, or further
+        #: back where a ramp explains the alarming statistic better (:func:`ramp_onset`)
+        self.rollback_samples = 0
         self._allowed: dict = {}          # (pfa, gate_pfa) -> the isolation test's rejections allowed
         #: the matched tests of this sensor's rows (:meth:`add_matched`): names, drifts, thresholds
         self.matched: tuple[tuple[str, ...], tuple[float, ...], tuple[float, ...]] = ((), (), ())
@@ -321,6 +370,10 @@ class SensorMonitor:
         self.mneg: list[float] = []
         self.mage_pos: list[int] = []
         self.mage_neg: list[int] = []
+        #: since the statistics (re)started: the values the CUSUMs took, per sample (absent
+        #: components None), and the matched statistics' (clipped) values, for :func:`ramp_onset`
+        self._hist: deque = deque(maxlen=_ONSET_SPAN)
+        self._mhist: deque = deque(maxlen=_ONSET_SPAN)
 
     def add_matched(self, names: tuple[str, ...], k: tuple[float, ...], h: tuple[float, ...]) -> None:
         """Run matched CUSUMs (module docstring) on this sensor's statistics passed to :meth:`observe`."""
@@ -452,7 +505,7 @@ class SensorMonitor:
                 same = [i for i, n in enumerate(signs) if abs(n) >= run]
                 if same:
                     i = same[0]
-                    self.onset_samples = max(self._run, self.age_pos[i], self.age_neg[i])
+                    self._onset(self._hist, i, signs[i] > 0, max(self._run, self.age_pos[i], self.age_neg[i]))
                     return (f'rejection run: {self._run} gate rejections in a row, '
                             f'{COMPONENTS[self.sensor][i]}{"+" if signs[i] > 0 else "-"} throughout')
             clip = self.settings.k + _REJECTED_CLIP
@@ -465,7 +518,7 @@ class SensorMonitor:
         if hit >= 0:
             return self._cusum_reason(hit)
         if gated and self.window.step(nis, len(v) if present is None else sum(present)):
-            self.onset_samples = len(self.window._nis)
+            self.onset_samples = self.rollback_samples = len(self.window._nis)
             return (f'windowed NIS {self.window.total:.1f} over {len(self.window._nis)} samples '
                     f'> chi2 quantile {self.window.threshold(self.window.dof):.1f}')
         return ''
@@ -474,6 +527,7 @@ class SensorMonitor:
         """One step of the CUSUMs (:class:`Cusum`'s; absent components hold): the first alarming component, or -1."""
         k, h = self.settings.k, self.settings.h
         pos, neg, age_pos, age_neg = self.pos, self.neg, self.age_pos, self.age_neg
+        self._hist.append(v if present is None else [x if q else None for x, q in zip(v, present)])
         hit = -1
         for i, x in enumerate(v):
             if present is not None and not present[i]:
@@ -502,25 +556,39 @@ class SensorMonitor:
         """
         names, ks, hs = self.matched
         pos, neg, age_pos, age_neg = self.mpos, self.mneg, self.mage_pos, self.mage_neg
+        clip = _MATCHED_CLIP if gated else _REJECTED_CLIP
+        s = [max(-(k + clip), min(k + clip, x)) for k, x in zip(ks, s)]
+        self._mhist.append(s)
         for i, x in enumerate(s):
             k, h = ks[i], hs[i]
-            c = k + (_MATCHED_CLIP if gated else _REJECTED_CLIP)
-            x = max(-c, min(c, x))
             g = pos[i] + x - k
             pos[i], age_pos[i] = (g, age_pos[i] + 1) if g > 0.0 else (0.0, 0)
             g = neg[i] - x - k
             neg[i], age_neg[i] = (g, age_neg[i] + 1) if g > 0.0 else (0.0, 0)
             if pos[i] > h or neg[i] > h:
                 side, g, age = ('+', pos[i], age_pos[i]) if pos[i] > h else ('-', neg[i], age_neg[i])
-                self.onset_samples = int(age)
+                self._onset(self._mhist, i, side == '+', int(age))
                 return f'matched cusum {names[i]}{side} (g = {g:.1f} > h = {h:.1f})'
         return ''
 
+    def _onset(self, hist: deque, i: int, positive: bool, age: int) -> None:
+        """
+        Set the onset of an alarm on statistic ``i`` of ``hist``: :attr:`onset_samples` = its
+        CUSUM's ``age`` (the isolation test's), :attr:`rollback_samples` = further back where a
+        ramp explains the statistic's values better (:func:`ramp_onset`).  The isolation test
+        keeps the CUSUM's onset: a ramp's start can lie far back, in the other sensor's transient
+        after the filter's start, and the other sensor's consistency is asked of the samples
+        just before the change became visible.
+        """
+        sign = 1.0 if positive else -1.0
+        _, j_ramp = ramp_onset([None if v[i] is None else sign * v[i] for v in hist])
+        self.onset_samples, self.rollback_samples = age, max(age, j_ramp)
+
     def _cusum_reason(self, i: int) -> str:
-        """Component ``i``'s alarming CUSUM statistic, named; sets :attr:`onset_samples`."""
+        """Component ``i``'s alarming CUSUM statistic, named; sets :attr:`onset_samples` (:meth:`_onset`)."""
         h = self.settings.h
         side, g, age = ('+', self.pos[i], self.age_pos[i]) if self.pos[i] > h else ('-', self.neg[i], self.age_neg[i])
-        self.onset_samples = int(age)
+        self._onset(self._hist, i, side == '+', int(age))
         return f'cusum {COMPONENTS[self.sensor][i]}{side} (g = {g:.1f} > h = {h:g})'
 
     def clear(self) -> None:
@@ -538,6 +606,8 @@ class SensorMonitor:
         self._signs = [0] * dim
         self._clean = 0
         self.samples = 0
+        self._hist.clear()
+        self._mhist.clear()
         m = len(self.matched[0])
         self.mpos, self.mneg, self.mage_pos, self.mage_neg = [0.0] * m, [0.0] * m, [0] * m, [0] * m
 

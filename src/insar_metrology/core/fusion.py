@@ -38,8 +38,9 @@ same order:
    The prediction (and the EKF linearisation) the screening uses is the set's own
    (:meth:`~insar_metrology.core.driver.FilterDriver.prior`): computed once.
    **Roll-back**: at a fault the filter is restored from before the fault's estimated onset
-   (the alarming CUSUM's last zero, the rejection run; at most ``filter.fault_rollback_window``
-   sets back) and those sets are fused again without the sensor, so the part of the bias
+   (the alarming CUSUM's last zero, the rejection run, or further back where a ramp fits the
+   alarming statistic better, :func:`~insar_metrology.core.faults.ramp_onset`; at most
+   ``filter.fault_rollback_window`` sets back) and those sets are fused again without the sensor, so the part of the bias
    absorbed during the detection delay is removed from the estimate (estimates already
    published are not recalled).  The lock-out guard is restored with the filter.
    With no fault the monitors change nothing (the fused set uses the same prediction numbers).
@@ -432,7 +433,7 @@ class FusionEngine:
             elif event:
                 self.est.guard.record_runs(sensor, True)     # fault / re-admission: count cleared
                 if event == 'fault' and self.rollback_sets:
-                    self._roll_back(sensor, monitor.onset_samples - 1)
+                    self._roll_back(sensor, monitor.rollback_samples - 1)
                     e, rows, ms = self._whitened_set(t, camera, laser)
         monitors = self.monitors
         return (None if monitors['camera'].faulted else camera), (None if monitors['laser'].faulted else laser)

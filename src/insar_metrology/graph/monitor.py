@@ -25,7 +25,7 @@ from insar_metrology.core.frames import dcm_from_quat
 from insar_metrology.nodes import cdr
 from insar_metrology.nodes.attributed import AttributedSubscription
 from insar_metrology.nodes.common import TOPICS, reliable_qos
-from insar_metrology.nodes.convert import cdr_to_pose, msg_to_baseline
+from insar_metrology.nodes.convert import cdr_to_diagnostics, cdr_to_pose, msg_to_baseline
 from insar_metrology.nodes.estimator import parse_fused_sets
 
 __all__ = ['Recorded', 'RunMonitor', 'DualMonitor', 'baseline_from_cdr']
@@ -198,12 +198,8 @@ class DualMonitor(Node):
             self.foreign[stream] += 1
 
     def _on_diagnostics(self, data: bytes) -> None:
-        from rclpy.serialization import deserialize_message
-        msg = deserialize_message(data, DiagnosticArray)
-        for st in msg.status:
-            self.diagnostics.append({'level': int.from_bytes(st.level, 'little') if isinstance(st.level, bytes)
-                                     else int(st.level), 'name': st.name, 'message': st.message,
-                                     **{kv.key: kv.value for kv in st.values}})
+        for level, name, message, _, values in cdr_to_diagnostics(data)[2]:
+            self.diagnostics.append({'level': level, 'name': name, 'message': message, **dict(values)})
 
     def destroy_node(self) -> None:
         for sub in self._attributed:

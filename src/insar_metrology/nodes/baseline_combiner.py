@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
@@ -62,7 +62,7 @@ from insar_metrology.core.integrity import InputLock
 from insar_metrology.core.resources import config_path
 from insar_metrology.nodes import cdr
 from insar_metrology.nodes.common import BODY_TOPICS, TOPICS, reliable_qos, run_node
-from insar_metrology.nodes.convert import FRAME_ICS, time_msg
+from insar_metrology.nodes.convert import FRAME_ICS, cdr_to_diagnostics, cdr_to_imu
 from insar_metrology.nodes.integrity import NodeIntegrity
 from insar_metrology.nodes.params import ParameterError, _descriptor, _nest, _ros_default, declare_scenario
 
@@ -267,31 +267,23 @@ class BaselineCombinerNode(Node):
         self._step()
 
     def _on_side_diagnostics(self, i: int, data: bytes) -> None:
-        from rclpy.serialization import deserialize_message
-
-        msg = deserialize_message(data, DiagnosticArray)
-        for status in msg.status:
-            for kv in status.values:
-                if kv.key == 'state':
-                    self.side_state[i] = kv.value
+        for _, _, _, _, values in cdr_to_diagnostics(data)[2]:
+            for key, value in values:
+                if key == 'state':
+                    self.side_state[i] = value
                     return
 
     def _on_attitude(self, data: bytes) -> None:
-        from rclpy.serialization import deserialize_message
-
         self.received['attitude'] += 1
         try:
-            msg = deserialize_message(data, Imu)
-            if msg.header.frame_id != FRAME_O:
-                raise ValueError(f"frame_id {msg.header.frame_id!r}, expected '{FRAME_O}'")
-            t_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            t_ns, frame, v = cdr_to_imu(data)
+            if frame != FRAME_O:
+                raise ValueError(f"frame_id {frame!r}, expected '{FRAME_O}'")
             if t_ns <= 0:
                 raise ValueError('zero stamp')
-            o = msg.orientation
-            cov = np.array(msg.orientation_covariance, dtype=float)
-            if cov[0] == -1.0:
+            if v[4] == -1.0:
                 raise ValueError('orientation not provided (orientation_covariance[0] = -1)')
-            self.combiner.add_attitude(self._keep_ns('attitude', t_ns), (o.x, o.y, o.z, o.w), cov)
+            self.combiner.add_attitude(self._keep_ns('attitude', t_ns), v[:4], v[4:13])
         except ValueError as err:
             self._reject('attitude', err)
             return
@@ -349,15 +341,13 @@ class BaselineCombinerNode(Node):
     def _publish_diagnostics(self) -> None:
         values = self.diagnostics_values()
         state = values['state']
-        msg = DiagnosticArray()
         last = self.combiner.last
         t_ns = self._ns('side1', last.stamp_s) if last is not None else self.get_clock().now().nanoseconds
-        msg.header.stamp = time_msg(max(t_ns, 0))
-        msg.status = [DiagnosticStatus(
-            level=_LEVEL.get(state, DiagnosticStatus.ERROR), name=STATUS_NAME, message=state,
-            hardware_id='', values=[KeyValue(key=k, value=repr(v) if isinstance(v, float) else str(v))
-                                    for k, v in values.items()])]
-        self.diag_pub.publish(msg)
+        pairs = [(k, repr(v) if isinstance(v, float) else str(v)) for k, v in values.items()]
+        # the CDR bytes directly (nodes/cdr.py): a DiagnosticArray of ~50 values built as rclpy
+        # objects and serialised costs ~7x as much, and this is published with every output
+        self.diag_pub.publish(cdr.encode_diagnostic_array(
+            max(t_ns, 0), '', [(_LEVEL.get(state, DiagnosticStatus.ERROR), STATUS_NAME, state, '', pairs)]))
         self.diagnostics_published += 1
 
 

@@ -28,7 +28,7 @@ from insar_metrology.nodes import cdr
 
 __all__ = ['MeasurementError', 'image_point', 'stamp_ns', 'time_msg', 'pose_to_msg', 'msg_to_pose', 'point_to_array',
            'point_msg', 'baseline_to_msg', 'baseline_covariance', 'msg_to_baseline', 'cdr_to_pose',
-           'cdr_to_point', 'cdr_to_baseline', 'point_cdr', 'pose_cdr', 'baseline_cdr', 'FRAME_ICS', 'FRAME_ATT',
+           'cdr_to_point', 'cdr_to_baseline', 'cdr_to_diagnostics', 'cdr_to_imu', 'point_cdr', 'pose_cdr', 'baseline_cdr', 'FRAME_ICS', 'FRAME_ATT',
            'FRAME_EDM']
 
 
@@ -76,6 +76,10 @@ def _decode(layout: cdr.Layout, msg_type, data: bytes, what: str):
                                f'encapsulation): {err}') from None
     if msg_type is PointStamped:
         values = (msg.point.x, msg.point.y, msg.point.z)
+    elif layout is cdr.IMU:
+        o, w, a = msg.orientation, msg.angular_velocity, msg.linear_acceleration
+        values = (o.x, o.y, o.z, o.w, *msg.orientation_covariance, w.x, w.y, w.z, *msg.angular_velocity_covariance,
+                  a.x, a.y, a.z, *msg.linear_acceleration_covariance)
     elif msg_type is PoseWithCovarianceStamped:
         p, o = msg.pose.pose.position, msg.pose.pose.orientation
         values = (p.x, p.y, p.z, o.x, o.y, o.z, o.w, *msg.pose.covariance)
@@ -142,3 +146,30 @@ def baseline_to_msg(out: BaselineOutput, t_ns: int, msg: PoseWithCovarianceStamp
 def baseline_cdr(out: BaselineOutput, t_ns: int, cov: np.ndarray) -> bytes:
     """The serialized :func:`baseline_to_msg` with ``cov`` = :func:`baseline_covariance` of ``out``."""
     return cdr.POSE_WITH_COVARIANCE_STAMPED.encode(t_ns, FRAME_ICS, baseline_values(out, cov))
+
+
+def cdr_to_imu(data: bytes, what: str = 'attitude') -> tuple[int, str, tuple[float, ...]]:
+    """Serialized ``sensor_msgs/Imu`` -> ``(t_ns, frame_id, its 37 float64)`` (:data:`.cdr.IMU` order);
+    :class:`MeasurementError` naming ``what`` if unreadable."""
+    from sensor_msgs.msg import Imu
+
+    return _decode(cdr.IMU, Imu, data, what)
+
+
+def cdr_to_diagnostics(data: bytes) -> tuple[int, str, list]:
+    """
+    Serialized ``DiagnosticArray`` -> ``(t_ns, frame_id, statuses)``, each status ``(level (int),
+    name, message, hardware_id, [(key, value), ...])``: :func:`.cdr.decode_diagnostic_array`, or
+    rclpy's deserialiser for another encapsulation.  Raises :class:`.cdr.CdrError` (a ValueError)
+    naming the field if the bytes are not well formed.
+    """
+    dec = cdr.decode_diagnostic_array(data)
+    if dec is not None:
+        return dec
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.serialization import deserialize_message
+
+    msg = deserialize_message(data, DiagnosticArray)
+    return stamp_ns(msg.header.stamp), msg.header.frame_id, [
+        (int.from_bytes(st.level, 'little') if isinstance(st.level, bytes) else int(st.level), st.name, st.message,
+         st.hardware_id, [(kv.key, kv.value) for kv in st.values]) for st in msg.status]

@@ -37,7 +37,7 @@ from insar_metrology.core.configtools import ConfigError, field_specs, from_mapp
 from insar_metrology.core.frames import dcm_from_rotvec, quat_from_dcm
 from insar_metrology.core.truth import STREAMS
 from insar_metrology.nodes.common import BODY_TOPICS, reliable_qos, run_node
-from insar_metrology.nodes.convert import time_msg
+from insar_metrology.nodes import cdr
 from insar_metrology.nodes.integrity import NodeIntegrity
 from insar_metrology.nodes.params import ParameterError, _descriptor, _nest, _ros_default, declare_scenario
 
@@ -83,11 +83,10 @@ class StarSensorNode(Node):
         g = self.cfg.graph
         self.integrity = NodeIntegrity(self, relock_after_s=g.relock_after_s, hold_s=g.integrity_hold_s,
                                        poll_s=g.integrity_poll_s, outputs=(self.pub,))
-        self._msg = Imu()
-        self._msg.header.frame_id = FRAME_O
-        self._msg.orientation_covariance = [float(v) for v in (s.sigma_rad ** 2 * np.eye(3)).ravel()]
-        self._msg.angular_velocity_covariance[0] = -1.0        # not provided (REP-145)
-        self._msg.linear_acceleration_covariance[0] = -1.0
+        # after the orientation, the rest of the message's 37 float64 (nodes/cdr.py IMU): the
+        # orientation covariance, then the rates and accelerations, not provided (REP-145: -1)
+        not_provided = (0.0, 0.0, 0.0, -1.0) + (0.0,) * 8
+        self._rest = tuple(float(v) for v in (s.sigma_rad ** 2 * np.eye(3)).ravel()) + not_provided * 2
         self.timer = self.create_timer(1.0 / s.rate_hz, self._on_timer)
         self.get_logger().info(f'scenario {self.cfg.name}: attitude at {s.rate_hz} Hz, sigma {s.sigma_rad:.3g} rad, '
                                f'{"sim" if self.sim_time else "wall"} clock, seed {s.seed}')
@@ -114,11 +113,7 @@ class StarSensorNode(Node):
         self.k = max(self.k, due)
 
     def _publish(self, t_ns: int, r_os: np.ndarray) -> None:
-        msg = self._msg
-        msg.header.stamp = time_msg(t_ns)
-        x, y, z, w = (float(v) for v in quat_from_dcm(r_os))
-        msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w = x, y, z, w
-        self.pub.publish(msg)
+        self.pub.publish(cdr.IMU.encode(t_ns, FRAME_O, (*(float(v) for v in quat_from_dcm(r_os)), *self._rest)))
         self.published += 1
         self.last_stamp_ns = t_ns
 
