@@ -147,3 +147,33 @@ def test_many_runs_per_case_block_loop_is_the_case_alone_and_the_step_loop(monke
         for name in ('x_true', 'x_filt', 'P_diag', 'kept_P', 'kept_x_pred', 'kept_P_pred', 'nees', 'nis'):
             x, y = getattr(a, name), getattr(b, name)
             assert np.abs(x - y).max() <= 1e-12 * np.abs(y).max(), name
+
+
+def test_the_stacked_update_is_the_sequential_one(monkeypatch):
+    """
+    The sensors of a step go through one stacked update per group (the sequential NIS from its
+    Cholesky factor; the rejected runs redone sensor by sensor); forced one sensor at a time
+    (the path of a cross-sensor R) the same filter comes out, to rounding, with the same gate
+    decisions, under tight gates with splits and the lock-out guard (widen and re-init).
+    """
+    from insar_metrology.core import batch as core_batch
+    init = core_batch._Pattern.__init__
+
+    def sequential(self, *args):
+        init(self, *args)
+        self.joint = len(self.sensors) == 1
+
+    for action in ('widen', 'reinit'):
+        cfgs = [_case(i, **{'filter.lockout_action': action}) for i in (0, 3)]
+        seeds = [301, 302]
+        stacked = simulate_cases(cfgs, runs=12, seeds=seeds, duration_s=6.0, keep_runs=2)
+        with monkeypatch.context() as mp:
+            mp.setattr(core_batch._Pattern, '__init__', sequential)
+            one_by_one = simulate_cases(cfgs, runs=12, seeds=seeds, duration_s=6.0, keep_runs=2)
+        for a, b in zip(stacked, one_by_one):
+            assert sum(int((~a.accepted[s]).sum()) for s in a.accepted) > 10
+            for s in a.accepted:
+                np.testing.assert_array_equal(a.accepted[s], b.accepted[s])
+            for name in ('x_filt', 'P_diag', 'kept_P', 'nees', 'nis'):
+                x, y = getattr(a, name), getattr(b, name)
+                assert np.abs(x - y).max() <= 1e-12 * np.abs(y).max(), name

@@ -16,18 +16,27 @@ only on the case and the accept / reject history, so runs share covariance group
 Riccati work is per group, the per-run work is vector-sized.  Per case one *main* group (its
 largest) is applied to all the case's runs as one ``(N, p) @ (p, q)`` product per case (the
 stacked matmul), and the few runs of its other groups (split off by a rejection or a lock-out
-re-initialisation) are redone one run at a time.  The NEES likewise: the inverse of the main
-group's Cholesky factor applied as one product, the other runs by forward substitution (no
-inverse per group); the variances and NEES of a block of steps are computed at its end.
+re-initialisation) are redone one run at a time.  The sensors fired at a step (a
+:class:`_Pattern`) are one stacked update per group, as the single-run filter's
+:func:`insar_metrology.core.kalman.update_blocks`: the inverse ``L^-1`` of the Cholesky factor
+of the stacked ``S`` and the gain ``K`` are one matrix ``[L^-T | K]`` per group, so per run
+one product gives the whitened innovation (its squares summed per sensor are the sequential
+NIS of each sensor's gate) and the state's correction; a step where a gate rejects redoes only
+the rejected runs sensor by sensor (the sequential filter, the lock-out guard between the
+sensors).  The filters' states are predicted into the record and updated there in place.  The
+NEES likewise: the inverse of the main group's Cholesky factor applied as one product (a block
+of steps at its end), the other runs by forward substitution (all steps at the end); the small
+factorisations are one LAPACK call per matrix (:func:`_inverse_factors`).
 
 Determinism.  A case's result does not depend on which other cases share its batch, bit for
 bit: every random number comes from the case's own streams (:func:`insar_metrology.core.truth.stream`
 of its seed, drawn in the same order as a case alone: the draws are only split into blocks of
 steps), every product is a per-case (or per-group, or per-run) BLAS call of shapes that depend on
 the case alone (a stacked matmul calls the BLAS once per case; the blocks of steps whose truth
-noise, measurements, variances and NEES are computed together have a length that depends on the
-runs and steps only, :func:`_block_steps`), every decision (main group, split,
-re-initialisation) is taken per case, and the reductions of the metrics are per case.
+noise, measurements and NEES are computed together have a length that depends on the runs and
+steps only, :func:`_block_steps`), every factorisation is per matrix, every decision (main
+group, split, re-initialisation) is taken per case or per run, and the reductions of the
+metrics are per case.
 Tested: a case in a batch equals the same case alone bit for bit (tests/core/test_batch.py).
 
 Structure.  Cases batch together when :func:`structure_key` agrees: the measurement model
@@ -43,6 +52,7 @@ import time
 from typing import Callable, Sequence
 
 import numpy as np
+import scipy.linalg.lapack
 
 from insar_metrology.core import kalman
 from insar_metrology.core.config import ScenarioConfig, sensor_decimation
@@ -53,10 +63,11 @@ from insar_metrology.core.truth import MastTruth, SensorTruth, draw_structural, 
 
 __all__ = ['batchable', 'structure_key', 'batch_groups', 'case_bytes', 'simulate_cases']
 
-_BLOCK_ROWS = 16384               # steps x runs of one case per block of the loop's vectorised parts
-_BLOCK_DOUBLES_PER_ROW = 104      # what a block holds per step and run: noise, truth, its products, NEES
+_BLOCK_ROWS = 8192                # steps x runs of one case per block of the loop's vectorised parts (in the cache)
+_BLOCK_DOUBLES_PER_ROW = 104      # what a block holds per step and run: noise, truth, its products, measurements, NEES
 _NOISE_DOUBLES = 1 << 18          # normals drawn at a time (all cases) by the step-by-step loop: 2 MB, reused
 _FEW_RUNS = 8                     # below this many runs per case, NEES by substitution
+_POTRF, _TRTRI = scipy.linalg.lapack.dpotrf, scipy.linalg.lapack.dtrtri
 _ONES: dict[int, np.ndarray] = {}
 _EYE = np.eye(16)
 _EYE.flags.writeable = False
@@ -127,6 +138,11 @@ class _Cases:
         stack = lambda seq: np.ascontiguousarray(np.stack(list(seq)))  # noqa: E731
         self.truth_PhiT, self.truth_GT = stack(m.PhiT for m in mast), stack(m.GT for m in mast)
         self.truth_Q = stack(m.Q for m in mast)
+        # a diagonal noise factor (independent noises: the usual): its diagonal, elementwise (the
+        # same values as the product, whose other terms are zeros)
+        diagonal = all(np.count_nonzero(g - np.diag(np.diag(g))) == 0 for g in self.truth_GT)
+        self.truth_g = (np.ascontiguousarray(np.diagonal(self.truth_GT, axis1=1, axis2=2)[:, None, :])
+                        if diagonal else None)
         self.du = stack(np.broadcast_to(m.du, (16,)) for m in mast)[:, None, :]
         self.impulse_every = mast[0].impulse_every
         self.TT = stack(fm.mast.T.T for fm in self.fm)                       # (C, 16, 6)
@@ -151,8 +167,19 @@ class _Cases:
                 'threshold': np.array([np.inf if fm.gate is None else fm.gate.threshold(rows.stop - rows.start)
                                        for fm in self.fm])}
             self.sensor[s]['base'] = np.repeat(self.sensor[s]['threshold'], self.N)
+            m = self.sensor[s]
+            m['TG'] = np.ascontiguousarray(self.TT @ m['GSiT'])                  # (C, 16, m): the truth's z - h(0)
+            m['zc'] = m['z0_truth'] - self.s6 @ m['GSiT']                        # (C, N, m): h(0) less the structural
         self._trans: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._patterns: dict[tuple, _Pattern] = {}
         self.dt0 = self.cfgs[0].simulation.dt_s
+
+    def pattern(self, sensors: tuple[str, ...]) -> '_Pattern':
+        """The stacked model of the sensors that fire together (cached)."""
+        hit = self._patterns.get(sensors)
+        if hit is None:
+            hit = self._patterns[sensors] = _Pattern(self, sensors)
+        return hit
 
     def transition(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """
@@ -169,6 +196,77 @@ class _Cases:
             hit = tuple(np.ascontiguousarray(np.stack([p[j] for p in parts])) for j in range(3))
             self._trans[dt] = hit
         return hit
+
+
+class _Pattern:
+    """
+    The sensors that fire at one step, their rows stacked (the sensors' order): per case ``H``
+    (C, m, 16), ``H^T``, ``R`` (C, m, m, block diagonal), the truth's map ``TG`` (C, 16, m) and
+    offsets ``zc`` (C, N, m) (``z = X TG + zc + sigma U``), the filter's ``z0``, each sensor's
+    columns and the (m, sensors) 0/1 matrix that sums each sensor's squared whitened innovations.
+    ``joint``: whether ``R`` has no cross-sensor terms (the stacked update is the sequential one).
+    """
+
+    def __init__(self, cases: '_Cases', sensors: tuple[str, ...]) -> None:
+        m = [cases.sensor[s] for s in sensors]
+        self.sensors = sensors
+        self.widths = tuple(x['H'].shape[1] for x in m)
+        ends = np.cumsum(self.widths)
+        self.cols = [slice(int(e - w), int(e)) for e, w in zip(ends, self.widths)]
+        self.m = int(ends[-1])
+        cat = lambda key, axis: np.ascontiguousarray(np.concatenate([x[key] for x in m], axis=axis))  # noqa: E731
+        self.H, self.HT, self.TG, self.zc, self.z0 = cat('H', 1), cat('HT', 2), cat('TG', 2), cat('zc', 2), cat('z0', 2)
+        idx = np.concatenate([np.arange(16)[SENSOR_ROWS[s]] for s in sensors])
+        self.R = np.stack([fm.R[np.ix_(idx, idx)] for fm in cases.fm])
+        blocks = np.zeros(self.R.shape[1:], dtype=bool)
+        for c in self.cols:
+            blocks[c, c] = True
+        self.joint = len(sensors) == 1 or not np.any(self.R[:, ~blocks])
+        self.sums = np.ascontiguousarray(kalman._block_sums(self.widths).T)      # (m, sensors)
+        self.threshold = np.stack([m_['threshold'] for m_ in m], axis=-1)[:, None, :]   # (C, 1, sensors): the gates
+        self.single = [cases.pattern((s,)) for s in sensors] if len(sensors) > 1 else [self]
+
+
+def _inverse_factors(S: np.ndarray) -> np.ndarray:
+    """
+    ``L^-T`` (upper triangular, C order) of the Cholesky factors ``L L^T = S`` of a stack
+    (..., m, m) (``S``'s lower triangle read), one LAPACK ``potrf`` and ``trtri`` per matrix:
+    for these small matrices a third of numpy's batched ``inv(cholesky(S))``.
+    :raises np.linalg.LinAlgError: a matrix not positive definite.
+    """
+    m = S.shape[-1]
+    flat = S.reshape(-1, m, m)
+    out = np.empty(flat.shape)
+    for i, a in enumerate(flat):
+        U, info = _POTRF(a.T, lower=0, clean=1)         # U = L^T (a.T: the same memory, F order)
+        if info == 0:
+            U, info = _TRTRI(U, lower=0)
+        if info != 0:
+            raise np.linalg.LinAlgError('a covariance of the batch is not positive definite')
+        out[i] = U
+    return out.reshape(S.shape)
+
+
+def _gain(P: np.ndarray, H: np.ndarray, HT: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    ``(A, HP, Kt)`` of a stack of covariances ``P`` (..., 16, 16) and rows ``H`` (..., m, 16):
+    ``A = [L^-T | K]`` (..., m, m + 16) with ``L`` the Cholesky factor of ``S = H P H^T + R``
+    and ``K^T = S^-1 H P`` (so ``nu A = [L^-1 nu; K nu]``: the whitened innovation, whose squares
+    summed per sensor are the sequential NIS, and the state's correction), ``HP``, ``K^T``.
+    """
+    HP = H @ P
+    S = HP @ HT
+    S += R
+    LiT = _inverse_factors(S)
+    Kt = LiT @ (np.swapaxes(LiT, -1, -2) @ HP)
+    return np.concatenate([LiT, Kt], axis=-1), HP, Kt
+
+
+def _joseph(P: np.ndarray, Kt: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The Joseph-form posterior ``(I - K H) P (I - K H)^T + K R K^T``, symmetrised, of a stack."""
+    K = np.swapaxes(Kt, -1, -2)
+    I_KH = _EYE - K @ H
+    return _sym(I_KH @ P @ np.swapaxes(I_KH, -1, -2) + (K @ R) @ Kt)
 
 
 class _Groups:
@@ -190,7 +288,8 @@ class _Groups:
         self.gated = fm.gate is not None
         self.guard = kalman.LockoutGuard(fm.lockout_count, fm.lockout_action, fm.lockout_widen, runs=C * N)
         self.t = 0.0
-        self._models: dict = {}            # per-group gathers of the case models, per sensor / dt
+        self._models: dict = {}            # per-group gathers of the case models, per pattern / dt
+        self._work: dict = {}              # per-run work arrays, per pattern (reused)
         self._regroup()
 
     def _regroup(self) -> None:
@@ -205,21 +304,24 @@ class _Groups:
         self.minor_case, self.minor_run = np.divmod(self.minority, self.N)
         self.minor_gid = self.gid[self.minority]
 
-    def apply(self, A: np.ndarray, V: np.ndarray) -> np.ndarray:
+    def apply(self, A: np.ndarray, V: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``V[c, i] @ A[group of run (c, i)]`` for every run: A (G, p, q), V (C, N, p) -> (C, N, q)."""
-        out = V @ A[self.main]
+        out = np.matmul(V, A[self.main], out=out)
         if self.minority.size:
             rows = V[self.minor_case, self.minor_run]
             out[self.minor_case, self.minor_run] = np.matmul(rows[:, None, :], A[self.minor_gid])[:, 0, :]
         return out
 
-    def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(X, Pg)`` predicted to ``t`` (under the ceilings), the filters unchanged."""
+    def predicted(self, t: float, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(X, Pg)`` predicted to ``t`` (under the ceilings; X into ``out`` if given), the filters unchanged."""
         dt = float(t) - self.t
         if dt == 0.0:
-            return self.X, self.Pg
+            if out is None:
+                return self.X, self.Pg
+            out[...] = self.X
+            return out, self.Pg
         Phi, Q, PhiT = self.cases.transition(dt)
-        X = self.X @ PhiT
+        X = np.matmul(self.X, PhiT, out=out)
         hit = self._models.get(dt)
         if hit is None:
             g = self.gcase
@@ -229,58 +331,153 @@ class _Groups:
         Pg, _ = kalman.cap_variances(Pg, ceiling)
         return X, Pg
 
-    def predict_to(self, t: float) -> None:
-        """Propagate every filter to ``t`` [s]."""
-        self.X, self.Pg = self.predicted(t)
+    def predict_to(self, t: float, out: np.ndarray | None = None) -> None:
+        """Propagate every filter to ``t`` [s] (the states into ``out``, if given: they stay there)."""
+        self.X, self.Pg = self.predicted(t, out)
         self.t = float(t)
 
-    def _gathered(self, sensor: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The sensor's ``H``, ``H^T`` and ``R`` of each group (cached until the groups change)."""
-        hit = self._models.get(sensor)
+    def _gathered(self, pat: _Pattern) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pattern's ``H``, ``H^T`` and ``R`` of each group (cached until the groups change)."""
+        hit = self._models.get(pat.sensors)
         if hit is None:
-            m, g = self.cases.sensor[sensor], self.gcase
-            hit = self._models[sensor] = (m['H'][g], m['HT'][g], m['R'][g])
+            g = self.gcase
+            hit = self._models[pat.sensors] = (pat.H[g], pat.HT[g], pat.R[g])
         return hit
 
-    def update(self, sensor: str, dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _buffers(self, pat: _Pattern) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pattern's per-run work arrays (reused): innovations (C, N, m), ``nu A`` (C, N, m + 16), squares."""
+        hit = self._work.get(pat.sensors)
+        if hit is None:
+            C, N, m = self.C, self.N, pat.m
+            hit = self._work[pat.sensors] = (np.empty((C, N, m)), np.empty((C, N, m + 16)), np.empty((C, N, m)))
+        return hit
+
+    def _thresholds(self, sensor: str) -> np.ndarray:
+        """The sensor's gate thresholds of every run (C, N) (the lock-out guard's widening in)."""
+        return np.reshape(self.guard.thresholds(sensor, self.cases.sensor[sensor]['base']), (self.C, self.N))
+
+    def update_set(self, pat: _Pattern, dz: np.ndarray, nis_out: np.ndarray) -> dict | None:
         """
-        One sensor's gated update of every run, from ``dz = z - h(0)`` (C, N, m) (the raw
-        measurement less the filter's ``z0``): ``(nis, accepted)`` (C, N).
+        The gated updates of every run by the pattern's sensors, one after the other (the
+        sequential filter), from ``dz = z - h(0)`` (C, N, m) (the raw measurements less the
+        filter's ``z0``): the states in place, the groups replaced, the NIS summed over the
+        sensors into ``nis_out`` (C, N).  :return: None if every update was accepted, else the
+        accepted runs (C, N) of each sensor.
+
+        One stacked update per group: ``S``'s Cholesky factor ``L`` holds the sequential NIS of
+        each sensor (the squares of ``L^-1 nu`` summed over its rows, as
+        :func:`kalman.update_blocks`), and when every sensor's gate passes the stacked update is
+        the sequential one; the runs where a gate rejects are redone sensor by sensor
+        (:meth:`_redo`), with the lock-out guard between the sensors.
         """
-        m = self.cases.sensor[sensor]
-        H, HT, R = self._gathered(sensor)
-        HP = H @ self.Pg
-        Sinv = np.linalg.inv(_sym(HP @ HT + R))
-        Kt = Sinv @ HP                                             # K^T = S^-1 H P, (G, m, 16)
-        K = np.swapaxes(Kt, -1, -2)
-        nu = dz - self.X @ m['HT']
-        nis = _sum_last(self.apply(Sinv, nu) * nu)
-        X_new = self.X + self.apply(Kt, nu)
-        I_KH = _EYE - K @ H
-        P_post = _sym(I_KH @ self.Pg @ np.swapaxes(I_KH, -1, -2) + (K @ R) @ Kt)
-        if not self.gated:
-            self.X, self.Pg = X_new, P_post
-            return nis, np.ones(nis.shape, dtype=bool)
-        thr = self.guard.thresholds(sensor, m['base'])
-        accepted = nis.reshape(-1) <= thr
-        every = bool(accepted.all())
-        if every:
-            self.X, self.Pg = X_new, P_post
+        if not pat.joint:                                 # (cross-sensor R: one sensor at a time)
+            nis_out[...] = 0.0
+            acc, tmp = {}, np.empty(nis_out.shape)
+            for single, cols in zip(pat.single, pat.cols):
+                a = self.update_set(single, np.ascontiguousarray(dz[..., cols]), tmp)
+                nis_out += tmp
+                acc[single.sensors[0]] = np.ones(nis_out.shape, dtype=bool) if a is None else a[single.sensors[0]]
+            return None if all(a.all() for a in acc.values()) else acc
+        m = pat.m
+        H, HT, R = self._gathered(pat)
+        A, _, Kt = _gain(self.Pg, H, HT, R)
+        nu, Y, sq = self._buffers(pat)
+        np.subtract(dz, np.matmul(self.X, pat.HT, out=nu), out=nu)    # nu = z - h(0) - H x
+        Y = self.apply(A, nu, out=Y)                                   # [L^-1 nu; K nu] per run
+        nis = np.matmul(np.square(Y[..., :m], out=sq), pat.sums)       # (C, N, sensors): the sequential NIS
+        if len(pat.sensors) == 1:
+            nis_out[...] = nis[..., 0]
         else:
-            self.X = np.where(accepted.reshape(self.C, self.N, 1), X_new, self.X)
-            G, g = self.Pg.shape[0], self.gcase
-            self._new_groups(np.where(accepted, self.gid, self.gid + G), np.concatenate([P_post, self.Pg]),
-                             np.concatenate([g, g]))
-        due = self.guard.record_runs(sensor, True if every else accepted)
-        if due is not None:
-            G = self.Pg.shape[0]
-            self._new_groups(np.where(due, G + self.run_case, self.gid), np.concatenate([self.Pg, self.cases.P0]),
-                             np.concatenate([self.gcase, np.arange(self.C)]))
-        return nis, accepted.reshape(self.C, self.N)
+            np.add(nis[..., 0], nis[..., 1], out=nis_out)
+            for j in range(2, len(pat.sensors)):
+                nis_out += nis[..., j]
+        bad = None
+        if self.gated:
+            if self.guard.idle or self.guard.action != 'widen':      # (the base thresholds: one comparison)
+                ok = nis <= pat.threshold
+                if not ok.all():
+                    bad = ~ok.all(axis=-1)
+            else:
+                for j, s in enumerate(pat.sensors):
+                    over = ~(nis[..., j] <= self._thresholds(s))
+                    if np.count_nonzero(over):
+                        bad = over if bad is None else bad | over
+        if bad is None:
+            self.X += Y[..., m:]
+            self.Pg = _joseph(self.Pg, Kt, H, R)
+            if self.gated and not self.guard.idle:
+                for s in pat.sensors:
+                    self.guard.record_runs(s, True)
+            return None
+        return self._redo(pat, dz, nu, Y, nis, bad, _joseph(self.Pg, Kt, H, R), nis_out)
+
+    def _redo(self, pat: _Pattern, dz: np.ndarray, nu: np.ndarray, Y: np.ndarray, nis: np.ndarray,
+              bad: np.ndarray, P_all: np.ndarray, nis_out: np.ndarray) -> dict:
+        """
+        :meth:`update_set` when a gate rejects: the runs where every gate passed take the stacked
+        update (``P_all`` of their group), the others (``bad`` (C, N)) go sensor by sensor, each
+        on its own copy of its covariance (the first sensor's NIS is the stacked one's), the
+        lock-out guard recording each sensor before the next (a re-initialisation to ``P0``
+        between them); the runs redone form new groups by their group and outcomes.
+        """
+        m, C, N, n = pat.m, self.C, self.N, len(pat.sensors)
+        bad0 = ~(nis[..., 0] <= self._thresholds(pat.sensors[0]))       # (the first sensor's gate)
+        rc, rr = np.nonzero(bad)
+        rep = rc * N + rr
+        g_rep, case = self.gid[rep], self.run_case[rep]
+        Xr = self.X[rc, rr]                                        # (the priors of the runs redone)
+        self.X += Y[..., m:]
+        Pr = self.Pg[g_rep]
+        code = np.zeros(rep.size, dtype=np.int64)
+        nis_r = np.zeros(rep.size)
+        accepted = {}
+        for j, (s, cols, single) in enumerate(zip(pat.sensors, pat.cols, pat.single)):
+            Hj, HTj, Rj = single.H[case], single.HT[case], single.R[case]
+            mj = Hj.shape[1]
+            if j == 0:                                             # (the stacked update's innovation, NIS, gate)
+                nu_j, n_j, ok = nu[rc, rr, cols], nis[rc, rr, 0], ~bad0[rc, rr]
+                if ok.any():
+                    _, _, Ktj = _gain(Pr[ok], Hj[ok], HTj[ok], Rj[ok])
+                    Xr[ok] += np.matmul(nu_j[ok][:, None, :], Ktj)[:, 0, :]
+                    Pr[ok] = _joseph(Pr[ok], Ktj, Hj[ok], Rj[ok])
+            else:                                                  # (after the sensors before it)
+                nu_j = dz[rc, rr, cols] - np.matmul(Xr[:, None, :], HTj)[:, 0, :]
+                Aj, _, Ktj = _gain(Pr, Hj, HTj, Rj)
+                w = np.matmul(nu_j[:, None, :], Aj)[:, 0, :]
+                n_j = np.square(w[:, :mj]) @ single.sums[:, 0]
+                ok = n_j <= self._thresholds(s)[rc, rr]
+                if ok.any():
+                    Xr[ok] += w[ok, mj:]
+                    Pr[ok] = _joseph(Pr[ok], Ktj[ok], Hj[ok], Rj[ok])
+            nis_r += n_j
+            code += ok << j
+            full = np.ones((C, N), dtype=bool)
+            full[rc, rr] = ok
+            accepted[s] = full
+            due = self.guard.record_runs(s, full.reshape(-1))
+            if due is not None:                                    # (only runs redone: rejected ones)
+                d = due[rep]
+                Pr[d] = self.cases.P0[case[d]]
+                code += d << (n + j)
+        self.X[rc, rr] = Xr
+        nis_out[rc, rr] = nis_r
+        G = self.Pg.shape[0]
+        new: dict[tuple, int] = {}                                 # (group, outcomes) -> new group: the first run's
+        for i, kv in enumerate(zip(g_rep.tolist(), code.tolist())):
+            new.setdefault(kv, i)
+        first = np.fromiter(new.values(), dtype=np.intp, count=len(new))
+        index = {kv: G + n_ for n_, kv in enumerate(new)}
+        key = self.gid.copy()
+        key[rep] = [index[kv] for kv in zip(g_rep.tolist(), code.tolist())]
+        self._new_groups(key, np.concatenate([P_all, Pr[first]]), np.concatenate([self.gcase, case[first]]))
+        return accepted
 
     def _new_groups(self, key: np.ndarray, Pg: np.ndarray, gcase: np.ndarray) -> None:
-        used, gid = np.unique(key, return_inverse=True)
-        self.Pg, self.gcase, self.gid = Pg[used], gcase[used], gid.reshape(-1)
+        """The groups ``Pg[key]`` of the runs (``key`` (C*N,) into ``Pg``), the unused dropped (order kept)."""
+        used = np.bincount(key, minlength=Pg.shape[0]) > 0
+        rank = np.cumsum(used) - 1
+        self.gid = rank[key]
+        self.Pg, self.gcase = Pg[used], gcase[used]
         self._models.clear()
         self._regroup()
 
@@ -292,12 +489,17 @@ def _sym(P: np.ndarray) -> np.ndarray:
     return out
 
 
+def _ones(n: int) -> np.ndarray:
+    """``n`` ones (cached)."""
+    ones = _ONES.get(n)
+    if ones is None:
+        ones = _ONES[n] = np.ones(n)
+    return ones
+
+
 def _sum_last(A: np.ndarray) -> np.ndarray:
     """``A.sum(axis=-1)`` of a (C, N, m) array as one matrix-vector product per case (BLAS; fast)."""
-    ones = _ONES.get(A.shape[-1])
-    if ones is None:
-        ones = _ONES[A.shape[-1]] = np.ones(A.shape[-1])
-    return A @ ones
+    return A @ _ones(A.shape[-1])
 
 
 def _forward(L: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -316,12 +518,14 @@ class _Record:
 
     def __init__(self, C: int, K1: int, N: int, n_keep: int, every: dict, n_pred: int) -> None:
         n = 16
-        self.x_true = np.zeros((C, K1, N, n))
-        self.x_filt = np.zeros((C, K1, N, n))
-        self.P_diag = np.zeros((C, K1, N, n))
-        self.nees = np.zeros((C, K1, N))
-        self.nis = np.zeros((C, K1, N))
-        self.nis_dof = np.zeros((C, K1, N), dtype=int)
+        # (the big records are written in full by the loops: np.empty, no zeroing pass)
+        self.x_true = np.empty((C, K1, N, n))
+        self.x_filt = np.empty((C, K1, N, n))
+        self.x_filt[:, 0] = 0.0                       # (X0 = 0; the later steps: the filters' states)
+        self.P_diag = np.empty((C, K1, N, n))
+        self.nees = np.empty((C, K1, N))
+        self.nis = np.empty((C, K1, N))
+        self.nis_dof = np.empty((C, K1, N), dtype=int)
         self.kept_P = np.zeros((C, K1, n_keep, n, n))
         self.kept_x_pred = np.zeros((C, K1, n_pred, n))
         self.kept_P_pred = np.zeros((C, K1, n_pred, n, n))
@@ -330,30 +534,78 @@ class _Record:
         self.fired = {s: np.zeros(K1, dtype=bool) for s in SENSORS}
         for s in SENSORS:
             self.fired[s][1:] = np.arange(1, K1) % every[s] == 0
+        # the degrees of freedom of each step's updates (every fired sensor's, accepted or not)
+        dof = sum(self.fired[s] * width[s] for s in SENSORS)
+        self.nis_dof[...] = dof[None, :, None]
+        self.nis[:, dof == 0] = 0.0                   # (the steps with updates: written by them)
         self.z_run0 = {s: np.full((C, K1, width[s]), np.nan) for s in SENSORS}
         self.n_keep, self.n_pred = n_keep, n_pred
-        self._steps: list = []                # the covariance groups of the steps not flushed yet
+        self._minor: list = []                # the runs outside the main groups, per step: (k, c, r, P)
+        self._main: list = []                 # the main groups of the steps not flushed yet
         self._first = 0
+        self._e = self._w = None              # the NEES's work arrays (allocated once)
 
-    def filter_state(self, k: int, grp: _Groups, X: np.ndarray, Pg: np.ndarray) -> None:
-        """Step ``k``'s estimate and kept covariances; its variances and NEES wait for :meth:`flush`."""
-        if not self._steps:
-            self._first = k
-        self.x_filt[:, k] = X
-        self.kept_P[:, k] = Pg[grp.gid.reshape(grp.C, grp.N)[:, :self.n_keep]]
-        self._steps.append((Pg, grp.main, grp.minor_case, grp.minor_run, grp.minor_gid, grp.gid))
+    def patterns(self, cases: _Cases) -> list:
+        """The :class:`_Pattern` of the sensors fired at each step (None: none fired)."""
+        on = {s: self.fired[s].tolist() for s in SENSORS}
+        keys = [tuple(s for s in SENSORS if on[s][k]) for k in range(self.nees.shape[1])]
+        return [cases.pattern(key) if key else None for key in keys]
 
-    def step_state(self, k: int, grp: _Groups, X: np.ndarray, Pg: np.ndarray) -> None:
-        """Step ``k``'s estimate, variances, kept covariances and NEES at once (:func:`_run_steps`)."""
+    def filter_state(self, k: int, grp: _Groups, Pg: np.ndarray) -> None:
+        """
+        Step ``k``'s variances and kept covariances (its estimate is in ``x_filt[:, k]`` already);
+        its NEES waits for :meth:`flush` (the main groups', by blocks of steps) and
+        :meth:`finish` (the other runs', by substitution, all steps at once).
+        """
         C, N = grp.C, grp.N
-        self.x_filt[:, k] = X
+        diag = np.diagonal(Pg, axis1=1, axis2=2)
+        Pm = Pg[grp.main]
+        self.P_diag[:, k] = diag[grp.main][:, None, :]            # the main groups, then the others
+        if grp.minority.size:
+            self.P_diag[grp.minor_case, k, grp.minor_run] = diag[grp.minor_gid]
+            self._minor.append((np.full(grp.minority.size, k), grp.minor_case, grp.minor_run, Pg[grp.minor_gid]))
+        self.kept_P[:, k] = Pg[grp.gid.reshape(C, N)[:, :self.n_keep]]
+        if not self._main:
+            self._first = k
+        self._main.append(Pm)
+
+    def flush(self) -> None:
+        """
+        The NEES of the steps recorded since the last flush (:meth:`filter_state`), all at once:
+        the main groups' Cholesky factors inverted, each applied to all the runs of its case and
+        step as one (N, 16) @ (16, 16) product (the other runs' are redone by :meth:`finish`).
+        """
+        steps, self._main = self._main, []
+        if not steps:
+            return
+        C, N, b, k0 = steps[0].shape[0], self.nees.shape[2], len(steps), self._first
+        if self._e is None or self._e.shape[1] < b:
+            self._e, self._w = np.empty((C, b, N, 16)), np.empty((C, b, N, 16))
+        LiT = _inverse_factors(np.stack(steps, axis=1))                         # (C, b, 16, 16)
+        blk = slice(k0, k0 + b)
+        e = np.subtract(self.x_true[:, blk], self.x_filt[:, blk], out=self._e[:, :b])   # (C, b, N, 16)
+        w = np.matmul(e, LiT, out=self._w[:, :b])
+        np.matmul(np.square(w, out=w), _ones(16), out=self.nees[:, blk])
+
+    def finish(self) -> None:
+        """The NEES of the runs outside their case's main group (:meth:`filter_state`), by substitution."""
+        if not self._minor:
+            return
+        k, c, r, P = (np.concatenate(a) for a in zip(*self._minor))
+        self._minor = []
+        w = _forward(np.linalg.cholesky(P), self.x_true[c, k, r] - self.x_filt[c, k, r])
+        self.nees[c, k, r] = np.square(w, out=w).sum(axis=-1)
+
+    def step_state(self, k: int, grp: _Groups, Pg: np.ndarray) -> None:
+        """Step ``k``'s variances, kept covariances and NEES at once (:func:`_run_steps`; its estimate recorded)."""
+        C, N = grp.C, grp.N
         diag = np.diagonal(Pg, axis1=1, axis2=2)
         self.P_diag[:, k] = diag[grp.main][:, None, :]            # the main groups, then the others
         if grp.minority.size:
             self.P_diag[grp.minor_case, k, grp.minor_run] = diag[grp.minor_gid]
         self.kept_P[:, k] = Pg[grp.gid.reshape(C, N)[:, :self.n_keep]]
         L = np.linalg.cholesky(Pg)
-        e = self.x_true[:, k] - X
+        e = self.x_true[:, k] - self.x_filt[:, k]
         if N >= _FEW_RUNS:                     # the main groups: one inverse each, products per run
             w = e @ np.swapaxes(np.linalg.inv(L[grp.main]), -1, -2)
             if grp.minority.size:              # the others: substitution, run by run (no inverses)
@@ -361,43 +613,6 @@ class _Record:
         else:                                  # elementwise substitution (inverses cost more)
             w = _forward(L[grp.gid].reshape(C, N, 16, 16), e)
         self.nees[:, k] = _sum_last(w * w)
-
-    def flush(self, grp: _Groups) -> None:
-        """
-        Variances and NEES of the steps recorded since the last flush, all at once (the same
-        products as step by step: one Cholesky per group and step, the main group's inverse
-        applied to all its runs as one (N, 16) @ (16, 16) product per case and step, the other
-        runs by substitution).
-        """
-        steps, self._steps = self._steps, []
-        if not steps:
-            return
-        C, N, b, k0 = grp.C, grp.N, len(steps), self._first
-        sizes = np.array([st[0].shape[0] for st in steps])
-        offs = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-        Pall = np.concatenate([st[0] for st in steps]) if b > 1 else steps[0][0]
-        mains = np.stack([st[1] for st in steps], axis=1) + offs[None, :]          # (C, b)
-        diag = np.diagonal(Pall, axis1=1, axis2=2)
-        blk = slice(k0, k0 + b)
-        self.P_diag[:, blk] = diag[mains][:, :, None, :]              # the main groups, then the others
-        counts = [st[2].size for st in steps]
-        mc = np.concatenate([st[2] for st in steps])
-        if mc.size:
-            mj = np.repeat(np.arange(b), counts)
-            mr = np.concatenate([st[3] for st in steps])
-            mg = np.concatenate([st[4] for st in steps]) + np.repeat(offs, counts)
-            self.P_diag[mc, k0 + mj, mr] = diag[mg]
-        L = np.linalg.cholesky(Pall)
-        e = self.x_true[:, blk] - self.x_filt[:, blk]                 # (C, b, N, 16)
-        if N >= _FEW_RUNS:                     # the main groups: one inverse each, products per run
-            w = e @ np.swapaxes(np.linalg.inv(L[mains]), -1, -2)
-            if mc.size:                        # the others: substitution, run by run (no inverses)
-                w[mc, mj, mr] = _forward(L[mg], e[mc, mj, mr])
-        else:                                  # elementwise substitution (inverses cost more)
-            gid = np.stack([st[5] for st in steps]).reshape(b, C, N) + offs[:, None, None]
-            w = _forward(L[np.swapaxes(gid, 0, 1)], e)
-        self.nees[:, blk] = _sum_last(w * w)
-
 
 class _Noise:
     """The cases' random streams, drawn block by block of steps in the order a case alone draws them."""
@@ -441,37 +656,71 @@ class _Noise:
         return truth, sensors
 
 
-def _predict_only(rec: '_Record', grp: '_Groups', t: float, k: int, n_keep: int, C: int, N: int) -> tuple:
+def _predict_only(rec: '_Record', grp: '_Groups', t: float, k: int, n_keep: int, C: int, N: int) -> np.ndarray:
     """
     A step with no measurement fired: the groups' prediction to ``t`` (not stored in the groups),
-    the kept runs' prediction recorded at step ``k``; :return: ``(X, Pg)`` for the step's record
-    (both loops: blocks and step by step).
+    its states into ``x_filt[:, k]``, the kept runs' prediction recorded at step ``k``;
+    :return: the covariances ``Pg`` for the step's record (both loops: blocks and step by step).
     """
-    X, Pg = grp.predicted(t)
+    X, Pg = grp.predicted(t, rec.x_filt[:, k])
     if n_keep:
         rec.kept_x_pred[:, k] = X[:, :n_keep]
         rec.kept_P_pred[:, k] = Pg[grp.gid.reshape(C, N)[:, :n_keep]]
-    return X, Pg
+    return Pg
+
+
+def _update_step(rec: '_Record', grp: '_Groups', pat: _Pattern, t: float, k: int, dz: np.ndarray,
+                 n_keep: int, C: int, N: int) -> None:
+    """
+    A step with the pattern's sensors fired: the prediction into ``x_filt[:, k]`` (the kept runs'
+    recorded), the gated updates there in place, the NIS and the rejections recorded.
+    """
+    grp.predict_to(t, rec.x_filt[:, k])
+    if n_keep:
+        rec.kept_x_pred[:, k] = grp.X[:, :n_keep]
+        rec.kept_P_pred[:, k] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
+    acc = grp.update_set(pat, dz, rec.nis[:, k])
+    if acc is not None:
+        for s, ok in acc.items():
+            rec.accepted[s][:, k] = ok
 
 
 def _block_steps(N: int, K: int) -> int:
     """
     Steps per block of the loop's vectorised parts: at most ``_BLOCK_ROWS`` rows (steps x runs)
-    and an eighth of the steps (the block's arrays stay a fraction of the records), a function
-    of the runs and steps only, so a case's products have the same shapes alone and in any batch;
-    1 (the step-by-step loop) below ``_FEW_RUNS`` runs.
+    and an eighth of the steps (the block's arrays stay a fraction of the records, and in the
+    cache), a function of the runs and steps only, so a case's products have the same shapes
+    alone and in any batch; 1 (the step-by-step loop) below ``_FEW_RUNS`` runs.
     """
     if N < _FEW_RUNS:                  # (few runs: step by step is faster, :func:`_run_steps`)
         return 1
     return max(1, min(-(-K // 8), _BLOCK_ROWS // N))
 
 
+def _measure(pat: _Pattern, X: np.ndarray, noise: dict, rec: '_Record', steps: np.ndarray) -> np.ndarray:
+    """
+    The pattern's measurements at ``steps`` from the true states ``X`` (C, n, N, 16), less the
+    filter's ``h(0)`` (C, n, N, m): ``X TG + zc + sigma U`` (each sensor's noise ``noise[s]``
+    (C, n, N, m_s)), run 0's raw ``z`` recorded.
+    """
+    C, n, N = X.shape[:3]
+    z = np.matmul(X.reshape(C, n * N, 16), pat.TG).reshape(C, n, N, pat.m)
+    z += pat.zc[:, None]
+    for s, cols in zip(pat.sensors, pat.cols):
+        z[..., cols] += noise[s]
+        rec.z_run0[s][:, steps] = z[:, :, 0, cols]
+    z -= pat.z0[:, None]                     # (the filter's innovation starts from z - h(0))
+    return z
+
+
 def _run_loop(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[int, int], None] | None) -> None:
     """
     Truth, measurements and filter for all runs of all cases, by blocks of steps: per block the
     truth's noise through its factor and the measurements from the truth are one product per
-    case, the truth's recursion and the filter go step by step, and the variances and NEES of
-    the block's steps are computed at its end (:meth:`_Record.flush`).
+    case (and pattern of fired sensors), the truth's recursion and the filter go step by step
+    (the filters' states predicted into the record and updated there, the variances and NEES
+    recorded per step, :meth:`_Record.filter_state`; the NEES of the runs outside the main
+    groups at the end, :meth:`_Record.finish`).
     """
     K1 = t.size
     C, N = len(cases.cfgs), cases.N
@@ -484,59 +733,52 @@ def _run_loop(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[in
     grp = _Groups(cases)
     n_keep = rec.n_pred                              # (the predictions kept: 0 without them)
     rec.kept_P_pred[:, 0] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
-    rec.filter_state(0, grp, grp.X, grp.Pg)
-    rec.flush(grp)
-    XT = np.empty((C, B, N, 16))                     # the block's true states (not the apparent ones)
-    width = {s: cases.sensor[s]['H'].shape[1] for s in SENSORS}
-    on = {s: rec.fired[s].tolist() for s in SENSORS}
-    fired_at = [tuple(s for s in SENSORS if on[s][k]) for k in range(K1)]
+    rec.filter_state(0, grp, grp.Pg)
+    rec.flush()
+    XT = np.empty((C, B + 1, N, 16))                 # the last block's last true state, then the block's (not apparent)
+    XT[:, 0] = Xt
+    WG = np.empty((C, B * N, 16))
+    pat_at = rec.patterns(cases)
     for k0 in range(1, K1, B):
         k1 = min(K1, k0 + B)
         b = k1 - k0
         W, drawn = noise.draw(k0, k1)
-        WG = np.matmul(W.reshape(C, b * N, 16), cases.truth_GT).reshape(C, b, N, 16)     # w_k = G u_k
-        for j in range(b):
+        if cases.truth_g is None:                                                  # w_k = G u_k
+            np.matmul(W.reshape(C, b * N, 16), cases.truth_GT, out=WG[:, :b * N])
+        else:
+            np.multiply(W.reshape(C, b * N, 16), cases.truth_g, out=WG[:, :b * N])
+        wg = WG.reshape(C, B, N, 16)
+        for j in range(1, b + 1):
             Xn = XT[:, j]
-            np.matmul(Xt, cases.truth_PhiT, out=Xn)
-            Xn += WG[:, j]
-            if cases.impulse_every and (k0 + j) % cases.impulse_every == 0:
+            np.matmul(XT[:, j - 1], cases.truth_PhiT, out=Xn)
+            Xn += wg[:, j - 1]
+            if cases.impulse_every and (k0 + j - 1) % cases.impulse_every == 0:
                 Xn += cases.du
-            Xt = Xn
-        Xb = XT[:, :b]
-        np.subtract(Xb, cases.offset[:, None], out=rec.x_true[:, k0:k1])
-        dev = (Xb.reshape(C, b * N, 16) @ cases.TT).reshape(C, b, N, 6) - cases.s6[:, None]   # [dm; mu] - s6
-        dz, where = {}, {}
-        for s, (steps, U) in drawn.items():
-            if not steps.size:
-                continue
-            m = cases.sensor[s]
-            ds = dev if steps.size == b else dev[:, steps]
-            n = steps.size
-            z = (ds.reshape(C, n * N, 6) @ m['GSiT']).reshape(C, n, N, width[s])
-            z += m['z0_truth'][:, None]
-            z += U
-            rec.z_run0[s][:, k0 + steps] = z[:, :, 0]
-            z -= m['z0'][:, None]                    # (the filter's innovation starts from z - h(0))
-            dz[s], where[s] = z, dict(zip((k0 + steps).tolist(), range(n)))
+        np.subtract(XT[:, 1:b + 1], cases.offset[:, None], out=rec.x_true[:, k0:k1])
+        dz: dict = {}
+        index = {s: {int(i): n for n, i in enumerate(st)} for s, (st, _) in drawn.items()}
+        for pat in {id(p): p for p in pat_at[k0:k1] if p is not None}.values():
+            js = np.array([j for j in range(b) if pat_at[k0 + j] is pat])
+            X = XT[:, 1:b + 1] if js.size == b else XT[:, 1 + js]
+            U = {}
+            for s in pat.sensors:
+                at = np.array([index[s][j] for j in js])
+                U[s] = drawn[s][1] if at.size == drawn[s][1].shape[1] else drawn[s][1][:, at]
+            z = _measure(pat, X, U, rec, k0 + js)
+            for n, j in enumerate(js.tolist()):
+                dz[k0 + j] = z[:, n]
         for k in range(k0, k1):
-            fired = fired_at[k]
-            if fired:
-                grp.predict_to(t[k])
-                if n_keep:
-                    rec.kept_x_pred[:, k] = grp.X[:, :n_keep]
-                    rec.kept_P_pred[:, k] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
-                for s in fired:
-                    nis, ok = grp.update(s, dz[s][:, where[s][k]])
-                    rec.nis[:, k] += nis
-                    rec.nis_dof[:, k] += width[s]
-                    rec.accepted[s][:, k] = ok
-                rec.filter_state(k, grp, grp.X, grp.Pg)
+            pat = pat_at[k]
+            if pat is not None:
+                _update_step(rec, grp, pat, t[k], k, dz[k], n_keep, C, N)
+                rec.filter_state(k, grp, grp.Pg)
             else:
-                rec.filter_state(k, grp, *_predict_only(rec, grp, t[k], k, n_keep, C, N))
+                rec.filter_state(k, grp, _predict_only(rec, grp, t[k], k, n_keep, C, N))
             if progress is not None and (k % 100 == 0 or k == K1 - 1):
                 progress(k, K1 - 1)
-        Xt = Xt.copy()                               # (XT is refilled by the next block)
-        rec.flush(grp)
+        XT[:, 0] = XT[:, b]                          # (XT is refilled by the next block)
+        rec.flush()
+    rec.finish()
 
 
 def _run_steps(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[int, int], None] | None) -> None:
@@ -553,38 +795,27 @@ def _run_steps(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[i
     grp = _Groups(cases)
     n_keep = rec.n_pred                              # (the predictions kept: 0 without them)
     rec.kept_P_pred[:, 0] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
-    rec.step_state(0, grp, grp.X, grp.Pg)
-    on = {s: rec.fired[s].tolist() for s in SENSORS}
-    fired_at = [tuple(s for s in SENSORS if on[s][k]) for k in range(K1)]
+    rec.step_state(0, grp, grp.Pg)
+    pat_at = rec.patterns(cases)
     start, stop, W, drawn, where = 1, 1, None, {}, {}
     for k in range(1, K1):
         if k >= stop:
             start, stop = k, min(K1, k + block)
             W, drawn = noise.draw(start, stop)
             where = {s: dict(zip((start + st).tolist(), range(st.size))) for s, (st, _) in drawn.items()}
-        Xt = Xt @ cases.truth_PhiT + W[:, k - start] @ cases.truth_GT
+        Xt = Xt @ cases.truth_PhiT + (W[:, k - start] @ cases.truth_GT if cases.truth_g is None
+                                      else W[:, k - start] * cases.truth_g)
         if cases.impulse_every and k % cases.impulse_every == 0:
             Xt = Xt + cases.du
-        x_app = rec.x_true[:, k] = Xt - cases.offset
-        fired = fired_at[k]
-        if fired:
-            grp.predict_to(t[k])
-            if n_keep:
-                rec.kept_x_pred[:, k] = grp.X[:, :n_keep]
-                rec.kept_P_pred[:, k] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
-            dev = (Xt @ cases.TT) - cases.s6
-            for s in fired:
-                m = cases.sensor[s]
-                z = m['z0_truth'] + dev @ m['GSiT'] + drawn[s][1][:, where[s][k]]
-                rec.z_run0[s][:, k] = z[:, 0]
-                nis, ok = grp.update(s, z - m['z0'])
-                rec.nis[:, k] += nis
-                rec.nis_dof[:, k] += z.shape[2]
-                rec.accepted[s][:, k] = ok
-            rec.step_state(k, grp, grp.X, grp.Pg)
+        rec.x_true[:, k] = Xt - cases.offset
+        pat = pat_at[k]
+        if pat is not None:
+            U = {s: drawn[s][1][:, where[s][k]:where[s][k] + 1] for s in pat.sensors}
+            dz = _measure(pat, Xt[:, None], U, rec, np.array([k]))[:, 0]
+            _update_step(rec, grp, pat, t[k], k, dz, n_keep, C, N)
+            rec.step_state(k, grp, grp.Pg)
         else:
-            rec.step_state(k, grp, *_predict_only(rec, grp, t[k], k, n_keep, C, N))
-        del x_app
+            rec.step_state(k, grp, _predict_only(rec, grp, t[k], k, n_keep, C, N))
         if progress is not None and (k % 100 == 0 or k == K1 - 1):
             progress(k, K1 - 1)
 

@@ -352,11 +352,17 @@ def _length_angle_differences(m0: np.ndarray, dm_est: np.ndarray, dm_ref: np.nda
     """``L(m0 + dm_est) - L(m0 + dm_ref)`` and the same of ``J`` (:func:`length_angle`, elementwise)."""
     def la(dm):
         x, y, z = m0[0] + dm[..., 0], m0[1] + dm[..., 1], m0[2] + dm[..., 2]
-        h2 = x * x + y * y
-        return np.sqrt(h2 + z * z), np.arctan2(z, np.sqrt(h2))
+        x *= x                                           # (in place on the fresh temporaries: the same values)
+        y *= y
+        h2 = np.add(x, y, out=x)
+        z2 = np.multiply(z, z, out=y)
+        z2 += h2
+        return np.sqrt(z2, out=z2), np.arctan2(z, np.sqrt(h2, out=h2), out=z)
     L_e, J_e = la(dm_est)
     L_r, J_r = la(dm_ref)
-    return L_e - L_r, J_e - J_r
+    L_e -= L_r
+    J_e -= J_r
+    return L_e, J_e
 
 
 def fraction_in_band(values_sum: np.ndarray, dof_sum: np.ndarray, runs: int, p: float = 0.95) -> float:
@@ -379,8 +385,9 @@ def compute_metrics(r: SimResult) -> dict:
     if settled.any() and settled[k0:].all():       # (the usual case: a slice, no copies)
         settled = slice(k0, None)
     T = fm.mast.T
-    e_est = r.x_filt[settled] @ T.T                                  # [dm; mu] = T X (eq. 8)
-    e_ref = r.x_true[settled] @ T.T
+    TT = np.ascontiguousarray(T.T)                                   # (the BLAS is faster on C order)
+    e_est = r.x_filt[settled] @ TT                                   # [dm; mu] = T X (eq. 8)
+    e_ref = r.x_true[settled] @ TT
     dL, dJ = _length_angle_differences(fm.geom.m, e_est[..., :3], e_ref[..., :3])
     rmse_L = float(np.sqrt(np.mean(dL ** 2)))
     rmse_J = float(np.sqrt(np.mean(dJ ** 2)))
@@ -402,8 +409,8 @@ def compute_metrics(r: SimResult) -> dict:
     sig_L = float(np.sqrt(np.mean(np.einsum('i,krij,j->kr', aL, P_k, aL))))
     sig_J = float(np.sqrt(np.mean(np.einsum('i,krij,j->kr', aJ, P_k, aJ))))
     rejected = {s: int((~r.accepted[s][1:]).sum()) for s in SENSORS}
-    err6 = (e_est - e_ref).reshape(-1, 6)
-    ms6 = np.ones(err6.shape[0]) @ (err6 * err6) / err6.shape[0]      # mean squares of dm, mu per axis
+    err6 = np.subtract(e_est, e_ref, out=e_est).reshape(-1, 6)      # (e_est is not used after this)
+    ms6 = np.ones(err6.shape[0]) @ np.square(err6, out=err6) / err6.shape[0]   # mean squares of dm, mu per axis
     att_xyz = np.sqrt(ms6[3:])                                       # mu, OCS axes [rad]
     pos_xyz = np.sqrt(ms6[:3])                                       # dm, ICS axes [m]
     rmse_mu = float(np.sqrt(np.mean(att_xyz ** 2)))                 # pooled over the three axes
