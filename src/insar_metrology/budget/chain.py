@@ -43,7 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from insar_metrology.core.frames import DEG, skew
-from insar_metrology.budget.geometry import DOFS, N_DOF, DualSideConfig, SideConfig, dcm_from_angles_xyz
+from insar_metrology.budget.geometry import (DOFS, N_DOF, DualSideConfig, SideConfig, _link_dcm, _link_factors,
+                                             dcm_from_angles_xyz)
 
 __all__ = ['Chain', 'output_errors_from_baseline_error', 'baseline_error_loop', 'output_errors_loop',
            'exact_outputs_naive']
@@ -69,7 +70,7 @@ class _Side:
 
 def _side(cfg: SideConfig, dcm_o_from_s: np.ndarray) -> _Side:
     links = (cfg.s_b, cfg.b_t, cfg.t_ap)
-    R = tuple(p.dcm_child_from_parent().T for p in links)
+    R = tuple(_link_dcm(p).T for p in links)             # cached by the link's value (read-only)
     t = tuple(np.asarray(p.translation_m, dtype=float) for p in links) + (
         np.asarray(cfg.ap_a.translation_m, dtype=float),)
     w = [None, None, None, t[3]]
@@ -78,7 +79,7 @@ def _side(cfg: SideConfig, dcm_o_from_s: np.ndarray) -> _Side:
     c = [dcm_o_from_s]
     for k in range(3):
         c.append(c[-1] @ R[k])
-    M = tuple(p.euler_factors() for p in links)
+    M = tuple(_link_factors(p) for p in links)
     Mw = tuple((M[k][2] @ w[k + 1], M[k][1] @ M[k][2] @ w[k + 1]) for k in range(3))
     return _Side(R, t, tuple(w), tuple(c), tuple(p.translation_error_axes for p in links),
                  tuple(p.rotation_error_axes for p in links), M, Mw)

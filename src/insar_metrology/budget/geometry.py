@@ -116,8 +116,7 @@ class LinkPose:
 
     def dcm_child_from_parent(self) -> np.ndarray:
         """``dcm_child_from_parent``, shape (3, 3), from the reference yaw and the install angles."""
-        ax, ay, az = (math.radians(float(a)) for a in self.angles_xyz_deg)
-        return _angles_dcm(ax, ay, az) @ _turn(2, math.radians(self.reference_yaw_deg))
+        return _link_dcm(self).copy()
 
     def euler_factors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """
@@ -125,8 +124,27 @@ class LinkPose:
         ``M2 = R_z(az)`` (active elementary rotations, each (3, 3)); the factors between which an
         ``'euler'`` rotation error enters.
         """
-        ax, ay, az = (math.radians(float(a)) for a in self.angles_xyz_deg)
-        return tuple(m.copy() for m in _euler_factors(ax, ay, az, math.radians(self.reference_yaw_deg)))
+        return tuple(m.copy() for m in _link_factors(self))
+
+
+@functools.lru_cache(maxsize=_DCM_CACHE)
+def _link_dcm(link: LinkPose) -> np.ndarray:
+    """:meth:`LinkPose.dcm_child_from_parent`, cached by the link's value (read-only: the live combiner
+    rebuilds a chain of mostly static links per output)."""
+    ax, ay, az = (math.radians(float(a)) for a in link.angles_xyz_deg)
+    out = _angles_dcm(ax, ay, az) @ _turn(2, math.radians(link.reference_yaw_deg))
+    out.flags.writeable = False
+    return out
+
+
+@functools.lru_cache(maxsize=_DCM_CACHE)
+def _link_factors(link: LinkPose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`LinkPose.euler_factors`, cached by the link's value (read-only)."""
+    ax, ay, az = (math.radians(float(a)) for a in link.angles_xyz_deg)
+    out = _euler_factors(ax, ay, az, math.radians(link.reference_yaw_deg))
+    for m in out:
+        m.flags.writeable = False
+    return out
 
 
 @dataclass(frozen=True)

@@ -116,7 +116,7 @@ from insar_metrology.core.health import (STATE_COASTING, STATE_DEGRADED, STATE_I
 from insar_metrology.budget.allocation import (DEFAULT_RULE, RULES, Allocation, error_inputs, paper_b_allocation,
                                                scale_sources, sigma_by_source)
 from insar_metrology.budget.chain import Chain
-from insar_metrology.budget.geometry import N_DOF, DualSideConfig, LinkPose, dof_index
+from insar_metrology.budget.geometry import N_DOF, DualSideConfig, LinkPose, _link_factors, dof_index
 from insar_metrology.budget.sensitivity import UM
 
 __all__ = ['SidePlacement', 'placement', 'bt_link_length_m', 'install_angles_xyz', 'euler_rate_axes',
@@ -164,8 +164,9 @@ def euler_rate_axes(link: LinkPose) -> np.ndarray:
     change ``th`` of the angles turns the child by ``omega = A_e th`` in parent axes to first order.
     (The same matrix as the chain's ``'euler'`` Jacobian uses.)
     """
-    m0, m1, m2 = link.euler_factors()
-    return np.column_stack([m0[:, 0], (m0 @ m1)[:, 1], (m0 @ m1 @ m2)[:, 2]])
+    m0, m1, m2 = _link_factors(link)
+    m01 = m0 @ m1
+    return np.column_stack([m0[:, 0], m01[:, 1], m01 @ m2[:, 2]])
 
 
 def _link_with(link: LinkPose, t_m: np.ndarray, dcm_parent_from_child: np.ndarray) -> LinkPose:
