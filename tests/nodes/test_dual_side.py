@@ -664,18 +664,24 @@ def test_realtime_dual_side_runs_both_sides_and_the_star_sensor():
     stamps = np.diff([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs])
     assert np.all(stamps % 100_000_000 == 0) and np.all(stamps > 0)   # whole periods apart
     assert run.integrity == []
-    # the combiner runs on the wall clock too: it hears every input and reports its state; each
-    # side's and the star sensor's stamps keep their own phase (each starts its schedule at its
-    # first timer call), so whether triples fall within 0.025 s depends on the phases: every
-    # output it did publish lies within the tolerance
+    assert np.all(np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs]) % 100_000_000 == 0)
+    # every sampler's wall-clock schedule is on the grid of its period since the epoch
+    # (nodes.common.GridTimer): both sides' stamps are equal and every attitude stamp is one of them
+    for name, side in run.sides.items():
+        t = np.array(sorted(side.estimates))
+        assert len(t) and np.all(t % 50_000_000 == 0), (name, t[:5])
+    # so the combiner pairs every attitude sample that both sides cover (exact triples); before,
+    # each schedule began at its own first timer call and the phases decided whether any pair
+    # fell within the 0.025 s tolerance
     comb = run.combiner
     assert comb['diagnostics'] and comb['received']['attitude'] >= 10 and comb['callback_errors'] == 0
     assert min(comb['received']['side1'], comb['received']['side2']) >= 0.8 * 40, comb['received']
     assert sum(comb['rejected'].values()) == 0
+    assert comb['published'] >= 0.6 * comb['received']['attitude'], (comb['published'], comb['received'])
     for d in comb['diagnostics']:
         stamps = [int(d[f'stamp_{k}_ns']) for k in ('side1', 'side2', 'attitude')]
         if stamps[0] > 0:
-            assert max(stamps) - min(stamps) <= 25_000_000, stamps
+            assert stamps[0] == stamps[1] == stamps[2], stamps
 
 
 # ------------------------------------------------------------------------- ros2 run

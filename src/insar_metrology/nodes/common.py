@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 
 __all__ = ['TOPICS', 'LED_TOPICS', 'BODY_TOPICS', 'DUAL_SIDE_TOPICS', 'reliable_qos', 'sensor_deadline_s',
            'sensor_qos', 'check_security',
-           'SecurityError', 'run_node']
+           'SecurityError', 'run_node', 'GridTimer', 'on_grid']
 
 # Relative topic names from the contract (a second mast runs under another namespace: /side1, /side2).
 TOPICS = topic_names()
@@ -39,6 +39,51 @@ LED_TOPICS = tuple(TOPICS[f'led{j}'] for j in (1, 2, 3))
 # the body's topics (root namespace: the star sensor) and the dual-side launcher's (graph.launch)
 BODY_TOPICS = body_topic_names()
 DUAL_SIDE_TOPICS = dual_side_topic_names()
+
+
+def on_grid(t_ns: int, period_ns: int) -> int:
+    """The instant of the grid of ``period_ns`` (the multiples of the period since the clock's epoch) nearest to ``t_ns``."""
+    return (int(t_ns) + period_ns // 2) // period_ns * period_ns
+
+
+class GridTimer:
+    """
+    A timer of the node's clock whose calls fall on the grid of its period (:func:`on_grid`): a
+    one-shot timer waits for the next grid instant, then the periodic timer starts there (rcl
+    timers keep their schedule) and the callback runs at once.  The calls lag the grid by the
+    one-shot's own latency (sub-millisecond; a caller that stamps by the grid rounds it away).
+
+    Why: every wall-clock sampler of a real-time graph (each side's ``mast_dynamics``, the
+    ``star_sensor``) samples at the same instants, as sensors triggered by the onboard time's
+    pulse do, so the dual-side combiner finds both sides' and the attitude's stamps equal.
+    Before, each schedule started at its own first timer call, and whether the three stamps fell
+    within the pairing tolerance depended on the phases.
+
+    :ivar timer: the periodic timer (None until the first grid instant).
+    """
+
+    def __init__(self, node: Node, period_ns: int, callback: Callable[[], None]) -> None:
+        self.node, self.period_ns, self.callback = node, int(period_ns), callback
+        self.timer = None
+        now = node.get_clock().now().nanoseconds
+        delay_ns = (-now) % self.period_ns or self.period_ns
+        self._align = node.create_timer(delay_ns * 1e-9, self._start)
+
+    def _start(self) -> None:
+        self.node.destroy_timer(self._align)
+        self._align = None
+        self.timer = self.node.create_timer(self.period_ns * 1e-9, self.callback)
+        self.callback()
+
+    def time_until_next_call(self) -> int | None:
+        """[ns] to the periodic timer's next call (None before it starts)."""
+        return None if self.timer is None else self.timer.time_until_next_call()
+
+    def cancel(self) -> None:
+        """Cancel both timers (no further call)."""
+        for t in (self._align, self.timer):
+            if t is not None:
+                t.cancel()
 
 
 def reliable_qos(depth: int) -> QoSProfile:

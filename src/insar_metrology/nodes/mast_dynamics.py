@@ -6,7 +6,10 @@ simulated time.  With ``graph.clock: accelerated`` it also drives ``/clock`` (ev
 runs on sim time, ``use_sim_time: true``) and steps as fast as the graph follows
 (``graph.max_inflight_steps`` > 0: it waits until the estimator's output is at most that many
 steps behind, or until no estimate has come for ``graph.flow_stall_s`` of wall time, so that a
-dead sensor cannot stop the simulation); with ``realtime`` it steps on a wall timer, and a
+dead sensor cannot stop the simulation); with ``realtime`` it steps on a wall timer whose
+calls, and the stamps, fall on the grid of ``dt_s`` (multiples since the epoch:
+:class:`~insar_metrology.nodes.common.GridTimer`, so that every sampler of a graph samples at the
+same instants), and a
 second timer half a period after it computes the next sample ahead (the tick then only stamps
 and publishes: the truth's own computation is not part of the sensors' latency).  It stops
 publishing after ``simulation.duration_s``.  Randomness: the ``truth`` stream of
@@ -30,7 +33,7 @@ from insar_metrology.core.frames import dcm_from_rotvec
 from insar_metrology.core.geometry import Geometry
 from insar_metrology.core.mast import MastModel
 from insar_metrology.core.truth import MastTruth, stream
-from insar_metrology.nodes.common import TOPICS, reliable_qos, run_node
+from insar_metrology.nodes.common import TOPICS, GridTimer, on_grid, reliable_qos, run_node
 from insar_metrology.nodes.convert import pose_cdr, time_msg
 from insar_metrology.nodes.integrity import NodeIntegrity
 from insar_metrology.nodes.params import declare_scenario
@@ -89,7 +92,7 @@ class MastDynamicsNode(Node):
         else:
             self.t0_ns = None           # set at the first tick
             self.last_ns = None
-            self.timer = self.create_timer(cfg.simulation.dt_s, self._tick)
+            self.timer = GridTimer(self, self.dt_ns, self._tick)     # on the grid of dt: as every sampler
             self._phase_timer = None    # arms the _prepare timer half a period after the ticks
         # real time: the next sample (k + 1, at the next stamp of the schedule) computed ahead
         self._ready: tuple | None = None
@@ -115,7 +118,9 @@ class MastDynamicsNode(Node):
         now = self.get_clock().now().nanoseconds
         until = self.timer.time_until_next_call()
         t_ns = now if until is None else now + until - self.dt_ns
-        t_ns = min(t_ns, now)             # never a stamp ahead of the clock
+        t_ns = on_grid(t_ns, self.dt_ns)  # the timer's calls lag the grid by the one-shot's latency
+        if t_ns > now:                    # never a stamp ahead of the clock
+            t_ns -= self.dt_ns
         if self.last_ns is None:
             self.t0_ns = self.last_ns = t_ns - self.dt_ns
         n = int(round((t_ns - self.last_ns) / self.dt_ns))

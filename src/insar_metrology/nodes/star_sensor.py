@@ -16,7 +16,9 @@ Schedule: sample k is stamped ``t0 + k / rate_hz`` (k = 1, 2, ...) and published
 has reached it, every due sample in order (a clock that jumps over several periods gets them
 all), so the samples and their random draws do not depend on the timer's jitter.  On sim time
 (``use_sim_time: true``, the accelerated clock) ``t0 = 0``: the stamps are exact multiples of
-the period, like the sides' truth; on the wall clock ``t0`` is the first timer call.
+the period, like the sides' truth; on the wall clock the timer's calls fall on the grid of the
+period (:class:`~insar_metrology.nodes.common.GridTimer`, as the masts' do) and ``t0`` is the
+first one, so the stamps are whole periods since the epoch, on the masts' grid.
 
 Settings: the ``star_sensor.*`` parameters (:class:`~insar_metrology.core.config.StarSensorConfig`:
 rate, noise, true attitude, seed); the node also declares the scenario parameters (so one
@@ -36,7 +38,7 @@ from insar_metrology.core.config import StarSensorConfig
 from insar_metrology.core.configtools import ConfigError, field_specs, from_mapping
 from insar_metrology.core.frames import dcm_from_rotvec, quat_from_dcm
 from insar_metrology.core.truth import STREAMS
-from insar_metrology.nodes.common import BODY_TOPICS, reliable_qos, run_node
+from insar_metrology.nodes.common import BODY_TOPICS, GridTimer, on_grid, reliable_qos, run_node
 from insar_metrology.nodes import cdr
 from insar_metrology.nodes.integrity import NodeIntegrity
 from insar_metrology.nodes.params import ParameterError, _descriptor, _nest, _ros_default, declare_scenario
@@ -87,7 +89,8 @@ class StarSensorNode(Node):
         # orientation covariance, then the rates and accelerations, not provided (REP-145: -1)
         not_provided = (0.0, 0.0, 0.0, -1.0) + (0.0,) * 8
         self._rest = tuple(float(v) for v in (s.sigma_rad ** 2 * np.eye(3)).ravel()) + not_provided * 2
-        self.timer = self.create_timer(1.0 / s.rate_hz, self._on_timer)
+        self.timer = (self.create_timer(1.0 / s.rate_hz, self._on_timer) if self.sim_time
+                      else GridTimer(self, self.period_ns, self._on_timer))
         self.get_logger().info(f'scenario {self.cfg.name}: attitude at {s.rate_hz} Hz, sigma {s.sigma_rad:.3g} rad, '
                                f'{"sim" if self.sim_time else "wall"} clock, seed {s.seed}')
 
@@ -102,8 +105,8 @@ class StarSensorNode(Node):
 
     def _on_timer(self) -> None:
         now = self.get_clock().now().nanoseconds
-        if self.t0_ns is None:                        # wall clock: the schedule starts now
-            self.t0_ns = now - self.period_ns
+        if self.t0_ns is None:                        # wall clock: the schedule starts at this grid instant
+            self.t0_ns = on_grid(now, self.period_ns) - self.period_ns
         due = (now - self.t0_ns) // self.period_ns
         if due - self.k > _MAX_CATCH_UP:
             self.skipped += due - self.k - _MAX_CATCH_UP
