@@ -177,3 +177,71 @@ def test_the_stacked_update_is_the_sequential_one(monkeypatch):
             for name in ('x_filt', 'P_diag', 'kept_P', 'nees', 'nis'):
                 x, y = getattr(a, name), getattr(b, name)
                 assert np.abs(x - y).max() <= 1e-12 * np.abs(y).max(), name
+
+
+def _reference_metrics(r) -> dict:
+    """A few metrics straight from the full records (every run, every settled step), as means."""
+    settled = r.t >= r.cfg.simulation.settle_s
+    settled[0] = False
+    T = r.fm.mast.T
+    err = (r.x_filt[settled] - r.x_true[settled]) @ T.T                        # (k, N, 6)
+    dm_est, dm_ref = r.x_filt[settled] @ T[:3].T, r.x_true[settled] @ T[:3].T
+    length = lambda dm: np.linalg.norm(r.fm.geom.m + dm, axis=-1)  # noqa: E731
+    return {'length_rmse_mm': float(np.sqrt(np.mean((length(dm_est) - length(dm_ref)) ** 2))) * 1e3,
+            'position_rmse_mm_xyz': np.sqrt(np.mean(err[..., :3] ** 2, axis=(0, 1))) * 1e3,
+            'nees_mean': float(r.nees[1:].mean()),
+            'nis_mean_per_dof': float(r.nis[1:].sum() / r.nis_dof[1:].sum()),
+            'rejected': {s: int((~a[1:]).sum()) for s, a in r.accepted.items()}}
+
+
+@pytest.mark.parametrize('scenario', ['paper_a.yaml', 'srtm.yaml'])
+def test_metrics_without_every_runs_records_are_the_full_records_metrics(scenario):
+    """
+    ``records=False`` never records every run's states: the metrics are reduced block by block of
+    steps as the loop goes, and equal bit for bit those of the full records (the same blocks),
+    which agree with means taken straight over the records to 1e-12; the kept runs' series are
+    the full records' first runs; under tight gates (rejections, split groups) and the lock-out
+    guard re-initialising filters.  Both loops: blocks of steps (>= 8 runs) and step by step.
+    srtm (exact sensors, EKF: not batchable) with its model made linear and ``kf`` for the batch;
+    as it is, ``simulate`` cuts its full records (the metrics the same).
+    """
+    from insar_metrology.core.batch import _block_steps
+    base = replace_path(load_scenario(CONFIG / scenario), 'simulation.settle_s', 2.0)
+    if not batchable(base):
+        a = simulate(base, runs=3, seed=5, duration_s=4.0, keep_runs=2)
+        b = simulate(base, runs=3, seed=5, duration_s=4.0, keep_runs=2, records=False)
+        assert {k: v for k, v in a.metrics.items() if k != 'wall_s'} == \
+               {k: v for k, v in b.metrics.items() if k != 'wall_s'}
+        assert b.x_filt.shape == (81, 2, 16) and a.x_filt[:, :2].tobytes() == b.x_filt.tobytes()
+        base = replace_path(replace_path(base, 'simulation.measurement_model', 'linear'), 'filter.kind', 'kf')
+        assert batchable(base)
+    cfgs = []
+    for i in (0, 2):
+        cfg = base
+        for key, value in {'filter.gate_probability': 0.6 + 0.05 * i, 'filter.lockout_count': 2,
+                           'filter.lockout_action': 'reinit', 'laser.sigma_m': 1e-3 * (1 + 0.2 * i)}.items():
+            cfg = replace_path(cfg, key, value)
+        cfgs.append(cfg)
+    for runs, duration in ((40, 6.2), (5, 4.0)):
+        assert (_block_steps(runs, int(round(duration / base.simulation.dt_s))) > 1) == (runs >= 8)
+        full = simulate_cases(cfgs, runs=runs, seeds=[11, 12], duration_s=duration, keep_runs=3)
+        lean = simulate_cases(cfgs, runs=runs, seeds=[11, 12], duration_s=duration, keep_runs=3, records=False)
+        for a, b in zip(full, lean):
+            assert sum(a.metrics['rejected'].values()) > 10
+            P0 = np.diag(a.fm.P0)
+            assert np.any(np.all(a.P_diag[1:] == P0, axis=-1))              # a filter re-initialised to P0
+            assert {k: v for k, v in a.metrics.items() if k != 'wall_s'} == \
+                   {k: v for k, v in b.metrics.items() if k != 'wall_s'}
+            ref = _reference_metrics(a)
+            for key in ('length_rmse_mm', 'nees_mean', 'nis_mean_per_dof'):
+                assert abs(b.metrics[key] - ref[key]) <= 1e-12 * abs(ref[key]), key
+            np.testing.assert_allclose(b.metrics['position_rmse_mm_xyz'], ref['position_rmse_mm_xyz'],
+                                       rtol=1e-12, atol=0)
+            assert b.metrics['rejected'] == ref['rejected']
+            for name in ('x_true', 'x_filt', 'nees', 'nis', 'nis_dof', 'P_diag'):
+                x, y = getattr(a, name)[:, :3], getattr(b, name)
+                assert y.shape == x.shape and x.tobytes() == y.tobytes(), name
+            for s in a.accepted:
+                np.testing.assert_array_equal(a.accepted[s][:, :3], b.accepted[s])
+            for name in ('kept_P', 'kept_x_pred', 'kept_P_pred', 'crlb', 'structural'):
+                assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name

@@ -3,8 +3,11 @@
 against baselines measured beside them, never absolute goals asserted in tests).
 
 1. per-core throughput of the batched core simulation (paper_a, linear KF, ``--runs`` runs x
-   ``--steps`` steps) in run-steps/s, beside the time to draw its random numbers alone (25 normals
-   per run-step: 16 process, 9 sensor); the cost ratio; each the median of ``--repeats`` taken in
+   ``--steps`` steps: the metrics of every run, the series of one kept run, ``records=False``, so
+   every run's states are reduced block by block and never recorded) in run-steps/s, beside the
+   time to draw its random numbers alone (25 normals per run-step: 16 process, 9 sensor); the
+   cost ratio; and the same call recording every run's series (``records=True``, the default of
+   :func:`insar_metrology.core.simulation.simulate`); each the median of ``--repeats`` taken in
    turn (a shared machine);
 2. the campaign's own per-case throughput (``runs_per_case`` 1) in the same units: its chunks
    as :func:`run_chunk` runs them (one cross-case batched core call per chunk,
@@ -108,22 +111,27 @@ def blas_threads(n: int) -> Iterator[None]:
 
 def _batched(runs: int, steps: int, repeats: int) -> dict:
     cfg = replace_path(load_scenario(config_path('paper_a.yaml')), 'simulation.settle_s', steps * 0.025)
-    simulate(cfg, runs=min(runs, 50), duration_s=steps * 0.05, keep_runs=1)          # warm-up
+    for records in (False, True):       # warm-up
+        simulate(cfg, runs=min(runs, 50), duration_s=steps * 0.05, keep_runs=1, records=records)
     rng = np.random.default_rng(0)
-    sim, draw = [], []
+    sim, draw, full = [], [], []
     for _ in range(repeats):            # taken in turn (a shared machine): the medians
         t0 = time.perf_counter()
-        simulate(cfg, runs=runs, duration_s=steps * 0.05, keep_runs=1)
+        simulate(cfg, runs=runs, duration_s=steps * 0.05, keep_runs=1, records=False)
         sim.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         for _ in range(steps):
             rng.standard_normal((runs, 25))
         draw.append(time.perf_counter() - t0)
-    sim_s, draw_s = float(np.median(sim)), float(np.median(draw))
+        t0 = time.perf_counter()
+        simulate(cfg, runs=runs, duration_s=steps * 0.05, keep_runs=1, records=True)
+        full.append(time.perf_counter() - t0)
+    sim_s, draw_s, full_s = float(np.median(sim)), float(np.median(draw)), float(np.median(full))
     ratios = [a / b for a, b in zip(sim, draw)]
     return {'batched_run_steps_per_s': runs * steps / sim_s, 'draw_only_run_steps_per_s': runs * steps / draw_s,
             'batched_cost_over_draw': sim_s / draw_s, 'batched_s': sim, 'draw_s': draw,
-            'batched_cost_over_draw_range': [min(ratios), max(ratios)], 'repeats': repeats}
+            'batched_cost_over_draw_range': [min(ratios), max(ratios)], 'repeats': repeats,
+            'batched_records_run_steps_per_s': runs * steps / full_s, 'batched_records_s': full}
 
 
 def _per_case(cs: CampaignSpec, args: argparse.Namespace) -> dict:
@@ -234,7 +242,8 @@ def bench_campaign(args: argparse.Namespace) -> int:
           f"({args.runs} runs x {args.steps} steps); drawing its normals alone "
           f"{out['draw_only_run_steps_per_s'] / 1e6:.2f} M run-steps/s; cost ratio {out['batched_cost_over_draw']:.2f} "
           f"(medians of {args.repeats} in turn, ratios {lo:.2f}-{hi:.2f}; BLAS on one thread"
-          f"{'' if one_thread else ' NOT set: no OpenBLAS found'}, as the workers)")
+          f"{'' if one_thread else ' NOT set: no OpenBLAS found'}, as the workers; metrics of every run, "
+          f"series of 1; recording every run's: {out['batched_records_run_steps_per_s'] / 1e6:.3f} M run-steps/s)")
     print(f"campaign per case (1 run each), chunks of {args.chunk} as one cross-case batched call: "
           f"{out['campaign_case_run_steps_per_s'] / 1e6:.4f} M run-steps/s = {out['campaign_case_over_batched']:.3f} x batched")
     print(f"  the same cases one core call each ({out['per_case_calls_cases']} cases): "

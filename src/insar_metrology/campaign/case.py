@@ -77,9 +77,9 @@ def _prepare(cs: CampaignSpec, index: int) -> tuple[dict, ScenarioConfig | None]
         return row, None
 
 
-def _simulate_one(cs: CampaignSpec, row: dict, cfg: ScenarioConfig) -> SimResult | None:
+def _simulate_one(cs: CampaignSpec, row: dict, cfg: ScenarioConfig, records: bool = True) -> SimResult | None:
     try:
-        result = simulate(cfg, runs=cs.config.runs_per_case, seed=row['seed'], keep_runs=1)
+        result = simulate(cfg, runs=cs.config.runs_per_case, seed=row['seed'], keep_runs=1, records=records)
     except Exception as err:                        # noqa: BLE001 - a failed case is data
         _fail(row, err)
         return None
@@ -100,24 +100,27 @@ def run_case(cs: CampaignSpec, index: int) -> tuple[dict, SimResult | None]:
     return row, result
 
 
-def _batch_size(cs: CampaignSpec, cfg: ScenarioConfig) -> int:
+def _batch_size(cs: CampaignSpec, cfg: ScenarioConfig, records: bool = True) -> int:
     """Cases per batched call: their records within :data:`_BATCH_BYTES` (memory flat in the chunk size)."""
     steps = int(round(cfg.simulation.duration_s / cfg.simulation.dt_s))
-    return max(1, _BATCH_BYTES // case_bytes(cs.config.runs_per_case, steps, keep_runs=1, predictions=False))
+    return max(1, _BATCH_BYTES // case_bytes(cs.config.runs_per_case, steps, keep_runs=1, predictions=False,
+                                             records=records))
 
 
-def _simulate_batch(cs: CampaignSpec, rows: list[dict], cfgs: list[ScenarioConfig]) -> list[SimResult | None]:
+def _simulate_batch(cs: CampaignSpec, rows: list[dict], cfgs: list[ScenarioConfig],
+                    records: bool = True) -> list[SimResult | None]:
     """
     Cases of one structure as one batched call (:func:`simulate_cases`): bit for bit each case
     alone.  If the call raises (a case whose filter breaks), each case runs alone instead, so
-    the error fails its own case only.
+    the error fails its own case only.  ``records``: every run's series kept (:func:`case_series`
+    needs them); False: the metrics only (the same, bit for bit).
     """
     t0 = time.perf_counter()
     try:
         results = simulate_cases(cfgs, cs.config.runs_per_case, [r['seed'] for r in rows], keep_runs=1,
-                                 predictions=False)          # (the smoother's predictions: not used here)
+                                 predictions=False, records=records)   # (the smoother's predictions: not used here)
     except Exception:                               # noqa: BLE001 - redo one by one, below
-        return [_simulate_one(cs, row, cfg) for row, cfg in zip(rows, cfgs)]
+        return [_simulate_one(cs, row, cfg, records) for row, cfg in zip(rows, cfgs)]
     share = (time.perf_counter() - t0) / len(rows)
     for row, result in zip(rows, results):
         _judge(cs, row, result)
@@ -132,7 +135,8 @@ def run_chunk(cs: CampaignSpec, indices: Sequence[int], series: bool = False) ->
     changes the structure) run as one batched core call across cases
     (:func:`insar_metrology.core.batch.simulate_cases`, per-case model matrices), each case bit
     for bit as :func:`run_case` runs it alone; others one by one.  ``series``: each row also
-    carries ``series`` (:func:`case_series`, None for a failed case).
+    carries ``series`` (:func:`case_series`, None for a failed case); without it the core keeps
+    no per-run series (``records=False``: the metrics only, bit for bit the same).
     """
     host = socket.gethostname()
     t0 = time.perf_counter()
@@ -146,14 +150,14 @@ def run_chunk(cs: CampaignSpec, indices: Sequence[int], series: bool = False) ->
         if not batchable(cfg0):
             for j in members:
                 t1 = time.perf_counter()
-                result = _simulate_one(cs, prepared[j][0], prepared[j][1])
+                result = _simulate_one(cs, prepared[j][0], prepared[j][1], series)
                 results[j] = result if series else None
                 prepared[j][0]['wall_s'] = time.perf_counter() - t1
             continue
-        size = _batch_size(cs, cfg0)
+        size = _batch_size(cs, cfg0, series)
         for b in range(0, len(members), size):
             part = members[b:b + size]
-            got = _simulate_batch(cs, [prepared[j][0] for j in part], [prepared[j][1] for j in part])
+            got = _simulate_batch(cs, [prepared[j][0] for j in part], [prepared[j][1] for j in part], series)
             for j, result in zip(part, got):
                 results[j] = result if series else None          # (memory: a chunk's results only if needed)
     rows = []

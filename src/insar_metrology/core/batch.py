@@ -28,6 +28,16 @@ NEES likewise: the inverse of the main group's Cholesky factor applied as one pr
 of steps at its end), the other runs by forward substitution (all steps at the end); the small
 factorisations are one LAPACK call per matrix (:func:`_inverse_factors`).
 
+Records.  By default every run's series are recorded, (C, K+1, N, ...) (``x_true``, ``x_filt``,
+``P_diag``, ``nees``, ``nis``, ``accepted``).  With ``records=False`` every run's states live
+for one block of steps only: at the block's end (its NEES taken) they are reduced into the
+metrics' sums (:class:`insar_metrology.core.simulation.MetricSums`, by the blocks of
+:func:`metric_blocks`, the ones :func:`insar_metrology.core.simulation.compute_metrics` takes
+from full records: the metrics are the same bit for bit) and the kept runs' states copied out;
+the variances are recorded for the kept runs only; the NEES, NIS and acceptances (a number per
+step and run) in full, cut to the kept runs at the end.  The step-by-step loop (few runs)
+records in full and cuts.
+
 Determinism.  A case's result does not depend on which other cases share its batch, bit for
 bit: every random number comes from the case's own streams (:func:`insar_metrology.core.truth.stream`
 of its seed, drawn in the same order as a case alone: the draws are only split into blocks of
@@ -61,7 +71,7 @@ from insar_metrology.core.estimator import FilterModel
 from insar_metrology.core.state import BIAS
 from insar_metrology.core.truth import MastTruth, SensorTruth, draw_structural, stream
 
-__all__ = ['batchable', 'structure_key', 'batch_groups', 'case_bytes', 'simulate_cases']
+__all__ = ['batchable', 'structure_key', 'batch_groups', 'case_bytes', 'metric_blocks', 'simulate_cases']
 
 _BLOCK_ROWS = 8192                # steps x runs of one case per block of the loop's vectorised parts (in the cache)
 _BLOCK_DOUBLES_PER_ROW = 104      # what a block holds per step and run: noise, truth, its products, measurements, NEES
@@ -95,13 +105,20 @@ def structure_key(cfg: ScenarioConfig, duration_s: float | None = None) -> tuple
             cfg.mast.nonlinear_roll_mode)
 
 
-def case_bytes(runs: int, steps: int, keep_runs: int = 10, predictions: bool = True) -> int:
-    """The memory one case of :func:`simulate_cases` holds [bytes]: its per-step records and bound."""
+def case_bytes(runs: int, steps: int, keep_runs: int = 10, predictions: bool = True, records: bool = True) -> int:
+    """
+    The memory one case of :func:`simulate_cases` holds [bytes]: its per-step records (every
+    run's states and variances, or with ``records=False`` the kept runs' and a block of steps of
+    every run's states) and bound.
+    """
     n_keep = min(keep_runs, runs)
-    per_step = (runs * (3 * 16 * 8 + 2 * 8 + 8 + 2) + n_keep * (16 * 16 + (16 * 16 + 16) * predictions) * 8
-                + 16 * 16 * 8)
-    block = _block_steps(runs, max(1, steps)) * runs * _BLOCK_DOUBLES_PER_ROW * 8       # the loop's block arrays
-    return (steps + 1) * per_step + block
+    B = _block_steps(runs, max(1, steps))
+    full = records or B == 1                          # (few runs: full records, cut at the end)
+    per_step = ((runs if full else n_keep) * 3 * 16 * 8 + runs * (2 * 8 + 8 + 2)
+                + n_keep * (16 * 16 + (16 * 16 + 16) * predictions) * 8 + 16 * 16 * 8)
+    block = B * runs * _BLOCK_DOUBLES_PER_ROW * 8                                     # the loop's block arrays
+    window = 0 if full else B * runs * 2 * 16 * 8                                    # the states' block
+    return (steps + 1) * per_step + block + window
 
 
 def batch_groups(cfgs: Sequence[ScenarioConfig], duration_s: float | None = None) -> list[list[int]]:
@@ -514,15 +531,25 @@ def _forward(L: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 
 class _Record:
-    """What the batch records per step, per case first: (C, K+1, ...)."""
+    """
+    What the batch records per step, per case first: (C, K+1, ...).  ``window`` (``records=False``,
+    the blocks' loop): the states of all runs (``x_true``, ``x_filt``) for one block of steps
+    only (step ``k`` at ``k - base``), reduced at each :meth:`flush` into each case's
+    :class:`insar_metrology.core.simulation.MetricSums` and the kept runs' states (``keep``);
+    ``P_diag`` of the kept runs only; the NEES, NIS and acceptances (a number per step and run) in full.
+    """
 
-    def __init__(self, C: int, K1: int, N: int, n_keep: int, every: dict, n_pred: int) -> None:
+    def __init__(self, C: int, K1: int, N: int, n_keep: int, every: dict, n_pred: int,
+                 window: int = 0, sums: list | None = None) -> None:
         n = 16
+        self.base = 0                                 # the step at index 0 of the per-run series
+        W = window or K1
+        R = n_keep if window else N                   # the runs of P_diag
         # (the big records are written in full by the loops: np.empty, no zeroing pass)
-        self.x_true = np.empty((C, K1, N, n))
-        self.x_filt = np.empty((C, K1, N, n))
+        self.x_true = np.empty((C, W, N, n))
+        self.x_filt = np.empty((C, W, N, n))
         self.x_filt[:, 0] = 0.0                       # (X0 = 0; the later steps: the filters' states)
-        self.P_diag = np.empty((C, K1, N, n))
+        self.P_diag = np.empty((C, K1, R, n))
         self.nees = np.empty((C, K1, N))
         self.nis = np.empty((C, K1, N))
         self.nis_dof = np.empty((C, K1, N), dtype=int)
@@ -535,12 +562,17 @@ class _Record:
         for s in SENSORS:
             self.fired[s][1:] = np.arange(1, K1) % every[s] == 0
         # the degrees of freedom of each step's updates (every fired sensor's, accepted or not)
-        dof = sum(self.fired[s] * width[s] for s in SENSORS)
+        dof = self.dof = sum(self.fired[s] * width[s] for s in SENSORS)
         self.nis_dof[...] = dof[None, :, None]
         self.nis[:, dof == 0] = 0.0                   # (the steps with updates: written by them)
         self.z_run0 = {s: np.full((C, K1, width[s]), np.nan) for s in SENSORS}
         self.n_keep, self.n_pred = n_keep, n_pred
-        self._minor: list = []                # the runs outside the main groups, per step: (k, c, r, P)
+        self.window, self.sums = window, sums
+        if window:                                    # the kept runs' series, all steps
+            self.keep = {'x_true': np.empty((C, K1, n_keep, n)), 'x_filt': np.empty((C, K1, n_keep, n))}
+        # the runs outside the main groups, per step: (k, c, r, P, e), with ``window`` their errors
+        # e = x_true - x_filt (the states do not outlive their block; else None)
+        self._minor: list = []
         self._main: list = []                 # the main groups of the steps not flushed yet
         self._first = 0
         self._e = self._w = None              # the NEES's work arrays (allocated once)
@@ -548,32 +580,41 @@ class _Record:
     def patterns(self, cases: _Cases) -> list:
         """The :class:`_Pattern` of the sensors fired at each step (None: none fired)."""
         on = {s: self.fired[s].tolist() for s in SENSORS}
-        keys = [tuple(s for s in SENSORS if on[s][k]) for k in range(self.nees.shape[1])]
+        keys = [tuple(s for s in SENSORS if on[s][k]) for k in range(self.dof.size)]
         return [cases.pattern(key) if key else None for key in keys]
 
     def filter_state(self, k: int, grp: _Groups, Pg: np.ndarray) -> None:
         """
-        Step ``k``'s variances and kept covariances (its estimate is in ``x_filt[:, k]`` already);
+        Step ``k``'s variances and kept covariances (its estimate is in ``x_filt`` already);
         its NEES waits for :meth:`flush` (the main groups', by blocks of steps) and
         :meth:`finish` (the other runs', by substitution, all steps at once).
         """
         C, N = grp.C, grp.N
         diag = np.diagonal(Pg, axis1=1, axis2=2)
         Pm = Pg[grp.main]
-        self.P_diag[:, k] = diag[grp.main][:, None, :]            # the main groups, then the others
+        kept = grp.gid.reshape(C, N)[:, :self.n_keep]
+        if self.window:                                           # (the kept runs' variances only)
+            self.P_diag[:, k] = diag[kept]
+        else:
+            self.P_diag[:, k] = diag[grp.main][:, None, :]        # the main groups, then the others
+            if grp.minority.size:
+                self.P_diag[grp.minor_case, k, grp.minor_run] = diag[grp.minor_gid]
         if grp.minority.size:
-            self.P_diag[grp.minor_case, k, grp.minor_run] = diag[grp.minor_gid]
-            self._minor.append((np.full(grp.minority.size, k), grp.minor_case, grp.minor_run, Pg[grp.minor_gid]))
-        self.kept_P[:, k] = Pg[grp.gid.reshape(C, N)[:, :self.n_keep]]
+            c, r = grp.minor_case, grp.minor_run
+            e = self.x_true[c, k - self.base, r] - self.x_filt[c, k - self.base, r] if self.window else None
+            self._minor.append((np.full(r.size, k), c, r, Pg[grp.minor_gid], e))
+        self.kept_P[:, k] = Pg[kept]
         if not self._main:
             self._first = k
         self._main.append(Pm)
 
-    def flush(self) -> None:
+    def flush(self, grp: _Groups) -> None:
         """
         The NEES of the steps recorded since the last flush (:meth:`filter_state`), all at once:
         the main groups' Cholesky factors inverted, each applied to all the runs of its case and
         step as one (N, 16) @ (16, 16) product (the other runs' are redone by :meth:`finish`).
+        With ``window``: the block's states into the sums and the kept runs' states
+        (:meth:`_reduce`), the block's arrays then free for the next block.
         """
         steps, self._main = self._main, []
         if not steps:
@@ -582,18 +623,34 @@ class _Record:
         if self._e is None or self._e.shape[1] < b:
             self._e, self._w = np.empty((C, b, N, 16)), np.empty((C, b, N, 16))
         LiT = _inverse_factors(np.stack(steps, axis=1))                         # (C, b, 16, 16)
-        blk = slice(k0, k0 + b)
+        blk = slice(k0 - self.base, k0 - self.base + b)
         e = np.subtract(self.x_true[:, blk], self.x_filt[:, blk], out=self._e[:, :b])   # (C, b, N, 16)
         w = np.matmul(e, LiT, out=self._w[:, :b])
-        np.matmul(np.square(w, out=w), _ones(16), out=self.nees[:, blk])
+        np.matmul(np.square(w, out=w), _ones(16), out=self.nees[:, k0:k0 + b])
+        if self.window:
+            self._reduce(k0, b)
+            if np.may_share_memory(grp.X, self.x_filt):          # (the filters' states outlive the block)
+                grp.X = grp.X.copy()
+            self.base = k0 + b
+
+    def _reduce(self, k0: int, b: int) -> None:
+        """The block of steps ``k0 .. k0 + b - 1`` (at index 0 of the states) into the sums and the kept runs'."""
+        for name, arr in self.keep.items():
+            arr[:, k0:k0 + b] = getattr(self, name)[:, :b, :self.n_keep]
+        j = max(0, 1 - k0)                                        # (the sums start at step 1)
+        if j < b:
+            for c, sums in enumerate(self.sums):
+                sums.add(k0 + j, self.x_true[c, j:b], self.x_filt[c, j:b])
 
     def finish(self) -> None:
         """The NEES of the runs outside their case's main group (:meth:`filter_state`), by substitution."""
         if not self._minor:
             return
-        k, c, r, P = (np.concatenate(a) for a in zip(*self._minor))
+        k, c, r, P = (np.concatenate(a) for a in list(zip(*self._minor))[:4])
+        e = (np.concatenate([m[4] for m in self._minor]) if self.window    # (recorded with their steps)
+             else self.x_true[c, k, r] - self.x_filt[c, k, r])
         self._minor = []
-        w = _forward(np.linalg.cholesky(P), self.x_true[c, k, r] - self.x_filt[c, k, r])
+        w = _forward(np.linalg.cholesky(P), e)
         self.nees[c, k, r] = np.square(w, out=w).sum(axis=-1)
 
     def step_state(self, k: int, grp: _Groups, Pg: np.ndarray) -> None:
@@ -659,10 +716,10 @@ class _Noise:
 def _predict_only(rec: '_Record', grp: '_Groups', t: float, k: int, n_keep: int, C: int, N: int) -> np.ndarray:
     """
     A step with no measurement fired: the groups' prediction to ``t`` (not stored in the groups),
-    its states into ``x_filt[:, k]``, the kept runs' prediction recorded at step ``k``;
+    its states into the record's step ``k``, the kept runs' prediction recorded at step ``k``;
     :return: the covariances ``Pg`` for the step's record (both loops: blocks and step by step).
     """
-    X, Pg = grp.predicted(t, rec.x_filt[:, k])
+    X, Pg = grp.predicted(t, rec.x_filt[:, k - rec.base])
     if n_keep:
         rec.kept_x_pred[:, k] = X[:, :n_keep]
         rec.kept_P_pred[:, k] = Pg[grp.gid.reshape(C, N)[:, :n_keep]]
@@ -672,10 +729,11 @@ def _predict_only(rec: '_Record', grp: '_Groups', t: float, k: int, n_keep: int,
 def _update_step(rec: '_Record', grp: '_Groups', pat: _Pattern, t: float, k: int, dz: np.ndarray,
                  n_keep: int, C: int, N: int) -> None:
     """
-    A step with the pattern's sensors fired: the prediction into ``x_filt[:, k]`` (the kept runs'
-    recorded), the gated updates there in place, the NIS and the rejections recorded.
+    A step with the pattern's sensors fired: the prediction into the record's step ``k`` (the
+    kept runs' recorded), the gated updates there in place, the NIS and the rejections recorded.
     """
-    grp.predict_to(t, rec.x_filt[:, k])
+    j = k - rec.base
+    grp.predict_to(t, rec.x_filt[:, j])
     if n_keep:
         rec.kept_x_pred[:, k] = grp.X[:, :n_keep]
         rec.kept_P_pred[:, k] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
@@ -695,6 +753,19 @@ def _block_steps(N: int, K: int) -> int:
     if N < _FEW_RUNS:                  # (few runs: step by step is faster, :func:`_run_steps`)
         return 1
     return max(1, min(-(-K // 8), _BLOCK_ROWS // N))
+
+
+def metric_blocks(N: int, K: int) -> list[tuple[int, int]]:
+    """
+    The blocks of steps ``[k, k1)`` over steps 1 .. K whose metric sums
+    (:class:`insar_metrology.core.simulation.MetricSums`) are taken together: the loop's blocks
+    (:func:`_block_steps`), one block of all steps for the step-by-step loop; the runs and
+    steps only, so the sums from the full records and from the loop's blocks are the same.
+    """
+    B = _block_steps(N, max(1, K))
+    if B == 1:
+        return [(1, K + 1)] if K >= 1 else []
+    return [(k, min(K + 1, k + B)) for k in range(1, K + 1, B)]
 
 
 def _measure(pat: _Pattern, X: np.ndarray, noise: dict, rec: '_Record', steps: np.ndarray) -> np.ndarray:
@@ -734,7 +805,7 @@ def _run_loop(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[in
     n_keep = rec.n_pred                              # (the predictions kept: 0 without them)
     rec.kept_P_pred[:, 0] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
     rec.filter_state(0, grp, grp.Pg)
-    rec.flush()
+    rec.flush(grp)
     XT = np.empty((C, B + 1, N, 16))                 # the last block's last true state, then the block's (not apparent)
     XT[:, 0] = Xt
     WG = np.empty((C, B * N, 16))
@@ -754,7 +825,7 @@ def _run_loop(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[in
             Xn += wg[:, j - 1]
             if cases.impulse_every and (k0 + j - 1) % cases.impulse_every == 0:
                 Xn += cases.du
-        np.subtract(XT[:, 1:b + 1], cases.offset[:, None], out=rec.x_true[:, k0:k1])
+        np.subtract(XT[:, 1:b + 1], cases.offset[:, None], out=rec.x_true[:, k0 - rec.base:k1 - rec.base])
         dz: dict = {}
         index = {s: {int(i): n for n, i in enumerate(st)} for s, (st, _) in drawn.items()}
         for pat in {id(p): p for p in pat_at[k0:k1] if p is not None}.values():
@@ -777,7 +848,7 @@ def _run_loop(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[in
             if progress is not None and (k % 100 == 0 or k == K1 - 1):
                 progress(k, K1 - 1)
         XT[:, 0] = XT[:, b]                          # (XT is refilled by the next block)
-        rec.flush()
+        rec.flush(grp)
     rec.finish()
 
 
@@ -852,7 +923,8 @@ def _posterior_bound(cases: _Cases, fired: dict, K1: int) -> np.ndarray:
 
 def simulate_cases(cfgs: Sequence[ScenarioConfig], runs: int = 1, seeds: Sequence[int] | None = None,
                    duration_s: float | None = None, keep_runs: int = 10,
-                   progress: Callable[[int, int], None] | None = None, predictions: bool = True) -> list:
+                   progress: Callable[[int, int], None] | None = None, predictions: bool = True,
+                   records: bool = True) -> list:
     """
     ``runs`` Monte Carlo runs of each scenario of ``cfgs``, as one batched call (see the
     module docstring); one :class:`insar_metrology.core.simulation.SimResult` per scenario, with
@@ -866,9 +938,14 @@ def simulate_cases(cfgs: Sequence[ScenarioConfig], runs: int = 1, seeds: Sequenc
     :param progress: called as ``progress(k, K)`` every 100 steps.
     :param predictions: keep the predictions of the kept runs (``kept_x_pred``, ``kept_P_pred``,
         for the smoother); False: none kept (those arrays have no runs; nothing else changes).
+    :param records: False: the per-run series (``x_true``, ``x_filt``, ``P_diag``, ``nees``, ``nis``,
+        ``nis_dof``, ``accepted``) of the kept runs only, every run's reduced block by block of
+        steps into the metrics' sums (:class:`insar_metrology.core.simulation.MetricSums`), never
+        recorded in full (the metrics the same, bit for bit; below ``_FEW_RUNS`` runs the records
+        are taken in full and cut).
     :raises ValueError: no scenario, ``runs < 1``, or scenarios that do not batch together.
     """
-    from insar_metrology.core.simulation import SimResult, compute_metrics
+    from insar_metrology.core.simulation import MetricSums, SimResult, compute_metrics, kept_runs_only
     wall0 = time.perf_counter()
     cfgs = list(cfgs)
     if not cfgs or runs < 1:
@@ -884,7 +961,11 @@ def simulate_cases(cfgs: Sequence[ScenarioConfig], runs: int = 1, seeds: Sequenc
     N = int(runs)
     cases = _Cases(cfgs, seeds, N)
     n_keep = min(keep_runs, N)
-    rec = _Record(len(cfgs), K + 1, N, n_keep, sensor_decimation(cfgs[0]), n_keep if predictions else 0)
+    B = _block_steps(N, K)
+    window = 0 if records or B == 1 else B              # (the step-by-step loop: full records, cut)
+    sums = [MetricSums(fm, t, c.simulation.settle_s) for fm, c in zip(cases.fm, cfgs)] if window else None
+    rec = _Record(len(cfgs), K + 1, N, n_keep, sensor_decimation(cfgs[0]), n_keep if predictions else 0,
+                  window, sums)
     _run_loop(cases, rec, t, progress)
     crlb = _posterior_bound(cases, rec.fired, K + 1)
     share = (time.perf_counter() - wall0) / len(cfgs)
@@ -892,11 +973,14 @@ def simulate_cases(cfgs: Sequence[ScenarioConfig], runs: int = 1, seeds: Sequenc
     for c, cfg in enumerate(cfgs):
         raw0 = {s: (rec.z_run0[s][c], np.repeat(rec.fired[s][:, None], rec.z_run0[s].shape[2], axis=1),
                     rec.fired[s]) for s in SENSORS}
-        r = SimResult(cfg=cfg, runs=N, steps=K, seed=seeds[c], t=t, x_true=rec.x_true[c], x_filt=rec.x_filt[c],
-                      nees=rec.nees[c], nis=rec.nis[c], nis_dof=rec.nis_dof[c], crlb=crlb[c], P_diag=rec.P_diag[c],
-                      kept_P=rec.kept_P[c], kept_x_pred=rec.kept_x_pred[c], kept_P_pred=rec.kept_P_pred[c],
-                      structural=cases.structural[c].s6, accepted={s: rec.accepted[s][c] for s in SENSORS},
-                      raw_run0=raw0, wall_s=share, fm=cases.fm[c])
-        r.metrics = compute_metrics(r)
-        out.append(r)
+        states = rec.keep if window else {'x_true': rec.x_true, 'x_filt': rec.x_filt}
+        r = SimResult(cfg=cfg, runs=N, steps=K, seed=seeds[c], t=t, x_true=states['x_true'][c],
+                      x_filt=states['x_filt'][c], nees=rec.nees[c], nis=rec.nis[c], nis_dof=rec.nis_dof[c],
+                      crlb=crlb[c], P_diag=rec.P_diag[c], kept_P=rec.kept_P[c], kept_x_pred=rec.kept_x_pred[c],
+                      kept_P_pred=rec.kept_P_pred[c], structural=cases.structural[c].s6,
+                      accepted={s: rec.accepted[s][c] for s in SENSORS}, raw_run0=raw0, wall_s=share, fm=cases.fm[c])
+        if window:                                   # (the states' sums taken by the loop)
+            sums[c].add_steps(r.nees, r.nis, r.nis_dof, r.accepted)
+        r.metrics = compute_metrics(r, sums[c] if window else None)
+        out.append(r if records else kept_runs_only(r))
     return out

@@ -37,10 +37,14 @@ NIS (the camera and laser NIS of the step summed, with their summed dof) lies in
 95 % chi^2 band.  CRLB: the posterior Cramer-Rao bound by Tichavsky's recursion in covariance
 form along the true trajectories, ``P_{k}^-1 = (Phi P_{k-1} Phi' + Q)^-1 + E[H_k' R^-1 H_k]``
 (equal to the Riccati covariance for the linear model); ``crlb_ratio = RMSE / sqrt(mean bound)``.
+The sums over runs and steps are taken by blocks of steps (:class:`MetricSums`), so the batched
+loop can reduce every run's states as it goes instead of recording them (``records=False``:
+the per-run series of the kept runs only, the metrics the same bit for bit).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,7 +64,8 @@ from insar_metrology.core.state import BIAS
 from insar_metrology.core.truth import MastTruth, SensorTruth, StructuralErrors, draw_structural, stream
 
 __all__ = ['SimResult', 'simulate', 'TruthModel', 'Truth', 'SensorStream', 'FilterHistory', 'simulate_truth',
-           'simulate_measurements', 'run_filter', 'posterior_bound']
+           'simulate_measurements', 'run_filter', 'posterior_bound', 'PER_RUN_SERIES', 'MetricSums', 'metric_sums',
+           'compute_metrics', 'kept_runs_only']
 
 
 
@@ -82,9 +87,18 @@ class TruthModel:
                    laser=Laser(cfg.laser.sigma_m), cfg=cfg)
 
 
+#: The per-run series of a :class:`SimResult` (besides ``accepted``): every run's, or with
+#: ``records=False`` the kept runs' only.
+PER_RUN_SERIES = ('x_true', 'x_filt', 'nees', 'nis', 'nis_dof', 'P_diag')
+
+
 @dataclass
 class SimResult:
-    """Outcome of :func:`simulate`.  Arrays are indexed ``[step, run, ...]`` with step 0 = t0."""
+    """
+    Outcome of :func:`simulate`.  Arrays are indexed ``[step, run, ...]`` with step 0 = t0.  With
+    ``records=False`` the per-run series (:data:`PER_RUN_SERIES`, ``accepted``) hold the kept runs
+    only (``n_keep`` on the run axis, the runs of ``kept_P``); ``metrics`` are over every run.
+    """
 
     cfg: ScenarioConfig
     runs: int
@@ -295,7 +309,7 @@ def posterior_bound(fm: FilterModel, truth: TruthModel, x_app: np.ndarray, strea
 
 def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
              duration_s: float | None = None, keep_runs: int = 10,
-             progress: Callable[[int, int], None] | None = None) -> SimResult:
+             progress: Callable[[int, int], None] | None = None, records: bool = True) -> SimResult:
     """
     Run ``runs`` Monte Carlo runs of the closed loop, batched: the truth
     (:func:`simulate_truth`), the measurements (:func:`simulate_measurements`), the filter
@@ -311,6 +325,9 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
     :param keep_runs: full covariances (and predictions, for the smoother) are kept for this many
         runs (memory: 16 kB per step and run).
     :param progress: called as ``progress(k, K)`` every 100 steps of the filter.
+    :param records: False: the per-run series (``x_true``, ``x_filt``, ``P_diag``, ``nees``,
+        ``nis``, ``nis_dof``, ``accepted``) of the kept runs only (the first ``keep_runs``), the
+        metrics still over every run and the same (see :class:`SimResult`).
     """
     if runs < 1:
         raise ValueError(f'runs must be >= 1, got {runs}')
@@ -320,7 +337,7 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
     duration = sim.duration_s if duration_s is None else float(duration_s)
     from insar_metrology.core.batch import batchable, simulate_cases
     if batchable(cfg):                  # linear KF: the cross-case batched loop with one case
-        return simulate_cases([cfg], int(runs), [seed], duration, keep_runs, progress)[0]
+        return simulate_cases([cfg], int(runs), [seed], duration, keep_runs, progress, records=records)[0]
     K = int(round(duration / sim.dt_s))
     t = np.arange(K + 1) * sim.dt_s
     fm = FilterModel.from_config(cfg)
@@ -338,7 +355,14 @@ def simulate(cfg: ScenarioConfig, runs: int = 100, seed: int | None = None,
                        structural=truth.structural.s6, accepted=h.accepted, raw_run0=raw0, wall_s=0.0, fm=fm)
     result.wall_s = time.perf_counter() - wall0
     result.metrics = compute_metrics(result)
-    return result
+    return result if records else kept_runs_only(result)
+
+
+def kept_runs_only(r: SimResult) -> SimResult:
+    """``r`` with its per-run series cut to its kept runs (``records=False``; the metrics kept)."""
+    n = r.kept_P.shape[1]
+    cut = {name: getattr(r, name)[:, :n] for name in PER_RUN_SERIES}
+    return dataclasses.replace(r, **cut, accepted={s: a[:, :n] for s, a in r.accepted.items()})
 
 
 def _length_angle_errors(fm: FilterModel, x_est: np.ndarray, x_ref: np.ndarray):
@@ -376,21 +400,76 @@ def fraction_in_band(values_sum: np.ndarray, dof_sum: np.ndarray, runs: int, p: 
     return float(np.mean((avg >= lo) & (avg <= hi)))
 
 
-def compute_metrics(r: SimResult) -> dict:
-    """The ``simulate --json`` metrics (see the module docstring)."""
+class MetricSums:
+    """
+    What :func:`compute_metrics` reduces over the runs and steps: the states' errors as running
+    sums over blocks of steps (:meth:`add`), so that a simulation need not keep every run's states
+    (:func:`insar_metrology.core.batch.simulate_cases` with ``records=False``), and the NEES, NIS
+    and rejections (small: a number per step and run) at once (:meth:`add_steps`).  The blocks are
+    those of :func:`insar_metrology.core.batch.metric_blocks` (a function of the runs and steps
+    only): the same blocks from the full records (:func:`compute_metrics`) or from the loop's
+    give the same sums, bit for bit.
+    """
+
+    def __init__(self, fm: FilterModel, t: np.ndarray, settle_s: float) -> None:
+        settled = t >= settle_s
+        settled[0] = False
+        # the first settled step (the grid increases: the settled steps are its tail; none: K+1)
+        self.k_settled = int(np.argmax(settled)) if settled.any() else settled.size
+        self.TT = np.ascontiguousarray(fm.mast.T.T)                      # (the BLAS is faster on C order)
+        self.m0 = fm.geom.m
+        self.nees = self.nis = self.nis_dof = None   # per step: the NEES, NIS and its dof summed over the runs
+        self.rejected: dict = {}                  # per sensor: the rejected updates (:meth:`add_steps`)
+        self.sq_L = self.sq_J = 0.0               # settled steps: squared length, angle errors summed
+        self.sq6 = np.zeros(6)                    # and those of [dm; mu] per axis
+        self.count = np.int64(0)                  # settled (step, run) pairs (none: the RMSEs NaN)
+
+    def add(self, k: int, x_true: np.ndarray, x_filt: np.ndarray) -> None:
+        """Steps ``k .. k + b - 1`` (k >= 1) of every run: the true and estimated states (b, N, 16), C order."""
+        first = max(0, self.k_settled - k)
+        if first >= x_true.shape[0]:
+            return
+        e_est = x_filt[first:].reshape(-1, 16) @ self.TT                  # [dm; mu] = T X (eq. 8)
+        e_ref = x_true[first:].reshape(-1, 16) @ self.TT
+        dL, dJ = _length_angle_differences(self.m0, e_est[:, :3], e_ref[:, :3])
+        self.sq_L += float(dL @ dL)
+        self.sq_J += float(dJ @ dJ)
+        err6 = np.subtract(e_est, e_ref, out=e_est)
+        self.sq6 += np.ones(err6.shape[0]) @ np.square(err6, out=err6)
+        self.count += err6.shape[0]
+
+    def add_steps(self, nees: np.ndarray, nis: np.ndarray, nis_dof: np.ndarray, accepted: dict) -> None:
+        """Every step and run (K+1, N): the NEES, NIS and its dof summed over the runs, the rejections counted."""
+        ones = np.ones(nees.shape[1])
+        self.nees = nees @ ones
+        self.nis = nis @ ones
+        self.nis_dof = nis_dof.sum(axis=1)
+        self.rejected = {s: int((~a[1:]).sum()) for s, a in accepted.items()}
+
+
+def metric_sums(r: SimResult) -> MetricSums:
+    """:class:`MetricSums` of a result's full records (every run), by the blocks of steps of the loop."""
+    from insar_metrology.core.batch import metric_blocks
+    sums = MetricSums(r.fm, r.t, r.cfg.simulation.settle_s)
+    for k, k1 in metric_blocks(r.runs, r.steps):
+        sums.add(k, r.x_true[k:k1], r.x_filt[k:k1])
+    sums.add_steps(r.nees, r.nis, r.nis_dof, r.accepted)
+    return sums
+
+
+def compute_metrics(r: SimResult, sums: MetricSums | None = None) -> dict:
+    """
+    The ``simulate --json`` metrics (see the module docstring), from the sums over runs and steps
+    (:func:`metric_sums` of the full records unless given), the bound, the kept runs' covariances
+    and the structural errors.
+    """
+    if sums is None:
+        sums = metric_sums(r)
     fm = r.fm
-    settled = r.t >= r.cfg.simulation.settle_s
-    settled[0] = False
-    k0 = int(np.argmax(settled))
-    if settled.any() and settled[k0:].all():       # (the usual case: a slice, no copies)
-        settled = slice(k0, None)
+    settled = slice(sums.k_settled, None)
     T = fm.mast.T
-    TT = np.ascontiguousarray(T.T)                                   # (the BLAS is faster on C order)
-    e_est = r.x_filt[settled] @ TT                                   # [dm; mu] = T X (eq. 8)
-    e_ref = r.x_true[settled] @ TT
-    dL, dJ = _length_angle_differences(fm.geom.m, e_est[..., :3], e_ref[..., :3])
-    rmse_L = float(np.sqrt(np.mean(dL ** 2)))
-    rmse_J = float(np.sqrt(np.mean(dJ ** 2)))
+    rmse_L = float(np.sqrt(sums.sq_L / sums.count))
+    rmse_J = float(np.sqrt(sums.sq_J / sums.count))
     # bound of the length/angle: gradients at the nominal baseline (first order)
     from insar_metrology.core.estimator import length_angle_gradients
     C_L, C_J = length_angle_gradients(fm.geom.m)
@@ -402,15 +481,13 @@ def compute_metrics(r: SimResult) -> dict:
     var_J = np.einsum('i,kij,j->k', aJ, crlb, aJ)
     N = r.runs
     steps = slice(1, None)
-    nees_frac = fraction_in_band(r.nees[steps].sum(axis=1), np.full(r.steps, 16 * N), N)
-    nis_frac = fraction_in_band(r.nis[steps].sum(axis=1), r.nis_dof[steps].sum(axis=1), N)
+    nees_frac = fraction_in_band(sums.nees[steps], np.full(r.steps, 16 * N), N)
+    nis_frac = fraction_in_band(sums.nis[steps], sums.nis_dof[steps], N)
     # filter-reported 1-sigma of length and angle (mean over settled steps, kept runs)
     P_k = r.kept_P[settled]
     sig_L = float(np.sqrt(np.mean(np.einsum('i,krij,j->kr', aL, P_k, aL))))
     sig_J = float(np.sqrt(np.mean(np.einsum('i,krij,j->kr', aJ, P_k, aJ))))
-    rejected = {s: int((~r.accepted[s][1:]).sum()) for s in SENSORS}
-    err6 = np.subtract(e_est, e_ref, out=e_est).reshape(-1, 6)      # (e_est is not used after this)
-    ms6 = np.ones(err6.shape[0]) @ np.square(err6, out=err6) / err6.shape[0]   # mean squares of dm, mu per axis
+    ms6 = sums.sq6 / sums.count                                      # mean squares of dm, mu per axis
     att_xyz = np.sqrt(ms6[3:])                                       # mu, OCS axes [rad]
     pos_xyz = np.sqrt(ms6[:3])                                       # dm, ICS axes [m]
     rmse_mu = float(np.sqrt(np.mean(att_xyz ** 2)))                 # pooled over the three axes
@@ -432,12 +509,12 @@ def compute_metrics(r: SimResult) -> dict:
         'pointing_sigma_filter_arcsec': float(sig_mu) / ARCSEC,
         'nees_fraction_in_band': nees_frac,
         'nis_fraction_in_band': nis_frac,
-        'nees_mean': float(r.nees[steps].mean()),
-        'nis_mean_per_dof': float(r.nis[steps].sum() / max(1, r.nis_dof[steps].sum())),
+        'nees_mean': float(sums.nees[steps].sum() / (r.steps * N)),
+        'nis_mean_per_dof': float(sums.nis[steps].sum() / max(1, sums.nis_dof[steps].sum())),
         'crlb_ratio_length': rmse_L / float(np.sqrt(np.mean(var_L))),
         'crlb_ratio_baseline_angle': rmse_J / float(np.sqrt(np.mean(var_J))),
         'crlb_ratio_pointing': rmse_mu / float(np.sqrt(np.mean(var_mu))),
-        'rejected': rejected,
+        'rejected': dict(sums.rejected),
         'structural_length_rms_mm': float(np.sqrt(np.mean((C_L @ r.structural[:, :3].T) ** 2))) * 1e3,
         'runs': r.runs,
         'steps': r.steps,
