@@ -743,6 +743,22 @@ def _update_step(rec: '_Record', grp: '_Groups', pat: _Pattern, t: float, k: int
             rec.accepted[s][:, k] = ok
 
 
+def _start(cases: _Cases, rec: '_Record', block: int) -> tuple:
+    """
+    What both loops start with: the noise drawn ``block`` steps at a time, the initial true state
+    (recorded), the covariance groups at ``P0`` and the kept runs' first predicted covariance;
+    ``(noise, Xt, groups, n_keep)``.
+    """
+    C, N = len(cases.cfgs), cases.N
+    noise = _Noise(cases, block, rec.fired)
+    Xt = noise.initial(cases)
+    rec.x_true[:, 0] = Xt - cases.offset
+    grp = _Groups(cases)
+    n_keep = rec.n_pred                              # (the predictions kept: 0 without them)
+    rec.kept_P_pred[:, 0] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
+    return noise, Xt, grp, n_keep
+
+
 def _block_steps(N: int, K: int) -> int:
     """
     Steps per block of the loop's vectorised parts: at most ``_BLOCK_ROWS`` rows (steps x runs)
@@ -798,12 +814,7 @@ def _run_loop(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[in
     B = _block_steps(N, K1 - 1)
     if B == 1:
         return _run_steps(cases, rec, t, progress)
-    noise = _Noise(cases, B, rec.fired)
-    Xt = noise.initial(cases)
-    rec.x_true[:, 0] = Xt - cases.offset
-    grp = _Groups(cases)
-    n_keep = rec.n_pred                              # (the predictions kept: 0 without them)
-    rec.kept_P_pred[:, 0] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
+    noise, Xt, grp, n_keep = _start(cases, rec, B)
     rec.filter_state(0, grp, grp.Pg)
     rec.flush(grp)
     XT = np.empty((C, B + 1, N, 16))                 # the last block's last true state, then the block's (not apparent)
@@ -860,12 +871,7 @@ def _run_steps(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[i
     K1 = t.size
     C, N = len(cases.cfgs), cases.N
     block = max(1, min(K1 - 1, _NOISE_DOUBLES // (C * N * 25)))      # (the draws only: any blocking)
-    noise = _Noise(cases, block, rec.fired)
-    Xt = noise.initial(cases)
-    rec.x_true[:, 0] = Xt - cases.offset
-    grp = _Groups(cases)
-    n_keep = rec.n_pred                              # (the predictions kept: 0 without them)
-    rec.kept_P_pred[:, 0] = grp.Pg[grp.gid.reshape(C, N)[:, :n_keep]]
+    noise, Xt, grp, n_keep = _start(cases, rec, block)
     rec.step_state(0, grp, grp.Pg)
     pat_at = rec.patterns(cases)
     start, stop, W, drawn, where = 1, 1, None, {}, {}
