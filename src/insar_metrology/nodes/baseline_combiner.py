@@ -62,7 +62,7 @@ from insar_metrology.core.integrity import InputLock
 from insar_metrology.core.resources import config_path
 from insar_metrology.nodes import cdr
 from insar_metrology.nodes.common import BODY_TOPICS, TOPICS, reliable_qos, run_node
-from insar_metrology.nodes.convert import FRAME_ICS, cdr_to_diagnostics, cdr_to_imu
+from insar_metrology.nodes.convert import FRAME_ICS, cdr_to_diagnostics, cdr_to_imu, cdr_to_pose_with_covariance
 from insar_metrology.nodes.integrity import NodeIntegrity
 from insar_metrology.nodes.params import ParameterError, _descriptor, _nest, _ros_default, declare_scenario
 
@@ -252,11 +252,7 @@ class BaselineCombinerNode(Node):
         stream = f'side{i}'
         self.received[stream] += 1
         try:
-            t_ns, frame, v = _decode_baseline(data)
-            if frame != FRAME_ICS:
-                raise ValueError(f"frame_id {frame!r}, expected '{FRAME_ICS}'")
-            if t_ns <= 0:
-                raise ValueError('zero stamp')
+            t_ns, v = _header_checked(*cdr_to_pose_with_covariance(data, stream), FRAME_ICS)
             if self.side_state[i] in _NOT_PAIRED_STATES:
                 self.not_paired[stream] += 1
                 return
@@ -276,11 +272,7 @@ class BaselineCombinerNode(Node):
     def _on_attitude(self, data: bytes) -> None:
         self.received['attitude'] += 1
         try:
-            t_ns, frame, v = cdr_to_imu(data)
-            if frame != FRAME_O:
-                raise ValueError(f"frame_id {frame!r}, expected '{FRAME_O}'")
-            if t_ns <= 0:
-                raise ValueError('zero stamp')
+            t_ns, v = _header_checked(*cdr_to_imu(data), FRAME_O)
             if v[4] == -1.0:
                 raise ValueError('orientation not provided (orientation_covariance[0] = -1)')
             self.combiner.add_attitude(self._keep_ns('attitude', t_ns), v[:4], v[4:13])
@@ -351,22 +343,13 @@ class BaselineCombinerNode(Node):
         self.diagnostics_published += 1
 
 
-def _decode_baseline(data: bytes) -> tuple[int, str, tuple[float, ...]]:
-    """``(t_ns, frame_id, 43 values)`` of a serialized ``PoseWithCovarianceStamped``; ValueError if unreadable."""
-    try:
-        out = cdr.POSE_WITH_COVARIANCE_STAMPED.decode(data)
-    except cdr.CdrError as err:
-        raise ValueError(str(err)) from None
-    if out is not None:
-        return out
-    from rclpy.serialization import deserialize_message
-    try:
-        msg = deserialize_message(data, PoseWithCovarianceStamped)
-    except Exception as err:  # noqa: BLE001
-        raise ValueError(f'cannot deserialise: {err}') from None
-    p, o = msg.pose.pose.position, msg.pose.pose.orientation
-    return (msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, msg.header.frame_id,
-            (p.x, p.y, p.z, o.x, o.y, o.z, o.w, *msg.pose.covariance))
+def _header_checked(t_ns: int, frame: str, values: tuple, expected: str) -> tuple[int, tuple]:
+    """``(t_ns, values)`` of a decoded input whose ``frame_id`` is ``expected`` and stamp nonzero; ValueError if not."""
+    if frame != expected:
+        raise ValueError(f"frame_id {frame!r}, expected '{expected}'")
+    if t_ns <= 0:
+        raise ValueError('zero stamp')
+    return t_ns, values
 
 
 def main(argv: list[str] | None = None) -> int:

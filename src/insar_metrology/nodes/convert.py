@@ -28,7 +28,7 @@ from insar_metrology.nodes import cdr
 
 __all__ = ['MeasurementError', 'image_point', 'stamp_ns', 'time_msg', 'pose_to_msg', 'msg_to_pose', 'point_to_array',
            'point_msg', 'baseline_to_msg', 'baseline_covariance', 'msg_to_baseline', 'cdr_to_pose',
-           'cdr_to_point', 'cdr_to_baseline', 'cdr_to_diagnostics', 'cdr_to_imu', 'point_cdr', 'pose_cdr', 'baseline_cdr', 'FRAME_ICS', 'FRAME_ATT',
+           'cdr_to_point', 'cdr_to_baseline', 'cdr_to_diagnostics', 'cdr_to_imu', 'cdr_to_pose_with_covariance', 'point_cdr', 'pose_cdr', 'baseline_cdr', 'FRAME_ICS', 'FRAME_ATT',
            'FRAME_EDM']
 
 
@@ -146,6 +146,13 @@ def baseline_to_msg(out: BaselineOutput, t_ns: int, msg: PoseWithCovarianceStamp
 def baseline_cdr(out: BaselineOutput, t_ns: int, cov: np.ndarray) -> bytes:
     """The serialized :func:`baseline_to_msg` with ``cov`` = :func:`baseline_covariance` of ``out``."""
     return cdr.POSE_WITH_COVARIANCE_STAMPED.encode(t_ns, FRAME_ICS, baseline_values(out, cov))
+
+
+def cdr_to_pose_with_covariance(data: bytes, what: str = 'baseline') -> tuple[int, str, tuple[float, ...]]:
+    """Serialized ``PoseWithCovarianceStamped`` -> ``(t_ns, frame_id, its 43 float64)`` (position, orientation
+    x y z w, covariance[36]), unchecked (:func:`cdr_to_baseline` checks them); :class:`MeasurementError` naming
+    ``what`` if unreadable."""
+    return _decode(cdr.POSE_WITH_COVARIANCE_STAMPED, PoseWithCovarianceStamped, data, what)
 
 
 def cdr_to_imu(data: bytes, what: str = 'attitude') -> tuple[int, str, tuple[float, ...]]:
