@@ -160,12 +160,21 @@ def test_matched_tests_only_where_the_components_miss_the_bias():
 
 @pytest.mark.parametrize('name', ['paper_a', 'srtm'])
 def test_no_flag_on_clean_data_and_detection_off_changes_nothing(name):
-    """A clean 60 s run: never flagged; and with filter.fault_detection off the same estimates."""
+    """
+    A clean 60 s run: never flagged; and with filter.fault_detection off the same estimates as
+    with it on and no bias hypotheses in the covariance (filter.fault_prior 0: the filter's own).
+    """
     r = fault_run(_cfg(name), 'laser', 1, 0.0, onset_s=60.0, duration_s=60.0, seed=5)
     assert r.false_flags == 0 and r.detect_k is None and not r.reasons
+    own = fault_run(replace_path(_cfg(name), 'filter.fault_prior', 0.0), 'laser', 1, 0.0,
+                    onset_s=60.0, duration_s=60.0, seed=5)
     off = fault_run(replace_path(_cfg(name), 'filter.fault_detection', False), 'laser', 1, 0.0,
                     onset_s=60.0, duration_s=60.0, seed=5)
-    assert off.nees6 == r.nees6 and off.inside == r.inside
+    assert off.nees6 == own.nees6 and off.inside == own.inside
+    # the bias hypothesis (paper_a's range test only) in a few clean steps' covariance: a lower NEES there
+    changed = [k for k in r.nees6 if r.nees6[k] != own.nees6[k]]
+    assert len(changed) <= (0 if name == 'srtm' else 0.05 * len(r.nees6))
+    assert all(r.nees6[k] < own.nees6[k] for k in changed)
 
 
 def test_the_engine_reports_the_fault_and_health_goes_degraded_with_the_reason():

@@ -42,8 +42,12 @@ def _feed(engine: FusionEngine, t_ns: int, xy: np.ndarray, v: np.ndarray) -> lis
 
 
 def test_the_engine_fuses_what_a_directly_driven_estimator_fuses(cfg):
-    """Two implementations that must agree: engine (assembler, origin, order) and the filter."""
-    eng = FusionEngine(cfg)
+    """
+    Two implementations that must agree: engine (assembler, origin, order) and the filter (the
+    filter's own covariance: no bias hypotheses, ``filter.fault_prior`` 0; with them,
+    tests/core/test_bias_hypothesis.py).
+    """
+    eng = FusionEngine(replace_path(cfg, 'filter.fault_prior', 0.0))
     est = BaselineEstimator(eng.model, var_ceiling=variance_ceilings(cfg, eng.model.P0))
     origin = T0 - eng.dt_ns
     for t_ns, xy, v in _stream(eng, 60):

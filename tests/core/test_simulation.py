@@ -169,3 +169,17 @@ def test_structural_errors_offset_the_apparent_truth():
     # X_app over the last 10 steps lies in its 99.9 % chi^2 band
     lo, hi = _band(16 * 400, 400, 0.999)      # one step's band (the 10 steps are correlated)
     assert lo <= r.nees[-10:].mean() <= hi
+
+
+def test_a_run_that_never_settles_has_nan_settled_metrics_and_no_warning():
+    """srtm, 5 s simulated with settling at 50 s: the settled figures NaN, the others finite, no numpy warning."""
+    import math
+    import warnings
+    cfg = replace_path(load_scenario(Path(__file__).parents[2] / 'config' / 'srtm.yaml'), 'simulation.settle_s', 50.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        m = simulate(cfg, runs=3, duration_s=5.0).metrics
+    for key in ('length_rmse_mm', 'baseline_angle_rmse_arcsec', 'length_sigma_filter_mm', 'crlb_ratio_length',
+                'pointing_rmse_arcsec'):
+        assert math.isnan(m[key]), key
+    assert math.isfinite(m['nees_mean']) and math.isfinite(m['nis_mean_per_dof']) and m['steps'] == 100

@@ -222,6 +222,11 @@ class FilterConfig:
                                           'signature of a bias on every measurement row the component CUSUMs '
                                           'cannot see at this bias (the filter absorbs it: paper A\'s range), '
                                           'tuned to it (0: no matched tests)')
+    fault_prior: float = spec(1e-3, unit='1', range=(0.0, 0.5),
+                              doc='prior probability of a bias on a matched test\'s row: the published '
+                                  'covariance adds that bias hypothesis weighted by its posterior '
+                                  'probability (core/faults.py, "The bias hypothesis in the covariance"; '
+                                  '0: the filter\'s own covariance only)')
     fault_isolation_pfa: float = spec(1e-3, unit='1', range=(0.0, 0.5), lo_open=True,
                                       doc='isolation: an alarm on one sensor is not isolated (the sensor '
                                           'stays in, unisolated alarm) if the other sensor\'s NIS over its '

@@ -25,6 +25,8 @@ update when both pass their gates: the same result, see :func:`kalman.update_blo
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,7 +40,7 @@ from insar_metrology.core.mast import MastModel
 from insar_metrology.core.measurement import MeasurementModel, jacobian_batch
 
 __all__ = ['FilterModel', 'BaselineOutput', 'BaselineEstimator', 'length_angle', 'length_angle_gradients',
-           'SENSORS', 'SensorUpdate']
+           'output_with_covariance', 'SENSORS', 'SensorUpdate']
 
 
 
@@ -157,6 +159,13 @@ class BaselineOutput:
     sigma_angle_rad: float
 
 
+def output_with_covariance(out: BaselineOutput, E: np.ndarray) -> BaselineOutput:
+    """``out`` with the error covariance ``E`` (6, 6) and the length and angle sigmas by ``C_L``, ``C_J`` from it."""
+    C_L, C_J = length_angle_gradients(out.m)
+    return dataclasses.replace(out, error_cov=E, sigma_length_m=float(np.sqrt(C_L @ E[:3, :3] @ C_L)),
+                               sigma_angle_rad=float(np.sqrt(C_J @ E[:3, :3] @ C_J)))
+
+
 class BaselineEstimator(FilterDriver):
     """
     Paper A's 16-state baseline filter, one run, measurements at arbitrary times: the
@@ -257,11 +266,10 @@ class BaselineEstimator(FilterDriver):
         E = kalman.symmetrise(T @ P @ T.T)
         m = self.model.geom.m + e[:3]
         M = dcm_from_rotvec(e[3:]) @ self.model.geom.M
-        C_L, C_J = length_angle_gradients(m)
         length, angle = length_angle(m)
-        return BaselineOutput(t=t, error=e, error_cov=E, m=m, M=M, length_m=float(length),
-                              sigma_length_m=float(np.sqrt(C_L @ E[:3, :3] @ C_L)),
-                              angle_rad=float(angle), sigma_angle_rad=float(np.sqrt(C_J @ E[:3, :3] @ C_J)))
+        out = BaselineOutput(t=t, error=e, error_cov=E, m=m, M=M, length_m=float(length), sigma_length_m=math.nan,
+                             angle_rad=float(angle), sigma_angle_rad=math.nan)
+        return output_with_covariance(out, E)
 
 
 # visible markers (3,) bool, as bytes -> the camera's component mask (6,), None if all are visible

@@ -64,6 +64,23 @@ of the exact sensors).  Its alarm is the row's sensor's,
 with the same exclusion, onset (its last zero) and roll-back.  (:func:`matched_signatures`,
 :class:`MatchedRows`.)
 
+**The bias hypothesis in the covariance.**  Until a matched test alarms, the filter carries the
+bias it absorbs (paper A's range: a 3-sigma bias takes 83-215 samples to flag, near the
+information bound above), and its covariance does not know: the estimate is outside its 3 sigma
+while the test collects evidence.  So the published covariance is that of the two-hypothesis
+mixture (no bias; a bias ``b`` on row ``r`` since the test's window began), to second order:
+the filter's own ``T P T^T`` plus, per matched test, the posterior probability of its bias
+``w_r`` times the bias's posterior second moment along its steady response ``T U e_r``
+(:func:`bias_covariance`).  Both come from the test's statistics over its CUSUM window (the onset
+a step's GLR favours, :meth:`SensorMonitor.matched_evidence`) by the conjugate Gaussian model
+of :func:`bias_evidence` (the step in the statistic's mean ``N(0, (2 k_r)^2)`` a priori: a
+bias of the design size) and Bayes' rule with the prior ``filter.fault_prior``
+(:func:`bias_weight`), from a posterior probability of 0.1 on.  The filter itself is unchanged (its state, ``P``, gate, tests): only
+the output's covariance grows, and only while the evidence grows; at an alarm the statistics
+restart and the sensor is excluded (the term is gone), and with no matched test (srtm) nothing
+changes.  The prior trades the clean-data consistency for the cover during a fault (measured
+in ``docs/failure_behaviour.md``).
+
 **Onset of a ramp.**  An alarm places the fault's onset where its CUSUM was last zero (or at the
 start of the rejection run, or of the window): right for a step, late for a slow ramp, whose
 mean crosses the drift ``k`` only some time after it began (srtm's laser range at 0.5 sigma/s:
@@ -112,7 +129,8 @@ if TYPE_CHECKING:
     from insar_metrology.core.config import FilterConfig
 
 __all__ = ['FaultSettings', 'siegmund_arl', 'cusum_threshold', 'Cusum', 'WindowedNis', 'SensorMonitor',
-           'whiten', 'matched_signatures', 'component_sees', 'MatchedRows', 'COMPONENTS', 'ramp_onset']
+           'whiten', 'matched_signatures', 'component_sees', 'MatchedRows', 'COMPONENTS', 'ramp_onset',
+           'bias_weight', 'bias_evidence', 'bias_covariance']
 
 _SIEGMUND = 1.166            # Siegmund's correction of the threshold (2 * 0.583, Gaussian overshoot)
 _REJECTED_CLIP = 0.5         # a gate-rejected sample adds at most this to a CUSUM statistic [sigma]
@@ -120,6 +138,7 @@ _RECENT = 512                # samples kept per sensor (times, NIS) besides the 
 _ONSET_SPAN = 512            # samples of each statistic kept for the ramp onset (ramp_onset)
 _MATCHED_MIN_SHIFT = 1e-3    # a matched test's steady shift at the design bias below this: no test [1]
 _MATCHED_CLIP = 2.0          # a matched statistic grows by at most this per sample [sigma]
+_MIN_WEIGHT = 0.1            # a bias hypothesis enters the covariance from this posterior probability [1]
 _MATCHED_HORIZON = 400       # samples of the expected response the component CUSUMs are checked on
 
 
@@ -571,6 +590,25 @@ class SensorMonitor:
                 return f'matched cusum {names[i]}{side} (g = {g:.1f} > h = {h:.1f})'
         return ''
 
+    def matched_evidence(self) -> list[tuple[float, int]]:
+        """
+        Per matched test (:meth:`add_matched`), the evidence of a bias so far: ``(total, n)``, the
+        sum of the statistics over the window of its CUSUM side with the larger generalised
+        log-likelihood ratio ``total^2 / (2 n)`` (the ``n`` samples since that side was last zero,
+        whose statistics sum to ``+-(g + k n)``; the onset the GLR of a step favours), signed;
+        ``(0.0, 0)`` while both sides are at zero.
+        """
+        out = []
+        for k, gp, ap, gn, an in zip(self.matched[1], self.mpos, self.mage_pos, self.mneg, self.mage_neg):
+            best, glr = (0.0, 0), 0.0
+            for g, n, sign in ((gp, ap, 1.0), (gn, an, -1.0)):
+                if n > 0:
+                    total = g + k * n
+                    if total * total / n > glr:
+                        best, glr = (sign * total, int(n)), total * total / n
+            out.append(best)
+        return out
+
     def _onset(self, hist: deque, i: int, positive: bool, age: int) -> None:
         """
         Set the onset of an alarm on statistic ``i`` of ``hist``: :attr:`onset_samples` = its
@@ -612,6 +650,63 @@ class SensorMonitor:
         self.mpos, self.mneg, self.mage_pos, self.mage_neg = [0.0] * m, [0.0] * m, [0] * m, [0] * m
 
 
+def bias_weight(log_bf: float, prior: float) -> float:
+    """
+    The posterior probability of a bias hypothesis, ``p B / (p B + 1 - p)``, from its prior
+    probability ``prior`` and the log of its Bayes factor ``log_bf`` (:func:`bias_evidence`) [1];
+    0 when ``prior`` is 0.
+    """
+    if prior <= 0.0:
+        return 0.0
+    return 1.0 / (1.0 + (1.0 - prior) / prior * math.exp(-min(log_bf, 700.0)))
+
+
+def bias_evidence(total: float, n: int, tau: float) -> tuple[float, float, float]:
+    """
+    The conjugate evidence of a step ``mu`` in the mean of a N(0, 1) statistic over its last ``n``
+    samples, which sum to ``total``, under the prior ``mu ~ N(0, tau^2)``: ``(log_bf, mean,
+    var)``, the log Bayes factor against no step ``total^2 tau^2 / (2 d) - log(d) / 2`` and the
+    posterior mean ``total tau^2 / d`` and variance ``tau^2 / d`` of ``mu``, ``d = 1 + n tau^2``
+    (``total`` is N(0, n) without the step and N(0, n + n^2 tau^2) with it).
+    """
+    t2 = tau * tau
+    d = 1.0 + n * t2
+    return total * total * t2 / (2.0 * d) - 0.5 * math.log(d), total * t2 / d, t2 / d
+
+
+def bias_covariance(rows: MatchedRows, evidence: Sequence[tuple[float, int]], prior: float,
+                    T: np.ndarray, index: Sequence[int] | None = None) -> np.ndarray | None:
+    """
+    The bias hypotheses' share of the estimate's covariance (module docstring, *The bias
+    hypothesis in the covariance*): ``sum_r w_r E[b_r^2] u_r u_r^T`` with ``u_r = T U[:, r]`` the
+    output's steady response per unit bias on row ``r``, ``b_r = mu_r / a_r`` the bias, whose
+    statistic's step ``mu_r`` has the posterior of :func:`bias_evidence` over the test's window
+    (``tau`` its design shift ``2 k_r``: the prior's sigma is the design bias), and ``w_r`` =
+    :func:`bias_weight` (its log Bayes factor, ``prior``); a hypothesis of ``w_r < 0.1`` is left
+    out (``_MIN_WEIGHT``: on paper A's range those terms add no cover during a fault and cost
+    the clean data's consistency, measured in ``docs/failure_behaviour.md``).
+
+    :param rows: the matched tests; :param evidence: ``(total, n)`` of the tests ``index``
+        (default: all of ``rows``, in order), as :meth:`SensorMonitor.matched_evidence` gives;
+    :param T: (p, n) the output's map of the state (paper A's eq. 8 ``T``: p = 6).
+    :return: (p, p) in the output's squared units, or None when every test is at zero evidence.
+    """
+    idx = range(len(rows.rows)) if index is None else index
+    out = None
+    for i, (total, n) in zip(idx, evidence):
+        if n <= 0:
+            continue
+        log_bf, mean, var = bias_evidence(total, n, 2.0 * rows.k[i])
+        w = bias_weight(log_bf, prior)
+        if w < _MIN_WEIGHT:                 # (below it the term buys no cover: only clean-data cost)
+            continue
+        u = T.dot(rows.U[:, i])
+        a = rows.a[i]
+        term = (w * (mean * mean + var) / (a * a)) * np.outer(u, u)
+        out = term if out is None else out + term
+    return out
+
+
 def matched_signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray,
                        P0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
@@ -623,6 +718,12 @@ def matched_signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndar
         mean of the matched statistic per innovation sigma of bias on row ``r`` [1];
         ``sigma`` (m,): the steady innovation sigma ``sqrt(S_rr)`` of each row [its unit].
     """
+    return _signatures(Phi, Q, H, R, P0)[:3]
+
+
+def _signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray,
+                P0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`matched_signatures` and ``U`` (n, m): column ``r`` the state's steady response per unit bias on row ``r``."""
     # imported here: kalman is the filter's module, faults only needs its steady state
     from insar_metrology.core.kalman import steady_state_covariance
     Phi, Q, H, R = (np.asarray(a, dtype=float) for a in (Phi, Q, H, R))
@@ -636,7 +737,7 @@ def matched_signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndar
     Sinv_rho = np.linalg.solve(S, rho)
     a = np.sqrt(np.einsum('ir,ir->r', rho, Sinv_rho))
     sigma = np.sqrt(np.diag(S))
-    return Sinv_rho / a, a * sigma, sigma
+    return Sinv_rho / a, a * sigma, sigma, U
 
 
 def component_sees(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray, settings: FaultSettings,
@@ -690,7 +791,10 @@ class MatchedRows:
     :ivar names: ``'<component> bias'`` per row (in reasons).  :ivar G: (m, len(rows)) the matched
         directions.  :ivar r_diag: (m,) the diagonal of ``R``.  :ivar k, h: per row, the CUSUM's
         drift and threshold [statistic sigma].  :ivar shift: per row, the steady mean per innovation
-        sigma of bias [1].
+        sigma of bias [1].  :ivar a: per row, the steady mean of the statistic per unit bias
+        ``a_r`` [1 / the row's unit].  :ivar U: (n, len(rows)) the state's steady response per unit
+        bias on each row ``(I - A)^-1 K e_r`` [state units / the row's unit] (the bias hypothesis's
+        covariance, :func:`bias_covariance`).
     """
 
     rows: tuple[int, ...]
@@ -702,6 +806,8 @@ class MatchedRows:
     h: tuple[float, ...]
     shift: tuple[float, ...]
     h_fixed: np.ndarray | None = None          # the filter's fixed H (KF), to cache H^T G
+    a: tuple[float, ...] = ()
+    U: np.ndarray | None = None
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
@@ -716,7 +822,7 @@ class MatchedRows:
         """
         if settings.matched_sigma <= 0.0:
             return None
-        G, shift, _ = matched_signatures(Phi, Q, H, R, P0)
+        G, shift, sigma, U = _signatures(Phi, Q, H, R, P0)
         seen = component_sees(Phi, Q, H, R, settings, sensor_rows, P0)
         arl0 = siegmund_arl(settings.k, settings.h)
         rows, sensors, names, ks, hs, shifts = [], [], [], [], [], []
@@ -737,7 +843,8 @@ class MatchedRows:
             return None
         return cls(tuple(rows), tuple(sensors), tuple(names), np.ascontiguousarray(G[:, rows]),
                    np.diag(np.asarray(R, dtype=float)).copy(), tuple(ks), tuple(hs), tuple(shifts),
-                   H if fixed_h else None)
+                   H if fixed_h else None, tuple(float(shift[r] / sigma[r]) for r in rows),
+                   np.ascontiguousarray(U[:, rows]))
 
     def statistics(self, nu: np.ndarray, P: np.ndarray, H: np.ndarray, mask: np.ndarray | None) -> list[float]:
         """

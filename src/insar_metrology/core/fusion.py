@@ -73,7 +73,7 @@ from insar_metrology.core import faults
 from insar_metrology.core.assembler import MeasurementAssembler, MeasurementSet, TooLate
 from insar_metrology.core.config import ScenarioConfig, sensor_decimation
 from insar_metrology.core.driver import SENSOR_ROWS, variance_ceilings   # (variance_ceilings: re-exported)
-from insar_metrology.core.estimator import BaselineEstimator, BaselineOutput, FilterModel
+from insar_metrology.core.estimator import BaselineEstimator, BaselineOutput, FilterModel, output_with_covariance
 
 __all__ = ['FusionEvent', 'FusionEngine', 'HistoryEntry', 'positive_definite', 'variance_ceilings']
 
@@ -230,6 +230,8 @@ class FusionEngine:
                         self._matched_of[sensor] = idx
                         monitor.add_matched(tuple(m.names[i] for i in idx), tuple(m.k[i] for i in idx),
                                             tuple(m.h[i] for i in idx))
+        #: the prior of the bias hypotheses in the published covariance (faults.bias_covariance; 0: none)
+        self.fault_prior = cfg.filter.fault_prior if self.matched is not None else 0.0
         #: sensor -> its unisolated alarm (not acted on: item 7), until its recovery test passes
         self.unisolated: dict[str, str] = {}
         self._screen_rows: dict[tuple, _ScreenRows] = {}       # per pattern of present components
@@ -333,7 +335,23 @@ class FusionEngine:
             self._safe_state()
             return FusionEvent(t_ns, None, nis, dof, accepted, reason, refiltered=refiltered)
         self.initialised = True
-        return FusionEvent(t_ns, out, nis, dof, accepted, faults=self.faults(), refiltered=refiltered)
+        return FusionEvent(t_ns, self._with_bias_hypotheses(out), nis, dof, accepted, faults=self.faults(),
+                           refiltered=refiltered)
+
+    def _with_bias_hypotheses(self, out: BaselineOutput) -> BaselineOutput:
+        """``out`` with the admitted sensors' matched bias hypotheses in its covariance (:func:`faults.bias_covariance`)."""
+        if not self.fault_prior:
+            return out
+        extra = None
+        for sensor, idx in self._matched_of.items():
+            monitor = self.monitors[sensor]
+            if monitor.faulted:
+                continue
+            term = faults.bias_covariance(self.matched, monitor.matched_evidence(), self.fault_prior,
+                                          self.model.mast.T, idx)
+            if term is not None:
+                extra = term if extra is None else extra + term
+        return out if extra is None else output_with_covariance(out, out.error_cov + extra)
 
     def _failed(self, t_ns: int, reason: str) -> FusionEvent:
         self._safe_state()
@@ -597,7 +615,7 @@ class FusionEngine:
             self._safe_state()
             return FusionEvent(now_ns, None, nis, dof, False, reason)
         self.coasted += 1
-        return FusionEvent(now_ns, out, nis, dof, False)
+        return FusionEvent(now_ns, self._with_bias_hypotheses(out), nis, dof, False)
 
     def _safe_state(self) -> None:
         """Re-initialise from the next valid measurements (new filter, new time origin)."""

@@ -45,6 +45,7 @@ the per-run series of the kept runs only, the metrics the same bit for bit).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -457,6 +458,11 @@ def metric_sums(r: SimResult) -> MetricSums:
     return sums
 
 
+def _mean(a: np.ndarray) -> float:
+    """``np.mean(a)``, NaN (no warning) for no values: the settled metrics of a run too short to settle."""
+    return float(np.mean(a)) if np.size(a) else math.nan
+
+
 def compute_metrics(r: SimResult, sums: MetricSums | None = None) -> dict:
     """
     The ``simulate --json`` metrics (see the module docstring), from the sums over runs and steps
@@ -468,8 +474,9 @@ def compute_metrics(r: SimResult, sums: MetricSums | None = None) -> dict:
     fm = r.fm
     settled = slice(sums.k_settled, None)
     T = fm.mast.T
-    rmse_L = float(np.sqrt(sums.sq_L / sums.count))
-    rmse_J = float(np.sqrt(sums.sq_J / sums.count))
+    count = sums.count if sums.count else math.nan                 # (no settled step: the RMSEs NaN)
+    rmse_L = float(np.sqrt(sums.sq_L / count))
+    rmse_J = float(np.sqrt(sums.sq_J / count))
     # bound of the length/angle: gradients at the nominal baseline (first order)
     from insar_metrology.core.estimator import length_angle_gradients
     C_L, C_J = length_angle_gradients(fm.geom.m)
@@ -485,14 +492,14 @@ def compute_metrics(r: SimResult, sums: MetricSums | None = None) -> dict:
     nis_frac = fraction_in_band(sums.nis[steps], sums.nis_dof[steps], N)
     # filter-reported 1-sigma of length and angle (mean over settled steps, kept runs)
     P_k = r.kept_P[settled]
-    sig_L = float(np.sqrt(np.mean(np.einsum('i,krij,j->kr', aL, P_k, aL))))
-    sig_J = float(np.sqrt(np.mean(np.einsum('i,krij,j->kr', aJ, P_k, aJ))))
-    ms6 = sums.sq6 / sums.count                                      # mean squares of dm, mu per axis
+    sig_L = float(np.sqrt(_mean(np.einsum('i,krij,j->kr', aL, P_k, aL))))
+    sig_J = float(np.sqrt(_mean(np.einsum('i,krij,j->kr', aJ, P_k, aJ))))
+    ms6 = sums.sq6 / count                                      # mean squares of dm, mu per axis
     att_xyz = np.sqrt(ms6[3:])                                       # mu, OCS axes [rad]
     pos_xyz = np.sqrt(ms6[:3])                                       # dm, ICS axes [m]
     rmse_mu = float(np.sqrt(np.mean(att_xyz ** 2)))                 # pooled over the three axes
     var_mu = np.einsum('ij,kjl,il->k', T[3:], crlb, T[3:]) / 3.0     # mean per-axis bound
-    sig_mu = np.sqrt(np.mean(np.einsum('ij,krjl,il->kr', T[3:], P_k, T[3:]) / 3.0))
+    sig_mu = np.sqrt(_mean(np.einsum('ij,krjl,il->kr', T[3:], P_k, T[3:]) / 3.0))
     return {
         'scenario': r.cfg.name,
         'measurement_model': r.cfg.simulation.measurement_model,
@@ -511,9 +518,9 @@ def compute_metrics(r: SimResult, sums: MetricSums | None = None) -> dict:
         'nis_fraction_in_band': nis_frac,
         'nees_mean': float(sums.nees[steps].sum() / (r.steps * N)),
         'nis_mean_per_dof': float(sums.nis[steps].sum() / max(1, sums.nis_dof[steps].sum())),
-        'crlb_ratio_length': rmse_L / float(np.sqrt(np.mean(var_L))),
-        'crlb_ratio_baseline_angle': rmse_J / float(np.sqrt(np.mean(var_J))),
-        'crlb_ratio_pointing': rmse_mu / float(np.sqrt(np.mean(var_mu))),
+        'crlb_ratio_length': rmse_L / float(np.sqrt(_mean(var_L))),
+        'crlb_ratio_baseline_angle': rmse_J / float(np.sqrt(_mean(var_J))),
+        'crlb_ratio_pointing': rmse_mu / float(np.sqrt(_mean(var_mu))),
         'rejected': dict(sums.rejected),
         'structural_length_rms_mm': float(np.sqrt(np.mean((C_L @ r.structural[:, :3].T) ** 2))) * 1e3,
         'runs': r.runs,
