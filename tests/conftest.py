@@ -28,3 +28,23 @@ def recorded_paper_a(tmp_path_factory):
     run = run_graph(str(ROOT / 'config' / 'paper_a.yaml'), duration=25.0, bag=str(bag), timeout_s=120.0)
     assert run.drops['recorder'] == 0 and not run.interrupted
     return run, bag
+
+
+@pytest.fixture(scope='session')
+def hypothesis_split():
+    """
+    ``split(C_pub, C_own, v) -> beta``: asserts that a published covariance is the filter's own
+    plus the matched bias hypothesis's term ``beta v v^T`` (``beta >= 0``, ``v`` its direction:
+    core/faults.py, "The bias hypothesis in the covariance"), to 1e-9 of ``max |C_own|``; 0 for
+    a term below that.
+    """
+    import numpy as np
+
+    def split(C_pub, C_own, v) -> float:
+        D = np.asarray(C_pub) - np.asarray(C_own)
+        v = np.asarray(v, dtype=float)
+        beta = float(v @ D @ v) / float(v @ v) ** 2
+        tol = 1e-9 * np.abs(C_own).max()
+        assert beta >= -tol and np.abs(D - beta * np.outer(v, v)).max() <= tol, (beta, np.abs(D).max())
+        return beta if beta * float(v @ v) > tol else 0.0        # (rounding: none)
+    return split
