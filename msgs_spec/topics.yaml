@@ -159,7 +159,7 @@ body_topics:
     subscribers: []
     frame_id: ''
     units: {length_m: m, angle_rad: rad, stamps: ns}
-    rate: with every dual/baseline, at every change of state and every combiner.diagnostics_period_s (0.5 s)
+    rate: at every change of state and every combiner.diagnostics_period_s (0.5 s) of the combiner's time (diagnostic_updater style; each output's sigma_L, sigma_J are those of its dual/baseline 3 x 3)
     qos: {reliability: reliable, durability: volatile, history: keep_last, depth: graph.qos_depth}
     description: >-
       One status, name baseline_combiner, level 0 OK (INITIALISING, OK), 1 WARN (DEGRADED, COASTING),
@@ -169,7 +169,9 @@ body_topics:
       pair_tolerance_s, stamp_side1_ns, stamp_side2_ns, stamp_attitude_ns (the last output's
       triple; -1 before), published, received_* and rejected_* per input, not_paired_side* (estimates
       of a COASTING or SAFE side estimator, not paired), rejected, callback_errors, and the graph
-      integrity values. header.stamp = the last output's stamp (the clock before the first).
+      integrity values. header.stamp = the last output's stamp (the combiner's time before the
+      first). The combiner's time: its node clock, or on the accelerated clock the newest stamp of
+      its accepted inputs (combiner.clock stamps).
 dual_side_topics:
   - name: clock
     key: side_clock
@@ -203,7 +205,7 @@ dual_side_topics:
     key: clock
     type: rosgraph_msgs/msg/Clock
     publisher: sim_clock
-    subscribers: [estimator, star_sensor, baseline_combiner]
+    subscribers: [estimator, star_sensor]
     frame_id: ''
     units: {clock: s}
     rate: with every step of the side furthest ahead, accelerated clock only

@@ -196,6 +196,100 @@ def test_composition_equals_independent_naive_compositions(geom, places, alloc, 
     assert out.length_m == pytest.approx(np.linalg.norm(b), abs=1e-9)
 
 
+def _chain_reference(comp, side1, side2, attitude):
+    """The composition's covariance term by term as the module docstring states it (the live Chain, its
+    3 x 42 Jacobian, the link Jacobians G): what Composer.compose must equal."""
+    p1, p2 = side1[:2], side2[:2]
+    chain = comp.chain(p1, p2, attitude[0])
+    jx = chain.baseline_jacobian()
+    jac = comp.jacobian(chain, p1, p2, jx)
+    cov_e = np.zeros((15, 15))
+    cov_e[:6, :6], cov_e[6:12, 6:12], cov_e[12:, 12:] = side1[2], side2[2], attitude[1]
+    P = jac @ cov_e @ jac.T + (jx * comp.static_var) @ jx.T
+    return chain, 0.5 * (P + P.T)
+
+
+def _with_conventions(geom, rotation, translation):
+    def link(p):
+        return dataclasses.replace(p, rotation_error_axes=rotation, translation_error_axes=translation)
+
+    def side(s):
+        return dataclasses.replace(s, s_b=link(s.s_b), b_t=link(s.b_t), t_ap=link(s.t_ap))
+
+    return dataclasses.replace(geom, side1=side(geom.side1), side2=side(geom.side2))
+
+
+@pytest.mark.parametrize('rotation', ['euler', 'child', 'parent'])
+@pytest.mark.parametrize('translation', ['parent', 'child'])
+def test_the_composition_is_the_chain_formula_at_live_poses_for_every_link_convention(geom, alloc, rotation,
+                                                                                       translation):
+    """compose (the static links' terms reused, module docstring "How compose evaluates it") equals
+    the formula with the live Chain's 3 x 42 Jacobian and the link Jacobians, at poses well off the
+    nominal (1 cm, 0.6 deg) and a turned attitude, for every link convention: b to 1e-12 m, the
+    covariance and the sigmas to 1e-12 relative."""
+    g = _with_conventions(geom, rotation, translation)
+    places = {i: placement(g, i, MAST_M) for i in (1, 2)}
+    comp = Composer(g, places, alloc, CombinerSettings())
+    rng = np.random.default_rng(hash((rotation, translation)) % 2**32)
+    for _ in range(4):
+        poses = _perturbed(rng, places, 1e-2, 0.01)
+        s1 = (*poses[1], _spd(rng, SIDE_SIG))
+        s2 = (*poses[2], _spd(rng, SIDE_SIG))
+        att = (_turn(comp.nominal_attitude(), rng.normal(0, 0.01, 3)), _spd(rng, ATT_SIG))
+        out = comp.compose(s1, s2, att, (1.0, 1.0, 1.0))
+        chain, P = _chain_reference(comp, s1, s2, att)
+        assert np.abs(out.baseline_o_m - chain.baseline_o_m).max() <= 1e-12 * chain.length_m
+        assert np.abs(out.covariance_o_m2 - P).max() <= 1e-12 * np.abs(P).max()
+        c_l, c_j = chain.output_gradients()
+        assert out.sigma_length_m == pytest.approx(math.sqrt(c_l @ P @ c_l), rel=1e-12)
+        assert out.sigma_angle_rad == pytest.approx(math.sqrt(c_j @ P @ c_j), rel=1e-12)
+        assert (out.length_m, out.angle_rad) == pytest.approx((chain.length_m, chain.angle_rad), rel=1e-14, abs=1e-15)
+
+
+def test_message_values_give_the_same_sample_and_the_same_errors(setup):
+    """add_side_values (the 43 floats of a baseline message, checked as floats) keeps what add_side keeps
+    and refuses what it refuses, with its error; add_attitude of floats likewise."""
+    comb, poses, q_os, cov6, cov3 = setup
+    rng = np.random.default_rng(4)
+    c = _spd(rng, SIDE_SIG)
+    m, q = poses[1][0] + 1e-3, _turn(poses[1][1], [1e-4, 0.0, 0.0])
+    a, b = copy.deepcopy(comb), copy.deepcopy(comb)
+    a.add_side(1, 0.05, m, q, c)
+    b.add_side_values(1, 0.05, (*m.tolist(), *q.tolist(), *c.ravel().tolist()))
+    x, y = a._buf['side1'][-1], b._buf['side1'][-1]
+    for f in ('m', 'q', 'cov'):
+        assert np.array_equal(np.asarray(getattr(x, f), dtype=float).ravel(), np.asarray(getattr(y, f)).ravel()), f
+    a.add_attitude(0.05, q_os, cov3)
+    b.add_attitude(0.05, tuple(q_os.tolist()), tuple(cov3.ravel().tolist()))
+    assert np.array_equal(np.ravel(a._buf['attitude'][-1].cov), np.ravel(b._buf['attitude'][-1].cov))
+    assert np.array_equal(np.ravel(a._buf['attitude'][-1].q), np.ravel(b._buf['attitude'][-1].q))
+    near = c.copy()
+    near[0, 1] *= 1 + 1e-12                          # symmetric within the tolerance: symmetrised, accepted
+    good = {'near-symmetric': near, 'semi-definite': np.diag([1e-8, 1e-8, 1e-8, 1e-10, 1e-10, 0.0])}
+    for name, cv in good.items():
+        ref, got = copy.deepcopy(comb), copy.deepcopy(comb)
+        ref.add_side(1, 0.05, m, q, cv)
+        got.add_side_values(1, 0.05, (*m, *q, *cv.ravel()))
+        assert np.array_equal(ref._buf['side1'][-1].cov, got._buf['side1'][-1].cov), name
+    bad_cov = c.copy()
+    bad_cov[0, 0] = -1e-6
+    for values, field in [((*m[:2], float('nan'), *q, *c.ravel()), 'position_m'),
+                          ((*m, *(2 * q), *c.ravel()), 'orientation_xyzw'),
+                          ((*m, *q, *(c + np.triu(np.ones((6, 6)), 1)).ravel()), 'covariance6'),
+                          ((*m, *q, *bad_cov.ravel()), 'covariance6'),
+                          ((*m, *q, *c.ravel()[:-1]), 'covariance6'),
+                          ((*m, *q, float('inf'), *c.ravel()[1:]), 'covariance6')]:
+        before = comb.rejected
+        with pytest.raises(ValueError, match=field):
+            comb.add_side_values(1, 0.05, values)
+        assert comb.rejected == before + 1
+    for bad in ((0.0, 0.0, 0.0, 0.5), (0.0, 0.0, float('nan'), 1.0)):
+        with pytest.raises(ValueError, match='q_os_xyzw'):
+            comb.add_attitude(0.05, bad, tuple(cov3.ravel().tolist()))
+    with pytest.raises(ValueError, match='covariance3'):
+        comb.add_attitude(0.05, tuple(q_os.tolist()), tuple(np.diag([1.0, -1.0, 1.0]).ravel().tolist()))
+
+
 def _baseline_of(comp, poses, q_os, e):
     s1 = (poses[1][0] + e[:3], _turn(poses[1][1], e[3:6]))
     s2 = (poses[2][0] + e[6:9], _turn(poses[2][1], e[9:12]))

@@ -442,3 +442,19 @@ def test_diagnostic_array_malformed_payloads_are_cdr_errors():
         _well_formed_or_cdr_error(big)
     for _ in range(2000):                   # noise after a valid encapsulation header
         _well_formed_or_cdr_error(b'\x00' + bytes([rng.choice([0, 1])]) + rng.bytes(int(rng.integers(0, 80))))
+
+
+def test_clock_is_rclpys_bytes():
+    """``encode_clock`` (sim_clock's /clock) is serialize_message of the Clock, byte for byte; an
+    out-of-range second is refused."""
+    from rosgraph_msgs.msg import Clock
+
+    from insar_metrology.nodes.convert import time_msg
+
+    for t_ns in (0, 1, 50_000_000, 999_999_999, 123_456_789_012, (2**31 - 1) * 1_000_000_000 + 999_999_999):
+        data = cdr.encode_clock(t_ns)
+        assert data == serialize_message(Clock(clock=time_msg(t_ns))), t_ns
+        msg = deserialize_message(data, Clock)
+        assert msg.clock.sec * 1_000_000_000 + msg.clock.nanosec == t_ns
+    with pytest.raises(cdr.CdrError, match='clock.sec'):
+        cdr.encode_clock(2**31 * 1_000_000_000)

@@ -45,14 +45,15 @@ class Harness:
     """The combiner node and a driver node (clock, both sides' baseline and diagnostics, attitude) in
     one context and executor; every input of the combiner pinned onto the driver's publishers."""
 
-    def __init__(self, ros, overrides=()):
+    def __init__(self, ros, overrides=(), stamp_clock=False):
         from insar_metrology.nodes.attributed import publisher_gid
         from insar_metrology.nodes.baseline_combiner import BaselineCombinerNode
 
         self.ctx = ros.init_context()
         self.ros = ros
-        self.node = BaselineCombinerNode(context=self.ctx, parameter_overrides=[
-            Parameter('use_sim_time', Parameter.Type.BOOL, True), *overrides])
+        time_params = ([Parameter('combiner.clock', Parameter.Type.STRING, 'stamps')] if stamp_clock
+                       else [Parameter('use_sim_time', Parameter.Type.BOOL, True)])
+        self.node = BaselineCombinerNode(context=self.ctx, parameter_overrides=[*time_params, *overrides])
         d = self.driver = Node('driver', context=self.ctx, parameter_overrides=[])
         qos = 1000
         self.clock = d.create_publisher(Clock, '/clock', 10)
@@ -63,7 +64,8 @@ class Harness:
         d.create_subscription(PoseWithCovarianceStamped, '/dual/baseline', self.outputs.append, qos)
         d.create_subscription(DiagnosticArray, '/dual/diagnostics', self.diags.append, qos)
         c = self.node
-        c.integrity.pin('/clock', publisher_gid(self.clock))
+        if not stamp_clock:
+            c.integrity.pin('/clock', publisher_gid(self.clock))
         for i in (1, 2):
             c.integrity.pin(c.topics[f'side{i}'], publisher_gid(self.side[i]))
             c.integrity.pin(c.topics[f'side{i}_diagnostics'], publisher_gid(self.side_diag[i]))
@@ -72,8 +74,9 @@ class Harness:
         self.ex.add_node(self.node)
         self.ex.add_node(d)
         # wait for discovery: the combiner's subscriptions and the driver's see each other
+        clock = () if stamp_clock else (self.clock,)
         assert ros.spin_until(self.ex, lambda: all(p.get_subscription_count() >= 1 for p in
-                                                   (self.clock, self.att, *self.side.values(), *self.side_diag.values()))
+                                                   (*clock, self.att, *self.side.values(), *self.side_diag.values()))
                               and self.node.pub.get_subscription_count() >= 1, 20.0)
 
     def close(self):
@@ -268,6 +271,52 @@ def test_a_coasting_side_estimator_is_not_paired(harness):
     h.set_clock(t)
     _triple(h, t)
     assert h.ros.spin_until(h.ex, lambda: len(h.outputs) == 2, 10.0)
+
+
+def test_on_the_stamp_clock_the_inputs_time_drives_the_states_and_the_period(ros):
+    """combiner.clock 'stamps' (the accelerated graph's combiner): no /clock subscription; the newest
+    accepted input stamp is the time: a triple gives its output and the OK diagnostics, side 2
+    silent while side 1 and the attitude go on gives DEGRADED 'side2 stale' once their stamps are
+    stale_after_s past side 2's last, nothing published; the diagnostics every diagnostics_period_s
+    of those stamps (no output: none in between); use_sim_time with it is refused."""
+    from insar_metrology.nodes.baseline_combiner import BaselineCombinerNode
+    from insar_metrology.nodes.params import ParameterError
+
+    h = Harness(ros, stamp_clock=True)
+    try:
+        c = h.node
+        assert '/clock' not in c.integrity.monitor.inputs and c.timer is None
+        assert all(t != '/clock' for t, _ in c.get_subscriber_names_and_types_by_node('baseline_combiner', '/'))
+        for k in range(1, 5):
+            _triple(h, k * NS // 10)
+            assert h.ros.spin_until(h.ex, lambda k=k: len(h.outputs) == k, 10.0)
+        assert h.ros.spin_until(h.ex, lambda: h.diags and h.last_values()['state'] == 'OK', 10.0)
+        n_ok = len(h.diags)                      # INITIALISING -> OK: one; nothing per output
+        assert n_ok == 1 and h.last_values()['published'] == '1'
+        for k in range(5, 8):                    # 0.7 - 0.4 = 0.3 s > stale_after_s (0.25 s): stale at 0.7 s
+            _triple(h, k * NS // 10, sides=(1,))
+            assert h.received('side1', k) and h.received('attitude', k)
+        assert h.ros.spin_until(h.ex, lambda: h.last_values()['state'] == 'DEGRADED', 10.0)
+        v = h.last_values()
+        assert v['reason'] == 'side2 stale' and len(h.outputs) == 4 and v['published'] == '4'
+        n = len(h.diags)
+        for k in range(8, 20):                   # 1.2 s more of side 1 and attitude stamps, no change of state
+            _triple(h, k * NS // 10, sides=(1,))
+            assert h.received('side1', k)
+        assert h.ros.spin_until(h.ex, lambda: len(h.diags) >= n + 2, 10.0)       # every 0.5 s of stamps
+        assert len(h.diags) <= n + 3 and h.last_values()['state'] == 'DEGRADED' and len(h.outputs) == 4
+        stamps = [d.header.stamp.sec * NS + d.header.stamp.nanosec for d in h.diags]
+        assert stamps[-1] == 4 * NS // 10        # the last output's stamp
+    finally:
+        h.close()
+    ctx = ros.init_context()
+    try:
+        with pytest.raises(ParameterError, match=r"combiner\.clock: 'stamps'.*use_sim_time"):
+            BaselineCombinerNode(context=ctx, parameter_overrides=[
+                Parameter('combiner.clock', Parameter.Type.STRING, 'stamps'),
+                Parameter('use_sim_time', Parameter.Type.BOOL, True)])
+    finally:
+        rclpy.try_shutdown(context=ctx)
 
 
 def test_a_bad_parameter_names_it(ros):

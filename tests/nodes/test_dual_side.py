@@ -546,7 +546,7 @@ def _fault_run(fault: str, *, duration: float, fault_step: int = 40, after_s: fl
         obs = Node('fault_observer', context=g.context, parameter_overrides=[])
 
         def look() -> None:
-            now = comb.get_clock().now().nanoseconds
+            now = side1.estimator.get_clock().now().nanoseconds        # the sim clock (the combiner's time is its stamps)
             if 'fault_ns' not in seen:
                 if side1.mast.k >= fault_step and comb.published >= 5:
                     seen.update(fault_ns=now, published_at_fault=comb.published,

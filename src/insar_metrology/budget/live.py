@@ -71,6 +71,24 @@ supply that column.  The rule's systematic offset (``paper``: calibration) is ad
 covariance too: against the truth it is an error like the others.  ``sigma_L^2 = C_L P_b C_L^T``,
 ``sigma_J^2 = C_J P_b C_J^T`` with ``C_L``, ``C_J`` of eqs (6), (9) at the live ``b``.
 
+How :meth:`Composer.compose` evaluates it (the same numbers, per output only what moves): only
+``R_OS`` and the two B-T links are live, so per side ``i`` (``R_0``, ``t_0``: S-B; ``R_1``, ``t_1``:
+the live B-T; ``w_2 = t_TA' + R_TA' T_A'A``, static, T axes)::
+
+    u = R_1 w_2,  w_1 = t_1 + u,  y = R_0 w_1,  w_0 = t_0 + y,  T_OA = T_OS + R_OS w_0   (eq. 1 nested, as Chain)
+    J_i = +-R_OS R_0 [C, -[u x] C]                       (dB_i G_i: the link conventions cancel, exactly)
+    J_x,i diag(var) J_x,i^T = R_OS (S_i + [y x] N_i [y x]^T + R_0 (B_i + [u x] N_1 [u x]^T + R_1 T_i R_1^T) R_0^T) R_OS^T
+
+with ``S_i`` (S-B translation), ``N_i`` (S-B rotation), ``B_i`` (B-T translation in parent axes)
+and ``T_i`` (B-T translation in child axes, T-A', A'-A) 3 x 3 constants of the geometry and the
+static variances (:class:`_SideTerms`), and ``N_1`` the B-T rotation's (``parent``: its variances;
+``child``: turned by ``R_1``; ``euler``: through the live install angles' axes ``A_e``).  The
+columns of ``Chain.baseline_jacobian`` are those block products, so this is the formula above
+term by term (tested against it at live poses for every link convention, to 1e-12 relative); both
+sides are evaluated at once as stacked (2, 3, 3) products, ``[y x] N [y x]^T + R_0 (...) R_0^T`` as
+one ``X M X^T``.  :meth:`Composer.chain` and :meth:`Composer.jacobian` (the live Chain) stay the
+reference and serve :func:`live_budget`, :func:`truth_baseline`.
+
 Pairing and states, :class:`Combiner`
 -------------------------------------
 Rule (:func:`pair_index`, the same live and offline): side 1 is the reference; a side-1 sample at
@@ -103,7 +121,7 @@ import bisect
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -123,7 +141,7 @@ __all__ = ['SidePlacement', 'placement', 'bt_link_length_m', 'install_angles_xyz
            'live_geometry', 'live_sensitivities', 'attitude_jacobian', 'CombinerSettings', 'draw_static',
            'truth_baseline',
            'CombinedBaseline', 'Composer', 'Combiner', 'pair_index', 'compose_offline', 'LiveBudget',
-           'live_budget', 'static_variances', 'bt_dof_indices', 'STREAMS', 'N_ERROR']
+           'live_budget', 'static_variances', 'bt_dof_indices', 'nearest_index', 'STREAMS', 'N_ERROR']
 
 #: one side's estimate: ``(m_hat [m] (3,) ICS, orientation of OCS in ICS (x, y, z, w))``
 SidePose = tuple[ArrayLike, ArrayLike]
@@ -450,10 +468,15 @@ def _covariance(c, n: int, name: str) -> np.ndarray:
         a = a.reshape(n, n)
     if a.shape != (n, n):
         raise ValueError(f'{name} must have shape ({n}, {n}) or ({n * n},), got {np.shape(c)}')
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f'{name} has non-finite entries')
-    scale = float(np.max(np.abs(a))) if a.size else 0.0
-    if np.max(np.abs(a - a.T)) > _PSD_TOL * scale:
+    return _symmetric_psd(a, name)
+
+
+def _symmetric_psd(a: np.ndarray, name: str) -> np.ndarray:
+    """A finite square ``a``, checked symmetric and PSD (relative :data:`_PSD_TOL`) and symmetrised; ValueError."""
+    scale = float(np.abs(a).max()) if a.size else 0.0
+    if a.size and float(np.abs(a - a.T).max()) > _PSD_TOL * scale:
         raise ValueError(f'{name} is not symmetric')
     a = 0.5 * (a + a.T)
     try:
@@ -469,14 +492,15 @@ def _vector(v, n: int, name: str) -> np.ndarray:
     a = np.array(v, dtype=float)
     if a.shape != (n,):
         raise ValueError(f'{name} must have shape ({n},), got {np.shape(v)}')
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f'{name} has non-finite entries')
     return a
 
 
 def _quaternion(q, name: str) -> np.ndarray:
     a = _vector(q, 4, name)
-    norm = float(np.linalg.norm(a))
+    x, y, z, w = a.tolist()
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
     if abs(norm - 1.0) > _QUAT_TOL:
         raise ValueError(f'{name} is not a unit quaternion (norm {norm:.9g})')
     return a / norm
@@ -492,19 +516,131 @@ def _stamp(t, name: str) -> float:
     return v
 
 
-@dataclass(frozen=True)
-class _SideSample:
+class _SideSample(NamedTuple):
+    """A checked side estimate: stamp [s], ``m`` (3) [m], ``q`` (4, unit), ``cov`` (6 x 6, or its 36 floats
+    row-major as a message carries them) [m^2, m rad, rad^2]; what :meth:`Composer.compose` takes."""
+
     stamp_s: float
-    m: np.ndarray
-    q: np.ndarray
-    cov: np.ndarray
+    m: Any
+    q: Any
+    cov: Any
 
 
-@dataclass(frozen=True)
-class _AttSample:
+class _AttSample(NamedTuple):
+    """A checked attitude sample: stamp [s], ``q`` (4, unit, S in O), ``cov`` (3 x 3 or 9 floats) [rad^2]."""
+
     stamp_s: float
-    q: np.ndarray
-    cov: np.ndarray
+    q: Any
+    cov: Any
+
+
+def _side_sample(stamp_s: float, position_m: ArrayLike, orientation_xyzw: ArrayLike,
+                 covariance6: ArrayLike) -> _SideSample:
+    """A checked side estimate (:meth:`Combiner.add_side`); ValueError naming the field."""
+    return _SideSample(_stamp(stamp_s, 'stamp_s'), _vector(position_m, 3, 'position_m'),
+                       _quaternion(orientation_xyzw, 'orientation_xyzw'), _covariance(covariance6, 6, 'covariance6'))
+
+
+def _transposed(c: tuple, n: int) -> tuple:
+    """The row-major ``n x n`` matrix ``c`` (a tuple of n*n floats) transposed, as a tuple."""
+    return sum((c[j::n] for j in range(n)), ())
+
+
+def _positive_definite6(c: tuple) -> bool:
+    """Whether the symmetric 6 x 6 ``c`` (36 floats, row-major) has a Cholesky factor (positive definite)."""
+    sqrt = math.sqrt
+    d = c[0]
+    if not d > 0.0:
+        return False
+    l00 = sqrt(d)
+    l10, l20, l30, l40, l50 = c[6] / l00, c[12] / l00, c[18] / l00, c[24] / l00, c[30] / l00
+    d = c[7] - l10 * l10
+    if not d > 0.0:
+        return False
+    l11 = sqrt(d)
+    l21, l31 = (c[13] - l20 * l10) / l11, (c[19] - l30 * l10) / l11
+    l41, l51 = (c[25] - l40 * l10) / l11, (c[31] - l50 * l10) / l11
+    d = c[14] - l20 * l20 - l21 * l21
+    if not d > 0.0:
+        return False
+    l22 = sqrt(d)
+    l32 = (c[20] - l30 * l20 - l31 * l21) / l22
+    l42 = (c[26] - l40 * l20 - l41 * l21) / l22
+    l52 = (c[32] - l50 * l20 - l51 * l21) / l22
+    d = c[21] - l30 * l30 - l31 * l31 - l32 * l32
+    if not d > 0.0:
+        return False
+    l33 = sqrt(d)
+    l43 = (c[27] - l40 * l30 - l41 * l31 - l42 * l32) / l33
+    l53 = (c[33] - l50 * l30 - l51 * l31 - l52 * l32) / l33
+    d = c[28] - l40 * l40 - l41 * l41 - l42 * l42 - l43 * l43
+    if not d > 0.0:
+        return False
+    l54 = (c[34] - l50 * l40 - l51 * l41 - l52 * l42 - l53 * l43) / sqrt(d)
+    return c[35] - l50 * l50 - l51 * l51 - l52 * l52 - l53 * l53 - l54 * l54 > 0.0
+
+
+def _positive_definite3(c: tuple) -> bool:
+    """Whether the symmetric 3 x 3 ``c`` (9 floats, row-major) is positive definite (Cholesky)."""
+    d = c[0]
+    if not d > 0.0:
+        return False
+    l00 = math.sqrt(d)
+    l10, l20 = c[3] / l00, c[6] / l00
+    d = c[4] - l10 * l10
+    if not d > 0.0:
+        return False
+    l21 = (c[7] - l20 * l10) / math.sqrt(d)
+    return c[8] - l20 * l20 - l21 * l21 > 0.0
+
+
+def _unit(x: float, y: float, z: float, w: float, name: str) -> tuple[float, float, float, float]:
+    """:func:`_quaternion` of four finite floats (the same test, the same division)."""
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if abs(norm - 1.0) > _QUAT_TOL:
+        raise ValueError(f'{name} is not a unit quaternion (norm {norm:.9g})')
+    return x / norm, y / norm, z / norm, w / norm
+
+
+def _finite(v: tuple) -> bool:
+    """All of the floats ``v`` finite (a NaN or an infinity makes the sum NaN or infinite; an overflow
+    of finite values only sends the caller to the element-wise checks)."""
+    try:
+        return math.isfinite(sum(v))
+    except (TypeError, ValueError):
+        return False
+
+
+def _side_sample_of_values(stamp_s: float, values: Sequence[float]) -> _SideSample:
+    """
+    :func:`_side_sample` of the 43 values of a ``baseline`` message (position, orientation x y z w,
+    covariance row-major), the same checks, errors and numbers, on the floats themselves: an exactly
+    symmetric positive definite covariance (an estimator's) is accepted as it is (its symmetrisation
+    is itself); anything else takes the array checks.  The sample keeps the floats (:meth:`Composer.compose`
+    takes them as they are).
+    """
+    t = _stamp(stamp_s, 'stamp_s')
+    v = values if type(values) is tuple else tuple(values)
+    if len(v) == 43 and _finite(v):
+        q = _unit(*v[3:7], 'orientation_xyzw')
+        c = v[7:]
+        if c == _transposed(c, 6) and _positive_definite6(c):
+            return _SideSample(t, v[:3], q, c)
+    a = np.array(v, dtype=float)
+    if a.ndim != 1 or a.shape[0] < 7:
+        raise ValueError(f'values: the 43 numbers of a baseline message expected, got {np.shape(values)}')
+    return _side_sample(t, a[:3], a[3:7], a[7:])
+
+
+def _att_sample(stamp_s: float, q_os_xyzw: ArrayLike, covariance3: ArrayLike) -> _AttSample:
+    """A checked attitude sample (:meth:`Combiner.add_attitude`): floats as :func:`_side_sample_of_values`."""
+    t = _stamp(stamp_s, 'stamp_s')
+    if type(q_os_xyzw) is tuple and type(covariance3) is tuple and len(q_os_xyzw) == 4 and len(covariance3) == 9 \
+            and _finite(q_os_xyzw + covariance3):
+        q = _unit(*q_os_xyzw, 'q_os_xyzw')
+        if covariance3 == _transposed(covariance3, 3) and _positive_definite3(covariance3):
+            return _AttSample(t, q, covariance3)
+    return _AttSample(t, _quaternion(q_os_xyzw, 'q_os_xyzw'), _covariance(covariance3, 3, 'covariance3'))
 
 
 def _check_placements(placements: dict[int, SidePlacement]) -> None:
@@ -533,6 +669,36 @@ class Composer:
         #: per-DOF variance of the static terms (42,), SI
         self.static_var = static_variances(static, settings.rule)
         self._cols = {i: bt_dof_indices(i) for i in (1, 2)}
+        # the per-output composition's constants (compose; module docstring)
+        self._terms = {i: _side_terms(getattr(geometry, f'side{i}'), self.static_var[21 * (i - 1): 21 * i])
+                       for i in (1, 2)}
+        self._t_os = np.asarray(geometry.s_in_o.translation_m, dtype=float)
+        terms, pls = (self._terms[1], self._terms[2]), (self.placements[1], self.placements[2])
+        self._c = np.array([p.dcm_b_from_ics for p in pls])               # (2, 3, 3) per side
+        self._dt = np.array([p.dcm_t_from_ocs.T for p in pls])
+        self._o = np.array([p.ics_origin_b_m for p in pls])
+        self._r_sb = np.array([k.r_sb for k in terms])
+        self._t_sb = np.array([k.t_sb for k in terms])
+        self._w_t = np.array([k.w_t for k in terms])
+        # the static terms in S axes: S-B translation, and B-T translation in parent axes through R_SB
+        self._s_const = sum(k.s_const + k.r_sb @ k.b_const @ k.r_sb.T for k in terms)
+        self._r0_c = self._r_sb @ self._c
+        self._v_bt_rot = np.array([k.v_bt_rot for k in terms])
+        self._bt_mode = tuple(k.bt_mode for k in terms)
+        self._yaw_bt = np.array([k.yaw_bt for k in terms])
+        self._mid = np.zeros((2, 15, 15))
+        self._mid[:, :3, :3] = [k.n_sb for k in terms]
+        self._mid[:, 6:9, 6:9] = [k.t_const for k in terms]
+
+    def _euler_axes(self, r_bt: np.ndarray) -> np.ndarray:
+        """:func:`_euler_axes_at` of both sides' live B-T orientations ``r_bt`` (2, 3, 3) at once."""
+        n = (self._yaw_bt @ r_bt)[:, :, 2].tolist()
+        local = []
+        for n02, n12, n22 in n:
+            ax, ay = math.atan2(-n12, n22), math.atan2(n02, math.hypot(n12, n22))
+            ca, sa, cb, sb = math.cos(ax), math.sin(ax), math.cos(ay), math.sin(ay)
+            local.append([[1.0, 0.0, sb], [0.0, ca, -sa * cb], [0.0, sa, ca * cb]])
+        return self._yaw_bt.transpose(0, 2, 1) @ np.array(local)
 
     def nominal_attitude(self) -> np.ndarray:
         """``R_OS`` of the geometry as the star sensor's quaternion (orientation of S in O, x y z w)."""
@@ -569,26 +735,157 @@ class Composer:
         :param attitude: ``(q_os_xyzw (4,), cov3 (3, 3))``.
         :param stamps_s: (side 1, side 2, attitude) stamps [s]; the output stamp is the first.
         """
-        p1, p2 = (side1[0], side1[1]), (side2[0], side2[1])
-        links = {1: self.placements[1].live_link(*p1), 2: self.placements[2].live_link(*p2)}
-        chain = Chain(live_geometry(self.geometry, self.placements, p1, p2, attitude[0], links=links))
-        jx = chain.baseline_jacobian()
-        jac = self.jacobian(chain, p1, p2, jx, links=links)
-        cov_e = np.zeros((N_ERROR, N_ERROR))
-        cov_e[:6, :6], cov_e[6:12, 6:12], cov_e[12:, 12:] = side1[2], side2[2], attitude[1]
-        c_l, c_j = chain.output_gradients()
+        (m1, q1, c1), (m2, q2, c2) = side1, side2
+        rq = np.array([_dcm_rows(q1), _dcm_rows(q2)])            # (2, 3, 3) dcm_ics_from_ocs of each side
+        r_bt = self._c @ rq @ self._dt                           # R_BT = C M^T dcm_t_from_ocs^T (bt_pose_dcm)
+        t_bt = self._o + (self._c @ np.array([m1, m2], dtype=float)[:, :, None])[:, :, 0]
+        u = (r_bt @ self._w_t[:, :, None])[:, :, 0]
+        y = (self._r_sb @ (t_bt + u)[:, :, None])[:, :, 0]
+        w0 = self._t_sb + y
+        ux = (u @ _CROSS).reshape(2, 3, 3)
+        if self._bt_mode == ('euler', 'euler'):
+            axes = self._euler_axes(r_bt)
+        else:
+            axes = np.array([np.eye(3) if mode == 'parent' else r_bt[k] if mode == 'child'
+                             else _euler_axes_at(r_bt[k], self._terms[k + 1].yaw_bt)
+                             for k, mode in enumerate(self._bt_mode)])
+        # S axes, per side: [y x] N [y x]^T + R_SB ([u x] N_1 [u x]^T + R_BT T R_BT^T + H P H^T) R_SB^T,
+        # H = [C, -[u x] C], as one product x mid x^T with x = [[y x], R_SB [u x], R_SB R_BT, R_SB H]
+        r0ux = self._r_sb @ ux
+        xs = np.empty((2, 3, 15))
+        xs[:, :, :3] = (y @ _CROSS).reshape(2, 3, 3)
+        xs[:, :, 3:6] = r0ux
+        xs[:, :, 6:9] = self._r_sb @ r_bt
+        xs[:, :, 9:12] = self._r0_c
+        xs[:, :, 12:] = -(r0ux @ self._c)
+        mid = self._mid.copy()                                   # blkdiag(N, N_1, T, P)
+        mid[:, 3:6, 3:6] = (axes * self._v_bt_rot[:, None, :]) @ axes.transpose(0, 2, 1)
+        mid[:, 9:, 9:] = np.array([c1, c2], dtype=float).reshape(2, 6, 6)
+        q_s = (xs @ mid @ xs.transpose(0, 2, 1)).sum(axis=0) + self._s_const
+        r_os = np.array(_dcm_rows(attitude[0]))
+        t_oa = self._t_os + w0 @ r_os.T                          # T_OA = T_OS + R_OS w_0, per side
+        b = t_oa[0] - t_oa[1]
+        bx = _cross(b)
+        bx_, by_, bz_ = b.tolist()
+        length = math.sqrt(bx_ * bx_ + by_ * by_ + bz_ * bz_)
+        horizontal = math.hypot(bx_, by_)
+        if length > 0.0 and horizontal > 0.0:               # eqs (6), (9) at the live b (Chain.output_gradients)
+            c_l = b / length
+            c_j = np.array([-bz_ * bx_ / (length * length * horizontal), -bz_ * by_ / (length * length * horizontal),
+                            horizontal / (length * length)])
+        else:                                                # degenerate: fails the integrity check
+            c_l = c_j = np.full(3, math.nan)
         with np.errstate(over='ignore', invalid='ignore'):      # an overflow fails the integrity check
-            P = jac @ cov_e @ jac.T + (jx * self.static_var) @ jx.T
+            P = r_os @ q_s @ r_os.T + bx @ np.asarray(attitude[1], dtype=float).reshape(3, 3) @ bx.T
             P = 0.5 * (P + P.T)
             s_l = math.sqrt(max(float(c_l @ P @ c_l), 0.0))
             s_j = math.sqrt(max(float(c_j @ P @ c_j), 0.0))
         st = self.settings
         return CombinedBaseline(
-            stamp_s=float(stamps_s[0]), baseline_o_m=chain.baseline_o_m.copy(), covariance_o_m2=P,
-            length_m=chain.length_m, sigma_length_m=s_l, angle_rad=chain.angle_rad, sigma_angle_rad=s_j,
+            stamp_s=float(stamps_s[0]), baseline_o_m=b, covariance_o_m2=P,
+            length_m=length, sigma_length_m=s_l, angle_rad=math.atan2(bz_, horizontal), sigma_angle_rad=s_j,
             margin_length_m=st.requirement_length_m - st.k_sigma * s_l,
             margin_angle_rad=st.requirement_angle_rad - st.k_sigma * s_j, state=state, reason=reason,
-            stamps_s=tuple(float(t) for t in stamps_s))
+            stamps_s=(float(stamps_s[0]), float(stamps_s[1]), float(stamps_s[2])))
+
+
+#: vec([u x]) = u @ _CROSS (row-major): the cross-product matrices of stacked 3-vectors in one product
+_CROSS = np.zeros((3, 9))
+_CROSS[2, 1], _CROSS[1, 2], _CROSS[2, 3], _CROSS[0, 5], _CROSS[1, 6], _CROSS[0, 7] = -1.0, 1.0, 1.0, -1.0, -1.0, 1.0
+
+
+def _dcm_rows(q: ArrayLike) -> list:
+    """:func:`~insar_metrology.core.frames.dcm_from_quat` of one quaternion (x, y, z, w), as nested lists
+    (the same expressions: stacked by the caller in one array)."""
+    x, y, z, w = (q.tolist() if isinstance(q, np.ndarray) else [float(c) for c in q])
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+
+
+def _cross(v: np.ndarray) -> np.ndarray:
+    """``[v x]`` (3, 3) of a 3-vector (built from plain floats: the per-output path)."""
+    x, y, z = v.tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def _euler_axes_at(dcm_parent_from_child: np.ndarray, yaw_dcm: np.ndarray) -> np.ndarray:
+    """
+    :func:`euler_rate_axes` of a link at orientation ``R = dcm_parent_from_child`` (its install
+    angles :func:`install_angles_xyz`; ``yaw_dcm`` = ``dcm_from_rotvec(yaw e_z)`` of its reference
+    yaw): ``Yaw^T [e_x, R_x(ax) e_y, R_x(ax) R_y(ay) e_z]`` (the axes depend on ``ax``, ``ay`` only).
+    """
+    n = yaw_dcm @ dcm_parent_from_child
+    ax = math.atan2(-n[1, 2], n[2, 2])
+    ay = math.atan2(n[0, 2], math.hypot(n[1, 2], n[2, 2]))
+    ca, sa, cb, sb = math.cos(ax), math.sin(ax), math.cos(ay), math.sin(ay)
+    return yaw_dcm.T @ np.array([[1.0, 0.0, sb], [0.0, ca, -sa * cb], [0.0, sa, ca * cb]])
+
+
+@dataclass(frozen=True)
+class _SideTerms:
+    """
+    One side's constants of :meth:`Composer.compose` (module docstring, "How compose evaluates it"):
+    the static links and the static variances' 3 x 3 terms by the frame they are constant in.
+
+    :ivar r_sb, t_sb: S-B ``R_{S B}`` (3, 3) and ``T_SB`` [m] (3,), S axes.
+    :ivar w_t: ``w_2 = T_TA' + R_TA' T_A'A`` [m] (3,), T axes.
+    :ivar s_const: S-B translation term [m^2] (S axes).
+    :ivar n_sb: S-B rotation term [rad^2] (between ``[y x]``, S axes).
+    :ivar b_const: B-T translation term when in parent axes [m^2] (B axes), else zero.
+    :ivar t_const: B-T translation in child axes, T-A' translation and rotation, A'-A [m^2] (T axes).
+    :ivar bt_mode: the B-T link's ``rotation_error_axes``; ``v_bt_rot`` its rotation variances
+        [rad^2] (3,); ``yaw_bt``: ``dcm_from_rotvec(reference yaw e_z)`` of the B-T link.
+    """
+
+    r_sb: np.ndarray
+    t_sb: np.ndarray
+    w_t: np.ndarray
+    s_const: np.ndarray
+    n_sb: np.ndarray
+    b_const: np.ndarray
+    t_const: np.ndarray
+    bt_mode: str
+    v_bt_rot: np.ndarray
+    yaw_bt: np.ndarray
+
+
+def _side_terms(cfg: Any, var21: np.ndarray) -> _SideTerms:
+    """:class:`_SideTerms` of side config ``cfg`` (:class:`~.geometry.SideConfig`) and its 21 static variances."""
+    sb, bt, ta = cfg.s_b, cfg.b_t, cfg.t_ap
+    r0, r2 = sb.dcm_child_from_parent().T, ta.dcm_child_from_parent().T
+    t3 = np.asarray(cfg.ap_a.translation_m, dtype=float)
+    v = [np.diag(var21[k:k + 3]) for k in range(0, 21, 3)]       # S-B t, r; B-T t, r; T-A' t, r; A'-A t
+
+    def rot(link: LinkPose, r: np.ndarray, w: np.ndarray, var: np.ndarray) -> np.ndarray:
+        # the rotation block of Chain.baseline_jacobian without its leading dcm_o_from_parent[k]:
+        # child: R_k [w x]; parent: [R_k w x]; euler: [R_k w x] A_e (its square with var between)
+        x = r @ skew(w) if link.rotation_error_axes == 'child' else skew(r @ w)
+        if link.rotation_error_axes == 'euler':
+            x = x @ euler_rate_axes(link)
+        return x @ var @ x.T
+
+    def trans(link: LinkPose, r: np.ndarray, var: np.ndarray) -> np.ndarray:
+        return var if link.translation_error_axes == 'parent' else r @ var @ r.T
+
+    if sb.rotation_error_axes == 'child':      # R_0 [w_1 x] = [R_0 w_1 x] R_0: y = R_0 w_1 carries it
+        n_sb = r0 @ v[1] @ r0.T
+    elif sb.rotation_error_axes == 'parent':
+        n_sb = v[1]
+    else:
+        a0 = euler_rate_axes(sb)
+        n_sb = a0 @ v[1] @ a0.T
+    zero = np.zeros((3, 3))
+    b_const = v[2] if bt.translation_error_axes == 'parent' else zero
+    t_const = ((v[2] if bt.translation_error_axes == 'child' else zero) + trans(ta, r2, v[4])
+               + rot(ta, r2, t3, v[5]) + r2 @ v[6] @ r2.T)
+    return _SideTerms(r_sb=r0, t_sb=np.asarray(sb.translation_m, dtype=float),
+                      w_t=np.asarray(ta.translation_m, dtype=float) + r2 @ t3,
+                      s_const=trans(sb, r0, v[0]), n_sb=n_sb, b_const=b_const, t_const=t_const,
+                      bt_mode=bt.rotation_error_axes, v_bt_rot=np.asarray(var21[9:12], dtype=float).copy(),
+                      yaw_bt=dcm_from_rotvec(np.array([0.0, 0.0, math.radians(bt.reference_yaw_deg)])))
 
 
 def static_variances(static: Allocation | None, rule: str = DEFAULT_RULE) -> np.ndarray:
@@ -602,7 +899,7 @@ def static_variances(static: Allocation | None, rule: str = DEFAULT_RULE) -> np.
     return inp.sigma_si ** 2 + inp.systematic_si ** 2
 
 
-def _nearest(stamps: Sequence[float], t: float) -> int | None:
+def nearest_index(stamps: Sequence[float], t: float) -> int | None:
     """Index of the stamp nearest to ``t`` in ascending ``stamps`` (ties: the earlier), None for an empty sequence."""
     n = len(stamps)
     if n == 0:
@@ -622,7 +919,7 @@ def pair_index(t1: float, stamps2: Sequence[float], stamps_att: Sequence[float],
     attitude samples nearest to ``t1`` (stamps sorted ascending: ties go to the earlier), if the
     three stamps lie within ``tolerance_s`` (max - min); else None.
     """
-    k2, ka = _nearest(stamps2, t1), _nearest(stamps_att, t1)
+    k2, ka = nearest_index(stamps2, t1), nearest_index(stamps_att, t1)
     if k2 is None or ka is None:
         return None
     ts = (t1, stamps2[k2], stamps_att[ka])
@@ -661,9 +958,21 @@ class Combiner:
         try:
             if side not in (1, 2):
                 raise ValueError(f'side must be 1 or 2, got {side!r}')
-            sample = _SideSample(_stamp(stamp_s, 'stamp_s'), _vector(position_m, 3, 'position_m'),
-                                 _quaternion(orientation_xyzw, 'orientation_xyzw'),
-                                 _covariance(covariance6, 6, 'covariance6'))
+            sample = _side_sample(stamp_s, position_m, orientation_xyzw, covariance6)
+        except ValueError:
+            self.rejected += 1
+            raise
+        self._insert(f'side{side}', sample)
+
+    def add_side_values(self, side: int, stamp_s: float, values: Sequence[float]) -> None:
+        """
+        :meth:`add_side` of the 43 values of a ``baseline`` message (position [m], orientation
+        x y z w, covariance row-major), as the node decodes them: the same checks and errors.
+        """
+        try:
+            if side not in (1, 2):
+                raise ValueError(f'side must be 1 or 2, got {side!r}')
+            sample = _side_sample_of_values(stamp_s, values)
         except ValueError:
             self.rejected += 1
             raise
@@ -675,8 +984,7 @@ class Combiner:
         (3, 3) or (9,) of a small turn in O axes [rad^2].  Raises ValueError naming the field.
         """
         try:
-            sample = _AttSample(_stamp(stamp_s, 'stamp_s'), _quaternion(q_os_xyzw, 'q_os_xyzw'),
-                                _covariance(covariance3, 3, 'covariance3'))
+            sample = _att_sample(stamp_s, q_os_xyzw, covariance3)
         except ValueError:
             self.rejected += 1
             raise
@@ -702,12 +1010,15 @@ class Combiner:
     def stale_streams(self, now_s: float) -> list[str]:
         """The streams (:data:`STREAMS` order) whose newest stamp is older than ``stale_after_s``."""
         lim = self.settings.stale_after_s
-        return [n for n, t in self.newest_stamps().items() if t is None or now_s - t > lim]
+        return [n for n, b in self._stamps.items() if not b or now_s - b[-1] > lim]
 
     def status(self, now_s: float) -> tuple[str, str]:
         """Evaluate and return ``(state, reason)`` at ``now_s`` (module docstring), without composing."""
         now_s = _stamp(now_s, 'now_s')
-        stale = self.stale_streams(now_s)
+        return self._evaluate(now_s, self.stale_streams(now_s))
+
+    def _evaluate(self, now_s: float, stale: list[str]) -> tuple[str, str]:
+        """:meth:`status` with the stale streams at ``now_s`` known."""
         if self.state == STATE_INIT:
             missing = [n for n, t in self.newest_stamps().items() if t is None]
             if missing:
@@ -738,8 +1049,10 @@ class Combiner:
         or the output failed its integrity check (SAFE).  A fresh triple always composes, also out of
         the ``no ... triple`` DEGRADED state.
         """
-        self.status(now_s)
-        if self.stale_streams(now_s):          # DEGRADED, COASTING (or INITIALISING, SAFE): publish nothing
+        now_s = _stamp(now_s, 'now_s')
+        stale = self.stale_streams(now_s)
+        self._evaluate(now_s, stale)
+        if stale:                              # DEGRADED, COASTING (or INITIALISING, SAFE): publish nothing
             return None
         b1, b2, ba = self._buf['side1'], self._buf['side2'], self._buf['attitude']
         s2, sa = self._stamps['side2'], self._stamps['attitude']
@@ -765,13 +1078,14 @@ class Combiner:
 
 def _integrity(out: CombinedBaseline) -> str:
     """'' if the output is sound, else what is wrong."""
-    vals = np.concatenate([out.baseline_o_m, out.covariance_o_m2.ravel(),
-                           [out.length_m, out.angle_rad, out.sigma_length_m, out.sigma_angle_rad]])
-    if not np.all(np.isfinite(vals)):
-        return 'non-finite baseline or covariance'
     P = out.covariance_o_m2
-    if float(np.min(np.linalg.eigvalsh(P))) < -_PSD_TOL * float(np.max(np.abs(P))):
-        return 'covariance not positive semi-definite'
+    vals = (*out.baseline_o_m.tolist(), *P.ravel().tolist(), out.length_m, out.angle_rad, out.sigma_length_m,
+            out.sigma_angle_rad)
+    if not _finite(vals) and not all(map(math.isfinite, vals)):
+        return 'non-finite baseline or covariance'
+    if not _positive_definite3(vals[3:12]):    # positive definite (always, with any static term): PSD, cheaply
+        if float(np.min(np.linalg.eigvalsh(P))) < -_PSD_TOL * float(np.abs(P).max()):
+            return 'covariance not positive semi-definite'
     return ''
 
 

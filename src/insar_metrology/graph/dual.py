@@ -16,13 +16,19 @@ the truth only.  The true dual baseline at a paired triple is
 **Figures**: :func:`insar_metrology.metrics.dual_figures` (their one definition: the requirement
 figures from the RMS published sigma, the RMSE beside them, the 3-dof NEES, the 3-sigma fractions;
 after ``simulation.settle_s`` of side 1) of the rows this module aligns: per published output its
-side-1 stamp, ``T_A1A2`` and 3 x 3 [m, m^2, frame O], the published sigma_L, sigma_J of its
-``dual/diagnostics`` status, and the truth; beside them the run's ``published``, ``final_state``,
-``final_reason``, ``rejected``, ``not_paired``, ``pair_tolerance_s`` and ``static_seed``.
+side-1 stamp, ``T_A1A2`` and 3 x 3 [m, m^2, frame O], the published sigma_L, sigma_J (those of
+its own 3 x 3, ``sqrt(C P C^T)`` with eqs (6), (9) at the published ``T_A1A2``: the numbers the
+combiner's ``dual/diagnostics`` carry for it, which are periodic, as ``analyze`` of a bag takes
+them) and the truth at the triple's side stamps (side 2's by the pairing rule: the side-2 estimate
+its monitor received nearest to the side-1 stamp, :func:`~insar_metrology.budget.live.nearest_index`,
+within ``pair_tolerance_s``); beside them the run's
+``published``, ``final_state``, ``final_reason``, ``rejected``, ``not_paired``, ``pair_tolerance_s``
+and ``static_seed``.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -42,7 +48,8 @@ def _pose(truth: dict, t_ns: int):
 
 def dual_metrics(run: Any) -> dict:
     """The dual-side figures of a :class:`~insar_metrology.graph.launch.DualRun` (module docstring)."""
-    from insar_metrology.budget.live import draw_static, truth_baseline
+    from insar_metrology.budget.live import nearest_index, draw_static, truth_baseline
+    from insar_metrology.core.estimator import length_angle_gradients
 
     comb = run.combiner
     if not comb:
@@ -50,14 +57,8 @@ def dual_metrics(run: Any) -> dict:
     composer, st = comb['composer'], comb['settings']
     names = list(run.sides)
     truth1, truth2 = run.sides[names[0]].truth, run.sides[names[1]].truth
-    diag = {}
-    for d in comb['diagnostics']:                        # per output: its triple and its published sigma
-        try:
-            t1 = int(d['stamp_side1_ns'])
-        except (KeyError, ValueError):
-            continue
-        if t1 > 0:
-            diag[t1] = d
+    side2_ns = sorted(run.sides[names[1]].estimates)
+    side2_s = [t * 1e-9 for t in side2_ns]              # the combiner's stamps [s] (its buffers' floats)
     seed = int(run.live.config.seed)
     out: dict[str, Any] = {'published': comb['published'], 'final_state': comb['state'],
                            'final_reason': comb['reason'], 'rejected': sum(comb['rejected'].values()),
@@ -70,15 +71,18 @@ def dual_metrics(run: Any) -> dict:
     t0 = (min(truth1) - dt_ns) if truth1 else 0
     t_s, b_hat, cov, s_l, s_j, b_true = [], [], [], [], [], []
     for t_ns, (b, P, _) in sorted(comb['estimates'].items()):
-        d = diag.get(t_ns, {})
-        t2 = int(d.get('stamp_side2_ns', t_ns))
+        k2 = nearest_index(side2_s, t_ns * 1e-9)             # the side-2 sample the combiner paired (rule of pair_index)
+        if k2 is None or abs(side2_s[k2] - t_ns * 1e-9) > st.pair_tolerance_s:
+            continue
+        t2 = side2_ns[k2]
         if t_ns not in truth1 or t2 not in truth2:
             continue
+        c_l, c_j = length_angle_gradients(b)
         t_s.append((t_ns - t0) * 1e-9)
         b_hat.append(b)
         cov.append(P)
-        s_l.append(float(d['sigma_length_m']) if 'sigma_length_m' in d else np.nan)
-        s_j.append(float(d['sigma_angle_rad']) if 'sigma_angle_rad' in d else np.nan)
+        s_l.append(math.sqrt(max(float(c_l @ P @ c_l), 0.0)))
+        s_j.append(math.sqrt(max(float(c_j @ P @ c_j), 0.0)))
         b_true.append(truth_baseline(composer, _pose(truth1, t_ns), _pose(truth2, t2), q_os_true, static))
     out.update(dual_figures(np.array(t_s), np.array(b_hat).reshape(-1, 3), np.array(cov).reshape(-1, 3, 3),
                             np.array(s_l), np.array(s_j), np.array(b_true).reshape(-1, 3), first.simulation.settle_s,

@@ -194,18 +194,21 @@ def star_sensor_parameters(star: Any) -> list[Parameter]:
     return out
 
 
-def combiner_parameters(live: DualSideScenario) -> list[Parameter]:
+def combiner_parameters(live: DualSideScenario, *, realtime: bool = False) -> list[Parameter]:
     """
     The ``combiner.*`` parameters of the dual-side graph's ``baseline_combiner``: the file's
     ``combiner:`` block (:class:`~insar_metrology.core.config.CombinerConfig`), its geometry file,
     the two sides' namespaces (the side names, file order: side 1 is the +Y arm) and nominal
-    baseline lengths (each side's ``|geometry.m_ics_m|``; the nominal ``M`` must agree).  The node's other settings keep their defaults
-    (:class:`~insar_metrology.nodes.baseline_combiner.CombinerNodeConfig`).
+    baseline lengths (each side's ``|geometry.m_ics_m|``; the nominal ``M`` must agree), and its
+    time: on the accelerated clock the newest stamp of its inputs (``combiner.clock: stamps``: the
+    inputs are stamped on the sim clock, which then needs no ``/clock`` subscription of its own;
+    ``use_sim_time`` stays false), in real time the node's (wall) clock.  The node's other settings
+    keep their defaults (:class:`~insar_metrology.nodes.baseline_combiner.CombinerNodeConfig`).
     """
     from rclpy.parameter import Parameter
 
     from insar_metrology.core.configtools import field_specs
-    from insar_metrology.nodes.baseline_combiner import PREFIX
+    from insar_metrology.nodes.baseline_combiner import CLOCK_NODE, CLOCK_STAMPS, PREFIX
 
     kinds = {bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER, float: Parameter.Type.DOUBLE,
              str: Parameter.Type.STRING}
@@ -225,7 +228,8 @@ def combiner_parameters(live: DualSideScenario) -> list[Parameter]:
     out += [Parameter(f'{PREFIX}.geometry_file', S, live.geometry_path),
             Parameter(f'{PREFIX}.side1_namespace', S, n1), Parameter(f'{PREFIX}.side2_namespace', S, n2),
             Parameter(f'{PREFIX}.side1_mast_length_m', D, float(np.linalg.norm(g1.m))),
-            Parameter(f'{PREFIX}.side2_mast_length_m', D, float(np.linalg.norm(g2.m)))]
+            Parameter(f'{PREFIX}.side2_mast_length_m', D, float(np.linalg.norm(g2.m))),
+            Parameter(f'{PREFIX}.clock', S, CLOCK_NODE if realtime else CLOCK_STAMPS)]
     return out
 
 
@@ -445,8 +449,8 @@ class Graph:
             if len(self.sides) == 2 and self.with_combiner:
                 from insar_metrology.nodes.baseline_combiner import BaselineCombinerNode
                 self.combiner = BaselineCombinerNode(context=ctx, parameter_overrides=(
-                    combiner_parameters(self.live)
-                    + scenario_parameters(dataclasses.replace(first, name=self.live.config.name)) + sim_time))
+                    combiner_parameters(self.live, realtime=self.realtime)
+                    + scenario_parameters(dataclasses.replace(first, name=self.live.config.name))))
                 self.nodes.append(self.combiner)
             if not self.realtime:
                 from insar_metrology.graph.sync import SideSync
@@ -533,8 +537,8 @@ class Graph:
             return
         clock = publisher_gid(self.sync.clock_pub)
         self.star_sensor.integrity.pin(DUAL_SIDE_TOPICS['clock'], clock)
-        if self.combiner is not None:
-            self.combiner.integrity.pin(DUAL_SIDE_TOPICS['clock'], clock)
+        if self.combiner is not None and DUAL_SIDE_TOPICS['clock'] in self.combiner.integrity.monitor.inputs:
+            self.combiner.integrity.pin(DUAL_SIDE_TOPICS['clock'], clock)      # a combiner on the node clock
         for side in self.sides:
             side.estimator.integrity.pin(DUAL_SIDE_TOPICS['clock'], clock)
             if side.mast.integrity.monitor.inputs:

@@ -40,8 +40,8 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from insar_metrology.nodes.attributed import AttributedSubscription, publisher_gid
+from insar_metrology.nodes.cdr import encode_clock
 from insar_metrology.nodes.common import DUAL_SIDE_TOPICS, TOPICS, reliable_qos
-from insar_metrology.nodes.convert import time_msg
 
 __all__ = ['SideSync', 'stamp_of']
 
@@ -69,7 +69,7 @@ class SideSync(Node):
         self.namespaces = [ns.rstrip('/') for ns in namespaces]
         self.flow_stall_s = float(flow_stall_s)
         self.clock_pub = self.create_publisher(ClockMsg, DUAL_SIDE_TOPICS['clock'], 10)
-        self.clock_pub.publish(ClockMsg(clock=time_msg(0)))
+        self.clock_pub.publish(encode_clock(0))
         self.clock_ns = 0
         self.clocks_published = 1
         qos = reliable_qos(qos_depth)
@@ -121,7 +121,7 @@ class SideSync(Node):
         self.side_clock_ns[ns] = max(self.side_clock_ns[ns], t_ns)
         if t_ns > self.clock_ns:                       # the latest of the sides' clocks
             self.clock_ns = t_ns
-            self.clock_pub.publish(ClockMsg(clock=time_msg(t_ns)))
+            self.clock_pub.publish(encode_clock(t_ns))  # the CDR bytes (nodes.cdr): no message object per step
             self.clocks_published += 1
 
     def _on_estimate(self, ns: str, data: bytes) -> None:

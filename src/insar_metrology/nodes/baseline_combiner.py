@@ -18,8 +18,14 @@ Each side is placed on paper B's fitted B-T link by :func:`~insar_metrology.budg
 - ``dual/diagnostics`` (``DiagnosticArray``, one status ``baseline_combiner``): level OK
   (INITIALISING, OK), WARN (DEGRADED, COASTING), ERROR (SAFE); message = the state; values: state,
   reason, L, J with their sigma and margins, the requirement, the three stamps of the last output,
-  counts.  With every output and every ``combiner.diagnostics_period_s`` of the node's clock, so a
-  stale side shows (DEGRADED, naming it) while nothing is published.
+  counts.  At every change of state and every ``combiner.diagnostics_period_s`` of the combiner's
+  time (diagnostic_updater style: not with every output, whose sigma_L, sigma_J are those of its
+  own 3 x 3), so a stale side shows (DEGRADED, naming it) while nothing is published.
+
+The combiner's time (staleness, the period): the node's clock (``use_sim_time`` for a sim clock), or
+with ``combiner.clock: stamps`` the newest stamp of its accepted inputs (the launcher's choice on the
+accelerated clock: every input is stamped on the sim clock, and the node then has no ``/clock``
+subscription, nor a timer; ``use_sim_time`` must be false).
 
 A stale side (no estimate for ``combiner.stale_after_s``): DEGRADED naming it, **nothing is
 published** (no propagated estimate); both sides or the attitude stale: COASTING, nothing published
@@ -33,7 +39,7 @@ is counted (``rejected_*``) and logged, never raised; every callback runs under 
 Parameters: ``combiner.*`` of :class:`~insar_metrology.core.config.CombinerConfig` (the dual-side
 file's ``combiner:`` block, the one home of those defaults) and of :class:`CombinerNodeConfig` (what
 only the node needs: the geometry and allocation files, the rule, the sides' namespaces and mast
-lengths, the diagnostics period), and the scenario parameters (``graph.qos_depth``, graph
+lengths, the diagnostics period, its time), and the scenario parameters (``graph.qos_depth``, graph
 integrity; the nominal geometry of the sides: ``geometry.*``).
 """
 
@@ -66,7 +72,8 @@ from insar_metrology.nodes.convert import FRAME_ICS, cdr_to_diagnostics, cdr_to_
 from insar_metrology.nodes.integrity import NodeIntegrity
 from insar_metrology.nodes.params import ParameterError, _descriptor, _nest, _ros_default, declare_scenario
 
-__all__ = ['BaselineCombinerNode', 'CombinerNodeConfig', 'PREFIX', 'STATUS_NAME', 'FRAME_O',
+__all__ = ['BaselineCombinerNode', 'CombinerNodeConfig', 'PREFIX', 'STATUS_NAME', 'FRAME_O', 'CLOCKS',
+           'CLOCK_NODE', 'CLOCK_STAMPS',
            'declare_combiner', 'dual_baseline_values', 'main']
 
 PREFIX = 'combiner'              # parameter prefix of CombinerConfig and CombinerNodeConfig
@@ -76,7 +83,10 @@ _LEVEL = {STATE_INIT: DiagnosticStatus.OK, STATE_OK: DiagnosticStatus.OK,
           STATE_DEGRADED: DiagnosticStatus.WARN, STATE_COASTING: DiagnosticStatus.WARN,
           STATE_SAFE: DiagnosticStatus.ERROR}
 _NOT_PAIRED_STATES = (STATE_COASTING, STATE_SAFE)     # a side estimator's states whose output is no measurement
+_ZERO3, _ZERO18 = (0.0,) * 3, (0.0,) * 18     # dual/baseline's covariance: the rotation rows and columns
 _STAMPS_KEPT = 256               # stamp [s] -> [ns] entries kept per stream (exact stamps in the output)
+CLOCK_NODE, CLOCK_STAMPS = 'node', 'stamps'    # combiner.clock: the node's clock, or its inputs' stamps
+CLOCKS = (CLOCK_NODE, CLOCK_STAMPS)
 
 
 @dataclass(frozen=True)
@@ -98,7 +108,12 @@ class CombinerNodeConfig:
     side2_mast_length_m: float = spec(0.0, unit='m', range=(0.0, 1000.0),
                                       doc="side 2's nominal baseline length; 0: the scenario's")
     diagnostics_period_s: float = spec(0.5, unit='s', range=(0.0, 1e6), lo_open=True,
-                                       doc='dual/diagnostics at least this often (node clock)')
+                                       doc='dual/diagnostics at least this often (of the combiner\'s time, '
+                                           'see clock)')
+    clock: str = spec(CLOCK_NODE, choices=CLOCKS,
+                      doc="the combiner's time (staleness, the diagnostics period): 'node', the node's "
+                          "clock (use_sim_time for a sim clock); 'stamps', the newest stamp of its "
+                          'accepted inputs (an accelerated graph, which then needs no /clock subscription)')
 
 
 def declare_combiner(node: Node) -> tuple[CombinerConfig, CombinerNodeConfig]:
@@ -135,9 +150,8 @@ def _data_file(name: str, key: str) -> Path:
 def dual_baseline_values(out: Any) -> tuple[float, ...]:
     """The 43 values of ``dual/baseline`` (position, identity orientation, 6x6 covariance) of a
     :class:`~insar_metrology.budget.live.CombinedBaseline`."""
-    cov = np.zeros((6, 6))
-    cov[:3, :3] = out.covariance_o_m2
-    return (*(float(v) for v in out.baseline_o_m), 0.0, 0.0, 0.0, 1.0, *(float(v) for v in cov.ravel()))
+    r0, r1, r2 = out.covariance_o_m2.tolist()
+    return (*out.baseline_o_m.tolist(), 0.0, 0.0, 0.0, 1.0, *r0, *_ZERO3, *r1, *_ZERO3, *r2, *_ZERO3, *_ZERO18)
 
 
 class BaselineCombinerNode(Node):
@@ -182,6 +196,15 @@ class BaselineCombinerNode(Node):
         self.side_state = {1: '', 2: ''}                # the side estimators' last reported state
         self.callback_errors = 0
         self._ns_of: dict[str, dict[float, int]] = {'side1': {}, 'side2': {}, 'attitude': {}}
+        # combiner.clock 'stamps': the time is the newest accepted input stamp [ns] (0 before the
+        # first), and the diagnostics period is kept on it instead of a timer
+        self._stamp_clock = own.clock == CLOCK_STAMPS
+        if self._stamp_clock and self.get_parameter('use_sim_time').value:
+            raise ParameterError(f'parameter: {PREFIX}.clock: {CLOCK_STAMPS!r} takes the time from the inputs\' '
+                                 'stamps: use_sim_time must be false')
+        self._latest_ns = 0
+        self._period_ns = int(round(own.diagnostics_period_s * 1e9))
+        self._next_diagnostics_ns = self._period_ns
         qos = reliable_qos(self.cfg.graph.qos_depth)
         self.pub = self.create_publisher(PoseWithCovarianceStamped, BODY_TOPICS['dual_baseline'], qos)
         self.diag_pub = self.create_publisher(DiagnosticArray, BODY_TOPICS['dual_diagnostics'], qos)
@@ -199,11 +222,13 @@ class BaselineCombinerNode(Node):
             self.topics[f'side{i}_diagnostics'] = diag
         self._subscribe(Imu, BODY_TOPICS['attitude_body'], qos, self._on_attitude, None)
         self.topics['attitude'] = BODY_TOPICS['attitude_body']
-        self.timer = self.create_timer(own.diagnostics_period_s, lambda: self._guard(self._on_timer))
+        self.timer = (None if self._stamp_clock
+                      else self.create_timer(own.diagnostics_period_s, lambda: self._guard(self._on_timer)))
         self.get_logger().info(
             f"scenario {self.cfg.name}: combining /{self.namespaces[1]} and /{self.namespaces[2]} with "
             f"{BODY_TOPICS['attitude_body']}, tolerance {self.settings.pair_tolerance_s:g} s, "
-            f'rule {self.settings.rule}, static {own.allocation_file}')
+            f'rule {self.settings.rule}, static {own.allocation_file}, time: '
+            + ('the inputs\' stamps' if self._stamp_clock else 'the node clock'))
 
     def _subscribe(self, msg_type: Any, topic: str, qos: Any, callback: Any, namespace: str | None) -> None:
         self.integrity.subscribe(msg_type, topic, qos, callback, guard=self._guard)
@@ -226,8 +251,17 @@ class BaselineCombinerNode(Node):
             self.callback_errors += 1
             self.get_logger().error(f'callback {getattr(fn, "__name__", fn)} failed: {type(err).__name__}: {err}')
 
+    def _now_ns(self) -> int:
+        """The combiner's time [ns]: the node's clock, or (combiner.clock 'stamps') the newest input stamp."""
+        return self._latest_ns if self._stamp_clock else self.get_clock().now().nanoseconds
+
     def _now_s(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+        return self._now_ns() * 1e-9
+
+    def _advance(self, t_ns: int) -> None:
+        """An accepted input stamped ``t_ns``: the time of combiner.clock 'stamps' moves to it."""
+        if t_ns > self._latest_ns:
+            self._latest_ns = t_ns
 
     def _reject(self, stream: str, err: Exception) -> None:
         self.rejected[stream] += 1
@@ -239,9 +273,8 @@ class BaselineCombinerNode(Node):
         t_s = t_ns * 1e-9
         kept = self._ns_of[stream]
         kept[t_s] = t_ns
-        if len(kept) > _STAMPS_KEPT:
-            for key in sorted(kept)[: len(kept) - _STAMPS_KEPT]:
-                del kept[key]
+        while len(kept) > _STAMPS_KEPT:           # the first kept (dicts keep their insertion order)
+            del kept[next(iter(kept))]
         return t_s
 
     def _ns(self, stream: str, t_s: float) -> int:
@@ -255,11 +288,14 @@ class BaselineCombinerNode(Node):
             t_ns, v = _header_checked(*cdr_to_pose_with_covariance(data, stream), FRAME_ICS)
             if self.side_state[i] in _NOT_PAIRED_STATES:
                 self.not_paired[stream] += 1
+                self._advance(t_ns)            # a prediction, stamped at its publication: the time moves
+                self._periodic()
                 return
-            self.combiner.add_side(i, self._keep_ns(stream, t_ns), v[:3], v[3:7], v[7:])
+            self.combiner.add_side_values(i, self._keep_ns(stream, t_ns), v)
         except ValueError as err:
             self._reject(stream, err)
             return
+        self._advance(t_ns)
         self._step()
 
     def _on_side_diagnostics(self, i: int, data: bytes) -> None:
@@ -279,6 +315,7 @@ class BaselineCombinerNode(Node):
         except ValueError as err:
             self._reject('attitude', err)
             return
+        self._advance(t_ns)
         self._step()
 
     # ------------------------------------------------------------------ output
@@ -289,9 +326,15 @@ class BaselineCombinerNode(Node):
             t_ns = self._ns('side1', out.stamp_s)
             self.pub.publish(cdr.POSE_WITH_COVARIANCE_STAMPED.encode(t_ns, FRAME_O, dual_baseline_values(out)))
             self.published += 1
+        if self.combiner.state != before:
             self._publish_diagnostics()
-        elif self.combiner.state != before:
-            self._publish_diagnostics()
+        else:
+            self._periodic()
+
+    def _periodic(self) -> None:
+        """combiner.clock 'stamps': the diagnostics period on the inputs' time (the node clock's: a timer)."""
+        if self._stamp_clock and self._latest_ns >= self._next_diagnostics_ns:
+            self._on_timer()
 
     def _on_timer(self) -> None:
         self.combiner.status(self._now_s())
@@ -334,13 +377,15 @@ class BaselineCombinerNode(Node):
         values = self.diagnostics_values()
         state = values['state']
         last = self.combiner.last
-        t_ns = self._ns('side1', last.stamp_s) if last is not None else self.get_clock().now().nanoseconds
+        t_ns = self._ns('side1', last.stamp_s) if last is not None else self._now_ns()
         pairs = [(k, repr(v) if isinstance(v, float) else str(v)) for k, v in values.items()]
         # the CDR bytes directly (nodes/cdr.py): a DiagnosticArray of ~50 values built as rclpy
-        # objects and serialised costs ~7x as much, and this is published with every output
+        # objects and serialised costs ~7x as much
         self.diag_pub.publish(cdr.encode_diagnostic_array(
             max(t_ns, 0), '', [(_LEVEL.get(state, DiagnosticStatus.ERROR), STATUS_NAME, state, '', pairs)]))
         self.diagnostics_published += 1
+        if self._stamp_clock:                  # the next periodic one: a period of the inputs' time from now
+            self._next_diagnostics_ns = self._latest_ns + self._period_ns
 
 
 def _header_checked(t_ns: int, frame: str, values: tuple, expected: str) -> tuple[int, tuple]:

@@ -29,6 +29,7 @@ encoding of rmw_fastrtps and rmw_cyclonedds in Jazzy; :func:`decode` returns Non
 encapsulation (XCDR2 for instance) and the caller falls back to rclpy's deserialiser.  The tests
 check every byte against ``serialize_message``.
 
+``rosgraph_msgs/Clock`` (sim_clock's ``/clock``: a ``Time`` alone) has :func:`encode_clock`.
 ``diagnostic_msgs/DiagnosticArray`` (strings and sequences, so no single ``struct`` call) has
 :func:`encode_diagnostic_array` and :func:`decode_diagnostic_array`, under the same rules.
 """
@@ -41,7 +42,7 @@ import sys
 from collections.abc import Sequence
 
 __all__ = ['CdrError', 'DIAGNOSTIC_ARRAY', 'Layout', 'POINT_STAMPED', 'POSE_STAMPED', 'POSE_WITH_COVARIANCE_STAMPED',
-           'decode_diagnostic_array', 'encode_diagnostic_array']
+           'decode_diagnostic_array', 'encode_clock', 'encode_diagnostic_array']
 
 _LE, _BE = b'\x00\x01', b'\x00\x00'          # CDR_LE, CDR_BE encapsulation ids
 _HEAD = {'<': struct.Struct('<iII'), '>': struct.Struct('>iII')}   # stamp.sec, stamp.nanosec, strlen
@@ -128,6 +129,20 @@ POINT_STAMPED = Layout(3, 'geometry_msgs/msg/PointStamped')
 POSE_STAMPED = Layout(7, 'geometry_msgs/msg/PoseStamped')
 POSE_WITH_COVARIANCE_STAMPED = Layout(43, 'geometry_msgs/msg/PoseWithCovarianceStamped')
 IMU = Layout(37, 'sensor_msgs/msg/Imu')
+
+_CLOCK_LE = struct.Struct('<4siI')              # encapsulation header, clock.sec, clock.nanosec
+
+
+def encode_clock(t_ns: int) -> bytes:
+    """
+    The little-endian CDR payload of a ``rosgraph_msgs/Clock`` at ``t_ns`` [ns] (its one field, a
+    ``builtin_interfaces/Time``: int32 sec, uint32 nanosec); :class:`CdrError` if the seconds do
+    not fit int32.
+    """
+    sec, nanosec = divmod(int(t_ns), _NS)
+    if not -2**31 <= sec < 2**31:
+        raise CdrError(f'rosgraph_msgs/msg/Clock: clock.sec {sec} does not fit int32')
+    return _CLOCK_LE.pack(b'\x00\x01\x00\x00', sec, nanosec)
 
 
 
