@@ -114,7 +114,7 @@ def test_the_hypothesis_adds_a_rank_one_term_along_the_response_and_the_sigmas_f
     fm = with_h.model
     sig = np.sqrt(np.diag(fm.R))
     u = fm.mast.T @ with_h.matched.U[:, 0]
-    grew = 0
+    grew = seen = 0
     for k in range(150):
         z = fm.meas.z0 + sig * rng.standard_normal(9)
         z[7] += 3.0 * 1.6e-3
@@ -129,10 +129,14 @@ def test_the_hypothesis_adds_a_rank_one_term_along_the_response_and_the_sigmas_f
         if a.output is None:
             continue
         if a.faults:                                    # (the alarm: the laser excluded, the term gone)
-            assert np.array_equal(a.output.error_cov, b.output.error_cov)
+            assert np.array_equal(a.output.error_cov, b.output.error_cov) and with_h.hypotheses == {}
             break
         assert np.array_equal(a.output.m, b.output.m)                            # the filter is unchanged
         D = a.output.error_cov - b.output.error_cov
+        carried = not np.array_equal(a.output.error_cov, b.output.error_cov)
+        assert (set(with_h.hypotheses) == {'laser: y bias'}) == carried            # named while it is in
+        assert all(0.1 <= w <= 1.0 for w in with_h.hypotheses.values())
+        seen += carried
         scale = float(u @ D @ u) / float(u @ u) ** 2
         assert scale >= 0.0
         np.testing.assert_allclose(D, scale * np.outer(u, u), rtol=0, atol=1e-12 * np.abs(b.output.error_cov).max())
@@ -140,6 +144,7 @@ def test_the_hypothesis_adds_a_rank_one_term_along_the_response_and_the_sigmas_f
         assert a.output.sigma_length_m == pytest.approx(math.sqrt(C_L @ a.output.error_cov[:3, :3] @ C_L), rel=1e-12)
         grew += scale * float(u @ u) > 0.01 * float(u @ b.output.error_cov @ u) / float(u @ u)
     assert grew >= 10                                   # the evidence of the bias shows in the covariance
+    assert with_h.hypothesis_outputs == seen and own.hypothesis_outputs == 0
 
 
 def test_no_matched_test_no_change():

@@ -182,3 +182,18 @@ def test_runtime_parameter_changes_are_validated(node_context):
 def test_runtime_tunables_are_filter_settings():
     assert RUNTIME_TUNABLE == {'filter.gate_probability', 'filter.gate_enabled', 'filter.lockout_count',
                                'filter.lockout_action', 'filter.lockout_widen'}
+
+
+def test_the_estimator_diagnostics_keys_are_the_documented_ones(node_context):
+    """msgs_spec/topics.md's list of the estimator's ``status[0].values`` keys = what the node publishes."""
+    import re
+    from pathlib import Path
+    ctx, nodes = node_context
+    est = EstimatorNode(context=ctx)
+    nodes.append(est)
+    text = (Path(__file__).resolve().parents[2] / 'msgs_spec' / 'topics.md').read_text()
+    block = text[text.index('status[0].values       key/value strings:'):]
+    block = block[:block.index('\nstatus[0].values', 1)]
+    documented = set(re.findall(r'[a-z][a-z0-9_]*', block.split('key/value strings:', 1)[1]))
+    published = set(est.diagnostics_values()) | {'fused_sets'}          # (fused_sets: added at publication)
+    assert documented == published, (documented - published, published - documented)

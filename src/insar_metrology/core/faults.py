@@ -675,7 +675,7 @@ def bias_evidence(total: float, n: int, tau: float) -> tuple[float, float, float
 
 
 def bias_covariance(rows: MatchedRows, evidence: Sequence[tuple[float, int]], prior: float,
-                    T: np.ndarray, index: Sequence[int] | None = None) -> np.ndarray | None:
+                    T: np.ndarray, index: Sequence[int] | None = None) -> tuple[np.ndarray | None, dict]:
     """
     The bias hypotheses' share of the estimate's covariance (module docstring, *The bias
     hypothesis in the covariance*): ``sum_r w_r E[b_r^2] u_r u_r^T`` with ``u_r = T U[:, r]`` the
@@ -689,10 +689,11 @@ def bias_covariance(rows: MatchedRows, evidence: Sequence[tuple[float, int]], pr
     :param rows: the matched tests; :param evidence: ``(total, n)`` of the tests ``index``
         (default: all of ``rows``, in order), as :meth:`SensorMonitor.matched_evidence` gives;
     :param T: (p, n) the output's map of the state (paper A's eq. 8 ``T``: p = 6).
-    :return: (p, p) in the output's squared units, or None when every test is at zero evidence.
+    :return: ``(term, weights)``: the (p, p) term in the output's squared units (None when no
+        hypothesis enters) and the tests that entered, ``{name: w_r}``.
     """
     idx = range(len(rows.rows)) if index is None else index
-    out = None
+    out, weights = None, {}
     for i, (total, n) in zip(idx, evidence):
         if n <= 0:
             continue
@@ -704,7 +705,8 @@ def bias_covariance(rows: MatchedRows, evidence: Sequence[tuple[float, int]], pr
         a = rows.a[i]
         term = (w * (mean * mean + var) / (a * a)) * np.outer(u, u)
         out = term if out is None else out + term
-    return out
+        weights[rows.names[i]] = w
+    return out, weights
 
 
 def matched_signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray,

@@ -232,6 +232,10 @@ class FusionEngine:
                                             tuple(m.h[i] for i in idx))
         #: the prior of the bias hypotheses in the published covariance (faults.bias_covariance; 0: none)
         self.fault_prior = cfg.filter.fault_prior if self.matched is not None else 0.0
+        #: the hypotheses in the last output's covariance, ``'<sensor>: <name>'`` -> posterior probability
+        self.hypotheses: dict[str, float] = {}
+        #: the outputs whose covariance carried one
+        self.hypothesis_outputs = 0
         #: sensor -> its unisolated alarm (not acted on: item 7), until its recovery test passes
         self.unisolated: dict[str, str] = {}
         self._screen_rows: dict[tuple, _ScreenRows] = {}       # per pattern of present components
@@ -342,16 +346,20 @@ class FusionEngine:
         """``out`` with the admitted sensors' matched bias hypotheses in its covariance (:func:`faults.bias_covariance`)."""
         if not self.fault_prior:
             return out
-        extra = None
+        extra, self.hypotheses = None, {}
         for sensor, idx in self._matched_of.items():
             monitor = self.monitors[sensor]
             if monitor.faulted:
                 continue
-            term = faults.bias_covariance(self.matched, monitor.matched_evidence(), self.fault_prior,
-                                          self.model.mast.T, idx)
+            term, weights = faults.bias_covariance(self.matched, monitor.matched_evidence(), self.fault_prior,
+                                                   self.model.mast.T, idx)
             if term is not None:
                 extra = term if extra is None else extra + term
-        return out if extra is None else output_with_covariance(out, out.error_cov + extra)
+                self.hypotheses.update({f'{sensor}: {name}': w for name, w in weights.items()})
+        if extra is None:
+            return out
+        self.hypothesis_outputs += 1
+        return output_with_covariance(out, out.error_cov + extra)
 
     def _failed(self, t_ns: int, reason: str) -> FusionEvent:
         self._safe_state()

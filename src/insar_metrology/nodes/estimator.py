@@ -380,6 +380,8 @@ class EstimatorNode(Node):
             'fault_events_camera': self.health.fault_events['camera'],
             'fault_events_laser': self.health.fault_events['laser'],
             'unisolated': '; '.join(self.engine.unisolated[s] for s in sorted(self.engine.unisolated)),
+            'bias_hypotheses': '; '.join(f'{name} p {w:.2f}' for name, w in sorted(self.engine.hypotheses.items())),
+            'hypothesis_outputs': self.engine.hypothesis_outputs,
             'incompatible_qos': self.incompatible_qos,
             'reinits': e.reinits, 'safe_entries': self.engine.safe_entries,
             'ceiling_hits': e.ceiling_hits,
