@@ -26,7 +26,6 @@ update when both pass their gates: the same result, see :func:`kalman.update_blo
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,11 +158,16 @@ class BaselineOutput:
     sigma_angle_rad: float
 
 
+def _sigmas(m: np.ndarray, E: np.ndarray) -> tuple[float, float]:
+    """The 1-sigma [m], [rad] of the length and angle of the baseline ``m`` by ``C_L``, ``C_J`` from the covariance ``E`` (6, 6)."""
+    C_L, C_J = length_angle_gradients(m)
+    return float(np.sqrt(C_L @ E[:3, :3] @ C_L)), float(np.sqrt(C_J @ E[:3, :3] @ C_J))
+
+
 def output_with_covariance(out: BaselineOutput, E: np.ndarray) -> BaselineOutput:
-    """``out`` with the error covariance ``E`` (6, 6) and the length and angle sigmas by ``C_L``, ``C_J`` from it."""
-    C_L, C_J = length_angle_gradients(out.m)
-    return dataclasses.replace(out, error_cov=E, sigma_length_m=float(np.sqrt(C_L @ E[:3, :3] @ C_L)),
-                               sigma_angle_rad=float(np.sqrt(C_J @ E[:3, :3] @ C_J)))
+    """``out`` with the error covariance ``E`` (6, 6) and the length and angle sigmas from it."""
+    sigma_length, sigma_angle = _sigmas(out.m, E)
+    return dataclasses.replace(out, error_cov=E, sigma_length_m=sigma_length, sigma_angle_rad=sigma_angle)
 
 
 class BaselineEstimator(FilterDriver):
@@ -267,9 +271,9 @@ class BaselineEstimator(FilterDriver):
         m = self.model.geom.m + e[:3]
         M = dcm_from_rotvec(e[3:]) @ self.model.geom.M
         length, angle = length_angle(m)
-        out = BaselineOutput(t=t, error=e, error_cov=E, m=m, M=M, length_m=float(length), sigma_length_m=math.nan,
-                             angle_rad=float(angle), sigma_angle_rad=math.nan)
-        return output_with_covariance(out, E)
+        sigma_length, sigma_angle = _sigmas(m, E)
+        return BaselineOutput(t=t, error=e, error_cov=E, m=m, M=M, length_m=float(length), sigma_length_m=sigma_length,
+                              angle_rad=float(angle), sigma_angle_rad=sigma_angle)
 
 
 # visible markers (3,) bool, as bytes -> the camera's component mask (6,), None if all are visible
