@@ -736,7 +736,7 @@ class Composer:
         :param stamps_s: (side 1, side 2, attitude) stamps [s]; the output stamp is the first.
         """
         (m1, q1, c1), (m2, q2, c2) = side1, side2
-        rq = np.array([_dcm_rows(q1), _dcm_rows(q2)])            # (2, 3, 3) dcm_ics_from_ocs of each side
+        rq = np.array([dcm_from_quat(q1), dcm_from_quat(q2)])     # (2, 3, 3) dcm_ics_from_ocs of each side
         r_bt = self._c @ rq @ self._dt                           # R_BT = C M^T dcm_t_from_ocs^T (bt_pose_dcm)
         t_bt = self._o + (self._c @ np.array([m1, m2], dtype=float)[:, :, None])[:, :, 0]
         u = (r_bt @ self._w_t[:, :, None])[:, :, 0]
@@ -762,10 +762,10 @@ class Composer:
         mid[:, 3:6, 3:6] = (axes * self._v_bt_rot[:, None, :]) @ axes.transpose(0, 2, 1)
         mid[:, 9:, 9:] = np.array([c1, c2], dtype=float).reshape(2, 6, 6)
         q_s = (xs @ mid @ xs.transpose(0, 2, 1)).sum(axis=0) + self._s_const
-        r_os = np.array(_dcm_rows(attitude[0]))
+        r_os = dcm_from_quat(attitude[0])
         t_oa = self._t_os + w0 @ r_os.T                          # T_OA = T_OS + R_OS w_0, per side
         b = t_oa[0] - t_oa[1]
-        bx = _cross(b)
+        bx = skew(b)
         bx_, by_, bz_ = b.tolist()
         length = math.sqrt(bx_ * bx_ + by_ * by_ + bz_ * bz_)
         horizontal = math.hypot(bx_, by_)
@@ -792,23 +792,6 @@ class Composer:
 #: vec([u x]) = u @ _CROSS (row-major): the cross-product matrices of stacked 3-vectors in one product
 _CROSS = np.zeros((3, 9))
 _CROSS[2, 1], _CROSS[1, 2], _CROSS[2, 3], _CROSS[0, 5], _CROSS[1, 6], _CROSS[0, 7] = -1.0, 1.0, 1.0, -1.0, -1.0, 1.0
-
-
-def _dcm_rows(q: ArrayLike) -> list:
-    """:func:`~insar_metrology.core.frames.dcm_from_quat` of one quaternion (x, y, z, w), as nested lists
-    (the same expressions: stacked by the caller in one array)."""
-    x, y, z, w = (q.tolist() if isinstance(q, np.ndarray) else [float(c) for c in q])
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
-
-
-def _cross(v: np.ndarray) -> np.ndarray:
-    """``[v x]`` (3, 3) of a 3-vector (built from plain floats: the per-output path)."""
-    x, y, z = v.tolist()
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def _euler_axes_at(dcm_parent_from_child: np.ndarray, yaw_dcm: np.ndarray) -> np.ndarray:

@@ -73,6 +73,9 @@ def skew(v: np.ndarray) -> np.ndarray:
     :return: skew-symmetric matrix(es), shape (..., 3, 3).
     """
     v = np.asarray(v, dtype=float)
+    if v.shape == (3,):                                # one vector: plain floats (hot path)
+        x, y, z = v.tolist()
+        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     out = np.zeros(v.shape[:-1] + (3, 3))
     out[..., 0, 1] = -v[..., 2]
     out[..., 0, 2] = v[..., 1]
