@@ -643,13 +643,51 @@ def test_run_bag_records_both_sides_the_attitude_and_the_combiner(tmp_path):
 
 
 def test_bench_graph_dual_reports_the_ratio():
-    """``bench graph --dual`` (smoke, tiny: no timing is asserted): one run of each kind, every figure."""
+    """``bench graph --dual --dual-floor`` (smoke, tiny: no timing is asserted): one run of each kind,
+    every figure; the free composition is undone after the bench."""
     from insar_metrology.bench.graph import dual_cost
+    from insar_metrology.budget.live import Composer
 
-    v = dual_cost(2.0, 1)
+    compose = Composer.compose
+    v = dual_cost(2.0, 1, floor=True)
+    assert Composer.compose is compose
     assert len(v['wall_single_s']) == len(v['wall_dual_s']) == len(v['wall_dual_no_combiner_s']) == 1
     assert v['ratio'] == v['ratios'][0] == v['wall_dual_s'][0] / v['wall_single_s'][0] > 0
     assert v['combiner_published'] == [20] and v['drops'] == 0 and v['ratio_goal'] == 2.2
+    assert v['ratio_free_composition'] == v['wall_dual_free_composition_s'][0] / v['wall_single_s'][0] > 0
+
+
+def test_free_composition_restamps_the_first_output_and_is_undone():
+    """The benchmark's free composition: every triple gets the first triple's numbers with its own
+    stamps while open; the real composition again after (and on an exception)."""
+    from insar_metrology.bench.graph import free_composition
+    from insar_metrology.budget.allocation import load_allocation
+    from insar_metrology.budget.geometry import load_dual_side
+    from insar_metrology.budget.live import CombinerSettings, Composer, placement
+    from insar_metrology.core.config import CombinerConfig
+    from insar_metrology.core.resources import config_path
+
+    geometry = load_dual_side(config_path('dual_side.yaml'))
+    pl = {i: placement(geometry, i, 9.5) for i in (1, 2)}
+    comp = Composer(geometry, pl, load_allocation(config_path('budget_paper_b.yaml')),
+                    CombinerSettings.from_attributes(CombinerConfig()))
+    cov6, q = np.diag([1e-8, 1e-8, 1e-8, 1e-10, 1e-10, 1e-10]), (0.0, 0.0, 0.0, 1.0)
+    side = lambda dy: (np.array([0.0, 9.5 + dy, 0.0]), q, cov6)          # noqa: E731
+    att = (comp.nominal_attitude(), np.eye(3) * 1e-10)
+    real_a, real_b = comp.compose(side(0.0), side(0.0), att, (1.0, 1.0, 1.0)), comp.compose(side(1e-3), side(0.0), att, (2.0, 2.0, 2.0))
+    assert real_a.length_m != real_b.length_m
+    compose = Composer.compose
+    with free_composition():
+        a = comp.compose(side(0.0), side(0.0), att, (1.0, 1.0, 1.0))
+        b = comp.compose(side(1e-3), side(0.0), att, (2.0, 2.5, 2.25))
+    assert Composer.compose is compose
+    assert a.length_m == b.length_m == real_a.length_m and np.array_equal(a.covariance_o_m2, b.covariance_o_m2)
+    assert (b.stamp_s, b.stamps_s) == (2.0, (2.0, 2.5, 2.25))
+    with pytest.raises(RuntimeError, match='inside'):
+        with free_composition():
+            raise RuntimeError('inside')
+    assert Composer.compose is compose
+    assert comp.compose(side(1e-3), side(0.0), att, (2.0, 2.0, 2.0)).length_m == real_b.length_m
 
 
 def test_realtime_dual_side_runs_both_sides_and_the_star_sensor():

@@ -24,12 +24,17 @@ accelerated real-time factor without and with the ``visualizer`` node, alternati
 the accelerated wall time of ``config/dual_side_live.yaml`` (ten nodes: two sides of four, the star
 sensor, the combiner, plus sim_clock) against one side's graph alone (side 1's scenario, its own
 flow-control window), the same duration, in this process, alternating; the median of the per-pair
-ratios (goal <= 2.2).
+ratios (goal <= 2.2).  ``--dual-floor`` adds a third kind of run: the dual-side graph whose
+combiner composes for free (:func:`free_composition`: every output the first one, restamped), so
+that the combiner's other work (taking, decoding, checking and pairing its inputs, publishing its
+outputs and diagnostics) is measured alone: the floor of any faster composition.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import json
 import os
 import subprocess
@@ -276,7 +281,32 @@ def view_cost(duration: float, repeats: int) -> dict:
             'updates': updates, 'nis_messages': nis}
 
 
-def dual_cost(duration: float, repeats: int, executor: str | None = None) -> dict:
+@contextlib.contextmanager
+def free_composition():
+    """
+    While open, :meth:`insar_metrology.budget.live.Composer.compose` costs (almost) nothing: each
+    composer's first output, restamped with the triple's stamps, for every triple (a benchmark's
+    floor, never a result: the outputs are wrong).
+    """
+    from insar_metrology.budget import live
+
+    compose = live.Composer.compose
+    first: dict[int, object] = {}
+
+    def free(self, side1, side2, attitude, stamps_s, *args, **kwargs):
+        out = first.get(id(self))
+        if out is None:
+            out = first[id(self)] = compose(self, side1, side2, attitude, stamps_s, *args, **kwargs)
+        return dataclasses.replace(out, stamp_s=float(stamps_s[0]), stamps_s=tuple(float(s) for s in stamps_s))
+
+    live.Composer.compose = free
+    try:
+        yield
+    finally:
+        live.Composer.compose = compose
+
+
+def dual_cost(duration: float, repeats: int, executor: str | None = None, floor: bool = False) -> dict:
     """
     The dual-side graph's cost: ``repeats`` pairs of accelerated runs of the same duration, one
     side's graph (side 1's scenario of ``config/dual_side_live.yaml`` in a single-side graph, its own
@@ -284,10 +314,9 @@ def dual_cost(duration: float, repeats: int, executor: str | None = None) -> dic
     dual-side graph without the combiner (its share), alternating (the order reversed every
     repeat, so all see the same machine).  ``ratio`` = the
     median of the per-pair wall-time ratios dual / single (goal <= 2.2); also each run's wall time,
-    the combiner's outputs, and the drops.
+    the combiner's outputs, and the drops.  ``floor``: also the dual-side graph with
+    :func:`free_composition` (``dual_free_composition``), in the same alternation.
     """
-    import dataclasses
-
     from insar_metrology.core.config import allowed_inflight_steps
     from insar_metrology.graph.launch import Graph, run_dual_config
 
@@ -297,15 +326,18 @@ def dual_cost(duration: float, repeats: int, executor: str | None = None) -> dic
     single = live.side(live.side_names[0])
     single = dataclasses.replace(single, graph=dataclasses.replace(single.graph,
                                                                    max_inflight_steps=allowed_inflight_steps(single)))
-    wall: dict[str, list[float]] = {'single': [], 'dual': [], 'dual_no_combiner': []}
+    order = ('single', 'dual', 'dual_no_combiner') + (('dual_free_composition',) if floor else ())
+    wall: dict[str, list[float]] = {mode: [] for mode in order}
     published, drops = [], []
-    order = ('single', 'dual', 'dual_no_combiner')
     for i in range(repeats):
         for mode in (order if i % 2 == 0 else order[::-1]):
-            with Graph(single if mode == 'single' else live, executor_kind=executor,
-                       combiner=mode == 'dual') as graph:
+            free = free_composition() if mode == 'dual_free_composition' else contextlib.nullcontext()
+            with free, Graph(single if mode == 'single' else live, executor_kind=executor,
+                             combiner=mode in ('dual', 'dual_free_composition')) as graph:
                 run = graph.run()
             wall[mode].append(run.wall_s)
+            if mode == 'dual_free_composition':
+                continue
             if mode == 'dual_no_combiner':
                 drops.append(sum(sum(r.drops.values()) for r in run.sides.values()))
             elif mode == 'dual':
@@ -317,6 +349,12 @@ def dual_cost(duration: float, repeats: int, executor: str | None = None) -> dic
     ratios = [d / s for s, d in zip(wall['single'], wall['dual'])]
     ratio = float(np.median(ratios))
     ratios_nc = [d / s for s, d in zip(wall['single'], wall['dual_no_combiner'])]
+    extra = {}
+    if floor:
+        ratios_free = [d / s for s, d in zip(wall['single'], wall['dual_free_composition'])]
+        extra = {'wall_dual_free_composition_s': wall['dual_free_composition'],
+                 'wall_dual_free_composition_median_s': float(np.median(wall['dual_free_composition'])),
+                 'ratios_free_composition': ratios_free, 'ratio_free_composition': float(np.median(ratios_free))}
     return {'sim_s': duration, 'repeats': repeats, 'executor': executor or 'events',
             'wall_single_s': wall['single'], 'wall_dual_s': wall['dual'], 'ratios': ratios,
             'wall_single_median_s': float(np.median(wall['single'])),
@@ -325,7 +363,7 @@ def dual_cost(duration: float, repeats: int, executor: str | None = None) -> dic
             'wall_dual_no_combiner_median_s': float(np.median(wall['dual_no_combiner'])),
             'ratios_no_combiner': ratios_nc, 'ratio_no_combiner': float(np.median(ratios_nc)),
             'ratio': ratio, 'ratio_goal': 2.2, 'ratio_goal_met': ratio <= 2.2,
-            'combiner_published': published, 'drops': int(sum(drops))}
+            'combiner_published': published, 'drops': int(sum(drops)), **extra}
 
 
 def _print_dual_cost(v: dict) -> None:
@@ -341,6 +379,11 @@ def _print_dual_cost(v: dict) -> None:
     print(f"  dual / one side: median x{v['ratio']:.2f} (pairs {', '.join(f'{r:.2f}' for r in v['ratios'])}); "
           f"goal <= x{v['ratio_goal']}: {'met' if v['ratio_goal_met'] else 'NOT met'}; without the combiner "
           f"x{v['ratio_no_combiner']:.2f} (pairs {', '.join(f'{r:.2f}' for r in v['ratios_no_combiner'])})")
+    if 'ratio_free_composition' in v:
+        print(f"  dual side, the composition free (the combiner's other work alone): wall median "
+              f"{v['wall_dual_free_composition_median_s']:.2f} s "
+              f"({', '.join(f'{w:.2f}' for w in v['wall_dual_free_composition_s'])}); / one side: median "
+              f"x{v['ratio_free_composition']:.2f} (pairs {', '.join(f'{r:.2f}' for r in v['ratios_free_composition'])})")
 
 
 def _print_view_cost(v: dict) -> None:
@@ -369,7 +412,7 @@ def bench_graph(args: argparse.Namespace) -> int:
             _print_view_cost(v)
         return 0
     if args.dual:
-        v = dual_cost(args.duration, args.dual_repeats)
+        v = dual_cost(args.duration, args.dual_repeats, floor=args.dual_floor)
         if args.json:
             print(json.dumps({'dual': v}, indent=2))
         else:
@@ -444,5 +487,8 @@ def add_bench_graph(bench_subparsers: SubParsers) -> None:
     b.add_argument('--dual', action='store_true',
                    help="only the dual-side graph's cost: its accelerated wall time over one side's (issue #16)")
     b.add_argument('--dual-repeats', type=int, default=5, help='--dual: pairs of runs (alternating)')
+    b.add_argument('--dual-floor', action='store_true',
+                   help='--dual: also the dual-side graph with a free composition (the floor of the '
+                        "combiner's other work)")
     b.add_argument('--json', action='store_true')
     b.set_defaults(func=bench_graph)
