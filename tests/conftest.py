@@ -31,20 +31,41 @@ def recorded_paper_a(tmp_path_factory):
 
 
 @pytest.fixture(scope='session')
-def hypothesis_split():
+def hypothesis_terms():
     """
-    ``split(C_pub, C_own, v) -> beta``: asserts that a published covariance is the filter's own
-    plus the matched bias hypothesis's term ``beta v v^T`` (``beta >= 0``, ``v`` its direction:
-    core/faults.py, "The bias hypothesis in the covariance"), to 1e-9 of ``max |C_own|``; 0 for
-    a term below that.
+    ``terms(cfg, sim) -> {k: term}``: the matched bias hypothesis's share of the published
+    covariance (core/faults.py, "The bias hypothesis in the covariance"; the output's frame, before
+    the node's J) at each step k of run 0 of ``sim`` (a :func:`~insar_metrology.core.simulation.simulate`
+    result of ``cfg``), by the ROS-free core: run 0's raw measurements through a
+    :class:`~insar_metrology.core.fusion.FusionEngine` of ``cfg`` and one of ``filter.fault_prior``
+    0 (stamped ``k dt``, as the graph stamps them), the difference of their output covariances;
+    only the steps where it is nonzero.
     """
     import numpy as np
 
-    def split(C_pub, C_own, v) -> float:
-        D = np.asarray(C_pub) - np.asarray(C_own)
-        v = np.asarray(v, dtype=float)
-        beta = float(v @ D @ v) / float(v @ v) ** 2
-        tol = 1e-9 * np.abs(C_own).max()
-        assert beta >= -tol and np.abs(D - beta * np.outer(v, v)).max() <= tol, (beta, np.abs(D).max())
-        return beta if beta * float(v @ v) > tol else 0.0        # (rounding: none)
-    return split
+    def terms(cfg, sim) -> dict:
+        from insar_metrology.core.configtools import replace_path
+        from insar_metrology.core.fusion import FusionEngine
+
+        dt_ns = int(round(cfg.simulation.dt_s * 1e9))
+        engines = (FusionEngine(cfg), FusionEngine(replace_path(cfg, 'filter.fault_prior', 0.0)))
+        zc, mc, fc = sim.raw_run0['camera']
+        zl, _, fl = sim.raw_run0['laser']
+        out = {}
+        for k in range(1, sim.steps + 1):
+            t_ns = k * dt_ns
+            evs = []
+            for eng in engines:
+                if fc[k]:
+                    for j in range(3):
+                        if mc[k, 2 * j]:
+                            eng.add_marker(j, t_ns, zc[k, 2 * j:2 * j + 2], t_ns)
+                if fl[k]:
+                    eng.add_laser(t_ns, zl[k], t_ns)
+                evs.append({ev.t_ns: ev for ev in eng.release(t_ns)})
+            for t, a in evs[0].items():
+                b = evs[1][t]
+                if a.output is not None and not np.array_equal(a.output.error_cov, b.output.error_cov):
+                    out[t // dt_ns] = a.output.error_cov - b.output.error_cov
+        return out
+    return terms

@@ -290,6 +290,34 @@ def test_message_values_give_the_same_sample_and_the_same_errors(setup):
         comb.add_attitude(0.05, tuple(q_os.tolist()), tuple(np.diag([1.0, -1.0, 1.0]).ravel().tolist()))
 
 
+def test_a_triple_of_both_checks_forms_composes_as_either(setup):
+    """
+    A side estimate checked as floats keeps its covariance as 36 floats, one through add_side (or
+    the floats' fallback: semi-definite, symmetric within the tolerance) as a 6 x 6 array: a
+    triple that mixes the two composes, to the same output as both through add_side.
+    """
+    comb, poses, q_os, cov6, cov3 = setup
+    singular = cov6.copy()
+    singular[5, 5] = 0.0                                    # semi-definite: the floats' fallback keeps an array
+    values = lambda i, c: (*np.asarray(poses[i][0]).tolist(), *np.asarray(poses[i][1]).tolist(),  # noqa: E731
+                           *np.asarray(c).ravel().tolist())
+    for c2, feed2 in ((cov6, 'add_side'), (singular, 'add_side_values')):
+        mixed, ref = copy.deepcopy(comb), copy.deepcopy(comb)
+        mixed.add_side_values(1, 0.0, values(1, cov6))
+        if feed2 == 'add_side':
+            mixed.add_side(2, 0.0, *poses[2], c2)
+        else:
+            mixed.add_side_values(2, 0.0, values(2, c2))
+        assert type(mixed._buf['side1'][-1].cov) is tuple and isinstance(mixed._buf['side2'][-1].cov, np.ndarray)
+        ref.add_side(1, 0.0, *poses[1], cov6)
+        ref.add_side(2, 0.0, *poses[2], c2)
+        for c in (mixed, ref):
+            c.add_attitude(0.0, q_os, cov3)
+        got, want = mixed.combine(0.0), ref.combine(0.0)
+        assert got is not None and want is not None, feed2
+        assert np.array_equal(got.covariance_o_m2, want.covariance_o_m2) and got.length_m == want.length_m
+
+
 def _baseline_of(comp, poses, q_os, e):
     s1 = (poses[1][0] + e[:3], _turn(poses[1][1], e[3:6]))
     s2 = (poses[2][0] + e[6:9], _turn(poses[2][1], e[9:12]))

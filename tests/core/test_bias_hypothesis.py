@@ -103,29 +103,89 @@ def test_the_steady_response_is_where_the_filter_settles_on_a_constant_bias():
     assert abs(expected[1] - b) < 0.02 * b                      # (mostly the range: the filter follows the laser)
 
 
-def test_the_hypothesis_adds_a_rank_one_term_along_the_response_and_the_sigmas_follow():
+def test_the_response_after_n_samples_is_the_filters_own():
     """
-    A biased range (paper_a, 3 sigma from the start, 150 sets or until the alarm): the published
-    covariance minus the filter's own is w (b^2 + var b) u u^T with u = T U e_r (rank one, >= 0),
-    the length sigma is C_L's of the published covariance; with fault_prior 0 it is the filter's.
+    Two implementations that must agree: the response ``T U_n e_r b`` to a bias that began ``n``
+    samples ago (:meth:`MatchedRows.response`, ``U_n = (I - A^n) U``) against the filter itself,
+    settled for 30 000 noise-free sets (its gain at the steady one) and then fed a bias b on the
+    laser range: after 1, 100 and 215 biased sets its output is there (1e-6 in all, 2e-3 in the
+    attitude), where the steady ``T U e_r b`` misses the attitude by > 90 %.  The table and the
+    closed form ``U - A^n U`` agree.
+    """
+    m = FusionEngine(_cfg('paper_a')).matched
+    i = m.rows.index(7)
+    for n in (0, 1, 7, 300, 2000):
+        np.testing.assert_allclose(m.response(i, n), m.U[:, i] - np.linalg.matrix_power(m.A, n) @ m.U[:, i],
+                                   rtol=0, atol=1e-13 * np.abs(m.U[:, i]).max())
+    assert np.array_equal(m.response(i, 0), np.zeros(16))
+    b = 5e-3                                                    # [m]
+    run = FusionEngine(_cfg('paper_a', filter__fault_detection=False))
+    z = run.model.meas.z0.copy()
+    T = run.model.mast.T
+    settle = 30000
+    for k in range(settle + 215):
+        zk = z.copy()
+        zk[7] += b if k >= settle else 0.0
+        t_ns = T0 + k * run.dt_ns
+        for j in range(3):
+            run.add_marker(j, t_ns, zk[2 * j:2 * j + 2], t_ns)
+        run.add_laser(t_ns, zk[6:], t_ns)
+        run.release(t_ns)
+        n = k - settle + 1
+        if n in (1, 100, 215):
+            got, want, steady = T @ run.est.x, T @ m.response(i, n) * b, T @ m.U[:, i] * b
+            assert np.linalg.norm(got - want) <= 1e-6 * np.linalg.norm(want), n
+            assert np.linalg.norm(got[3:] - want[3:]) <= 2e-3 * np.linalg.norm(want[3:]), n
+            assert np.linalg.norm(got[3:] - steady[3:]) >= 0.9 * np.linalg.norm(steady[3:]), n
+
+
+def _biased_pair(seed: int, steps: int, late_every: int = 0):
+    """
+    paper_a with and without the hypothesis (fault_prior 1e-3 and 0), fed the same noisy sets with
+    a 3-sigma laser range bias from the start; with ``late_every``, every such laser part arrives 3
+    sets late (re-filtered).  Yields ``(k, published, own)`` per release (the events' lists) until
+    the alarm, and the two engines first.
     """
     with_h, own = FusionEngine(_cfg('paper_a')), FusionEngine(_cfg('paper_a', filter__fault_prior=0.0))
-    rng = np.random.default_rng(4)
+    yield with_h, own
+    rng = np.random.default_rng(seed)
     fm = with_h.model
     sig = np.sqrt(np.diag(fm.R))
-    u = fm.mast.T @ with_h.matched.U[:, 0]
-    grew = seen = 0
-    for k in range(150):
+    held = {}
+    for k in range(steps):
         z = fm.meas.z0 + sig * rng.standard_normal(9)
         z[7] += 3.0 * 1.6e-3
         t_ns = T0 + k * with_h.dt_ns
+        late = late_every and k % late_every == 0
         evs = []
         for eng in (with_h, own):
             for j in range(3):
                 eng.add_marker(j, t_ns, z[2 * j:2 * j + 2], t_ns)
-            eng.add_laser(t_ns, z[6:], t_ns)
+            if not late:
+                eng.add_laser(t_ns, z[6:], t_ns)
+            if k - 3 in held:                                   # (its set released without it)
+                eng.add_laser(T0 + (k - 3) * with_h.dt_ns, held[k - 3], t_ns)
             evs.append(eng.release(t_ns))
-        (a,), (b,) = evs
+        if late:
+            held[k] = z[6:].copy()
+        yield k, evs[0], evs[1]
+        if with_h.faults():
+            return
+
+
+def test_the_hypothesis_adds_a_rank_one_term_along_the_response_and_the_sigmas_follow():
+    """
+    A biased range (paper_a, 3 sigma from the start, 150 sets or until the alarm): the published
+    covariance minus the filter's own is, written out here from the test's window (its sum and
+    samples), ``w (E[mu]^2 + var mu) / a^2 u u^T`` with ``u = T U_n e_r`` the response after the
+    window's n samples and w Bayes' rule on the conjugate Bayes factor (rank one, >= 0); the length
+    sigma is C_L's of the published covariance; with fault_prior 0 it is the filter's.
+    """
+    gen = _biased_pair(4, 150)
+    with_h, own = next(gen)
+    m, T = with_h.matched, with_h.model.mast.T
+    grew = seen = 0
+    for k, (a,), (b,) in gen:
         if a.output is None:
             continue
         if a.faults:                                    # (the alarm: the laser excluded, the term gone)
@@ -135,16 +195,70 @@ def test_the_hypothesis_adds_a_rank_one_term_along_the_response_and_the_sigmas_f
         D = a.output.error_cov - b.output.error_cov
         carried = not np.array_equal(a.output.error_cov, b.output.error_cov)
         assert (set(with_h.hypotheses) == {'laser: y bias'}) == carried            # named while it is in
-        assert all(0.1 <= w <= 1.0 for w in with_h.hypotheses.values())
         seen += carried
-        scale = float(u @ D @ u) / float(u @ u) ** 2
-        assert scale >= 0.0
-        np.testing.assert_allclose(D, scale * np.outer(u, u), rtol=0, atol=1e-12 * np.abs(b.output.error_cov).max())
+        (total, n), = with_h.monitors['laser'].matched_evidence()
+        tau = 2.0 * m.k[0]
+        d = 1.0 + n * tau * tau
+        log_bf = total * total * tau * tau / (2.0 * d) - 0.5 * math.log(d)
+        w = 1e-3 * math.exp(log_bf) / (1e-3 * math.exp(log_bf) + 1.0 - 1e-3)
+        u = T @ m.response(0, n)
+        expected = (w * ((total * tau * tau / d) ** 2 + tau * tau / d) / m.a[0] ** 2) * np.outer(u, u)
+        if not carried:
+            assert w < 0.1
+            continue
+        assert with_h.hypotheses['laser: y bias'] == pytest.approx(w, rel=1e-12) and 0.1 <= w <= 1.0
+        np.testing.assert_allclose(D, expected, rtol=0, atol=1e-12 * np.abs(b.output.error_cov).max())
         C_L, _ = length_angle_gradients(a.output.m)
         assert a.output.sigma_length_m == pytest.approx(math.sqrt(C_L @ a.output.error_cov[:3, :3] @ C_L), rel=1e-12)
-        grew += scale * float(u @ u) > 0.01 * float(u @ b.output.error_cov @ u) / float(u @ u)
+        grew += float(u @ D @ u) > 0.01 * float(u @ b.output.error_cov @ u)
     assert grew >= 10                                   # the evidence of the bias shows in the covariance
     assert with_h.hypothesis_outputs == seen and own.hypothesis_outputs == 0
+
+
+def test_the_published_covariance_is_consistent_while_it_carries_a_hypothesis():
+    """
+    chi^2 bound: on the sets whose published covariance carries the hypothesis (a 3-sigma range
+    bias, 4 seeds, until the alarm), the 6-dof error against the truth (the zero state) is inside
+    chi^2_6(0.997) at >= 90 % of them (99 % measured; 30 % with the steady response, whose
+    attitude share is 20-80 times the bias's; < 5 % with the filter's own covariance).
+    """
+    from scipy.stats import chi2
+
+    bound = chi2.ppf(0.997, 6)
+    own_in, pub_in = [], []
+    for seed in range(4):
+        gen = _biased_pair(seed, 400)
+        next(gen)
+        for k, (a,), (b,) in gen:
+            if a.output is None or a.faults or k < 20 or np.array_equal(a.output.error_cov, b.output.error_cov):
+                continue
+            e = a.output.error
+            pub_in.append(float(e @ np.linalg.solve(a.output.error_cov, e)) <= bound)
+            own_in.append(float(e @ np.linalg.solve(b.output.error_cov, e)) <= bound)
+    assert len(pub_in) >= 200
+    assert np.mean(pub_in) >= 0.9 and np.mean(own_in) <= 0.05
+
+
+def test_re_filtered_sets_neither_count_nor_name_a_hypothesis():
+    """
+    Late laser parts (every 4th, 3 sets late: the sets are fused again): ``hypothesis_outputs``
+    counts the published outputs that carried the hypothesis (those release returns), not the
+    re-fused ones, and ``hypotheses`` names those of the last published output.
+    """
+    gen = _biased_pair(4, 200, late_every=4)
+    with_h, _ = next(gen)
+    carried = 0
+    for k, evs_h, evs_own in gen:
+        assert [e.t_ns for e in evs_h] == [e.t_ns for e in evs_own]
+        last = None
+        for x, y in zip(evs_h, evs_own):
+            if x.output is not None:
+                last = not np.array_equal(x.output.error_cov, y.output.error_cov)
+                carried += last
+        if last is not None:
+            assert bool(with_h.hypotheses) == last, k
+    assert with_h.refiltered_sets > 0 and carried > 10
+    assert with_h.hypothesis_outputs == carried
 
 
 def test_no_matched_test_no_change():

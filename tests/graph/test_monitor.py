@@ -113,16 +113,15 @@ def test_metrics_from_the_topics_equal_those_of_the_recorded_bag(recorded_paper_
 
 
 @pytest.mark.ros
-def test_metrics_from_the_topics_equal_the_core_simulation(recorded_paper_a, hypothesis_split):
+def test_metrics_from_the_topics_equal_the_core_simulation(recorded_paper_a, hypothesis_terms):
     """
     The same metrics (``graph_metrics``) of the core simulation of the same seed and duration:
     its truth (apparent state + structural offset), its estimates and covariance (the graph's
-    ``m_hat``, ``M_hat`` and ``J T P T^T J^T``, plus the matched bias hypothesis's term along
-    ``J T U e_r`` where the published covariance has one: :func:`hypothesis_split` checks its
-    form) and its per-step NIS and dof.
+    ``m_hat``, ``M_hat`` and ``J T P T^T J^T``, plus ``J D J^T`` with ``D`` the matched bias
+    hypothesis's term where the core's fusion engine publishes one: :func:`hypothesis_terms`) and
+    its per-step NIS and dof.
     """
     from insar_metrology.core.frames import dcm_from_rotvec
-    from insar_metrology.core.fusion import FusionEngine
     from insar_metrology.core.simulation import simulate
 
     run, _ = recorded_paper_a
@@ -133,16 +132,14 @@ def test_metrics_from_the_topics_equal_the_core_simulation(recorded_paper_a, hyp
     off = np.zeros(sim.x_true.shape[-1])
     off[:6] = sim.structural[0]
     core = GraphRun(cfg=cfg)
-    u = T @ FusionEngine(cfg).matched.U[:, 0]
+    terms = hypothesis_terms(cfg, sim)
     for k in range(1, sim.steps + 1):
         e_true, e = T @ (sim.x_true[k, 0] + off), T @ sim.x_filt[k, 0]
         core.truth[k * dt_ns] = (geom.m + e_true[:3], dcm_from_rotvec(e_true[3:]) @ geom.M)
         M = dcm_from_rotvec(e[3:]) @ geom.M
         J = np.eye(6)
         J[3:, 3:] = M.T
-        C = J @ (T @ sim.kept_P[k, 0] @ T.T) @ J.T
-        v = J @ u
-        C = C + hypothesis_split(run.estimates[k * dt_ns][2], C, v) * np.outer(v, v)
+        C = J @ (T @ sim.kept_P[k, 0] @ T.T + terms.get(k, 0.0)) @ J.T
         core.estimates[k * dt_ns] = (geom.m + e[:3], M, C)
         core.nis[k * dt_ns] = (float(sim.nis[k, 0]), int(sim.nis_dof[k, 0]))
     assert run.nis.keys() == core.nis.keys()

@@ -242,15 +242,15 @@ def test_settled_estimate_within_3_sigma_of_its_covariance(graph_runs, scenario)
 @pytest.mark.parametrize('scenario, executor_kind', [
     ('paper_a', 'single'), ('paper_a', 'events'), ('srtm', 'single'),
 ])
-def test_graph_estimates_equal_core_simulation(ros, graph_runs, hypothesis_split, scenario, executor_kind):
+def test_graph_estimates_equal_core_simulation(ros, graph_runs, hypothesis_terms, scenario, executor_kind):
     """
     Same seed, same duration: the estimate the graph publishes at stamp k dt is the core
     simulation's ``m_hat = m + T[:3] x_filt[k]``, and its covariance is ``J T P_k T^T J^T``
-    (J = diag(I, M_hat^T)), to rounding, plus the matched bias hypothesis's term along
-    ``J T U e_r`` (paper_a's range test, while its posterior probability is >= 0.1: a few clean
-    steps; srtm has no matched test).
+    (J = diag(I, M_hat^T)), to rounding, plus ``J D J^T`` with ``D`` the matched bias hypothesis's
+    term where the core's fusion engine publishes one on the same measurements
+    (:func:`hypothesis_terms`: paper_a's range test, while its posterior probability is >= 0.1, a
+    few clean steps; srtm has no matched test).
     """
-    from insar_metrology.core.fusion import FusionEngine
     run = graph_runs(scenario, executor_kind)
     cfg = load_scenario(ros.repo / 'config' / f'{scenario}.yaml')
     assert run.cfg.simulation.seed == cfg.simulation.seed
@@ -258,9 +258,8 @@ def test_graph_estimates_equal_core_simulation(ros, graph_runs, hypothesis_split
     T, geom = sim.fm.mast.T, sim.fm.geom
     dt_ns = int(round(cfg.simulation.dt_s * 1e9))
     assert sorted(run.estimates) == [k * dt_ns for k in range(1, sim.steps + 1)]
-    matched = FusionEngine(cfg).matched
-    u = None if matched is None else T @ matched.U[:, 0]
-    dm, dM, dC, hyp = [], [], [], 0
+    terms = hypothesis_terms(cfg, sim)
+    dm, dM, dC = [], [], []
     for k in range(1, sim.steps + 1):
         m, M, C = run.estimates[k * dt_ns]
         e = T @ sim.x_filt[k, 0]
@@ -268,14 +267,11 @@ def test_graph_estimates_equal_core_simulation(ros, graph_runs, hypothesis_split
         M_sim = dcm_from_rotvec(e[3:]) @ geom.M
         J = np.eye(6)
         J[3:, 3:] = M_sim.T
-        C_sim = J @ (T @ sim.kept_P[k, 0] @ T.T) @ J.T
-        if u is not None and hypothesis_split(C, C_sim, J @ u) > 0.0:
-            hyp += 1
-            C = C_sim
+        C_sim = J @ (T @ sim.kept_P[k, 0] @ T.T + terms.get(k, 0.0)) @ J.T
         dm.append(np.abs(m - m_sim).max())
         dM.append(np.abs(M - M_sim).max())
         dC.append(np.abs(C - C_sim).max() / np.abs(C_sim).max())
-    assert hyp <= 0.05 * sim.steps
+    assert len(terms) <= 0.05 * sim.steps and (scenario == 'paper_a' or not terms)
     # measured: 7e-15 m, <1e-15, 3e-12 relative (paper_a); 7e-15 m, 2e-14 relative (srtm)
     assert max(dm) <= 1e-9, f'max |m_graph - m_sim| = {max(dm):.3g} m'
     assert max(dM) <= 1e-9, f'max |M_graph - M_sim| = {max(dM):.3g}'

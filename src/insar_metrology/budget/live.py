@@ -760,7 +760,8 @@ class Composer:
         xs[:, :, 12:] = -(r0ux @ self._c)
         mid = self._mid.copy()                                   # blkdiag(N, N_1, T, P)
         mid[:, 3:6, 3:6] = (axes * self._v_bt_rot[:, None, :]) @ axes.transpose(0, 2, 1)
-        mid[:, 9:, 9:] = np.array([c1, c2], dtype=float).reshape(2, 6, 6)
+        mid[0, 9:, 9:] = np.reshape(c1, (6, 6))                 # (36 floats or a 6 x 6 array each:
+        mid[1, 9:, 9:] = np.reshape(c2, (6, 6))                 #  the two checks' forms may differ)
         q_s = (xs @ mid @ xs.transpose(0, 2, 1)).sum(axis=0) + self._s_const
         r_os = dcm_from_quat(attitude[0])
         t_oa = self._t_os + w0 @ r_os.T                          # T_OA = T_OS + R_OS w_0, per side

@@ -70,8 +70,12 @@ information bound above), and its covariance does not know: the estimate is outs
 while the test collects evidence.  So the published covariance is that of the two-hypothesis
 mixture (no bias; a bias ``b`` on row ``r`` since the test's window began), to second order:
 the filter's own ``T P T^T`` plus, per matched test, the posterior probability of its bias
-``w_r`` times the bias's posterior second moment along its steady response ``T U e_r``
-(:func:`bias_covariance`).  Both come from the test's statistics over its CUSUM window (the onset
+``w_r`` times the bias's posterior second moment along the output's response to a bias that began
+with the window, ``T U_n e_r``, ``U_n = (I - A^n) U`` after its ``n`` samples (:func:`bias_covariance`,
+:meth:`MatchedRows.response`: the steady ``U`` instead, which paper A's slow attitude states reach
+only after ~1000 s, put 20-80 times the attitude variance the bias causes in a window of 100-200
+samples, with the wrong sign on z; the published 6-dof NEES on the steps with a term then had a
+median of 24, and has 5.4 now).  Both come from the test's statistics over its CUSUM window (the onset
 a step's GLR favours, :meth:`SensorMonitor.matched_evidence`) by the conjugate Gaussian model
 of :func:`bias_evidence` (the step in the statistic's mean ``N(0, (2 k_r)^2)`` a priori: a
 bias of the design size) and Bayes' rule with the prior ``filter.fault_prior``
@@ -138,6 +142,7 @@ _RECENT = 512                # samples kept per sensor (times, NIS) besides the 
 _ONSET_SPAN = 512            # samples of each statistic kept for the ramp onset (ramp_onset)
 _MATCHED_MIN_SHIFT = 1e-3    # a matched test's steady shift at the design bias below this: no test [1]
 _MATCHED_CLIP = 2.0          # a matched statistic grows by at most this per sample [sigma]
+_RESPONSE_TABLE = 1 << 14    # samples of a bias's response tabulated per matched row (MatchedRows.response)
 _MIN_WEIGHT = 0.1            # a bias hypothesis enters the covariance from this posterior probability [1]
 _MATCHED_HORIZON = 400       # samples of the expected response the component CUSUMs are checked on
 
@@ -678,8 +683,9 @@ def bias_covariance(rows: MatchedRows, evidence: Sequence[tuple[float, int]], pr
                     T: np.ndarray, index: Sequence[int] | None = None) -> tuple[np.ndarray | None, dict]:
     """
     The bias hypotheses' share of the estimate's covariance (module docstring, *The bias
-    hypothesis in the covariance*): ``sum_r w_r E[b_r^2] u_r u_r^T`` with ``u_r = T U[:, r]`` the
-    output's steady response per unit bias on row ``r``, ``b_r = mu_r / a_r`` the bias, whose
+    hypothesis in the covariance*): ``sum_r w_r E[b_r^2] u_r u_r^T`` with ``u_r = T U_n e_r`` the
+    output's response per unit bias on row ``r`` that began with the test's window of ``n``
+    samples (:meth:`MatchedRows.response`), ``b_r = mu_r / a_r`` the bias, whose
     statistic's step ``mu_r`` has the posterior of :func:`bias_evidence` over the test's window
     (``tau`` its design shift ``2 k_r``: the prior's sigma is the design bias), and ``w_r`` =
     :func:`bias_weight` (its log Bayes factor, ``prior``); a hypothesis of ``w_r < 0.1`` is left
@@ -701,7 +707,7 @@ def bias_covariance(rows: MatchedRows, evidence: Sequence[tuple[float, int]], pr
         w = bias_weight(log_bf, prior)
         if w < _MIN_WEIGHT:                 # (below it the term buys no cover: only clean-data cost)
             continue
-        u = T.dot(rows.U[:, i])
+        u = T.dot(rows.response(i, n))
         a = rows.a[i]
         term = (w * (mean * mean + var) / (a * a)) * np.outer(u, u)
         out = term if out is None else out + term
@@ -724,8 +730,11 @@ def matched_signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndar
 
 
 def _signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray,
-                P0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`matched_signatures` and ``U`` (n, m): column ``r`` the state's steady response per unit bias on row ``r``."""
+                P0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """
+    :func:`matched_signatures`, ``U`` (n, m): column ``r`` the state's steady response per unit bias
+    on row ``r``, and the steady filter's transition ``A = (I - K H) Phi`` (n, n).
+    """
     # imported here: kalman is the filter's module, faults only needs its steady state
     from insar_metrology.core.kalman import steady_state_covariance
     Phi, Q, H, R = (np.asarray(a, dtype=float) for a in (Phi, Q, H, R))
@@ -739,7 +748,7 @@ def _signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray,
     Sinv_rho = np.linalg.solve(S, rho)
     a = np.sqrt(np.einsum('ir,ir->r', rho, Sinv_rho))
     sigma = np.sqrt(np.diag(S))
-    return Sinv_rho / a, a * sigma, sigma, U
+    return Sinv_rho / a, a * sigma, sigma, U, A
 
 
 def component_sees(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray, settings: FaultSettings,
@@ -795,8 +804,9 @@ class MatchedRows:
         drift and threshold [statistic sigma].  :ivar shift: per row, the steady mean per innovation
         sigma of bias [1].  :ivar a: per row, the steady mean of the statistic per unit bias
         ``a_r`` [1 / the row's unit].  :ivar U: (n, len(rows)) the state's steady response per unit
-        bias on each row ``(I - A)^-1 K e_r`` [state units / the row's unit] (the bias hypothesis's
-        covariance, :func:`bias_covariance`).
+        bias on each row ``(I - A)^-1 K e_r`` [state units / the row's unit].  :ivar A: (n, n) the
+        steady filter's transition ``(I - K H) Phi``: :meth:`response` after ``n`` samples (the
+        bias hypothesis's covariance, :func:`bias_covariance`).
     """
 
     rows: tuple[int, ...]
@@ -810,7 +820,36 @@ class MatchedRows:
     h_fixed: np.ndarray | None = None          # the filter's fixed H (KF), to cache H^T G
     a: tuple[float, ...] = ()
     U: np.ndarray | None = None
+    A: np.ndarray | None = None
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def response(self, i: int, n: int) -> np.ndarray:
+        """
+        The state's response ``U_n = sum_{j < n} A^j K e_r = (I - A^n) U e_r`` to a unit bias on
+        row ``rows[i]`` that began ``n`` samples ago (the steady filter, from no bias; ``U e_r`` as
+        ``n`` grows) [state units / the row's unit].  Paper A's range settles in a few samples, its
+        slow attitude states over ~1000 s: a test's window of 100-200 samples sees 1-3 % of their
+        steady response.  Tabulated by the recursion ``U_n = A U_{n-1} + K e_r`` as far as asked,
+        up to ``_RESPONSE_TABLE`` samples; beyond, by ``A^n``.
+        """
+        n = max(0, int(n))
+        if n >= _RESPONSE_TABLE:
+            u = self.U[:, i]
+            return u - np.linalg.matrix_power(self.A, n).dot(u)
+        tab = self._cache.get(('response', i))
+        if tab is None:
+            k_r = self.U[:, i] - self.A.dot(self.U[:, i])            # K e_r = (I - A) U e_r
+            tab = self._cache[('response', i)] = [np.zeros((64, self.A.shape[0])), 1, k_r]
+        arr, filled, k_r = tab
+        if n >= filled:
+            if n >= arr.shape[0]:
+                grown = np.zeros((min(_RESPONSE_TABLE, max(2 * arr.shape[0], n + 1)), arr.shape[1]))
+                grown[:filled] = arr[:filled]
+                arr = tab[0] = grown
+            for j in range(filled, n + 1):
+                arr[j] = self.A.dot(arr[j - 1]) + k_r
+            tab[1] = n + 1
+        return arr[n]
 
     @classmethod
     def build(cls, Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray, settings: FaultSettings,
@@ -824,7 +863,7 @@ class MatchedRows:
         """
         if settings.matched_sigma <= 0.0:
             return None
-        G, shift, sigma, U = _signatures(Phi, Q, H, R, P0)
+        G, shift, sigma, U, A = _signatures(Phi, Q, H, R, P0)
         seen = component_sees(Phi, Q, H, R, settings, sensor_rows, P0)
         arl0 = siegmund_arl(settings.k, settings.h)
         rows, sensors, names, ks, hs, shifts = [], [], [], [], [], []
@@ -846,7 +885,7 @@ class MatchedRows:
         return cls(tuple(rows), tuple(sensors), tuple(names), np.ascontiguousarray(G[:, rows]),
                    np.diag(np.asarray(R, dtype=float)).copy(), tuple(ks), tuple(hs), tuple(shifts),
                    H if fixed_h else None, tuple(float(shift[r] / sigma[r]) for r in rows),
-                   np.ascontiguousarray(U[:, rows]))
+                   np.ascontiguousarray(U[:, rows]), np.ascontiguousarray(A))
 
     def statistics(self, nu: np.ndarray, P: np.ndarray, H: np.ndarray, mask: np.ndarray | None) -> list[float]:
         """

@@ -339,14 +339,20 @@ class FusionEngine:
             self._safe_state()
             return FusionEvent(t_ns, None, nis, dof, accepted, reason, refiltered=refiltered)
         self.initialised = True
-        return FusionEvent(t_ns, self._with_bias_hypotheses(out), nis, dof, accepted, faults=self.faults(),
-                           refiltered=refiltered)
+        return FusionEvent(t_ns, self._with_bias_hypotheses(out, published=not refiltered), nis, dof, accepted,
+                           faults=self.faults(), refiltered=refiltered)
 
-    def _with_bias_hypotheses(self, out: BaselineOutput) -> BaselineOutput:
-        """``out`` with the admitted sensors' matched bias hypotheses in its covariance (:func:`faults.bias_covariance`)."""
+    def _with_bias_hypotheses(self, out: BaselineOutput, published: bool = True) -> BaselineOutput:
+        """
+        ``out`` with the admitted sensors' matched bias hypotheses in its covariance
+        (:func:`faults.bias_covariance`).  ``published`` False (a re-fused set's output, which
+        :meth:`release` does not return by default): the term is added from the monitors' evidence
+        now, but neither ``hypotheses`` (those of the last published output) nor
+        ``hypothesis_outputs`` (the published outputs that carried one) change.
+        """
         if not self.fault_prior:
             return out
-        extra, self.hypotheses = None, {}
+        extra, named = None, {}
         for sensor, idx in self._matched_of.items():
             monitor = self.monitors[sensor]
             if monitor.faulted:
@@ -355,11 +361,11 @@ class FusionEngine:
                                                    self.model.mast.T, idx)
             if term is not None:
                 extra = term if extra is None else extra + term
-                self.hypotheses.update({f'{sensor}: {name}': w for name, w in weights.items()})
-        if extra is None:
-            return out
-        self.hypothesis_outputs += 1
-        return output_with_covariance(out, out.error_cov + extra)
+                named.update({f'{sensor}: {name}': w for name, w in weights.items()})
+        if published:
+            self.hypotheses = named
+            self.hypothesis_outputs += extra is not None
+        return out if extra is None else output_with_covariance(out, out.error_cov + extra)
 
     def _failed(self, t_ns: int, reason: str) -> FusionEvent:
         self._safe_state()
