@@ -46,22 +46,17 @@ def hypothesis_terms():
     def terms(cfg, sim) -> dict:
         from insar_metrology.core.configtools import replace_path
         from insar_metrology.core.fusion import FusionEngine
+        from insar_metrology.offline.faults import feed_raw_step
 
         dt_ns = int(round(cfg.simulation.dt_s * 1e9))
         engines = (FusionEngine(cfg), FusionEngine(replace_path(cfg, 'filter.fault_prior', 0.0)))
-        zc, mc, fc = sim.raw_run0['camera']
         zl, _, fl = sim.raw_run0['laser']
         out = {}
         for k in range(1, sim.steps + 1):
             t_ns = k * dt_ns
             evs = []
             for eng in engines:
-                if fc[k]:
-                    for j in range(3):
-                        if mc[k, 2 * j]:
-                            eng.add_marker(j, t_ns, zc[k, 2 * j:2 * j + 2], t_ns)
-                if fl[k]:
-                    eng.add_laser(t_ns, zl[k], t_ns)
+                feed_raw_step(eng, sim.raw_run0['camera'], (zl, fl), k, t_ns)
                 evs.append({ev.t_ns: ev for ev in eng.release(t_ns)})
             for t, a in evs[0].items():
                 b = evs[1][t]

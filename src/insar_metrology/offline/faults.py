@@ -28,7 +28,7 @@ from insar_metrology.core.faults import Cusum, FaultSettings
 from insar_metrology.core.fusion import FusionEngine
 from insar_metrology.core.simulation import simulate
 
-__all__ = ['FaultRun', 'fault_run', 'false_alarm_rate', 'matched_false_alarms', 'AXES']
+__all__ = ['FaultRun', 'feed_raw_step', 'fault_run', 'false_alarm_rate', 'matched_false_alarms', 'AXES']
 
 AXES = {'laser': {'lateral-x': 0, 'range': 1, 'lateral-z': 2}, 'camera': {'x1': 0, 'y1': 1}}
 _T0_NS = 10**9                                   # stamp of step 0 (a zero stamp is refused)
@@ -89,6 +89,22 @@ def _sigma_at(eng: FusionEngine, t: float, sensor: str, axis: int) -> float:
     return float(np.sqrt(S[axis, axis]))
 
 
+def feed_raw_step(eng: FusionEngine, camera: tuple, laser: tuple, k: int, t_ns: int) -> None:
+    """
+    Step ``k`` of one run's raw measurements into ``eng``, stamped (and received) ``t_ns``:
+    ``camera`` = ``(z (K+1, 6), mask (K+1, 6), fired (K+1,))``, ``laser`` = ``(z (K+1, 3), fired)``
+    (a :class:`~insar_metrology.core.simulation.SimResult`'s ``raw_run0``; the markers present).
+    """
+    zc, mc, fc = camera
+    zl, fl = laser
+    if fc[k]:
+        for j in range(3):
+            if mc[k, 2 * j]:
+                eng.add_marker(j, t_ns, zc[k, 2 * j:2 * j + 2], t_ns)
+    if fl[k]:
+        eng.add_laser(t_ns, zl[k], t_ns)
+
+
 def fault_run(cfg: ScenarioConfig, sensor: str, axis: int, size: float, ramp: float = 0.0,
               onset_s: float = 20.0, end_s: float | None = None, duration_s: float = 60.0,
               seed: int = 0) -> FaultRun:
@@ -135,12 +151,7 @@ def fault_run(cfg: ScenarioConfig, sensor: str, axis: int, size: float, ramp: fl
         if k_on <= k < k_off:
             bias = (size + ramp * (k - k_on) * dt) * run.sigma
             (zc if sensor == 'camera' else zl)[k, axis] += bias
-        if fc[k]:
-            for j in range(3):
-                if mc[k, 2 * j]:
-                    eng.add_marker(j, t_ns, zc[k, 2 * j:2 * j + 2], t_ns)
-        if fl[k]:
-            eng.add_laser(t_ns, zl[k], t_ns)
+        feed_raw_step(eng, (zc, mc, fc), (zl, fl), k, t_ns)
         record(eng.release(t_ns))
     record(eng.release(_T0_NS + int(round(res.t[-1] * 1e9)) + 10**9, flush=True))
     run.unisolated = sum(m.unisolated_alarms for m in eng.monitors.values())
