@@ -402,8 +402,28 @@ def _print_view_cost(v: dict) -> None:
           f"{v['cpu_ms_per_sim_s_with']:.1f} ms with the view (x{v['cpu_ratio']:.3f}; every thread, the SDK's too)")
 
 
+_DEFAULT_REPEATS = 5             # --view-repeats, --dual-repeats
+
+
+def _repeats(args: argparse.Namespace) -> None:
+    """The mode options: each only with its mode (refused, not ignored, without it), repeats >= 1."""
+    from insar_metrology.core.configtools import ConfigError
+
+    for mode, options in (('view', ('view_repeats',)), ('dual', ('dual_repeats', 'dual_floor'))):
+        given = [o for o in options if getattr(args, o) not in (None, False)]
+        if given and not getattr(args, mode):
+            names = ', '.join('--' + o.replace('_', '-') for o in given)
+            raise ConfigError(f'{names}: only with --{mode}')
+        key = f'{mode}_repeats'
+        n = _DEFAULT_REPEATS if getattr(args, key) is None else getattr(args, key)
+        if n < 1:
+            raise ConfigError(f"--{key.replace('_', '-')}: must be >= 1, got {n}")
+        setattr(args, key, n)
+
+
 def bench_graph(args: argparse.Namespace) -> int:
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    _repeats(args)
     if args.view:
         v = view_cost(args.duration, args.view_repeats)
         if args.json:
@@ -483,10 +503,12 @@ def add_bench_graph(bench_subparsers: SubParsers) -> None:
                    help="only the live view's cost: accelerated real-time factor without and with it")
     b.add_argument('--refilter', action='store_true',
                    help='only the out-of-sequence figures (the fusion engine alone, no ROS)')
-    b.add_argument('--view-repeats', type=int, default=5, help='--view: runs of each kind (alternating)')
+    b.add_argument('--view-repeats', type=int, default=None,
+                   help=f'--view: runs of each kind (alternating; default {_DEFAULT_REPEATS})')
     b.add_argument('--dual', action='store_true',
                    help="only the dual-side graph's cost: its accelerated wall time over one side's (issue #16)")
-    b.add_argument('--dual-repeats', type=int, default=5, help='--dual: pairs of runs (alternating)')
+    b.add_argument('--dual-repeats', type=int, default=None,
+                   help=f'--dual: runs of each kind (alternating; default {_DEFAULT_REPEATS})')
     b.add_argument('--dual-floor', action='store_true',
                    help='--dual: also the dual-side graph with a free composition (the floor of the '
                         "combiner's other work)")

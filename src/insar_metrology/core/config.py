@@ -359,7 +359,24 @@ def load_scenario(path: str | Path) -> ScenarioConfig:
     two different values by two blocks is an error.
     """
     data = load_yaml_mapping(path)
+    kind = _other_kind(data)
+    if kind:
+        raise ConfigError(f'{path}: {kind}, not a scenario file')
     return from_mapping(ScenarioConfig, ros_params_to_mapping(data, str(path)), source=str(path))
+
+
+#: top-level keys of a dual-side file that no scenario has (:func:`is_dual_side_live`)
+_DUAL_SIDE_ONLY = ('sides', 'star_sensor', 'combiner')
+
+
+def _other_kind(data: dict) -> str:
+    """What else a mapping read as a scenario is, by its top-level keys: '' for a scenario (or unknown)."""
+    if any(k in data for k in _DUAL_SIDE_ONLY):
+        return 'a dual-side file (top-level ' + ', '.join(k for k in _DUAL_SIDE_ONLY if k in data) + \
+            '; `insar-metrology run --config` runs it)'
+    if 'scenario' in data and ('dispersions' in data or 'cases' in data):
+        return 'a campaign spec (top-level scenario and cases/dispersions; `insar-metrology campaign run` runs it)'
+    return ''
 
 
 def ros_params_to_mapping(data: dict, source: str) -> dict:
@@ -512,9 +529,13 @@ class DualSideScenario:
 
 
 def is_dual_side_live(path: str | Path) -> bool:
-    """Whether ``path`` is a dual-side file (a top-level ``sides:`` mapping) rather than a scenario."""
+    """
+    Whether ``path`` is a dual-side file rather than a scenario: any of its top-level keys
+    ``sides``, ``star_sensor``, ``combiner`` (a malformed ``sides:`` is then reported as such by
+    :func:`load_dual_side_live`, not as an unknown scenario key).
+    """
     data = load_yaml_mapping(path)
-    return isinstance(data, dict) and isinstance(data.get('sides'), dict)
+    return any(k in data for k in _DUAL_SIDE_ONLY)
 
 
 def _merge(dst: dict, src: dict) -> dict:

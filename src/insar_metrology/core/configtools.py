@@ -299,7 +299,10 @@ def dump_yaml(data: Any, **kwargs: Any) -> str:
 
 
 def load_yaml_mapping(path: str | Path) -> dict:
-    """Read a YAML file with :func:`parse_yaml`; every failure is a :class:`ConfigError` naming it."""
+    """
+    Read a YAML file with :func:`parse_yaml`; every failure is a :class:`ConfigError` naming it
+    (unreadable, not UTF-8, malformed, no settings at all, not a mapping at the top).
+    """
     import yaml
 
     path = Path(path)
@@ -307,6 +310,9 @@ def load_yaml_mapping(path: str | Path) -> dict:
         text = path.read_text(encoding='utf-8')
     except OSError as err:
         raise ConfigError(f'{path}: cannot read config file: {err.strerror}') from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f'{path}: not a text (UTF-8) file: byte {err.object[err.start]:#04x} at '
+                          f'offset {err.start}') from None
     try:
         data = parse_yaml(text)
     except yaml.constructor.ConstructorError as err:
@@ -317,8 +323,9 @@ def load_yaml_mapping(path: str | Path) -> dict:
         where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark is not None else ''
         raise ConfigError(f'{path}: malformed YAML{where}: '
                           f'{getattr(err, "problem", None) or err}') from None
-    if data is None:
-        data = {}
+    if data is None:                 # (an empty file, or comments only: a failed copy, not "the defaults")
+        raise ConfigError(f'{path}: no settings (the file is empty or holds only comments; '
+                          'write {} for every default)')
     if not isinstance(data, dict):
         raise ConfigError(f'{path}: top level must be a mapping, got {type(data).__name__}')
     return data

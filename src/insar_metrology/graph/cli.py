@@ -11,6 +11,7 @@ import signal
 import sys
 import threading
 
+from insar_metrology.bag.errors import BagError
 from insar_metrology.core.configtools import SubParsers
 from insar_metrology.graph.dual import dual_metrics
 from insar_metrology.graph.launch import DualRun, run_graph
@@ -41,10 +42,16 @@ def _run(args: argparse.Namespace) -> int:
         run = run_graph(args.config, seed=args.seed, duration=args.duration, realtime=args.realtime,
                         bag=args.bag, progress=progress, stop=stop, executor_kind=args.executor,
                         view=view_config(args))
+    except BagError as err:              # (the recorder's output refused before the run: nothing written)
+        print(f'insar-metrology run: error: --bag: {err}', file=sys.stderr)
+        return 2
     finally:
         for s, h in old.items():
             signal.signal(s, h)
     print('', file=sys.stderr)
+    if isinstance(run, DualRun) and len(run.sides) != 2:
+        print(f'insar-metrology run: note: {len(run.sides)} side(s), so no baseline_combiner (it combines '
+              'exactly two sides): no dual-side baseline', file=sys.stderr)
     m = summary(run)
     if args.json:
         print(json.dumps(m, indent=2))

@@ -259,9 +259,15 @@ def _study_faults(args: 'argparse.Namespace') -> int:
     import json
 
     from insar_metrology.core.config import load_scenario
+    from insar_metrology.core.configtools import ConfigError, replace_path
 
-    from insar_metrology.core.configtools import replace_path
-
+    # the arguments before any work (a bad --fa-hours used to fail after the whole table)
+    if args.runs < 1:
+        raise ConfigError(f'--runs: must be >= 1, got {args.runs}')
+    if args.seed < 0:
+        raise ConfigError(f'--seed: must be >= 0 (a numpy seed), got {args.seed}')
+    if not (math.isfinite(args.fa_hours) and args.fa_hours > 0.0):
+        raise ConfigError(f'--fa-hours: must be a finite number of hours > 0, got {args.fa_hours}')
     # (on by default; a scenario file may turn it off)
     cfg = replace_path(load_scenario(args.config), 'filter.fault_detection', True, source='study faults')
     seeds = range(args.seed, args.seed + args.runs)
