@@ -124,3 +124,46 @@ def test_identity_round_trips_through_yaml():
     assert other.digest() == cs.digest()
     moved = dataclasses.replace(cs, config=dataclasses.replace(cs.config, seed=16))
     assert moved.digest() != cs.digest()
+
+
+def test_an_unknown_top_level_key_lists_every_allowed_key(tmp_path):
+    """The allowed list is every key a spec may hold, ``set`` and ``dispersions`` included (spec_keys)."""
+    from insar_metrology.campaign.spec import spec_keys
+
+    assert spec_keys() == ('name', 'scenario', 'cases', 'seed', 'runs_per_case', 'chunk_size',
+                           'divergence_nees_mean', 'retain', 'set', 'dispersions')
+    path = _spec(tmp_path, casez=4)
+    with pytest.raises(ConfigError) as err:
+        load_campaign(path)
+    assert str(err.value) == (f'{path}: casez: unknown key (allowed: name, scenario, cases, seed, runs_per_case, '
+                              'chunk_size, divergence_nees_mean, retain, set, dispersions)')
+    assert load_campaign(_spec(tmp_path, **{k: parse_yaml(SMALL.read_text())[k] for k in ('set', 'dispersions')}))
+
+
+@pytest.mark.parametrize('law, message', [
+    ({'dist': 'uniform', 'low': -0.3, 'relative': True}, 'dispersions[0].high: required for uniform'),
+    ({'dist': 'uniform', 'high': 0.3, 'relative': True}, 'dispersions[0].low: required for uniform'),
+    ({'dist': 'uniform'}, 'dispersions[0].low: required for uniform'),
+    ({'dist': 'uniform', 'low': 0.3, 'high': -0.3}, 'dispersions[0].low: 0.3 must be below dispersions[0].high -0.3'),
+    ({'dist': 'uniform', 'low': 0.3, 'high': 0.3}, 'dispersions[0].low: 0.3 must be below dispersions[0].high 0.3'),
+    ({'dist': 'truncnormal', 'sigma': 0.1, 'low': -0.3}, 'dispersions[0].high: required for truncnormal'),
+    ({'dist': 'truncnormal', 'sigma': 0.1, 'high': 0.3}, 'dispersions[0].low: required for truncnormal'),
+    ({'dist': 'truncnormal', 'sigma': 0.1, 'low': 0.2, 'high': 0.2},
+     'dispersions[0].low: 0.2 must be below dispersions[0].high 0.2'),
+    ({'dist': 'truncnormal', 'low': -0.3, 'high': 0.3}, 'dispersions[0].sigma: must be > 0 for truncnormal'),
+])
+def test_bounded_laws_need_both_bounds(tmp_path, law, message):
+    """A missing bound is refused, not taken as 0.0 (a one-sided U(-0.3, 0) would run silently)."""
+    path = _spec(tmp_path, dispersions=[{'key': 'mast.damping[0]', **law}])
+    with pytest.raises(ConfigError) as err:
+        load_campaign(path)
+    assert str(err.value) == f'{path}: {message}'
+
+
+def test_both_bounds_given_load_and_archived_identities_still_load(tmp_path):
+    """Explicit bounds (even 0.0) are accepted; an identity (all keys written) rebuilds as before."""
+    cs = load_campaign(_spec(tmp_path, dispersions=[
+        {'key': 'mast.damping[0]', 'dist': 'uniform', 'low': -0.3, 'high': 0.0, 'relative': True},
+        {'key': 'laser.sigma_m', 'dist': 'truncnormal', 'sigma': 0.2, 'low': 0.0, 'high': 0.5, 'relative': True}]))
+    assert [(d.law.low, d.law.high) for d in cs.dispersions] == [(-0.3, 0.0), (0.0, 0.5)]
+    assert spec_from_identity(cs.identity(), 'x').digest() == cs.digest()

@@ -21,9 +21,12 @@ is overwritten.
 
 from __future__ import annotations
 
+import errno
 import os
 import platform
+import shutil
 import socket
+import tempfile
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Iterable
@@ -34,8 +37,9 @@ import pyarrow.parquet as pq
 from insar_metrology.campaign.spec import METRICS, CampaignSpec, identity_digest, schema_changes, spec_from_identity
 from insar_metrology.core.configtools import ConfigError, dump_yaml, load_yaml_mapping
 
-__all__ = ['FORMAT', 'CASES', 'SERIES', 'versions', 'atomic_write', 'rows_table', 'write_part', 'read_cases',
-           'done_indices', 'open_archive', 'add_hosts', 'load_archive_spec', 'write_series', 'read_series']
+__all__ = ['FORMAT', 'CASES', 'SERIES', 'versions', 'atomic_write', 'write_new', 'rows_table', 'write_part',
+           'read_cases', 'done_indices', 'open_archive', 'add_hosts', 'load_archive_spec', 'write_series',
+           'read_series']
 
 FORMAT = 1
 CASES = 'cases.parquet'
@@ -63,13 +67,76 @@ def _fsync_dir(path: Path) -> None:
 
 
 def atomic_write(path: Path, write: Any) -> None:
-    """``write(tmp_path)``, fsync, rename over ``path``, fsync its directory."""
+    """
+    ``write(tmp_path)``, fsync, rename over ``path``, fsync its directory.  If any step raises,
+    the temporary file is removed (and ``path`` is untouched) before the error propagates.
+    """
     tmp = path.with_name(path.name + '.tmp')
-    write(tmp)
-    with open(tmp, 'rb+') as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        write(tmp)
+        with open(tmp, 'rb+') as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        _remove(tmp)
+        raise
     _fsync_dir(path.parent)
+
+
+def _remove(path: Path) -> None:
+    """Remove a temporary file or directory of ours, if it is there (errors ignored)."""
+    try:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+    except OSError:
+        pass
+
+
+def write_new(path: Path, write: Any, directory: bool = False) -> Path:
+    """
+    Create ``path``, which must not exist, whole or not at all: ``write(tmp)`` fills a temporary
+    file (``directory``: a temporary directory) beside it, which is then linked (renamed) to
+    ``path``.  An existing ``path`` is never replaced; on any error the temporary is removed.
+
+    :raises FileExistsError: ``path`` exists (or appeared meanwhile).
+    :raises OSError: the parent is missing or unwritable, or the write failed.
+    """
+    path = Path(path)
+    if os.path.lexists(path):
+        raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), str(path))
+    parent = path.parent
+    if directory:
+        tmp = Path(tempfile.mkdtemp(prefix=f'.{path.name}.', suffix='.tmp', dir=parent))
+    else:
+        fd, name = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=parent)
+        os.close(fd)
+        tmp = Path(name)
+    try:
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, (0o777 if directory else 0o666) & ~mask)  # (mkstemp/mkdtemp: owner only)
+        write(tmp)
+        if directory:
+            for f in tmp.iterdir():
+                if f.is_file():
+                    with open(f, 'rb+') as fh:
+                        os.fsync(fh.fileno())
+            _fsync_dir(tmp)
+            if os.path.lexists(path):                           # rename(2) would replace an empty directory
+                raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), str(path))
+            os.rename(tmp, path)
+        else:
+            with open(tmp, 'rb+') as fh:
+                os.fsync(fh.fileno())
+            os.link(tmp, path)                                  # fails if path exists: never replaces it
+            tmp.unlink()
+    except BaseException:
+        _remove(tmp)
+        raise
+    _fsync_dir(parent)
+    return path
 
 
 def rows_table(cs: CampaignSpec, rows: Iterable[dict], host: str) -> pa.Table:
@@ -175,13 +242,20 @@ def open_archive(out: str | Path, cs: CampaignSpec) -> set[int]:
                               f'({meta["spec_sha256"][:12]}...) than {cs.source} ({cs.digest()[:12]}...); '
                               'nothing was changed (use another --out)')
         done = done_indices(out)
-        for stale in (out / CASES).glob('*.tmp'):
-            stale.unlink()
+        for where in (out, out / CASES, out / SERIES):         # a killed write's temporaries (atomic_write)
+            for stale in where.glob('*.tmp'):
+                if stale.is_file() and not stale.is_symlink():
+                    stale.unlink()
         return done
+    if os.path.lexists(out) and not out.is_dir():
+        raise ConfigError(f'{out}: not a directory (an archive is a directory); nothing was changed')
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f'{out}: not empty and not a campaign archive (no campaign.yaml); nothing was changed')
-    (out / CASES).mkdir(parents=True, exist_ok=True)
-    (out / SERIES).mkdir(exist_ok=True)
+    try:
+        (out / CASES).mkdir(parents=True, exist_ok=True)
+        (out / SERIES).mkdir(exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f'{out}: cannot create the archive directory ({err.strerror})') from None
     meta = {'format': FORMAT, 'name': cs.config.name, 'spec_file': cs.source, 'spec_sha256': cs.digest(),
             'versions': versions(), 'hosts': [], 'spec': cs.identity()}
     atomic_write(meta_path, lambda tmp: tmp.write_text(dump_yaml(meta), encoding='utf-8'))

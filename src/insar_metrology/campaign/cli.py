@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
 from pathlib import Path
 from typing import Callable
@@ -43,6 +45,9 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f'--workers: must be >= 1, got {args.workers}')
     if args.chunk_size is not None and args.chunk_size < 1:
         raise ConfigError(f'--chunk-size: must be >= 1, got {args.chunk_size}')
+    out = Path(args.out)
+    if os.path.lexists(out) and not out.is_dir():
+        raise ConfigError(f'--out {args.out}: not a directory (an archive is a directory); nothing was changed')
     cs = load_campaign(args.spec)
     workers = args.workers or 2
     progress = Progress(cs.config.name, cs.config.cases, 0, as_json=args.json)
@@ -62,34 +67,86 @@ def _run(args: argparse.Namespace) -> int:
     return 1 if res.lost else 0
 
 
+def _inside(path: Path, directory: Path) -> bool:
+    """True when ``path`` (resolved, symlinks followed) is ``directory`` or under it."""
+    p, d = path.resolve(), directory.resolve()
+    return p == d or d in p.parents
+
+
+def _check_output(option: str, value: str, archive: Path, what: str) -> Path:
+    """
+    A new output path of ``campaign rerun`` (``--trace``, ``--plots``, ``--bag``): not existing,
+    not inside the archive, its parent an existing directory.  :raises ConfigError: naming ``option``.
+    """
+    path = Path(value)
+    where = f'campaign rerun: {option} {value}'
+    if os.path.lexists(path):
+        raise ConfigError(f'{where}: exists ({what} is never overwritten)')
+    if _inside(path, archive):
+        raise ConfigError(f'{where}: inside the archive {archive} (nothing is written into an archive)')
+    parent = path.parent
+    if not parent.is_dir():
+        raise ConfigError(f'{where}: {parent} is not an existing directory')
+    return path
+
+
+def _write_output(option: str, value: str, write, directory: bool) -> None:
+    """``write(tmp)`` into the new ``value`` (whole or nothing); an OSError is an error naming ``option``."""
+    from insar_metrology.campaign.archive import write_new
+
+    try:
+        write_new(Path(value), write, directory=directory)
+    except OSError as err:
+        raise ConfigError(f'campaign rerun: {option} {value}: cannot write ({err.strerror or err}); '
+                          'nothing was written') from None
+
+
 def _rerun(args: argparse.Namespace) -> int:
     _need_extra()
-    from insar_metrology.campaign.rerun import rerun_case
+    from insar_metrology.campaign.archive import load_archive_spec
+    from insar_metrology.campaign.rerun import archived_row, rerun_case
 
     if args.bag and not args.graph:
         raise ConfigError('campaign rerun: --bag needs --graph (a bag records the graph\'s topics; '
                           'the core re-run has none)')
     if args.graph and args.through_graph is None:
         raise ConfigError('campaign rerun: --graph: no graph runner was registered with this command line')
-    if args.bag and Path(args.bag).exists():
-        raise ConfigError(f'campaign rerun: --bag {args.bag}: exists (a recording is never overwritten)')
-    r = rerun_case(args.dir, args.case)
+    archive = Path(args.dir)
+    for option, value, what in (('--bag', args.bag, 'a recording'), ('--trace', args.trace, 'a file'),
+                                ('--plots', args.plots, 'a directory')):
+        if value is not None:
+            _check_output(option, value, archive, what)
+    outputs = [o for o, v in (('--trace', args.trace), ('--plots', args.plots), ('--graph', args.graph),
+                              ('--bag', args.bag)) if v]
+    if outputs:
+        load_archive_spec(archive)                  # (an archive at all, before its rows)
+        ref = archived_row(archive, args.case)
+    if outputs and ref['status'] != 'ok':
+        raise ConfigError(f"campaign rerun: case {args.case} failed in the archive ({ref['reason']}): "
+                          f"{', '.join(outputs)} not written (only an ok case has them; re-run it without "
+                          'them to check it bit for bit)')
+    r = rerun_case(archive, args.case)
     rec = {'case': args.case, 'seed': r.row['seed'], 'status': r.row['status'], 'reason': r.row['reason'],
            'identical': r.identical, 'differences': r.differences, 'params': r.row['params'],
            'metrics': r.row['metrics'], 'schema_changes': r.schema_changes}
-    if args.plots and r.result is not None:
+    usable = r.row['status'] == 'ok' and r.result is not None
+    if outputs and not usable:          # archived ok, failed here: it differs (exit 1); say what is missing
+        rec['not_written'] = outputs
+    if args.plots and usable:
         from insar_metrology.plots.simulation import plot_simulation
-        rec['plots'] = [str(p) for p in plot_simulation(r.result, Path(args.plots))]
-    if args.trace and r.result is not None:
-        from insar_metrology.campaign.archive import atomic_write
+        written: list = []
+        _write_output('--plots', args.plots,
+                      lambda tmp: written.extend(p.name for p in plot_simulation(r.result, tmp)), directory=True)
+        rec['plots'] = [str(Path(args.plots) / name) for name in written]
+    if args.trace and usable:
         from insar_metrology.campaign.case import case_series
 
         import pyarrow as pa
         import pyarrow.parquet as pq
         table = pa.table({k: pa.array(v) for k, v in case_series(r.result).items()})
-        atomic_write(Path(args.trace), lambda tmp: pq.write_table(table, tmp))
+        _write_output('--trace', args.trace, lambda tmp: pq.write_table(table, tmp), directory=False)
         rec['trace'] = args.trace
-    if args.graph and r.row['status'] == 'ok':
+    if args.graph and usable:
         from insar_metrology.campaign.spec import case_scenario
         cfg = case_scenario(r.spec, args.case, r.row['seed'], r.row['params'])
         rec['graph'] = args.through_graph(cfg, args.bag)
@@ -105,6 +162,9 @@ def _rerun(args: argparse.Namespace) -> int:
         print(f"[campaign] case {args.case} (seed {rec['seed']}, {rec['status']}): {verdict}")
         for line in r.differences:
             print(f'  {line}', file=sys.stderr)
+        if 'not_written' in rec:
+            print(f"  {', '.join(rec['not_written'])} not written: the case failed in this re-run "
+                  f"({r.row['reason']})", file=sys.stderr)
         if r.schema_changes:
             print(f"  the scenario schema changed since the archive: {', '.join(r.schema_changes)}", file=sys.stderr)
     return 0 if r.identical else 1
@@ -123,6 +183,8 @@ def _report(args: argparse.Namespace) -> int:
             sep = ''
         if not sep:
             raise ConfigError(f'--require {item!r}: expected METRIC=VALUE (a number)')
+        if not math.isfinite(req[key.strip()]):
+            raise ConfigError(f'--require {item!r}: VALUE must be a finite number')
     rep = campaign_report(args.dir, req)
     if args.json:
         print(json.dumps(rep, indent=2))
@@ -158,11 +220,20 @@ def add_campaign_commands(subparsers: SubParsers, through_graph: Callable[..., d
     p.add_argument('--chunk-size', type=int, help="cases per task (default: the spec's chunk_size)")
     p.add_argument('--json', action='store_true', help='JSON progress lines on stderr, the outcome on stdout')
     p.set_defaults(func=_run)
-    r = sub.add_parser('rerun', help='re-run one archived case here, bit for bit')
+    r = sub.add_parser('rerun', help='re-run one archived case here, bit for bit',
+                       description="Re-run one archived case in this process and compare it bit for bit with "
+                                   "its archived row.  --trace, --plots and --bag are new paths outside the "
+                                   "archive (an existing path is never overwritten).",
+                       epilog='exit status: 0 bit-identical to the archive; 1 it differs (and, if the case '
+                              'failed in this re-run, the requested outputs were not written); 2 refused, '
+                              'nothing written: bad input, a case not archived, an output path that '
+                              'exists, is inside the archive or cannot be written, or --trace/--plots/'
+                              '--graph/--bag of a case that failed in the archive (its reason is printed)')
     r.add_argument('dir', metavar='DIR', help='the archive directory')
     r.add_argument('case', metavar='CASE', type=int, help='case index')
-    r.add_argument('--trace', metavar='PATH.parquet', help="write the case's full time series")
-    r.add_argument('--plots', metavar='DIR', help="write the case's figures (paper A's 3-6, NEES/NIS)")
+    r.add_argument('--trace', metavar='PATH.parquet', help="write the case's full time series (a new file)")
+    r.add_argument('--plots', metavar='DIR',
+                   help="write the case's figures (paper A's 3-6, NEES/NIS) into a new directory")
     r.add_argument('--graph', action='store_true',
                    help='also run the case through the ROS 2 graph (its own noise draws; metrics beside)')
     r.add_argument('--bag', metavar='BAG', help='with --graph: record the graph run to this rosbag2 directory')

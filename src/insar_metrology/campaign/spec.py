@@ -47,7 +47,8 @@ from insar_metrology.core.configtools import (ConfigError, field_specs, from_map
 
 __all__ = ['DispersionConfig', 'WorstConfig', 'PercentileConfig', 'RetainConfig', 'CampaignConfig',
            'Dispersion', 'CampaignSpec', 'load_campaign', 'spec_from_mapping', 'case_seeds',
-           'case_draws', 'case_scenario', 'spec_from_identity', 'identity_digest', 'schema_changes', 'METRICS']
+           'case_draws', 'case_scenario', 'spec_from_identity', 'identity_digest', 'schema_changes', 'spec_keys',
+           'METRICS']
 
 #: The per-case summary metrics (columns of ``cases.parquet``), from the core simulation's metrics.
 METRICS = ('length_rmse_mm', 'baseline_angle_rmse_arcsec', 'pointing_rmse_arcsec',
@@ -192,6 +193,10 @@ def _dispersion(item: Any, i: int, base: ScenarioConfig, source: str) -> Dispers
         raise ConfigError(f'{source}: {where}.key: {path} is not a float (only floats are dispersed)')
     elif index is not None:
         raise ConfigError(f'{source}: {where}.key: {path} is not a list; drop the index')
+    if law.dist in ('uniform', 'truncnormal'):
+        for bound in ('low', 'high'):
+            if bound not in item:                   # (the dataclass default 0.0 would silently be a bound)
+                raise ConfigError(f'{source}: {where}.{bound}: required for {law.dist}')
     if law.dist in ('uniform', 'truncnormal') and not law.low < law.high:
         raise ConfigError(f'{source}: {where}.low: {law.low} must be below {where}.high {law.high}')
     if law.dist in ('normal', 'truncnormal') and law.sigma <= 0.0:
@@ -215,11 +220,27 @@ def _with_overrides(base: ScenarioConfig, overrides: Mapping, source: str) -> Sc
     return from_mapping(ScenarioConfig, data, source=f'{source}: set')
 
 
+#: The top-level keys of a spec read beside :class:`CampaignConfig` (not its fields), each with the factory
+#: of its default; with the fields, they are every allowed top-level key (:func:`spec_keys`).
+_SIDE_KEYS: dict[str, type] = {'set': dict, 'dispersions': list}
+
+
+def spec_keys() -> tuple[str, ...]:
+    """Every allowed top-level key of a spec: the fields of :class:`CampaignConfig`, then :data:`_SIDE_KEYS`."""
+    return tuple(f.name for f in dataclasses.fields(CampaignConfig)) + tuple(_SIDE_KEYS)
+
+
 def spec_from_mapping(data: Mapping, source: str, base_dir: Path) -> CampaignSpec:
     """Validate a campaign mapping (as read from ``source``); the scenario path is relative to ``base_dir``."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f'{source}: expected a mapping, got {type(data).__name__}')
+    allowed = spec_keys()
+    for name in data:
+        if name not in allowed:
+            raise ConfigError(f'{source}: {name}: unknown key (allowed: {", ".join(allowed)})')
     data = dict(data)
-    dispersions = data.pop('dispersions', [])
-    overrides = data.pop('set', {})
+    side = {k: data.pop(k) if k in data else factory() for k, factory in _SIDE_KEYS.items()}
+    overrides, dispersions = side['set'], side['dispersions']
     config = from_mapping(CampaignConfig, data, source=source)
     if not config.scenario:
         raise ConfigError(f'{source}: scenario: required (the base scenario file)')
