@@ -150,3 +150,115 @@ def test_covariance_measurement_from_errors_name_the_bag_and_topic(capsys, tmp_p
     rc, out = run(['budget', 'covariance', '--live-config', 'x.yaml'], capsys)
     assert rc == 2 and out.err == ('insar-metrology budget covariance: error: --live-config applies to '
                                    '--measurement-from only\n')
+
+
+# -- a damaged bag, and --confidence on every path (adversarial report A1, C3) ----------------------
+def _damage_dual_bag(bag, kind: str, rng) -> None:
+    """Damage the (copied) dual bag as a crash, a bad disk or a bad copy leaves it."""
+    import numpy as np
+
+    seg = sorted(bag.glob('*.mcap'))[0]
+    meta = bag / 'metadata.yaml'
+    data = bytearray(seg.read_bytes())
+    if kind == 'truncated':
+        seg.write_bytes(bytes(data[:int(rng.integers(len(data) // 4, 3 * len(data) // 4))]))
+    elif kind == 'zero-length':
+        seg.write_bytes(b'')
+    elif kind == 'missing':
+        seg.unlink()
+    elif kind == 'crc':
+        from insar_metrology.bag.verify import verify_mcap_file
+
+        chunk = verify_mcap_file(seg).chunks[0]
+        at = chunk.offset + 60 + int(rng.integers(chunk.length - 60))
+        data[at] ^= 1 << int(rng.integers(8))
+        seg.write_bytes(bytes(data))
+    elif kind == 'bad-yaml':
+        meta.write_text('rosbag2_bagfile_information: {version: 9, [\n', encoding='utf-8')
+    elif kind == 'empty-metadata':
+        meta.write_bytes(b'')
+    elif kind == 'binary-metadata':
+        meta.write_bytes(bytes([0, 0xFF, 0xFE]) + bytes(np.asarray(rng.integers(0, 256, 64), dtype=np.uint8)))
+    elif kind == 'truncated-metadata':
+        meta.write_bytes(meta.read_bytes()[:1200])
+
+
+DAMAGE_KINDS = ['truncated', 'zero-length', 'missing', 'crc', 'bad-yaml', 'empty-metadata',
+                'binary-metadata', 'truncated-metadata']
+
+
+@pytest.mark.parametrize('kind', DAMAGE_KINDS)
+def test_covariance_measurement_from_a_damaged_bag_is_one_line_exit_2(capsys, tmp_path, dual_bag, kind):
+    import hashlib
+    import shutil
+
+    import numpy as np
+
+    from insar_metrology.bag.verify import verify_bag
+    from insar_metrology.cli import main
+
+    bag = tmp_path / 'bag'
+    shutil.copytree(dual_bag[0], bag)
+    _damage_dual_bag(bag, kind, np.random.default_rng([20261218, DAMAGE_KINDS.index(kind)]))
+    before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in bag.iterdir()}
+    rc = main(['budget', 'covariance', '--measurement-from', str(bag)])
+    out, err = capsys.readouterr()
+    assert rc == 2 and out == '' and 'Traceback' not in err
+    assert len(err.splitlines()) == 1
+    tools = (f'`insar-metrology bag verify {bag}` lists the damage, `insar-metrology bag salvage {bag}` '
+             'recovers what is readable\n')
+    assert err.startswith(f'insar-metrology budget covariance: error: {bag}: damaged bag: ') and err.endswith(tools)
+    if kind in ('bad-yaml', 'empty-metadata', 'binary-metadata'):
+        assert f'{bag}/metadata.yaml: unreadable rosbag2 metadata: ' in err
+    else:                                  # the first problem bag verify names (the check analyze makes)
+        report = verify_bag(bag)
+        more = len(report.all_problems()) - 1
+        assert err == (f'insar-metrology budget covariance: error: {bag}: damaged bag: {report.first_problem()}'
+                       f'{f" (and {more} more problem(s))" if more else ""}; {tools}')
+    if kind == 'missing':
+        assert err == (f'insar-metrology budget covariance: error: {bag}: damaged bag: {bag}/bag_0.mcap: listed in '
+                       f'metadata.yaml but missing (and 1 more problem(s)); {tools}')
+    if kind == 'empty-metadata':
+        assert err == (f'insar-metrology budget covariance: error: {bag}: damaged bag: {bag}/metadata.yaml: '
+                       f'unreadable rosbag2 metadata: the file is empty; {tools}')
+    assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in bag.iterdir()} == before
+
+
+def test_covariance_measurement_from_a_damaged_bag_as_a_real_process(tmp_path, dual_bag):
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    import insar_metrology
+
+    src = Path(insar_metrology.__file__).resolve().parents[1]      # the package under test
+    bag = tmp_path / 'bag'
+    shutil.copytree(dual_bag[0], bag)
+    _damage_dual_bag(bag, 'truncated', np.random.default_rng(20261219))
+    proc = subprocess.run([sys.executable, '-m', 'insar_metrology.cli', 'budget', 'covariance',
+                           '--measurement-from', str(bag)], capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PYTHONPATH=str(src)))
+    assert proc.returncode == 2 and 'Traceback' not in proc.stderr and proc.stdout == ''
+    assert proc.stderr.startswith(f'insar-metrology budget covariance: error: {bag}: damaged bag: {bag}/bag_0.mcap: ')
+
+
+@pytest.mark.parametrize('value', ['-1', '0', 'nan', 'inf', '-inf', '101', '1e9'])
+def test_confidence_is_validated_on_every_path_naming_the_option(capsys, dual_bag, value):
+    from insar_metrology.cli import main
+
+    msg = f'--confidence must be a finite number > 0 and <= 100, got {float(value):g}'
+    for argv in (['budget', 'covariance'], ['budget', 'covariance', '--json'],
+                 ['budget', 'covariance', '--measurement-from', str(dual_bag[0])],
+                 ['budget', 'covariance', '--measurement-from', str(dual_bag[0]), '--json'],
+                 ['budget', 'montecarlo', '--samples', '100'],
+                 ['budget', 'allocate', '--length-req-mm', '1', '--angle-req-arcsec', '2']):
+        assert main([*argv, f'--confidence={value}']) == 2, argv
+        out, err = capsys.readouterr()
+        assert out == '' and err == f'insar-metrology {argv[0]} {argv[1]}: error: {msg}\n', argv
+    rc, out = run(['budget', 'covariance', '--confidence', '100', '--measurement-from', str(dual_bag[0]),
+                   '--json'], capsys)
+    assert rc == 0 and json.loads(out.out)['k_sigma'] == 100.0

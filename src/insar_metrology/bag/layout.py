@@ -41,7 +41,7 @@ from insar_metrology.core.configtools import parse_yaml
 
 __all__ = ['METADATA_VERSION', 'STORAGE_EXTENSIONS', 'OPEN_DIR', 'LOCK_FILE', 'STATE_KEY',
            'DROPPED_KEY', 'CONFIG_KEY', 'SEED_KEY', 'SCENARIO_KEY', 'scenario_custom_data', 'TopicSpec', 'SegmentInfo', 'segment_name', 'segment_index',
-           'metadata_dict', 'write_metadata', 'read_metadata', 'is_segment_stem', 'MCAP_MAGIC',
+           'metadata_dict', 'metadata_text', 'write_metadata', 'read_metadata', 'is_segment_stem', 'MCAP_MAGIC',
            'MCAP_RECORD_HEAD', 'MCAP_OPCODES']
 
 METADATA_VERSION = 9          # rosbag2 metadata version written by Jazzy (QoS as a YAML list)
@@ -159,11 +159,16 @@ def metadata_dict(storage: str, topics: Sequence[TopicSpec], segments: Sequence[
     }}
 
 
+def metadata_text(metadata: dict) -> str:
+    """The YAML text :func:`write_metadata` writes for ``metadata``."""
+    return yaml.safe_dump(metadata, default_flow_style=False, sort_keys=False)
+
+
 def write_metadata(bag_dir: Path, metadata: dict) -> Path:
     """Write ``<bag_dir>/metadata.yaml`` atomically (temporary file, fsync, rename)."""
     path = Path(bag_dir) / 'metadata.yaml'
     tmp = path.with_name('metadata.yaml.tmp')
-    text = yaml.safe_dump(metadata, default_flow_style=False, sort_keys=False)
+    text = metadata_text(metadata)
     with open(tmp, 'w', encoding='utf-8') as out:
         out.write(text)
         out.flush()
@@ -179,6 +184,12 @@ def read_metadata(bag_dir: Path) -> dict | None:
         return None
     try:
         data = parse_yaml(path.read_text(encoding='utf-8'))
+        if data is None:
+            raise ValueError('the file is empty')
+        if not isinstance(data, dict):
+            raise ValueError(f'the file holds a {type(data).__name__}, not a mapping')
+        if 'rosbag2_bagfile_information' not in data:
+            raise ValueError('no rosbag2_bagfile_information key')
         info = data['rosbag2_bagfile_information']
     except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError) as err:
         # one line: PyYAML's messages span several (the mark and a caret)

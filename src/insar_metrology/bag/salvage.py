@@ -22,8 +22,14 @@ rollback journal.  :func:`salvage`
 Segments are the files ``<name>_<i>.mcap|.db3`` present in the directory, whatever ``<name>`` is
 (a bag copied under another name keeps its files' names).  Salvage never writes a
 ``metadata.yaml`` that lists fewer readable messages than the old one let a reader read: it
-refuses, one line, and changes nothing listed.  It refuses to touch a bag whose ``_open/LOCK``
-names a live process, unless forced.
+refuses, one line, and changes nothing listed.  It refuses too, changing nothing, when the old
+metadata lists a segment file that is missing (unless the files present hold every message it
+lists), or lists messages of which not one can be recovered: the old metadata is then the only
+record of what the bag held, and rewriting it would gain nothing.  Before it rewrites
+``metadata.yaml`` it keeps the old one in ``_damaged/``; a file an earlier salvage kept there is
+never overwritten (the new copy gets a numbered name, ``<stem>.<n><suffix>``, and the report
+says so).  A ``metadata.yaml`` that already lists the segments as they are is left untouched.
+It refuses to touch a bag whose ``_open/LOCK`` names a live process, unless forced.
 """
 
 from __future__ import annotations
@@ -51,6 +57,7 @@ from insar_metrology.bag.layout import (
     TopicSpec,
     is_segment_stem,
     metadata_dict,
+    metadata_text,
     read_metadata,
     segment_index,
     write_metadata,
@@ -74,6 +81,7 @@ class RecoveredSegment:
     message_count: int
     topic_counts: dict[str, int] = field(default_factory=dict)
     stopped_at: str = ''      # why reading stopped (MCAP): the first unreadable record
+    kept_as: str = ''         # 'mcap-good-chunks': where the damaged original is kept (_damaged/...)
 
 
 @dataclass
@@ -83,6 +91,8 @@ class SalvageReport:
     segments: list[SegmentInfo]
     recovered: list[RecoveredSegment]
     notes: list[str] = field(default_factory=list)     # e.g. an unreadable old metadata.yaml
+    kept: list[str] = field(default_factory=list)      # files kept in _damaged/ by this salvage
+    metadata_rewritten: bool = True
 
     @property
     def message_count(self) -> int:
@@ -99,8 +109,11 @@ class SalvageReport:
                 note += f'; {label}: {rec.stopped_at}'
             lines.append(f'  {seg.path:<28} {seg.message_count:>9} msgs{note}')
         if not self.recovered:
-            lines.append('  no open segment found: nothing to recover, metadata rebuilt')
+            lines.append('  no open segment found: nothing to recover, ' +
+                         ('metadata rebuilt' if self.metadata_rewritten else
+                          'metadata.yaml already lists the segments (unchanged)'))
         lines += [f'  note: {n}' for n in self.notes]
+        lines += [f'  kept: {k}' for k in self.kept]
         return '\n'.join(lines)
 
 
@@ -115,6 +128,31 @@ class _StrictStream:
         if size is not None and size >= 0 and len(data) != size:
             raise EOFError(f'file ends inside a record ({len(data)} of {size} bytes)')
         return data
+
+
+def _keep(bag_dir: Path, src: Path, name: str, *, move: bool) -> tuple[str, str]:
+    """
+    Keep ``src`` in ``<bag_dir>/_damaged/`` as ``name``, or, when an earlier salvage kept a file
+    of that name there, as ``<stem>.<n><suffix>`` (the first free ``n`` >= 1): a copy kept earlier
+    is never overwritten.  Moves (``move``) or copies ``src``; returns where it is kept
+    (``_damaged/<name>``) and a line for the report.
+    """
+    damaged = bag_dir / DAMAGED_DIR
+    damaged.mkdir(exist_ok=True)
+    target, n = damaged / name, 0
+    stem, suffix = Path(name).stem, Path(name).suffix
+    while target.exists():
+        n += 1
+        target = damaged / f'{stem}.{n}{suffix}'
+    if move:
+        os.replace(src, target)
+    else:
+        shutil.copy2(src, target)
+    line = f'{src.name} -> {DAMAGED_DIR}/{target.name}'
+    if n:
+        earlier = [DAMAGED_DIR + '/' + name] + [f'{DAMAGED_DIR}/{stem}.{k}{suffix}' for k in range(1, n)]
+        line += f' (earlier copies kept: {", ".join(earlier)})'
+    return f'{DAMAGED_DIR}/{target.name}', line
 
 
 def _lock_owner(bag_dir: Path) -> int | None:
@@ -277,6 +315,56 @@ def _check_file(fpath: Path, storage: str) -> FileCheck:
     return verify_mcap_file(fpath) if storage == 'mcap' else verify_sqlite3_file(fpath)
 
 
+def _claimed_count(old: dict | None) -> int | None:
+    """The messages the old metadata says the bag holds (None if it does not say, readably)."""
+    total = (old or {}).get('message_count')
+    if isinstance(total, int) and not isinstance(total, bool):
+        return total
+    files = (old or {}).get('files')
+    if isinstance(files, list) and files and all(
+            isinstance(e, dict) and isinstance(e.get('message_count'), int) for e in files):
+        return sum(int(e['message_count']) for e in files)
+    return None
+
+
+def _listed_file_count(old: dict | None, name: str) -> int | None:
+    files = (old or {}).get('files')
+    for entry in files if isinstance(files, list) else []:
+        if isinstance(entry, dict) and Path(str(entry.get('path', ''))).name == name and \
+                isinstance(entry.get('message_count'), int):
+            return int(entry['message_count'])
+    return None
+
+
+def _refuse_missing(path: Path, old: dict | None, storage: str, ext: str) -> None:
+    """
+    Refuse (BagError, nothing changed) when the old metadata lists a segment file that is not in
+    the directory, unless the segment files present hold every message the old metadata lists (a
+    damaged file name in the metadata): rebuilding would list fewer messages, and the old
+    metadata is the only record of what the missing segment held.
+    """
+    missing = [n for n in _listed(old) if not (path / n).is_file()]
+    if not missing:
+        return
+    claimed = _claimed_count(old)
+    if claimed is not None:
+        present = sum(_check_file(f, storage).messages for f in _segment_files(path, ext, old))
+        if present >= claimed:
+            return
+    held = [_listed_file_count(old, n) for n in missing]
+    what = f'{len(missing)} segment(s) listed in metadata.yaml are missing: ' + ', '.join(
+        f'{n}' + ('' if c is None else f' ({c} messages)') for n, c in zip(missing, held))
+    if len(missing) == 1:
+        what = f'segment {missing[0]} listed in metadata.yaml is missing' + \
+            ('' if held[0] is None else f' (it held {held[0]} of the '
+             f'{claimed if claimed is not None else "?"} messages listed)')
+    copies = [n for n in missing if (path / DAMAGED_DIR / n).is_file()]
+    hint = f'; a copy of {", ".join(copies)} is in {DAMAGED_DIR}/' if copies else ''
+    raise BagError(f'{path}: {what}{hint}; refusing to rewrite metadata.yaml to list fewer '
+                   'messages (nothing changed; restore the file, or move metadata.yaml away to '
+                   'rebuild it from the segments that are left)')
+
+
 def _readable_listed(bag_dir: Path, old: dict | None, storage: str) -> int:
     """Messages a reader can read through the old metadata: the readable ones of its files."""
     total = 0
@@ -325,15 +413,12 @@ def _known_hashes(old: dict | None) -> dict[tuple[str, str], str]:
     return known
 
 
-def _read_old_metadata(path: Path, notes: list[str]) -> dict | None:
-    """The old metadata, or None if there is none or it is unreadable (then kept, noted)."""
+def _read_old_metadata(path: Path, notes: list[str], unreadable: list[str]) -> dict | None:
+    """The old metadata, or None if there is none or it is unreadable (then why, in ``unreadable``)."""
     try:
         old = read_metadata(path)
     except BagError as err:
-        (path / DAMAGED_DIR).mkdir(exist_ok=True)
-        shutil.copy2(path / 'metadata.yaml', path / DAMAGED_DIR / 'metadata.yaml')
-        notes.append(f'{err}: rebuilt from the segment files (its custom_data is lost; the '
-                     f'damaged file is kept as {DAMAGED_DIR}/metadata.yaml)')
+        unreadable.append(str(err))
         return None
     if old is not None and not isinstance(old.get('custom_data') or {}, dict):
         notes.append('metadata.yaml: custom_data is not a mapping; dropped')
@@ -423,9 +508,14 @@ def salvage(bag_dir: str | Path, *, force: bool = False) -> SalvageReport:
         raise BagError(f'{path}: still being recorded by process {owner} '
                        f'(stop it first, or force if that pid is stale)')
     notes: list[str] = []
-    old = _read_old_metadata(path, notes)
+    kept: list[str] = []
+    meta_path = path / 'metadata.yaml'
+    old_text = meta_path.read_bytes() if meta_path.is_file() else None
+    unreadable: list[str] = []
+    old = _read_old_metadata(path, notes, unreadable)
     storage = _detect_storage(path, old)
     ext = STORAGE_EXTENSIONS[storage]
+    _refuse_missing(path, old, storage, ext)
     known_hashes = _known_hashes(old)
     before = _readable_listed(path, old, storage)
 
@@ -442,9 +532,19 @@ def salvage(bag_dir: str | Path, *, force: bool = False) -> SalvageReport:
             raise BagError(f'{path}: salvage found {len(files)} segment file(s) with {after} '
                            f'readable message(s), fewer than the {before} that metadata.yaml '
                            'lists readable now; refusing to rewrite it (nothing changed)')
+        claimed = _claimed_count(old)
+        if after == 0 and claimed and not recovered:
+            why = next((r.stopped_at for r in rewritten if r.stopped_at), '')
+            raise BagError(f'{path}: no readable message in its {len(files)} segment file(s)'
+                           f'{f" ({why})" if why else ""}, and metadata.yaml lists {claimed}; '
+                           'refusing to rewrite it to an empty bag (nothing changed; '
+                           f'`insar-metrology bag verify {path}` names the damage)')
         for name, out in repaired.items():          # keep the damaged originals
-            (path / DAMAGED_DIR).mkdir(exist_ok=True)
-            os.replace(path / name, path / DAMAGED_DIR / name)
+            where, line = _keep(path, path / name, name, move=True)
+            kept.append(line)
+            for rec in rewritten:
+                if rec.path == name:
+                    rec.kept_as = where
             os.replace(out, path / name)
     finally:
         shutil.rmtree(path / _SALVAGE_DIR, ignore_errors=True)
@@ -456,5 +556,18 @@ def salvage(bag_dir: str | Path, *, force: bool = False) -> SalvageReport:
     custom = dict((old or {}).get('custom_data') or {})
     if recovered or custom.get(STATE_KEY) != 'closed':
         custom[STATE_KEY] = 'salvaged'
-    write_metadata(path, metadata_dict(storage, list(topics.values()), segments, custom))
-    return SalvageReport(path, storage, segments, recovered, notes)
+    metadata = metadata_dict(storage, list(topics.values()), segments, custom)
+    rewrite = old_text is None or metadata_text(metadata).encode('utf-8') != old_text
+    if rewrite and old_text is not None:            # keep the metadata it replaces
+        where, line = _keep(path, meta_path, 'metadata.yaml', move=False)
+        kept.append(line)
+        if unreadable:
+            notes.insert(0, f'{unreadable[0]}: rebuilt from the segment files (its custom_data is '
+                         f'lost; the damaged file is kept as {where})')
+    if rewrite:
+        if claimed is not None and after < claimed:
+            notes.append(f'metadata.yaml listed {claimed} message(s); {after} are readable in the '
+                         f'segments, {claimed - after} could not be recovered (the old metadata.yaml '
+                         f'and any damaged original are kept in {DAMAGED_DIR}/)')
+        write_metadata(path, metadata)
+    return SalvageReport(path, storage, segments, recovered, notes, kept, rewrite)

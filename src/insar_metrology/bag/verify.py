@@ -26,7 +26,7 @@ from typing import Iterator
 
 from insar_metrology.bag.errors import BagError
 from insar_metrology.bag.layout import (MCAP_MAGIC, MCAP_OPCODES, MCAP_RECORD_HEAD,
-                                        STORAGE_EXTENSIONS, read_metadata)
+                                        STORAGE_EXTENSIONS, is_segment_stem, read_metadata)
 
 __all__ = ['ChunkCheck', 'FileCheck', 'VerifyReport', 'verify_bag', 'verify_mcap_file',
            'verify_sqlite3_file', 'good_chunk_records']
@@ -43,6 +43,7 @@ class ChunkCheck:
     length: int                            # record length, header included [B]
     messages: int = 0                      # message records in it (0 if damaged)
     channel_ids: set[int] = field(default_factory=set)
+    channel_counts: dict[int, int] = field(default_factory=dict)   # messages per channel id
     topics: tuple[str, ...] = ()
     problem: str = ''                      # '' for a good chunk
     crc_checked: bool = False              # False: its CRC is 0 ("not computed")
@@ -55,6 +56,7 @@ class FileCheck:
     path: Path
     storage: str
     messages: int = 0                      # readable messages (in good chunks / committed rows)
+    topic_counts: dict[str, int] = field(default_factory=dict)   # readable messages per topic
     chunks: list[ChunkCheck] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
@@ -78,6 +80,7 @@ class VerifyReport:
     storage: str
     files: list[FileCheck]
     problems: list[str]                    # bag-level: metadata vs files
+    notes: list[str] = field(default_factory=list)   # bag-level, not problems (e.g. _damaged/)
 
     @property
     def ok(self) -> bool:
@@ -107,6 +110,7 @@ class VerifyReport:
             lines.append(f'  {f.path.name:<28} {f.messages:>9} msgs{chunks}'
                          f'{"" if f.ok else "  DAMAGED"}')
             lines += [f'    {n}' for n in f.notes]
+        lines += [f'  note: {n}' for n in self.notes]
         lines += [f'  problem: {p}' for p in self.all_problems()]
         return '\n'.join(lines)
 
@@ -185,17 +189,20 @@ def _check_chunk(data: memoryview, offset: int, end: int, chunk: ChunkCheck,
                 if stop - start < 22:
                     raise ValueError(f'message record of {stop - start} bytes (< 22)')
                 chunk.messages += 1
-                chunk.channel_ids.add(_u('<H', raw, start)[0])
+                cid = _u('<H', raw, start)[0]
+                chunk.channel_ids.add(cid)
+                chunk.channel_counts[cid] = chunk.channel_counts.get(cid, 0) + 1
             elif op == _OP['channel']:
                 cid = _u('<H', raw, start)[0]
                 found[cid] = _string(raw, start + 4)[0]
         channels.update(found)
     except ValueError as err:
         chunk.messages, chunk.problem = 0, str(err)
+        chunk.channel_counts = {}
 
 
 def _walk_data(data: memoryview, check: FileCheck, channels: dict[int, str],
-               crc_state: dict) -> int | None:
+               crc_state: dict, loose: dict[int, int]) -> int | None:
     """Walk the records after the magic; returns the footer offset (None if none is reached)."""
     pos = len(MCAP_MAGIC)
     last: ChunkCheck | None = None
@@ -225,6 +232,9 @@ def _walk_data(data: memoryview, check: FileCheck, channels: dict[int, str],
                 pass
         elif op == _OP['message']:
             check.messages += 1
+            if length >= 2:
+                cid = _u('<H', data, pos + _HEAD)[0]
+                loose[cid] = loose.get(cid, 0) + 1
         elif op == _OP['data_end'] and length >= 4:
             crc_state['data_end'] = pos
         elif op == _OP['footer']:
@@ -327,8 +337,9 @@ def verify_mcap_file(path: str | Path) -> FileCheck:
         return check
     channels: dict[int, str] = {}
     crc_state: dict = {}
+    loose: dict[int, int] = {}                 # messages outside chunks, per channel id
     try:
-        footer_at = _walk_data(data, check, channels, crc_state)
+        footer_at = _walk_data(data, check, channels, crc_state, loose)
         if footer_at is None:          # framing lost: go on from the summary, if the end is intact
             footer_at = _trailing_footer(data)
         if footer_at is not None:
@@ -344,6 +355,10 @@ def verify_mcap_file(path: str | Path) -> FileCheck:
                            f'{chunk.problem}')
     check.problems[:0] = damaged
     check.messages += sum(c.messages for c in check.chunks)
+    for counts in [loose] + [c.channel_counts for c in check.chunks]:
+        for cid, n in counts.items():
+            topic = channels.get(cid, f'<channel {cid}>')
+            check.topic_counts[topic] = check.topic_counts.get(topic, 0) + n
     unverified = sum(1 for c in check.chunks if not c.problem and not c.crc_checked)
     if unverified:
         check.notes.append(f'{unverified} chunk(s) without a CRC (written as 0): framing checked, '
@@ -363,6 +378,12 @@ def verify_sqlite3_file(path: str | Path) -> FileCheck:
                 check.problems.append(f'{path}: sqlite3 integrity check failed: {rows[0]}')
             else:
                 check.messages = int(conn.execute('SELECT count(*) FROM messages').fetchone()[0])
+                rows = conn.execute('SELECT topics.name, count(messages.id) FROM topics LEFT JOIN '
+                                    'messages ON topics.id == messages.topic_id '
+                                    'GROUP BY topics.id').fetchall()
+                for name, n in rows:
+                    if n:
+                        check.topic_counts[str(name)] = check.topic_counts.get(str(name), 0) + int(n)
         finally:
             conn.close()
     except sqlite3.Error as err:
@@ -372,9 +393,10 @@ def verify_sqlite3_file(path: str | Path) -> FileCheck:
 
 def _listed_counts(info: dict) -> dict[str, int]:
     counts = {}
-    for entry in info.get('files') or []:
-        if isinstance(entry, dict) and 'path' in entry:
-            counts[Path(str(entry['path'])).name] = int(entry.get('message_count', -1))
+    entries = info.get('files')
+    for entry in entries if isinstance(entries, list) else []:
+        if isinstance(entry, dict) and 'path' in entry and 'message_count' in entry:
+            counts[Path(str(entry['path'])).name] = int(entry['message_count'])
     return counts
 
 
@@ -390,9 +412,83 @@ def _rosbags_opens(path: Path) -> list[str]:
         return [f'{path}/metadata.yaml: rosbags cannot open the bag: {text}']
 
 
+# keys of a rosbag2 metadata.yaml that readers rely on ('files' since metadata version 5)
+_REQUIRED_KEYS = ('relative_file_paths', 'message_count', 'topics_with_message_count')
+_FILES_SINCE_VERSION = 5
+
+
+def _listed_topic_counts(meta: Path, info: dict, problems: list[str]) -> dict[str, int] | None:
+    """Messages per topic that ``topics_with_message_count`` lists (None if it is unusable)."""
+    entries = info.get('topics_with_message_count')
+    if entries is None:
+        return None
+    if not isinstance(entries, list):
+        problems.append(f'{meta}: topics_with_message_count is not a list')
+        return None
+    counts: dict[str, int] = {}
+    for k, entry in enumerate(entries):
+        topic = entry.get('topic_metadata') if isinstance(entry, dict) else None
+        name = topic.get('name') if isinstance(topic, dict) else None
+        n = entry.get('message_count') if isinstance(entry, dict) else None
+        if not isinstance(name, str) or not isinstance(n, int) or isinstance(n, bool):
+            problems.append(f'{meta}: topics_with_message_count[{k}]: malformed entry '
+                            '(needs topic_metadata.name and an integer message_count)')
+            return None
+        counts[name] = counts.get(name, 0) + n
+    return counts
+
+
+def _metadata_problems(path: Path, info: dict, listed: list[str], files: list[FileCheck],
+                       storage: str) -> list[str]:
+    """metadata.yaml against the segments: keys, file list, per-topic and total counts."""
+    meta = path / 'metadata.yaml'
+    problems: list[str] = []
+    version = info.get('version')
+    required = _REQUIRED_KEYS
+    if not isinstance(version, int) or version >= _FILES_SINCE_VERSION:
+        required += ('files',)
+    for key in required:
+        if key not in info or info[key] is None:
+            problems.append(f'{meta}: no {key!r} (truncated or incomplete metadata; '
+                            f'`insar-metrology bag salvage {path}` rebuilds it)')
+    entries = info.get('files')
+    if isinstance(entries, list):
+        named = [Path(str(e['path'])).name for e in entries if isinstance(e, dict) and 'path' in e]
+        for k, e in enumerate(entries):
+            n = e.get('message_count') if isinstance(e, dict) else None
+            if not isinstance(n, int) or isinstance(n, bool):
+                problems.append(f'{meta}: files[{k}]: no integer message_count (truncated or '
+                                'incomplete metadata)')
+        if len(named) != len(entries):
+            problems.append(f'{meta}: files: an entry without a path')
+        elif sorted(named) != sorted(listed):
+            problems.append(f'{meta}: files lists {", ".join(named) or "nothing"}, '
+                            f'relative_file_paths lists {", ".join(listed) or "nothing"}')
+    elif entries is not None:
+        problems.append(f'{meta}: files is not a list')
+    ext = STORAGE_EXTENSIONS[storage]
+    for fpath in sorted(path.glob(f'*{ext}')):
+        if fpath.is_file() and fpath.name not in listed and is_segment_stem(fpath.stem):
+            problems.append(f'{fpath}: a segment file that metadata.yaml does not list')
+    topic_counts = _listed_topic_counts(meta, info, problems)
+    if topic_counts is not None and all(f.ok for f in files) and len(files) == len(listed):
+        held: dict[str, int] = {}
+        for f in files:
+            for topic, n in f.topic_counts.items():
+                held[topic] = held.get(topic, 0) + n
+        for topic in sorted(set(held) | set(topic_counts)):
+            n, m = held.get(topic, 0), topic_counts.get(topic)
+            if m is None and n:
+                problems.append(f'{meta}: topic {topic} ({n} messages in the segments) is not listed')
+            elif m is not None and m != n:
+                problems.append(f'{meta}: topic {topic}: lists {m} messages, the segments hold {n}')
+    return problems
+
+
 def verify_bag(bag_dir: str | Path) -> VerifyReport:
     """
-    Check every segment listed in ``metadata.yaml`` and the metadata against them; changes nothing.
+    Check every segment listed in ``metadata.yaml`` and the metadata against them (its keys, its
+    file list, the per-topic and total message counts); changes nothing.
 
     :raises BagError: not a directory, or no readable ``metadata.yaml``.
     """
@@ -408,7 +504,10 @@ def verify_bag(bag_dir: str | Path) -> VerifyReport:
                        f'{sorted(STORAGE_EXTENSIONS)}')
     files, problems = [], []
     try:
-        listed = [Path(str(p)).name for p in info.get('relative_file_paths') or []]
+        paths = info.get('relative_file_paths')
+        if paths is not None and not isinstance(paths, list):
+            raise TypeError('relative_file_paths is not a list')
+        listed = [Path(str(p)).name for p in paths or []]
         counts = _listed_counts(info)
     except (TypeError, ValueError, AttributeError) as err:
         raise BagError(f'{path}/metadata.yaml: malformed file list: {err}') from None
@@ -423,14 +522,21 @@ def verify_bag(bag_dir: str | Path) -> VerifyReport:
                                   f'file holds {check.messages}')
         files.append(check)
     problems += _rosbags_opens(path)
+    problems += _metadata_problems(path, info, listed, files, storage)
     total = info.get('message_count')
-    if not isinstance(total, (int, type(None))):
+    if not isinstance(total, (int, type(None))) or isinstance(total, bool):
         problems.append(f'{path}/metadata.yaml: message_count {total!r} is not an integer')
-    elif total is not None and not problems and all(f.ok for f in files) and \
+    elif total is not None and all(f.ok for f in files) and len(files) == len(listed) and \
             int(total) != sum(f.messages for f in files):
         problems.append(f'{path}/metadata.yaml: message_count {total} is not the '
                         f'{sum(f.messages for f in files)} messages of its files')
-    return VerifyReport(path, storage, files, problems)
+    notes = []
+    damaged = path / '_damaged'               # salvage.DAMAGED_DIR (salvage imports this module)
+    kept = sorted(p.name for p in damaged.iterdir()) if damaged.is_dir() else []
+    if kept:
+        notes.append(f'_damaged/ holds {len(kept)} file(s) an earlier salvage kept (the originals '
+                     f'of what it rewrote): {", ".join(kept)}')
+    return VerifyReport(path, storage, files, problems, notes)
 
 
 def good_chunk_records(check: FileCheck) -> Iterator[object]:

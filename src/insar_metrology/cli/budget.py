@@ -38,6 +38,21 @@ def _common(p: argparse.ArgumentParser) -> None:
                                     'paper-B geometry, identical to that file')
 
 
+#: the largest ``--confidence`` k: the range of the dual-side file's ``combiner.k_sigma``
+#: (``core.config``, (0, 100]), which ``--measurement-from`` hands it to
+CONFIDENCE_MAX = 100.0
+
+
+def _confidence_problem(args: argparse.Namespace) -> str | None:
+    """The one-line error of a ``--confidence`` that is not a finite number in (0, 100], or None."""
+    import math
+
+    k = getattr(args, 'confidence', None)
+    if k is None or (math.isfinite(k) and 0.0 < k <= CONFIDENCE_MAX):
+        return None
+    return f'--confidence must be a finite number > 0 and <= {CONFIDENCE_MAX:g}, got {k:g}'
+
+
 def _err(args: argparse.Namespace, msg: str) -> int:
     """Print ``insar-metrology <command>: error: msg`` (as every command does); exit code 2."""
     words = [getattr(args, k, None) for k in ('command', 'budget_command', 'bench')]
@@ -99,8 +114,8 @@ def _cmd_sweep(args) -> int:
         sides = args.sides or ('both' if args.axis else d.sides)
         reading = sw.Reading(args.quantity or d.quantity, args.hold or d.hold, sides)
         bounds = sw.parse_bounds(args.bounds_deg)
-        if args.confidence <= 0:
-            raise ValueError(f'--confidence must be > 0, got {args.confidence}')
+        if (msg := _confidence_problem(args)) is not None:
+            raise ValueError(msg)
         if args.readings:
             table = sw.evaluate_readings(chain.config, args.step, start_deg=args.start, stop_deg=args.stop)
             if args.json:
@@ -185,6 +200,8 @@ def _cmd_montecarlo(args) -> int:
         alloc = _load_alloc(args.allocation)
     except ConfigError as e:
         return _err(args, str(e))
+    if (msg := _confidence_problem(args)) is not None:
+        return _err(args, msg)
     if args.samples < 2:
         return _err(args, '--samples must be >= 2')
     if args.repeat is not None and args.repeat < 2:
@@ -260,12 +277,15 @@ def _cmd_montecarlo(args) -> int:
 
 def _cmd_live_budget(args) -> int:
     """``budget covariance --measurement-from BAG``: the B-T measurement column from the recorded posteriors."""
+    from insar_metrology.bag.errors import BagError
     from insar_metrology.budget.geometry import load_dual_side
     from insar_metrology.core.resources import config_path
-    from insar_metrology.offline.dual import (DualBagError, bag_live_budget, dual_setup, format_live_budget,
-                                              recorded_dual_scenario)
+    from insar_metrology.offline.dual import (DualBagError, bag_live_budget, check_dual_bag, dual_setup,
+                                              format_live_budget, recorded_dual_scenario)
 
     try:
+        if _is_bag(args.measurement_from):       # a damaged bag: refused first, one line (as analyze does)
+            check_dual_bag(args.measurement_from)
         alloc = _load_alloc(args.allocation)
         geometry = load_dual_side(args.config) if args.config else None
         if args.live_config:
@@ -276,8 +296,8 @@ def _cmd_live_budget(args) -> int:
             if scenario is None:
                 scenario, source = config_path('dual_side_live.yaml'), 'config/dual_side_live.yaml'
         setup = dual_setup(scenario, static=alloc, geometry=geometry, rule=args.rule, k_sigma=args.confidence)
-        lb, info = bag_live_budget(args.measurement_from, setup)
-    except (ConfigError, DualBagError, ValueError) as e:
+        lb, info = bag_live_budget(args.measurement_from, setup, verify=False)
+    except (ConfigError, DualBagError, BagError, ValueError) as e:
         return _err(args, str(e))
     info['dual_side_config'] = str(source)
     if args.json:
@@ -296,6 +316,8 @@ def _is_bag(path) -> bool:
 def _cmd_covariance(args) -> int:
     from insar_metrology.budget.montecarlo import linear_budget
 
+    if (msg := _confidence_problem(args)) is not None:         # every path, --measurement-from too
+        return _err(args, msg)
     if getattr(args, 'measurement_from', None):
         return _cmd_live_budget(args)
     if getattr(args, 'live_config', None):
@@ -332,6 +354,8 @@ def _cmd_allocate(args) -> int:
     from insar_metrology.budget.allocation import DEFAULT_RULE, dump_allocation, load_allocation, sigma_total
     from insar_metrology.budget.montecarlo import run_montecarlo
 
+    if (msg := _confidence_problem(args)) is not None:
+        return _err(args, msg)
     if args.iterate:
         return _cmd_allocate_iterate(args)
     if args.rule != DEFAULT_RULE:

@@ -93,7 +93,7 @@ from insar_metrology.nodes.topics import body_topic_names, topic_names
 __all__ = ['STAR_SENSOR_STREAM', 'star_sensor_rng', 'DualSetup', 'dual_setup',
            'side_series', 'measured_attitude', 'DualRun', 'simulate_dual', 'DualEvidence',
            'dual_evidence', 'BagTriple', 'read_dual_bag', 'last_triple', 'bag_live_budget',
-           'format_live_budget', 'write_dual_bag', 'recorded_dual_scenario', 'triple_composition',
+           'format_live_budget', 'check_dual_bag', 'write_dual_bag', 'recorded_dual_scenario', 'triple_composition',
            'dual_topics', 'is_dual_bag', 'DualRecording', 'read_dual_recording', 'compare_dual', 'analyze_dual',
            'format_dual_analysis', 'replay_dual', 'format_dual_replay', 'true_attitude',
            'DualBagError', 'SIDE_TOPICS', 'ATTITUDE_TOPIC']
@@ -420,13 +420,47 @@ class BagTriple:
     counts: dict
 
 
-def read_dual_bag(bag: str | Path) -> BagTriple:
+def check_dual_bag(bag: str | Path) -> Path:
+    """
+    Refuse a bag that cannot be read as it was recorded, before reading it: not a directory, no
+    or an unreadable ``metadata.yaml``, or damaged (:func:`insar_metrology.bag.verify.verify_bag`,
+    the check ``analyze`` and ``replay`` make: CRCs, framing, missing segments, metadata against
+    the segments).  Changes nothing.
+
+    :raises DualBagError: one line naming the bag and the first problem, with the commands that
+        list the damage and recover what is readable.
+    """
+    from insar_metrology.bag import BagError
+    from insar_metrology.bag.layout import read_metadata
+    from insar_metrology.bag.verify import verify_bag
+
+    path = Path(bag)
+    if not path.is_dir():
+        raise DualBagError(f'{path}: not a directory (expected a rosbag2 bag directory)')
+    tools = (f'`insar-metrology bag verify {path}` lists the damage, `insar-metrology bag salvage {path}` '
+             'recovers what is readable')
+    try:
+        if read_metadata(path) is None:
+            raise DualBagError(f'{path}: not a rosbag2 bag (no metadata.yaml; an unclosed recording can be '
+                               f'recovered with `insar-metrology bag salvage {path}`)')
+        report = verify_bag(path)
+    except BagError as err:
+        raise DualBagError(f'{path}: damaged bag: {err}; {tools}') from None
+    if not report.ok:
+        more = len(report.all_problems()) - 1
+        also = f' (and {more} more problem(s))' if more else ''
+        raise DualBagError(f'{path}: damaged bag: {report.first_problem()}{also}; {tools}')
+    return path
+
+
+def read_dual_bag(bag: str | Path, *, verify: bool = True) -> BagTriple:
     """
     ``/side1/baseline``, ``/side2/baseline`` (``PoseWithCovarianceStamped``: ``(stamps_s, m, q, cov6)``)
     and ``/attitude/body`` (``Imu``: ``(stamps_s, q_os, cov3)``) of a bag, read with the project's
     reader (rosbags, no ROS) and converted by :mod:`insar_metrology.core.messages`.
 
-    :raises DualBagError: not a bag, unreadable, or a topic missing (naming the bag and the topic).
+    :param verify: check the bag first (:func:`check_dual_bag`; False: the caller did).
+    :raises DualBagError: not a bag, unreadable, damaged, or a topic missing (naming the bag and the topic).
     """
     from insar_metrology.bag import BagError, read_messages
     from insar_metrology.bag.decode import decode_message
@@ -434,6 +468,8 @@ def read_dual_bag(bag: str | Path) -> BagTriple:
     from insar_metrology.core.messages import MeasurementError, msg_to_baseline, stamp_ns
 
     path = Path(bag)
+    if verify:
+        check_dual_bag(path)
     if not path.is_dir():
         raise DualBagError(f'{path}: not a directory (expected a rosbag2 bag directory)')
     try:
@@ -487,12 +523,15 @@ def last_triple(rec: BagTriple, tolerance_s: float) -> tuple[int, int, int]:
                        f'{tolerance_s:g} s')
 
 
-def bag_live_budget(bag: str | Path, setup: DualSetup) -> tuple[Any, dict]:
+def bag_live_budget(bag: str | Path, setup: DualSetup, *, verify: bool = True) -> tuple[Any, dict]:
     """
     The live budget of a recorded dual-side run (module docstring): ``(LiveBudget, info)`` with
     ``info`` the bag, the triple's stamps and the message counts.
+
+    :param verify: check the bag first (:func:`check_dual_bag`; False: the caller did).
+    :raises DualBagError: the bag is not usable (:func:`read_dual_bag`), or no triple pairs.
     """
-    rec = read_dual_bag(bag)
+    rec = read_dual_bag(bag, verify=verify)
     k1, k2, ka = last_triple(rec, setup.settings.pair_tolerance_s)
     triple = ((rec.side1[1][k1], rec.side1[2][k1]), (rec.side2[1][k2], rec.side2[2][k2]), rec.attitude[1][ka])
     lb = live_budget(setup.geometry, setup.placements, setup.static, setup.settings, rec.side1[3][k1],
@@ -612,12 +651,18 @@ def recorded_dual_scenario(bag: str | Path) -> DualSideScenario | None:
     validated; None when the bag stores none or a single side's scenario.
 
     :raises ConfigError: the stored scenario is invalid (naming the bag's metadata and the key).
+    :raises DualBagError: an unreadable ``metadata.yaml``.
     """
+    from insar_metrology.bag import BagError
     from insar_metrology.bag.layout import CONFIG_KEY, read_metadata
     from insar_metrology.core.config import DualSideLiveConfig
     from insar_metrology.core.configtools import ConfigError, from_mapping, parse_yaml
 
-    info = read_metadata(Path(bag))
+    try:
+        info = read_metadata(Path(bag))
+    except BagError as err:
+        raise DualBagError(f'{Path(bag)}: damaged bag: {err}; `insar-metrology bag salvage {Path(bag)}` rebuilds '
+                           'metadata.yaml from the segment files') from None
     text = ((info or {}).get('custom_data') or {}).get(CONFIG_KEY)
     if not text:
         return None
@@ -689,14 +734,18 @@ class DualRecording:
     truth: dict
 
 
-def read_dual_recording(bag: str | Path) -> DualRecording:
-    """:func:`read_dual_bag` and the combiner's outputs, its diagnostics and the sides' truths."""
+def read_dual_recording(bag: str | Path, *, verify: bool = True) -> DualRecording:
+    """
+    :func:`read_dual_bag` and the combiner's outputs, its diagnostics and the sides' truths.
+
+    :param verify: check the bag first (:func:`check_dual_bag`; False: the caller did).
+    """
     from insar_metrology.bag import BagError, read_messages
     from insar_metrology.bag.decode import decode_message
     from insar_metrology.core.messages import MeasurementError, msg_to_baseline, msg_to_pose
     from insar_metrology.nodes.topics import topic_names
 
-    inputs = read_dual_bag(bag)
+    inputs = read_dual_bag(bag, verify=verify)
     names = dual_topics()
     truth_topic = {f'/side{i}/{topic_names()["truth_pose"]}': i for i in (1, 2)}
     outputs, diagnostics, truth = {}, [], {1: {}, 2: {}}
@@ -778,7 +827,7 @@ def analyze_dual(bag: str | Path, out: str | Path | None = None, *, live_config:
     names = setup.scenario.side_names
     outdir = Path(out) if out is not None else Path(bag).parent / f'{Path(bag).name}_analysis'
     sides = {name: analyze_bag(bag, outdir / name, namespace=name, plots=plots) for name in names}
-    rec = read_dual_recording(bag)
+    rec = read_dual_recording(bag, verify=False)        # analyze_bag verified it (load_recording)
     composed = compose_offline(setup.geometry, setup.placements, setup.static, setup.settings,
                                rec.inputs.side1, rec.inputs.side2, rec.inputs.attitude)
     by_stamp = {_ns(o.stamp_s): o for o in composed}
@@ -864,7 +913,7 @@ def replay_dual(bag: str | Path, *, live_config: str | Path | None = None, now: 
                                            and cmp['max_position_m'] <= REPRODUCE_TOL
                                            and cmp['max_covariance_rel'] <= REPRODUCE_TOL)}
         series[i] = _series_of(res.estimates)
-    drec = read_dual_recording(bag)
+    drec = read_dual_recording(bag, verify=False)       # load_recording verified it
     composed = compose_offline(setup.geometry, setup.placements, setup.static, setup.settings, series[1], series[2],
                                drec.inputs.attitude)
     cmp = compare_dual(drec.outputs, composed)
