@@ -487,6 +487,25 @@ def _repair_damaged(path: Path, files: list[Path], storage: str,
     return repaired, recovered
 
 
+def _refuse_fewer(path: Path, n_files: int, before: int, after: int, claimed: int | None, recovered: bool,
+                  rewritten: list[RecoveredSegment]) -> None:
+    """
+    Refuse (BagError, nothing changed yet) a rewrite that would list fewer readable messages
+    (``after``) than the old metadata lets a reader read (``before``), or an empty bag where the
+    old metadata lists ``claimed`` messages and no open segment was recovered.
+    """
+    if after < before:
+        raise BagError(f'{path}: salvage found {n_files} segment file(s) with {after} '
+                       f'readable message(s), fewer than the {before} that metadata.yaml '
+                       'lists readable now; refusing to rewrite it (nothing changed)')
+    if after == 0 and claimed and not recovered:
+        why = next((r.stopped_at for r in rewritten if r.stopped_at), '')
+        raise BagError(f'{path}: no readable message in its {n_files} segment file(s)'
+                       f'{f" ({why})" if why else ""}, and metadata.yaml lists {claimed}; '
+                       'refusing to rewrite it to an empty bag (nothing changed; '
+                       f'`insar-metrology bag verify {path}` names the damage)')
+
+
 def salvage(bag_dir: str | Path, *, force: bool = False) -> SalvageReport:
     """
     Recover the open segment(s) of an unclosed recording, rewrite damaged closed segments from
@@ -528,17 +547,8 @@ def salvage(bag_dir: str | Path, *, force: bool = False) -> SalvageReport:
         segments = [_describe(repaired.get(f.name, f), storage, topics, known_hashes)
                     for f in files]
         after = sum(s.message_count for s in segments)
-        if after < before:
-            raise BagError(f'{path}: salvage found {len(files)} segment file(s) with {after} '
-                           f'readable message(s), fewer than the {before} that metadata.yaml '
-                           'lists readable now; refusing to rewrite it (nothing changed)')
         claimed = _claimed_count(old)
-        if after == 0 and claimed and not recovered:
-            why = next((r.stopped_at for r in rewritten if r.stopped_at), '')
-            raise BagError(f'{path}: no readable message in its {len(files)} segment file(s)'
-                           f'{f" ({why})" if why else ""}, and metadata.yaml lists {claimed}; '
-                           'refusing to rewrite it to an empty bag (nothing changed; '
-                           f'`insar-metrology bag verify {path}` names the damage)')
+        _refuse_fewer(path, len(files), before, after, claimed, bool(recovered), rewritten)
         for name, out in repaired.items():          # keep the damaged originals
             where, line = _keep(path, path / name, name, move=True)
             kept.append(line)

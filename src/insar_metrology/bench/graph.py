@@ -43,6 +43,7 @@ import tempfile
 import textwrap
 import time
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -282,7 +283,7 @@ def view_cost(duration: float, repeats: int) -> dict:
 
 
 @contextlib.contextmanager
-def free_composition():
+def free_composition() -> Iterator[None]:
     """
     While open, :meth:`insar_metrology.budget.live.Composer.compose` costs (almost) nothing: each
     composer's first output, restamped with the triple's stamps, for every triple (a benchmark's

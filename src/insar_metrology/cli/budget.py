@@ -11,6 +11,7 @@ import dataclasses
 import json
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -192,6 +193,35 @@ def _sweep_one_axis(args, chain, reading, sw) -> int:
 
 
 # -- montecarlo / covariance -----------------------------------------------------------------------
+def _print_montecarlo(args: argparse.Namespace, res: Any, lin: Any, alloc: Any, engine: Any, out: dict) -> None:
+    """``budget montecarlo``'s text output (``out``: its JSON, the standard errors and the repeats)."""
+    from insar_metrology.cli.budget_blocked import engine_line
+
+    k = args.confidence
+    print(f'Monte Carlo, rule {args.rule}: {res.samples} samples, seed {res.seed}, {res.wall_s:.3f} s; '
+          f'allocation: {alloc.description}')
+    print(f'  baseline length error: {res.length_k_sigma_mm:.4f} mm ({k} sigma) '
+          f'+- {out["length_k_sigma_se_mm"]:.4f} (std. error); linear {lin.length_k_sigma_mm:.4f} mm')
+    print(f'  baseline angle error : {res.angle_k_sigma_arcsec:.4f} arcsec ({k} sigma) '
+          f'+- {out["angle_k_sigma_se_arcsec"]:.4f}; linear {lin.angle_k_sigma_arcsec:.4f} arcsec')
+    if engine is not None:
+        print(engine_line(engine))
+    if args.repeat is not None:
+        r = out['repeat']
+        print(f'  {r["repeats"]} runs of {r["samples"]} samples (seeds {r["seeds"][0]}..{r["seeds"][1]}): '
+              f'length {r["length_k_sigma_mm"]["mean"]:.4f} +- {r["length_k_sigma_mm"]["std"]:.4f} mm '
+              f'[{r["length_k_sigma_mm"]["min"]:.4f}, {r["length_k_sigma_mm"]["max"]:.4f}], '
+              f'angle {r["angle_k_sigma_arcsec"]["mean"]:.4f} +- {r["angle_k_sigma_arcsec"]["std"]:.4f} arcsec '
+              f'[{r["angle_k_sigma_arcsec"]["min"]:.4f}, {r["angle_k_sigma_arcsec"]["max"]:.4f}] (mean +- std)')
+    if lin.systematic_cov[0, 0] > 0:
+        s = lin.summary()
+        print(f'  systematic (one offset per run, not in the std): {s["systematic_length_k_sigma_mm"]:.4f} mm, '
+              f'{s["systematic_angle_k_sigma_arcsec"]:.4f} arcsec ({k} sigma of the offset); this run\'s mean '
+              f'{res.mean_length_m * 1e3:+.4f} mm, {res.mean_angle_rad / ARCSEC:+.4f} arcsec')
+    if args.plot:
+        print(f'  histograms: {args.plot}')
+
+
 def _cmd_montecarlo(args) -> int:
     from insar_metrology.budget.montecarlo import linear_budget, repeat_montecarlo, run_rule_montecarlo
 
@@ -206,7 +236,7 @@ def _cmd_montecarlo(args) -> int:
         return _err(args, '--samples must be >= 2')
     if args.repeat is not None and args.repeat < 2:
         return _err(args, '--repeat must be >= 2')
-    from insar_metrology.cli.budget_blocked import PLOT_KEEP, check_blocked, engine_line, run_engine
+    from insar_metrology.cli.budget_blocked import PLOT_KEEP, check_blocked, run_engine
 
     if (msg := check_blocked(args)) is not None:
         return _err(args, msg)
@@ -249,29 +279,7 @@ def _cmd_montecarlo(args) -> int:
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
-    k = args.confidence
-    print(f'Monte Carlo, rule {args.rule}: {res.samples} samples, seed {res.seed}, {res.wall_s:.3f} s; '
-          f'allocation: {alloc.description}')
-    print(f'  baseline length error: {res.length_k_sigma_mm:.4f} mm ({k} sigma) '
-          f'+- {out["length_k_sigma_se_mm"]:.4f} (std. error); linear {lin.length_k_sigma_mm:.4f} mm')
-    print(f'  baseline angle error : {res.angle_k_sigma_arcsec:.4f} arcsec ({k} sigma) '
-          f'+- {out["angle_k_sigma_se_arcsec"]:.4f}; linear {lin.angle_k_sigma_arcsec:.4f} arcsec')
-    if engine is not None:
-        print(engine_line(engine))
-    if args.repeat is not None:
-        r = out['repeat']
-        print(f'  {r["repeats"]} runs of {r["samples"]} samples (seeds {r["seeds"][0]}..{r["seeds"][1]}): '
-              f'length {r["length_k_sigma_mm"]["mean"]:.4f} +- {r["length_k_sigma_mm"]["std"]:.4f} mm '
-              f'[{r["length_k_sigma_mm"]["min"]:.4f}, {r["length_k_sigma_mm"]["max"]:.4f}], '
-              f'angle {r["angle_k_sigma_arcsec"]["mean"]:.4f} +- {r["angle_k_sigma_arcsec"]["std"]:.4f} arcsec '
-              f'[{r["angle_k_sigma_arcsec"]["min"]:.4f}, {r["angle_k_sigma_arcsec"]["max"]:.4f}] (mean +- std)')
-    if lin.systematic_cov[0, 0] > 0:
-        s = lin.summary()
-        print(f'  systematic (one offset per run, not in the std): {s["systematic_length_k_sigma_mm"]:.4f} mm, '
-              f'{s["systematic_angle_k_sigma_arcsec"]:.4f} arcsec ({k} sigma of the offset); this run\'s mean '
-              f'{res.mean_length_m * 1e3:+.4f} mm, {res.mean_angle_rad / ARCSEC:+.4f} arcsec')
-    if args.plot:
-        print(f'  histograms: {args.plot}')
+    _print_montecarlo(args, res, lin, alloc, engine, out)
     return 0
 
 
