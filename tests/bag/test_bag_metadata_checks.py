@@ -14,6 +14,7 @@ against the segments (real bags of the project's writer, seeded damage):
 
 from __future__ import annotations
 
+import json
 import hashlib
 import shutil
 from pathlib import Path
@@ -165,6 +166,20 @@ def test_a_second_salvage_keeps_every_copy_the_first_kept(made, tmp_path, capsys
     assert report.notes == ['_damaged/ holds 4 file(s) an earlier salvage kept (the originals of what '
                             'it rewrote): metadata.1.yaml, metadata.yaml, rec_mcap_0.1.mcap, '
                             'rec_mcap_0.mcap']
+
+
+def test_salvage_json_lists_what_it_kept(made, tmp_path, capsys):
+    """``bag salvage --json``: what it kept in _damaged/ and whether it rewrote metadata.yaml."""
+    bag = copy(made, 'mcap', tmp_path)
+    rc, out, _ = cli(['bag', 'salvage', str(bag), '--json'], capsys)
+    got = json.loads(out)
+    assert rc == 0 and got['kept'] == [] and got['metadata_rewritten'] is False     # intact: nothing
+    first = flip_in_a_chunk(bag / 'rec_mcap_0.mcap', np.random.default_rng([SEED, 3]))
+    rc, out, _ = cli(['bag', 'salvage', str(bag), '--json'], capsys)
+    got = json.loads(out)
+    assert rc == 0 and got['metadata_rewritten'] is True
+    assert got['kept'] == ['rec_mcap_0.mcap -> _damaged/rec_mcap_0.mcap', 'metadata.yaml -> _damaged/metadata.yaml']
+    assert (bag / '_damaged' / 'rec_mcap_0.mcap').read_bytes() == first
 
 
 # -- B4: metadata.yaml against the segments ---------------------------------------------------------

@@ -56,6 +56,8 @@ def _salvage(args: argparse.Namespace) -> int:
                           'topic_counts': dict(s.topic_counts)} for s in report.segments],
             'recovered': [vars(r) for r in report.recovered],
             'notes': report.notes,
+            'kept': report.kept,                            # what this salvage kept in _damaged/
+            'metadata_rewritten': report.metadata_rewritten,
         }, indent=2))
     else:
         print(report.table())
