@@ -21,25 +21,17 @@ from insar_metrology.campaign.archive import atomic_write, read_cases, read_seri
 from insar_metrology.campaign.run import run_campaign  # noqa: E402
 from insar_metrology.campaign.spec import load_campaign  # noqa: E402
 from insar_metrology.cli import main  # noqa: E402
-from insar_metrology.core.configtools import dump_yaml, parse_yaml  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
 FAILED = 2
 FAILED_REASON = ('ConfigError: case 2: dispersions (camera.focal_length_m): camera.focal_length_m: value '
                  '-0.0479257629886225 is out of range (0.0, 100.0] (at _check_number, line 124)')
 
 
 @pytest.fixture(scope='module')
-def tiny(tmp_path_factory):
+def tiny(tmp_path_factory, small_spec):
     """The spec and the archive of 4 cases of the small paper_a campaign, 3 s each; case 2 fails."""
     d = tmp_path_factory.mktemp('refusals')
-    data = parse_yaml((ROOT / 'config' / 'campaign_paper_a_small.yaml').read_text())
-    data.update(scenario=str(ROOT / 'config' / 'paper_a.yaml'), cases=4, chunk_size=4)
-    data['set'] = {'simulation.duration_s': 3.0, 'simulation.settle_s': 1.0}
-    data['retain'] = {'indices': [0]}
-    data['dispersions'].append({'key': 'camera.focal_length_m', 'dist': 'normal', 'sigma': 0.6})
-    spec = d / 'spec.yaml'
-    spec.write_text(dump_yaml(data))
+    spec = small_spec(d, 4, 3.0, ({'key': 'camera.focal_length_m', 'dist': 'normal', 'sigma': 0.6},))
     out = d / 'archive'
     res = run_campaign(load_campaign(spec), out, workers=1)
     assert (res.ok, res.failed, res.lost) == (3, 1, 0)

@@ -8,7 +8,6 @@ beside it stays bit-identical to the archive.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 
@@ -20,22 +19,15 @@ from insar_metrology.campaign.archive import read_cases  # noqa: E402
 from insar_metrology.campaign.run import run_campaign  # noqa: E402
 from insar_metrology.campaign.spec import load_campaign  # noqa: E402
 from insar_metrology.cli import main  # noqa: E402
-from insar_metrology.core.configtools import dump_yaml, parse_yaml  # noqa: E402
 from insar_metrology.offline.replay import load_recording, recorded_config  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope='module')
-def archive(tmp_path_factory):
+def archive(tmp_path_factory, small_spec):
     """3 cases of the small paper_a campaign, 4 s each, on one local worker."""
     d = tmp_path_factory.mktemp('rerun_graph')
-    data = parse_yaml((ROOT / 'config' / 'campaign_paper_a_small.yaml').read_text())
-    data.update(scenario=str(ROOT / 'config' / 'paper_a.yaml'), cases=3, chunk_size=3)
-    data['set'] = {'simulation.duration_s': 4.0, 'simulation.settle_s': 1.0}
-    data['retain'] = {'indices': [0]}
-    spec = d / 'spec.yaml'
-    spec.write_text(dump_yaml(data))
+    spec = small_spec(d, 3, 4.0)
     out = d / 'archive'
     res = run_campaign(load_campaign(spec), out, workers=1)
     assert (res.ok, res.failed, res.lost) == (3, 0, 0)
