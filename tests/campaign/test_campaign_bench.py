@@ -17,7 +17,9 @@ def test_bench_campaign_prints_its_figures(capsys):
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     for key in ('batched_run_steps_per_s', 'draw_only_run_steps_per_s', 'batched_cost_over_draw',
-                'campaign_case_run_steps_per_s', 'campaign_case_over_batched', 'dask_overhead', 'scaling_1_to_2'):
+                'campaign_case_run_steps_per_s', 'campaign_case_over_batched', 'dask_overhead', 'scaling_1_to_2',
+                'ungated_cost_over_draw'):
         assert out[key] > -1.0 and out[key] == out[key], key
     assert set(out['peak_rss_mb_per_worker']) == {'6'}
     assert all(len(v) == 2 and min(v) > 10 for v in out['peak_rss_mb_per_worker'].values())
+    assert set(out['rejected_updates']) == {'camera', 'laser'} and len(out['ungated_s']) == len(out['batched_s'])

@@ -245,3 +245,32 @@ def test_metrics_without_every_runs_records_are_the_full_records_metrics(scenari
                 np.testing.assert_array_equal(a.accepted[s][:, :3], b.accepted[s])
             for name in ('kept_P', 'kept_x_pred', 'kept_P_pred', 'crlb', 'structural'):
                 assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
+
+
+def test_the_split_runs_nees_is_taken_block_by_block(monkeypatch):
+    """
+    The NEES of the runs a rejection split off their case's main group is taken at each block's
+    flush, so nothing of a block outlives it (the loop used to keep every split run's covariance
+    of every step to the end: 2.5 GB at 1000 runs x 2000 steps of paper_a, now 195 MB); each
+    run's NEES is its error against its own covariance, written out here by a linear solve.
+    """
+    from insar_metrology.core import batch as core_batch
+    flush = core_batch._Record.flush
+    held = []
+
+    def watched(self, grp):
+        held.append(len(self._minor))
+        flush(self, grp)
+        assert self._minor == []                 # nothing of the block kept past its flush
+
+    monkeypatch.setattr(core_batch._Record, 'flush', watched)
+    runs = 12
+    cfgs = [_case(i) for i in (0, 3)]
+    results = simulate_cases(cfgs, runs=runs, seeds=[401, 402], duration_s=6.0, keep_runs=runs)
+    assert sum(held) > 100                       # split runs in many blocks (the tight gates)
+    for r in results:
+        e = r.x_true - r.x_filt                  # (K+1, N, 16); kept_P: every run's covariance
+        ref = np.einsum('kni,kni->kn', e, np.linalg.solve(r.kept_P, e[..., None])[..., 0])
+        assert np.abs(r.nees - ref).max() <= 1e-8 * ref.max()
+        split = r.kept_P != r.kept_P[:, :1]      # (a run whose covariance is not run 0's)
+        assert split.any()

@@ -6,9 +6,10 @@ against baselines measured beside them, never absolute goals asserted in tests).
    ``--steps`` steps: the metrics of every run, the series of one kept run, ``records=False``, so
    every run's states are reduced block by block and never recorded) in run-steps/s, beside the
    time to draw its random numbers alone (25 normals per run-step: 16 process, 9 sensor); the
-   cost ratio; and the same call recording every run's series (``records=True``, the default of
-   :func:`insar_metrology.core.simulation.simulate`); each the median of ``--repeats`` taken in
-   turn (a shared machine);
+   cost ratio; the same call recording every run's series (``records=True``, the default of
+   :func:`insar_metrology.core.simulation.simulate`); and the same call with the gate off (no run
+   split off its case's covariance group by a rejection: the cost of those runs' own
+   covariances); each the median of ``--repeats`` taken in turn (a shared machine);
 2. the campaign's own per-case throughput (``runs_per_case`` 1) in the same units: its chunks
    as :func:`run_chunk` runs them (one cross-case batched core call per chunk,
    :func:`insar_metrology.core.batch.simulate_cases`), beside the same cases as one core call each
@@ -111,13 +112,14 @@ def blas_threads(n: int) -> Iterator[None]:
 
 def _batched(runs: int, steps: int, repeats: int) -> dict:
     cfg = replace_path(load_scenario(config_path('paper_a.yaml')), 'simulation.settle_s', steps * 0.025)
+    ungated = replace_path(cfg, 'filter.gate_enabled', False)
     for records in (False, True):       # warm-up
         simulate(cfg, runs=min(runs, 50), duration_s=steps * 0.05, keep_runs=1, records=records)
     rng = np.random.default_rng(0)
-    sim, draw, full = [], [], []
+    sim, draw, full, free = [], [], [], []
     for _ in range(repeats):            # taken in turn (a shared machine): the medians
         t0 = time.perf_counter()
-        simulate(cfg, runs=runs, duration_s=steps * 0.05, keep_runs=1, records=False)
+        r = simulate(cfg, runs=runs, duration_s=steps * 0.05, keep_runs=1, records=False)
         sim.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         for _ in range(steps):
@@ -126,12 +128,17 @@ def _batched(runs: int, steps: int, repeats: int) -> dict:
         t0 = time.perf_counter()
         simulate(cfg, runs=runs, duration_s=steps * 0.05, keep_runs=1, records=True)
         full.append(time.perf_counter() - t0)
-    sim_s, draw_s, full_s = float(np.median(sim)), float(np.median(draw)), float(np.median(full))
+        t0 = time.perf_counter()        # the gate off: no run splits off its case's covariance group
+        simulate(ungated, runs=runs, duration_s=steps * 0.05, keep_runs=1, records=False)
+        free.append(time.perf_counter() - t0)
+    sim_s, draw_s, full_s, free_s = (float(np.median(v)) for v in (sim, draw, full, free))
     ratios = [a / b for a, b in zip(sim, draw)]
     return {'batched_run_steps_per_s': runs * steps / sim_s, 'draw_only_run_steps_per_s': runs * steps / draw_s,
             'batched_cost_over_draw': sim_s / draw_s, 'batched_s': sim, 'draw_s': draw,
             'batched_cost_over_draw_range': [min(ratios), max(ratios)], 'repeats': repeats,
-            'batched_records_run_steps_per_s': runs * steps / full_s, 'batched_records_s': full}
+            'batched_records_run_steps_per_s': runs * steps / full_s, 'batched_records_s': full,
+            'rejected_updates': r.metrics['rejected'], 'ungated_s': free,
+            'ungated_cost_over_draw': free_s / draw_s}
 
 
 def _per_case(cs: CampaignSpec, args: argparse.Namespace) -> dict:
@@ -244,6 +251,9 @@ def bench_campaign(args: argparse.Namespace) -> int:
           f"(medians of {args.repeats} in turn, ratios {lo:.2f}-{hi:.2f}; BLAS on one thread"
           f"{'' if one_thread else ' NOT set: no OpenBLAS found'}, as the workers; metrics of every run, "
           f"series of 1; recording every run's: {out['batched_records_run_steps_per_s'] / 1e6:.3f} M run-steps/s)")
+    rej = ', '.join(f'{s} {n}' for s, n in out['rejected_updates'].items())
+    print(f"  the gate's rejections ({rej} updates) split runs off their covariance group, each then its own "
+          f"covariance; the same call with the gate off (none split): cost ratio {out['ungated_cost_over_draw']:.2f}")
     print(f"campaign per case (1 run each), chunks of {args.chunk} as one cross-case batched call: "
           f"{out['campaign_case_run_steps_per_s'] / 1e6:.4f} M run-steps/s = {out['campaign_case_over_batched']:.3f} x batched")
     print(f"  the same cases one core call each ({out['per_case_calls_cases']} cases): "

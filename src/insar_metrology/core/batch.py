@@ -570,8 +570,7 @@ class _Record:
         self.window, self.sums = window, sums
         if window:                                    # the kept runs' series, all steps
             self.keep = {'x_true': np.empty((C, K1, n_keep, n)), 'x_filt': np.empty((C, K1, n_keep, n))}
-        # the runs outside the main groups, per step: (k, c, r, P, e), with ``window`` their errors
-        # e = x_true - x_filt (the states do not outlive their block; else None)
+        # the runs outside the main groups, per step of the block: (k, c, r, P)
         self._minor: list = []
         self._main: list = []                 # the main groups of the steps not flushed yet
         self._first = 0
@@ -586,8 +585,8 @@ class _Record:
     def filter_state(self, k: int, grp: _Groups, Pg: np.ndarray) -> None:
         """
         Step ``k``'s variances and kept covariances (its estimate is in ``x_filt`` already);
-        its NEES waits for :meth:`flush` (the main groups', by blocks of steps) and
-        :meth:`finish` (the other runs', by substitution, all steps at once).
+        its NEES waits for :meth:`flush` (the main groups', by blocks of steps; the other runs',
+        by substitution, :meth:`_minor_nees`).
         """
         C, N = grp.C, grp.N
         diag = np.diagonal(Pg, axis1=1, axis2=2)
@@ -600,9 +599,7 @@ class _Record:
             if grp.minority.size:
                 self.P_diag[grp.minor_case, k, grp.minor_run] = diag[grp.minor_gid]
         if grp.minority.size:
-            c, r = grp.minor_case, grp.minor_run
-            e = self.x_true[c, k - self.base, r] - self.x_filt[c, k - self.base, r] if self.window else None
-            self._minor.append((np.full(r.size, k), c, r, Pg[grp.minor_gid], e))
+            self._minor.append((np.full(grp.minor_run.size, k), grp.minor_case, grp.minor_run, Pg[grp.minor_gid]))
         self.kept_P[:, k] = Pg[kept]
         if not self._main:
             self._first = k
@@ -612,7 +609,7 @@ class _Record:
         """
         The NEES of the steps recorded since the last flush (:meth:`filter_state`), all at once:
         the main groups' Cholesky factors inverted, each applied to all the runs of its case and
-        step as one (N, 16) @ (16, 16) product (the other runs' are redone by :meth:`finish`).
+        step as one (N, 16) @ (16, 16) product (the other runs' are redone by :meth:`_minor_nees`).
         With ``window``: the block's states into the sums and the kept runs' states
         (:meth:`_reduce`), the block's arrays then free for the next block.
         """
@@ -627,6 +624,7 @@ class _Record:
         e = np.subtract(self.x_true[:, blk], self.x_filt[:, blk], out=self._e[:, :b])   # (C, b, N, 16)
         w = np.matmul(e, LiT, out=self._w[:, :b])
         np.matmul(np.square(w, out=w), _ones(16), out=self.nees[:, k0:k0 + b])
+        self._minor_nees()
         if self.window:
             self._reduce(k0, b)
             if np.may_share_memory(grp.X, self.x_filt):          # (the filters' states outlive the block)
@@ -642,14 +640,16 @@ class _Record:
             for c, sums in enumerate(self.sums):
                 sums.add(k0 + j, self.x_true[c, j:b], self.x_filt[c, j:b])
 
-    def finish(self) -> None:
-        """The NEES of the runs outside their case's main group (:meth:`filter_state`), by substitution."""
+    def _minor_nees(self) -> None:
+        """
+        The NEES of the block's runs outside their case's main group (:meth:`filter_state`), by
+        substitution (their steps' states still in the block's arrays).
+        """
         if not self._minor:
             return
-        k, c, r, P = (np.concatenate(a) for a in list(zip(*self._minor))[:4])
-        e = (np.concatenate([m[4] for m in self._minor]) if self.window    # (recorded with their steps)
-             else self.x_true[c, k, r] - self.x_filt[c, k, r])
+        k, c, r, P = (np.concatenate(a) for a in zip(*self._minor))
         self._minor = []
+        e = self.x_true[c, k - self.base, r] - self.x_filt[c, k - self.base, r]
         w = _forward(np.linalg.cholesky(P), e)
         self.nees[c, k, r] = np.square(w, out=w).sum(axis=-1)
 
@@ -806,8 +806,7 @@ def _run_loop(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[in
     truth's noise through its factor and the measurements from the truth are one product per
     case (and pattern of fired sensors), the truth's recursion and the filter go step by step
     (the filters' states predicted into the record and updated there, the variances and NEES
-    recorded per step, :meth:`_Record.filter_state`; the NEES of the runs outside the main
-    groups at the end, :meth:`_Record.finish`).
+    recorded per step, :meth:`_Record.filter_state`; the NEES by blocks, :meth:`_Record.flush`).
     """
     K1 = t.size
     C, N = len(cases.cfgs), cases.N
@@ -860,7 +859,6 @@ def _run_loop(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[in
                 progress(k, K1 - 1)
         XT[:, 0] = XT[:, b]                          # (XT is refilled by the next block)
         rec.flush(grp)
-    rec.finish()
 
 
 def _run_steps(cases: _Cases, rec: _Record, t: np.ndarray, progress: Callable[[int, int], None] | None) -> None:
