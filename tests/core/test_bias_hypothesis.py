@@ -1,7 +1,8 @@
 """
 The bias hypotheses in the published covariance (core/faults.py, "The bias hypothesis in the
-covariance"): the posterior weight, the evidence of a matched CUSUM, the steady state response
-per unit bias, and what the engine publishes with and without them.
+covariance"): the posterior weight, the evidence of a matched CUSUM and of the onset hypotheses
+(the bias's time-varying signature), the steady state response per unit bias and the one after n
+samples, and what the engine publishes with and without them.
 """
 
 from __future__ import annotations
@@ -173,18 +174,57 @@ def _biased_pair(seed: int, steps: int, late_every: int = 0):
             return
 
 
-def test_the_hypothesis_adds_a_rank_one_term_along_the_response_and_the_sigmas_follow():
+def _mixture_by_hand(m, T, window, ons, prior, onset_prior):
+    """
+    The published term of the laser range test written out from its evidence: the window's
+    ``(total, n)`` and the onset bank's ``(z, I, j0)``; Bayes' rule over no bias, the window and every
+    onset, each onset's bias posterior by the conjugate model, along ``T U_j e_r`` (j its fused
+    samples).  ``(term or None, total posterior probability)``.
+    """
+    total, n = window
+    tau_s, tau_b = 2.0 * m.k[0], 2.0 * m.k[0] / m.a[0]
+    odds = {}
+    if n > 0:
+        d = 1.0 + n * tau_s * tau_s
+        odds['window'] = prior * math.exp(total * total * tau_s * tau_s / (2.0 * d) - 0.5 * math.log(d))
+    slots = 0
+    if ons is not None:
+        z, I, j0 = ons
+        slots = len(z)
+        for j, (zj, Ij) in enumerate(zip(z, I)):
+            d = 1.0 + Ij * tau_b * tau_b
+            odds[j0 + j] = onset_prior * math.exp(zj * zj * tau_b * tau_b / (2.0 * d) - 0.5 * math.log(d))
+    den = 1.0 - prior - slots * onset_prior + sum(odds.values())
+    w = sum(odds.values()) / den
+    if w < 0.1:
+        return None, w
+    term = np.zeros((6, 6))
+    for key, o in odds.items():
+        if key == 'window':
+            d = 1.0 + n * tau_s * tau_s
+            mean, var, u = total * tau_s * tau_s / d / m.a[0], tau_s * tau_s / d / m.a[0] ** 2, T @ m.response(0, n)
+        else:
+            zj, Ij = ons[0][key - ons[2]], ons[1][key - ons[2]]
+            d = 1.0 + Ij * tau_b * tau_b
+            mean, var, u = zj * tau_b * tau_b / d, tau_b * tau_b / d, T @ m.response(0, key)
+        term += (o / den) * (mean * mean + var) * np.outer(u, u)
+    return term, w
+
+
+def test_the_hypotheses_add_the_mixture_term_along_the_responses_and_the_sigmas_follow():
     """
     A biased range (paper_a, 3 sigma from the start, 150 sets or until the alarm): the published
     covariance minus the filter's own is, written out here from the test's window (its sum and
-    samples), ``w (E[mu]^2 + var mu) / a^2 u u^T`` with ``u = T U_n e_r`` the response after the
-    window's n samples and w Bayes' rule on the conjugate Bayes factor (rank one, >= 0); the length
-    sigma is C_L's of the published covariance; with fault_prior 0 it is the filter's.
+    samples) and its onset bank (sums, informations), the mixture's second moment: per hypothesis
+    (the window's; each onset's) its posterior probability (Bayes' rule over all of them and no
+    bias) times ``E[b^2]`` along ``T U_n e_r``, ``n`` its samples (>= 0, sums of rank-one terms);
+    named with the total probability, which is >= 0.1; the length sigma is C_L's of the published
+    covariance; with fault_prior 0 it is the filter's.
     """
     gen = _biased_pair(4, 150)
     with_h, own = next(gen)
     m, T = with_h.matched, with_h.model.mast.T
-    grew = seen = 0
+    grew = seen = onset_share = 0
     for k, (a,), (b,) in gen:
         if a.output is None:
             continue
@@ -196,22 +236,24 @@ def test_the_hypothesis_adds_a_rank_one_term_along_the_response_and_the_sigmas_f
         carried = not np.array_equal(a.output.error_cov, b.output.error_cov)
         assert (set(with_h.hypotheses) == {'laser: y bias'}) == carried            # named while it is in
         seen += carried
-        (total, n), = with_h.monitors['laser'].matched_evidence()
-        tau = 2.0 * m.k[0]
-        d = 1.0 + n * tau * tau
-        log_bf = total * total * tau * tau / (2.0 * d) - 0.5 * math.log(d)
-        w = 1e-3 * math.exp(log_bf) / (1e-3 * math.exp(log_bf) + 1.0 - 1e-3)
-        u = T @ m.response(0, n)
-        expected = (w * ((total * tau * tau / d) ** 2 + tau * tau / d) / m.a[0] ** 2) * np.outer(u, u)
+        mon = with_h.monitors['laser']
+        window, = mon.matched_evidence()
+        ons = mon.onsets[0].evidence()
+        expected, w = _mixture_by_hand(m, T, window, ons, 1e-3, 1e-5)
         if not carried:
-            assert w < 0.1
+            assert expected is None
             continue
         assert with_h.hypotheses['laser: y bias'] == pytest.approx(w, rel=1e-12) and 0.1 <= w <= 1.0
         np.testing.assert_allclose(D, expected, rtol=0, atol=1e-12 * np.abs(b.output.error_cov).max())
+        assert np.linalg.eigvalsh(D).min() >= -1e-12 * np.abs(D).max()
+        window_only, _ = _mixture_by_hand(m, T, window, None, 1e-3, 0.0)
+        onset_share += window_only is None or not np.allclose(D, window_only, rtol=1e-6, atol=0)
         C_L, _ = length_angle_gradients(a.output.m)
         assert a.output.sigma_length_m == pytest.approx(math.sqrt(C_L @ a.output.error_cov[:3, :3] @ C_L), rel=1e-12)
+        u = T @ m.response(0, max(window[1], 1))
         grew += float(u @ D @ u) > 0.01 * float(u @ b.output.error_cov @ u)
     assert grew >= 10                                   # the evidence of the bias shows in the covariance
+    assert onset_share >= 10                            # and the onsets' part of it
     assert with_h.hypothesis_outputs == seen and own.hypothesis_outputs == 0
 
 
@@ -273,16 +315,195 @@ def test_no_matched_test_no_change():
 def test_a_3_sigma_range_bias_is_covered_while_the_test_collects_evidence():
     """
     paper_a, a 3-sigma laser range bias for 10 s (6 seeded runs): inside 3 sigma during the fault,
-    the worst run, 0.010 with the filter's own covariance and >= 0.4 with the hypothesis at the
-    default prior; the clean steps' 6-dof NEES before it drops by < 10 % (3 % measured over 10 runs).
+    the worst run, 0.010 with the filter's own covariance, >= 0.4 with the window hypothesis alone
+    (measured 0.625) and at least that with the onsets too (0.650; mean over the runs 0.708 ->
+    0.799: asked >= +0.05); the clean steps' 6-dof NEES before it drops by < 10 % (3 % measured
+    over 10 runs; the onsets change it by < 1e-4).
     """
     runs = {}
-    for prior in (0.0, 1e-3):
-        cfg = _cfg('paper_a', filter__fault_prior=prior)
-        runs[prior] = [fault_run(cfg, 'laser', 1, 3.0, 0.0, 10.0, 20.0, 30.0, seed) for seed in range(6)]
-    during = {p: min(r.inside_fraction(r.onset_k, r.end_k) for r in rs) for p, rs in runs.items()}
+    for name, keys in (('own', {'filter__fault_prior': 0.0}), ('window', {'filter__fault_onset_prior': 0.0}),
+                       ('onsets', {})):
+        cfg = _cfg('paper_a', **keys)
+        runs[name] = [fault_run(cfg, 'laser', 1, 3.0, 0.0, 10.0, 20.0, 30.0, seed) for seed in range(6)]
+    during = {p: [r.inside_fraction(r.onset_k, r.end_k) for r in rs] for p, rs in runs.items()}
     nees = {p: np.mean([np.mean([v for k, v in r.nees6.items() if 100 < k < r.onset_k]) for r in rs])
             for p, rs in runs.items()}
-    assert during[0.0] <= 0.1 and during[1e-3] >= 0.4
-    assert 0.9 * nees[0.0] <= nees[1e-3] <= nees[0.0]
+    assert min(during['own']) <= 0.1 and min(during['window']) >= 0.4
+    assert min(during['onsets']) >= min(during['window'])
+    assert np.mean(during['onsets']) >= np.mean(during['window']) + 0.05
+    assert 0.9 * nees['own'] <= nees['window'] <= nees['own'] and abs(nees['onsets'] - nees['window']) <= 1e-3 * nees['own']
     assert _cfg('paper_a').filter.fault_prior == 1e-3
+
+
+def _steady_onset_signatures(eng, J):
+    """The whitened signatures ``S^-1 rho_j`` and informations of the range row, from the definitions (the steady filter)."""
+    from insar_metrology.core.kalman import steady_state_covariance
+    Phi, Q = eng.model.discretise(eng.cfg.simulation.dt_s)
+    H, R = eng.model.meas.H0, eng.model.R
+    P = steady_state_covariance(Phi, Q, H, R, P0=eng.model.P0).P_prior
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    e_r = np.zeros(9)
+    e_r[7] = 1.0
+    x, W, info = np.zeros(16), [], []
+    for _ in range(J):
+        rho = e_r - H @ Phi @ x                           # the innovation's mean per unit bias, j fused samples in
+        W.append(np.linalg.solve(S, rho))
+        info.append(rho @ W[-1])
+        x = x + K @ (e_r - H @ Phi @ x) + (Phi - np.eye(16)) @ x   # x_{j+1} = (I - K H) Phi x_j + K e_r
+    return np.array(W), np.array(info)
+
+
+def _onsets_by_hand(W, info, nus, fused, J):
+    """
+    Every onset's ``(z, I)`` by its definition, keyed by its slot (the fused samples since it):
+    an onset at each sample after a fused one (or the first), ``z = sum_s w_{j(s)}^T nu_s`` and
+    ``I = sum_s |w_{j(s)}|^2`` over its samples, ``j(s)`` the fused samples between the onset and
+    ``s``, a rejected sample's term clipped to 3 of its sigma; onsets of J fused samples or more
+    are gone.
+    """
+    want = {}
+    for t0 in [t for t in range(len(nus)) if t == 0 or fused[t - 1]]:
+        z = I = 0.0
+        j = 0
+        for s in range(t0, len(nus)):
+            if j >= J:
+                break
+            dz = W[j] @ nus[s]
+            if not fused[s]:
+                dz = max(-3.0 * math.sqrt(info[j]), min(3.0 * math.sqrt(info[j]), dz))
+            z, I = z + dz, I + info[j]
+            j += fused[s]
+        if j < J:
+            want[j] = (z, I)
+    return want
+
+
+@pytest.mark.parametrize('steps', [14, 600])
+def test_the_onset_evidence_is_its_matched_sums_written_out(steps):
+    """
+    Two implementations that must agree (1e-12): the onset bank of paper_a's range test fed seeded
+    innovations, some of them rejected by the filter (one far outside: clipped), against its
+    definition written out here (:func:`_onsets_by_hand`): 14 samples, and 600 (the bank full,
+    the rejected samples' slots expired: its fast path).  The signatures are the steady filter's,
+    from the definitions; the log Bayes factors are the conjugate ones.
+    """
+    eng = FusionEngine(_cfg('paper_a'))
+    m = eng.matched
+    J = m.onset_info.shape[1]
+    W, info = _steady_onset_signatures(eng, 20)
+    np.testing.assert_allclose(m.onset_W[0][:20], W, rtol=1e-9, atol=1e-9 * np.abs(W).max())
+    np.testing.assert_allclose(m.onset_info[0][:20], info, rtol=1e-9)
+    W, info = m.onset_W[0], m.onset_info[0]
+    rng = np.random.default_rng(7)
+    sig = np.sqrt(np.diag(eng.model.R)) * 1.6
+    nus = [sig * rng.standard_normal(9) for _ in range(steps)]
+    nus[9] = nus[9] + 40e-3 * np.eye(9)[7]                       # a 25-sigma range outlier
+    fused = [True, True, False, True, True, True, False, False, True, False] + [True] * (steps - 10)
+    fused[13] = False
+    bank = faults.OnsetBank(info, 2.0 * m.k[0] / m.a[0])
+    for nu, f in zip(nus, fused):
+        bank.step(m.onset_statistics(nu, None)[0], f)
+    want = _onsets_by_hand(W, info, nus, fused, J)
+    z, I, j0 = bank.evidence()
+    assert j0 == (0 if steps == 14 else 1) and sorted(want) == list(range(j0, j0 + len(z)))
+    assert (len(z) == J - 1) == (steps == 600) and bool(bank._irregular) == (steps == 14)
+    np.testing.assert_allclose(z, [want[j][0] for j in sorted(want)], rtol=1e-12, atol=1e-12 * np.abs(z).max())
+    np.testing.assert_allclose(I, [want[j][1] for j in sorted(want)], rtol=1e-12)
+    tau = 2.0 * m.k[0] / m.a[0]
+    lbf, _ = bank.log_bf()
+    by_hand = [zj * zj * tau * tau / (2 * (1 + Ij * tau * tau)) - 0.5 * math.log(1 + Ij * tau * tau) for zj, Ij in zip(z, I)]
+    np.testing.assert_allclose(lbf, by_hand, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize('total, n, tau', [(0.0, 1, 0.49), (3.0, 10, 0.49), (-40.0, 80, 0.49), (5.0, 3, 2.0)])
+def test_the_onset_evidence_generalises_the_windows(total, n, tau):
+    """``onset_evidence`` with the information of n unit-variance samples (I = n) is ``bias_evidence``."""
+    got = faults.onset_evidence(total, float(n), tau)
+    want = faults.bias_evidence(total, n, tau)
+    for g, w in zip(got, want):
+        assert float(g) == pytest.approx(w, rel=1e-12, abs=1e-15)
+
+
+def test_the_onset_signatures_are_the_filters_own_innovations():
+    """
+    Two implementations that must agree: the innovation's mean ``rho_j b`` a range bias ``b`` causes
+    ``j`` fused samples after its onset (:attr:`MatchedRows.onset_W` = ``S^-1 rho_j``) against the
+    filter itself, settled for 30 000 noise-free sets (its gain at the steady one) and then fed the
+    bias: its innovations at j = 0 (the whole bias), 1, 2, 10, 100 and 255, within 1e-6 of b.
+    """
+    eng = FusionEngine(_cfg('paper_a'))
+    m = eng.matched
+    S = None
+    from insar_metrology.core.kalman import steady_state_covariance
+    Phi, Q = eng.model.discretise(eng.cfg.simulation.dt_s)
+    H, R = eng.model.meas.H0, eng.model.R
+    S = H @ steady_state_covariance(Phi, Q, H, R, P0=eng.model.P0).P_prior @ H.T + R
+    rho = (S @ m.onset_W[0].T).T                                  # (J, 9)
+    b = 5e-3                                                    # [m]
+    run = FusionEngine(_cfg('paper_a', filter__fault_detection=False))
+    z0 = run.model.meas.z0
+    settle = 30000
+    assert rho[0] == pytest.approx(np.eye(9)[7], abs=1e-12)
+    for k in range(settle + 256):
+        j = k - settle
+        zk = z0.copy()
+        zk[7] += b if j >= 0 else 0.0
+        t_ns = T0 + k * run.dt_ns
+        if j in (0, 1, 2, 10, 100, 255):
+            x = run.est.predicted((t_ns - run.origin_ns) * 1e-9)[0][0]
+            nu = zk - z0 - H @ x
+            np.testing.assert_allclose(nu, rho[j] * b, rtol=0, atol=1e-6 * b)
+        for i in range(3):
+            run.add_marker(i, t_ns, zk[2 * i:2 * i + 2], t_ns)
+        run.add_laser(t_ns, zk[6:], t_ns)
+        run.release(t_ns)
+
+
+def _onset_run(seed: int, onset_prior: float, settle: int = 400, after: int = 200):
+    """
+    paper_a fed i.i.d. noisy sets around the zero state, a 3-sigma laser range bias after ``settle``
+    sets: ``(first, clean_on, clean)``, the first biased sample (1-based) whose published covariance
+    carries the hypothesis (None: none before the alarm or the end), and the clean sets (after 100)
+    that carry one, of how many.
+    """
+    eng = FusionEngine(_cfg('paper_a', filter__fault_onset_prior=onset_prior))
+    rng = np.random.default_rng(seed)
+    sig = np.sqrt(np.diag(eng.model.R))
+    first, clean_on, clean = None, 0, 0
+    for k in range(settle + after):
+        z = eng.model.meas.z0 + sig * rng.standard_normal(9)
+        z[7] += 3.0 * 1.62e-3 if k >= settle else 0.0
+        t_ns = T0 + k * eng.dt_ns
+        for j in range(3):
+            eng.add_marker(j, t_ns, z[2 * j:2 * j + 2], t_ns)
+        eng.add_laser(t_ns, z[6:], t_ns)
+        eng.release(t_ns)
+        on = bool(eng.hypotheses)
+        if k >= settle:
+            if on and first is None:
+                first = k - settle + 1
+            if eng.faults():
+                break
+        elif k >= 100:
+            clean, clean_on = clean + 1, clean_on + on
+    return first, clean_on, clean
+
+
+def test_an_onset_brings_the_hypothesis_in_sooner_and_clean_data_stay_without():
+    """
+    A 3-sigma range bias after 20 s of clean paper_a sets (20 seeds): the published covariance
+    takes the hypothesis in (posterior >= 0.1) no later than with the window hypothesis alone in
+    every run (Bayes' rule: the onsets only add odds), sooner in the median (measured 23.5 against
+    30.5 samples) and within 3 samples in >= 2 runs (measured 2; the window alone: none); the clean
+    sets before it carry a hypothesis at <= 0.3 % of the steps (measured 0.1 %, as the window alone).
+    """
+    firsts = {}
+    for p in (1e-5, 0.0):
+        got = [_onset_run(seed, p) for seed in range(20)]
+        firsts[p] = [g[0] if g[0] is not None else 10**6 for g in got]
+        assert sum(g[1] for g in got) <= 0.003 * sum(g[2] for g in got)
+    assert all(a <= b for a, b in zip(firsts[1e-5], firsts[0.0]))
+    assert np.median(firsts[1e-5]) <= np.median(firsts[0.0]) - 4
+    assert sum(a <= 3 for a in firsts[1e-5]) >= 2 and sum(a <= 3 for a in firsts[0.0]) == 0
+    assert _cfg('paper_a').filter.fault_onset_prior == 1e-5

@@ -282,7 +282,7 @@ def add_bench_campaign(bench_subparsers: SubParsers) -> None:
                    help='campaign sizes for the peak RSS (comma-separated)')
     b.add_argument('--memory-steps', type=int, default=20, help='steps per case of the memory runs')
     b.add_argument('--repeats', type=int, default=5, help='timings of the batched core and of the drawing, in turn')
-    b.add_argument('--dask-repeats', type=int, default=3,
+    b.add_argument('--dask-repeats', type=int, default=5,
                    help='campaigns on 1 (each after the direct run) and on 2 workers, in turn')
     b.add_argument('--json', action='store_true')
     b.set_defaults(func=_bench)

@@ -227,6 +227,13 @@ class FilterConfig:
                                   'covariance adds that bias hypothesis weighted by its posterior '
                                   'probability (core/faults.py, "The bias hypothesis in the covariance"; '
                                   '0: the filter\'s own covariance only)')
+    fault_onset_prior: float = spec(1e-5, unit='1 per sample', range=(0.0, 1e-3),
+                                    doc='prior probability that a bias on a matched test\'s row begins at a '
+                                        'given sample: the onset hypotheses over the last 256 fused samples, '
+                                        'whose evidence is the bias\'s whole time-varying innovation signature '
+                                        '(its transient too), join the bias hypothesis in the published '
+                                        'covariance (core/faults.py, "The bias hypothesis in the covariance"; '
+                                        '0: the window hypothesis only; with fault_prior 0, none)')
     fault_isolation_pfa: float = spec(1e-3, unit='1', range=(0.0, 0.5), lo_open=True,
                                       doc='isolation: an alarm on one sensor is not isolated (the sensor '
                                           'stays in, unisolated alarm) if the other sensor\'s NIS over its '

@@ -79,11 +79,34 @@ median of 24, and has 5.4 now).  Both come from the test's statistics over its C
 a step's GLR favours, :meth:`SensorMonitor.matched_evidence`) by the conjugate Gaussian model
 of :func:`bias_evidence` (the step in the statistic's mean ``N(0, (2 k_r)^2)`` a priori: a
 bias of the design size) and Bayes' rule with the prior ``filter.fault_prior``
-(:func:`bias_weight`), from a posterior probability of 0.1 on.  The filter itself is unchanged (its state, ``P``, gate, tests): only
-the output's covariance grows, and only while the evidence grows; at an alarm the statistics
-restart and the sensor is excluded (the term is gone), and with no matched test (srtm) nothing
-changes.  The prior trades the clean-data consistency for the cover during a fault (measured
-in ``docs/failure_behaviour.md``).
+(:func:`bias_weight`), from a posterior probability of 0.1 on.
+
+**Onset hypotheses** (``filter.fault_onset_prior``).  The window's evidence is the steady
+statistic's (~0.5 sigma per sample at the design bias), but a bias shows most at its onset: its
+first innovation carries it whole, then a transient of 2-3 samples, then the steady pattern (paper
+A's range, per unit bias: information 9.1, 1.6, 0.5, then 0.32 per sample, in units of the design
+bias's inverse square).  So the hypotheses also include a bias that began ``j`` fused samples ago,
+for every ``j`` of the last ``_ONSET_WINDOW`` (256): with the time-varying signature ``rho_j =
+e_r - H Phi U_j`` (``U_j`` :meth:`MatchedRows.response`), whitened ``w_j = S^-1 rho_j``, the matched
+sum over the onset's samples ``z = sum_j w_j^T nu_j`` is N(0, I) under no bias and N(b I, I) under a
+bias ``b``, ``I = sum_j rho_j^T S^-1 rho_j``, so the conjugate model (a bias ``N(0, tau^2)``, ``tau``
+the design bias) gives each onset's Bayes factor and the bias's posterior (:func:`onset_evidence`;
+:func:`bias_evidence` is its case ``I = n``), kept per onset by an :class:`OnsetBank` (a sample the
+filter rejected moves no state: its onsets' lags do not advance, and it adds at most 3 of its
+sigma).  Each onset has the prior ``fault_onset_prior`` (1e-5: measured, with the window and the
+0.1 threshold, in ``docs/failure_behaviour.md``), the window keeps ``fault_prior``, and Bayes'
+rule runs over no bias, the window and every onset; the term is each hypothesis's probability
+times its ``E[b^2]`` along its own response (``T U_j e_r`` for an onset ``j`` samples back).  The
+total probability never falls below the window's alone (the onsets only add odds); on clean
+paper A data it enters at 0.20 % of the steps (0.15 % for the window alone), and during a 3-sigma
+range bias the worst run's cover goes from 53.5 % to 65 % of the steps (measured in
+``docs/failure_behaviour.md``).
+
+The filter itself is unchanged (its state, ``P``, gate, tests): only the output's covariance
+grows, and only while the evidence grows; at an alarm the statistics restart and the sensor is
+excluded (the term is gone), and with no matched test (srtm) nothing changes.  The priors trade
+the clean-data consistency for the cover during a fault (measured in
+``docs/failure_behaviour.md``).
 
 **Onset of a ramp.**  An alarm places the fault's onset where its CUSUM was last zero (or at the
 start of the rejection run, or of the window): right for a step, late for a slow ramp, whose
@@ -134,7 +157,7 @@ if TYPE_CHECKING:
 
 __all__ = ['FaultSettings', 'siegmund_arl', 'cusum_threshold', 'Cusum', 'WindowedNis', 'SensorMonitor',
            'whiten', 'matched_signatures', 'component_sees', 'MatchedRows', 'COMPONENTS', 'ramp_onset',
-           'bias_weight', 'bias_evidence', 'bias_covariance']
+           'bias_weight', 'bias_evidence', 'bias_covariance', 'onset_evidence', 'OnsetBank']
 
 _SIEGMUND = 1.166            # Siegmund's correction of the threshold (2 * 0.583, Gaussian overshoot)
 _REJECTED_CLIP = 0.5         # a gate-rejected sample adds at most this to a CUSUM statistic [sigma]
@@ -145,6 +168,8 @@ _MATCHED_CLIP = 2.0          # a matched statistic grows by at most this per sam
 _RESPONSE_TABLE = 1 << 14    # samples of a bias's response tabulated per matched row (MatchedRows.response)
 _MIN_WEIGHT = 0.1            # a bias hypothesis enters the covariance from this posterior probability [1]
 _MATCHED_HORIZON = 400       # samples of the expected response the component CUSUMs are checked on
+_ONSET_WINDOW = 256          # onset hypotheses per matched test: the last this many fused samples (OnsetBank)
+_ONSET_CLIP = 3.0            # a sample the filter rejected adds at most this to an onset's sum [its sigma]
 
 
 def siegmund_arl(k: float, h: float, delta: float = 0.0) -> float:
@@ -398,14 +423,34 @@ class SensorMonitor:
         #: components None), and the matched statistics' (clipped) values, for :func:`ramp_onset`
         self._hist: deque = deque(maxlen=_ONSET_SPAN)
         self._mhist: deque = deque(maxlen=_ONSET_SPAN)
+        #: the onset hypotheses of each matched test (:class:`OnsetBank`; empty: none)
+        self.onsets: list[OnsetBank] = []
+        self._onset_pending: list[np.ndarray] | None = None
 
-    def add_matched(self, names: tuple[str, ...], k: tuple[float, ...], h: tuple[float, ...]) -> None:
-        """Run matched CUSUMs (module docstring) on this sensor's statistics passed to :meth:`observe`."""
+    def add_matched(self, names: tuple[str, ...], k: tuple[float, ...], h: tuple[float, ...],
+                    onsets: Sequence[OnsetBank] | None = None) -> None:
+        """
+        Run matched CUSUMs (module docstring) on this sensor's statistics passed to :meth:`observe`;
+        with ``onsets`` (one :class:`OnsetBank` per test), the onset hypotheses too, fed the
+        ``onset`` statistics of :meth:`observe` once :meth:`commit_onsets` says whether the filter
+        fused the sample.
+        """
         self.matched = (tuple(names), tuple(float(x) for x in k), tuple(float(x) for x in h))
+        self.onsets = [] if onsets is None else list(onsets)
         self._restart()
 
+    def commit_onsets(self, fused: bool) -> None:
+        """
+        Step the onset banks with the statistics of the last :meth:`observe` (if any);
+        ``fused``: whether the filter fused that sample.
+        """
+        pending, self._onset_pending = self._onset_pending, None
+        if pending is not None:
+            for bank, d in zip(self.onsets, pending):
+                bank.step(d, fused)
+
     def observe(self, e: np.ndarray, present: np.ndarray | None, gated: bool, t: float | None = None,
-                matched: list[float] | None = None) -> str:
+                matched: list[float] | None = None, onset: list[np.ndarray] | None = None) -> str:
         """
         One measurement of the sensor.
 
@@ -416,6 +461,9 @@ class SensorMonitor:
         :param t: its time [s] (None: the count of samples), kept in :attr:`recent`.
         :param matched: the matched statistics of the sample (:class:`MatchedRows`), one per
             test of :meth:`add_matched`, while the sensor is admitted (None: not this sample).
+        :param onset: the onset statistics of the sample (:meth:`MatchedRows.onset_statistics`),
+            one (J,) array per test, held for :meth:`commit_onsets`; None while the sensor is
+            admitted and has onset banks: the set is incomplete, and the banks restart.
         :return: ``'fault'`` (the sensor is faulted from this sample on, this one excluded),
             ``'recovered'`` (admitted again, this one fused), ``'cleared'`` (a suspect passed
             the recovery test), or ``''``.
@@ -435,6 +483,11 @@ class SensorMonitor:
         alarm = self._test(v, present, gated, nis)
         if not alarm and matched is not None and not self.faulted:
             alarm = self._matched_step(matched, gated)
+        if self.onsets and not self.faulted and not alarm:
+            self._onset_pending = onset
+            if onset is None:
+                for bank in self.onsets:
+                    bank.reset()
         if not self.faulted:
             if alarm:
                 self.faulted, self.reason = True, f'{self.sensor}: {alarm}'
@@ -653,6 +706,9 @@ class SensorMonitor:
         self._mhist.clear()
         m = len(self.matched[0])
         self.mpos, self.mneg, self.mage_pos, self.mage_neg = [0.0] * m, [0.0] * m, [0] * m, [0] * m
+        for bank in self.onsets:
+            bank.reset()
+        self._onset_pending = None
 
 
 def bias_weight(log_bf: float, prior: float) -> float:
@@ -679,40 +735,226 @@ def bias_evidence(total: float, n: int, tau: float) -> tuple[float, float, float
     return total * total * t2 / (2.0 * d) - 0.5 * math.log(d), total * t2 / d, t2 / d
 
 
+def onset_evidence(z: np.ndarray | float, info: np.ndarray | float,
+                   tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    The conjugate evidence of a bias ``b ~ N(0, tau^2)`` [the row's unit] from its matched sums
+    ``z = sum_j w_j^T e_j`` and information ``I = sum_j |w_j|^2`` (``z`` is N(0, I) without the bias,
+    N(b I, I) with it; :class:`OnsetBank`), elementwise: ``(log_bf, mean, var)``, the log Bayes
+    factor against no bias ``z^2 tau^2 / (2 d) - log(d) / 2`` and the posterior mean ``z tau^2 / d``
+    and variance ``tau^2 / d`` of ``b``, ``d = 1 + I tau^2``.  :func:`bias_evidence` is the case of
+    ``n`` unit-variance samples of a constant signature (``I = n``).
+    """
+    t2 = tau * tau
+    d = 1.0 + np.asarray(info, dtype=float) * t2
+    z = np.asarray(z, dtype=float)
+    return z * z * t2 / (2.0 * d) - 0.5 * np.log(d), z * t2 / d, t2 / d
+
+
+class OnsetBank:
+    """
+    The onset hypotheses of one matched test (module docstring, *The bias hypothesis in the
+    covariance*): a bias on the test's row that began ``j`` fused samples ago, for ``j`` up to its
+    window ``J`` (``_ONSET_WINDOW``).  Slot ``j`` holds that onset's matched sum ``z_j`` [1 / the
+    row's unit] and information ``I_j`` [1 / the row's unit^2]; :meth:`step` adds one sample's
+    statistics ``d_j = (S^-1 rho_j)^T nu`` (:meth:`MatchedRows.onset_statistics`), each slot with the
+    signature of its own lag.  A sample the filter rejected moved no state, so its lags do not
+    advance (its onsets' next sample has the same signature) and it adds at most ``clip`` of its
+    sigma ``sqrt(info_j)`` per slot (an outlier the gate took out is not a bias); the onsets in a
+    run of rejected samples are merged into the run's first.  While every slot has seen only fused
+    samples, ``I_j = sum_{i < j} info_i`` and the evidence's constants are tabulated
+    (:meth:`log_bf`: three array operations a sample).
+
+    :param info: (J,) the information of each lag's signature (:attr:`MatchedRows.onset_info`).
+    :param tau: the prior sigma of the bias (the design bias) [the row's unit].
+    """
+
+    def __init__(self, info: np.ndarray, tau: float, clip: float = _ONSET_CLIP) -> None:
+        self.info = np.asarray(info, dtype=float)
+        self.tau = float(tau)
+        J = self.info.size
+        self._lim = clip * np.sqrt(self.info)
+        self._I0 = np.concatenate(([0.0], np.cumsum(self.info)[:-1]))    # slot j's information, fused samples only
+        t2 = self.tau * self.tau
+        d = 1.0 + self._I0 * t2
+        self._c, self._l, self._f = t2 / (2.0 * d), 0.5 * np.log(d), t2 / d
+        self.z = np.zeros(J)
+        self.I = np.zeros(J)              # (kept only while some slot has seen a rejected sample)
+        self.n = 0                        # slots in use (slot 0: the newest onset)
+        self.first = 0                    # 1 after a fused sample: slot 0 is empty
+        self._irregular = 0               # fused samples until no slot has seen a rejected one
+        # the steady case (every slot in use, slot 0 empty, no rejected sample), preallocated views
+        self._head, self._tail, self._buf = self.z[:-1], self.z[1:], np.empty(J - 1)
+        self._c1, self._l1 = self._c[1:], self._l[1:]
+
+    def step(self, d: np.ndarray, fused: bool) -> None:
+        """One sample's statistics ``d`` (J,); ``fused``: whether the filter fused it."""
+        n = self.n or 1
+        J = self.z.size
+        if fused and n == J and not self._irregular:   # the common case: add, shift, in one call
+            np.add(self._head, d[:-1], out=self._tail)
+            self.z[0] = 0.0
+            self.first = 1
+            return
+        if not fused:
+            d = np.minimum(np.maximum(d, -self._lim), self._lim)
+            if not self._irregular:
+                self.I[:n] = self._I0[:n]
+            self._irregular = self.info.size
+        if n == self.z.size:
+            self.z += d
+        else:
+            self.z[:n] += d[:n]
+        if self._irregular:
+            self.I[:n] += self.info[:n]
+        if fused:                          # every onset is one fused sample older; a new one at slot 0
+            self.z[1:] = self.z[:-1]
+            self.z[0] = 0.0
+            if self._irregular:
+                self.I[1:] = self.I[:-1]
+                self.I[0] = 0.0
+                self._irregular -= 1
+            self.n, self.first = min(n + 1, self.info.size), 1
+        else:
+            self.n, self.first = n, 0
+
+    def evidence(self) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """
+        ``(z, I, j0)``: the sums and informations of the onsets in use, slot ``j0`` first (slot
+        ``j``: ``j`` fused samples since its onset); None if there are none.
+        """
+        if self.n <= self.first:
+            return None
+        sl = slice(self.first, self.n)
+        return self.z[sl], (self.I if self._irregular else self._I0)[sl], self.first
+
+    def log_bf(self) -> tuple[np.ndarray, int] | None:
+        """
+        ``(log_bf, j0)``: :func:`onset_evidence`'s log Bayes factors of the onsets in use (as
+        :meth:`evidence`); None if none.  (The array may be the bank's own buffer: valid until
+        the next call.)
+        """
+        if self.n <= self.first:
+            return None
+        if self.first and self.n == self.z.size and not self._irregular:     # (no new arrays)
+            buf = self._buf
+            np.multiply(self._tail, self._tail, out=buf)
+            buf *= self._c1
+            buf -= self._l1
+            return buf, 1
+        sl = slice(self.first, self.n)
+        z = self.z[sl]
+        if self._irregular:
+            return onset_evidence(z, self.I[sl], self.tau)[0], self.first
+        return z * z * self._c[sl] - self._l[sl], self.first
+
+    def posterior(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(mean, var)`` of the bias under each onset in use (as :meth:`evidence`) [the row's unit, its square]."""
+        sl = slice(self.first, self.n)
+        if self._irregular:
+            return onset_evidence(self.z[sl], self.I[sl], self.tau)[1:]
+        return self.z[sl] * self._f[sl], self._f[sl]
+
+    def reset(self) -> None:
+        """Forget every onset."""
+        self.z[:] = 0.0
+        self.I[:] = 0.0
+        self.n = self.first = self._irregular = 0
+
+
 def bias_covariance(rows: MatchedRows, evidence: Sequence[tuple[float, int]], prior: float,
-                    T: np.ndarray, index: Sequence[int] | None = None) -> tuple[np.ndarray | None, dict]:
+                    T: np.ndarray, index: Sequence[int] | None = None,
+                    onsets: Sequence[OnsetBank | None] | None = None,
+                    onset_prior: float = 0.0) -> tuple[np.ndarray | None, dict]:
     """
     The bias hypotheses' share of the estimate's covariance (module docstring, *The bias
-    hypothesis in the covariance*): ``sum_r w_r E[b_r^2] u_r u_r^T`` with ``u_r = T U_n e_r`` the
-    output's response per unit bias on row ``r`` that began with the test's window of ``n``
-    samples (:meth:`MatchedRows.response`), ``b_r = mu_r / a_r`` the bias, whose
-    statistic's step ``mu_r`` has the posterior of :func:`bias_evidence` over the test's window
-    (``tau`` its design shift ``2 k_r``: the prior's sigma is the design bias), and ``w_r`` =
-    :func:`bias_weight` (its log Bayes factor, ``prior``); a hypothesis of ``w_r < 0.1`` is left
-    out (``_MIN_WEIGHT``: on paper A's range those terms add no cover during a fault and cost
-    the clean data's consistency, measured in ``docs/failure_behaviour.md``).
+    hypothesis in the covariance*): per test ``r``, the hypotheses' posterior probabilities times
+    their bias's posterior second moment along the output's response, summed.  The *window*
+    hypothesis: a bias that began with the test's CUSUM window of ``n`` samples, along
+    ``u_r = T U_n e_r`` (:meth:`MatchedRows.response`), ``b_r = mu_r / a_r`` with its statistic's
+    step ``mu_r`` of :func:`bias_evidence` over the window (``tau`` its design shift ``2 k_r``: the
+    prior's sigma is the design bias), prior ``prior``.  The *onset* hypotheses (``onsets``, with
+    ``onset_prior`` > 0): a bias that began ``j`` fused samples ago, for each slot of the test's
+    :class:`OnsetBank`, by :func:`onset_evidence` (its ``tau``: the design bias ``2 k_r / a_r``), along
+    ``T U_j e_r`` (:meth:`MatchedRows.onset_outputs`), prior ``onset_prior`` each.  The posterior
+    probabilities share Bayes' rule's normaliser ``(1 - prior - N onset_prior) + prior B + onset_prior
+    sum_j B_j``; without onset hypotheses the window's is :func:`bias_weight`.  A test whose
+    hypotheses' total probability is below 0.1 adds nothing (``_MIN_WEIGHT``: those terms add no
+    cover during a fault and cost the clean data's consistency, measured in
+    ``docs/failure_behaviour.md``).
 
     :param rows: the matched tests; :param evidence: ``(total, n)`` of the tests ``index``
         (default: all of ``rows``, in order), as :meth:`SensorMonitor.matched_evidence` gives;
     :param T: (p, n) the output's map of the state (paper A's eq. 8 ``T``: p = 6).
+    :param onsets: per test of ``index``, its :class:`OnsetBank` (None: no onset hypotheses).
+    :param onset_prior: the prior probability of each onset hypothesis [1 per sample].
     :return: ``(term, weights)``: the (p, p) term in the output's squared units (None when no
-        hypothesis enters) and the tests that entered, ``{name: w_r}``.
+        hypothesis enters) and the tests that entered, ``{name: total posterior probability}``.
     """
     idx = range(len(rows.rows)) if index is None else index
     out, weights = None, {}
-    for i, (total, n) in zip(idx, evidence):
-        if n <= 0:
-            continue
-        log_bf, mean, var = bias_evidence(total, n, 2.0 * rows.k[i])
-        w = bias_weight(log_bf, prior)
-        if w < _MIN_WEIGHT:                 # (below it the term buys no cover: only clean-data cost)
-            continue
-        u = T.dot(rows.response(i, n))
-        a = rows.a[i]
-        term = (w * (mean * mean + var) / (a * a)) * np.outer(u, u)
+    for j, (i, (total, n)) in enumerate(zip(idx, evidence)):
+        ons = None if onsets is None or onset_prior <= 0.0 else onsets[j]
+        if ons is None:
+            if n <= 0:
+                continue
+            log_bf, mean, var = bias_evidence(total, n, 2.0 * rows.k[i])
+            w = bias_weight(log_bf, prior)
+            if w < _MIN_WEIGHT:                 # (below it the term buys no cover: only clean-data cost)
+                continue
+            u = T.dot(rows.response(i, n))
+            a = rows.a[i]
+            term = (w * (mean * mean + var) / (a * a)) * np.outer(u, u)
+        else:
+            term, w = _mixture_term(rows, i, (total, n), prior, T, ons, onset_prior)
+            if term is None:
+                continue
         out = term if out is None else out + term
         weights[rows.names[i]] = w
     return out, weights
+
+
+def _mixture_term(rows: MatchedRows, i: int, window: tuple[float, int], prior: float, T: np.ndarray,
+                  bank: OnsetBank, onset_prior: float) -> tuple[np.ndarray | None, float]:
+    """
+    :func:`bias_covariance`'s term of test ``i`` with the onset hypotheses of its ``bank`` and the
+    window hypothesis ``window`` = ``(total, n)``: ``(term, total posterior probability)``,
+    ``term`` None below ``_MIN_WEIGHT`` (then the probability is only bounded: at most it).
+    """
+    total, n = window
+    got = bank.log_bf()
+    if got is None:
+        lbf, j0, top, slots = None, 0, 0.0, 0
+    else:
+        lbf, j0 = got
+        top, slots = max(float(lbf.max()), 0.0), lbf.size
+    lw = -math.inf
+    if n > 0:
+        lw, mw, vw = bias_evidence(total, n, 2.0 * rows.k[i])
+        lw = min(lw, 700.0)
+    top = max(top, lw)
+    rest = (1.0 - prior - onset_prior * slots) * math.exp(-top)
+    w_win = prior * math.exp(lw - top) if n > 0 else 0.0
+    # an upper bound first (every onset at the best one's Bayes factor): the common case, no term
+    if w_win + onset_prior * slots > _MIN_WEIGHT * (rest + w_win):
+        w_on = onset_prior * np.exp(lbf - top) if slots else np.zeros(0)
+        den = rest + w_win + float(w_on.sum())
+        w_win, w_on = w_win / den, w_on / den
+        w = w_win + float(w_on.sum())
+    else:
+        w = 0.0
+    if w < _MIN_WEIGHT:
+        return None, w
+    term = np.zeros((T.shape[0], T.shape[0]))
+    if slots:
+        mean, var = bank.posterior()
+        U = rows.onset_outputs(i, T)[j0:j0 + slots]                     # (slots, p)
+        term += (U.T * (w_on * (mean * mean + var))).dot(U)
+    if n > 0 and w_win > 0.0:
+        u = T.dot(rows.response(i, n))
+        a = rows.a[i]
+        term += (w_win * (mw * mw + vw) / (a * a)) * np.outer(u, u)
+    return term, w
 
 
 def matched_signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray,
@@ -730,10 +972,11 @@ def matched_signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndar
 
 
 def _signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray,
-                P0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                P0: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
     """
     :func:`matched_signatures`, ``U`` (n, m): column ``r`` the state's steady response per unit bias
-    on row ``r``, and the steady filter's transition ``A = (I - K H) Phi`` (n, n).
+    on row ``r``, the steady filter's transition ``A = (I - K H) Phi`` (n, n) and its innovation
+    covariance ``S = H P^- H^T + R`` (m, m).
     """
     # imported here: kalman is the filter's module, faults only needs its steady state
     from insar_metrology.core.kalman import steady_state_covariance
@@ -748,7 +991,29 @@ def _signatures(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray,
     Sinv_rho = np.linalg.solve(S, rho)
     a = np.sqrt(np.einsum('ir,ir->r', rho, Sinv_rho))
     sigma = np.sqrt(np.diag(S))
-    return Sinv_rho / a, a * sigma, sigma, U, A
+    return Sinv_rho / a, a * sigma, sigma, U, A, S
+
+
+def _onset_signatures(Phi: np.ndarray, H: np.ndarray, S: np.ndarray, U: np.ndarray, A: np.ndarray,
+                      rows: Sequence[int], J: int = _ONSET_WINDOW) -> tuple[np.ndarray, np.ndarray]:
+    """
+    ``(W, info)`` of :class:`MatchedRows` (``onset_W``, ``onset_info``) for the ``rows``: the steady
+    filter's state after ``j`` fused biased samples ``U_j = A U_{j-1} + K e_r`` (``U_0 = 0``,
+    ``K e_r = (I - A) U e_r``), the innovation's mean ``rho_j = e_r - H Phi U_j`` per unit bias.
+    """
+    m = H.shape[0]
+    HPhi = H.dot(Phi)
+    W, info = np.zeros((len(rows), J, m)), np.zeros((len(rows), J))
+    for i, r in enumerate(rows):
+        ke = U[:, r] - A.dot(U[:, r])
+        x = np.zeros(Phi.shape[0])
+        for j in range(J):
+            rho = -HPhi.dot(x)
+            rho[r] += 1.0
+            W[i, j] = np.linalg.solve(S, rho)
+            info[i, j] = float(rho.dot(W[i, j]))
+            x = A.dot(x) + ke
+    return W, info
 
 
 def component_sees(Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, R: np.ndarray, settings: FaultSettings,
@@ -807,6 +1072,10 @@ class MatchedRows:
         bias on each row ``(I - A)^-1 K e_r`` [state units / the row's unit].  :ivar A: (n, n) the
         steady filter's transition ``(I - K H) Phi``: :meth:`response` after ``n`` samples (the
         bias hypothesis's covariance, :func:`bias_covariance`).
+    :ivar onset_W: (len(rows), J, m) the whitened time-varying signatures ``S^-1 rho_j`` of a unit
+        bias on each row ``j`` fused samples after its onset (``rho_j = e_r - H Phi U_j``, ``U_j``
+        :meth:`response`; ``J = _ONSET_WINDOW``) [1 / the row's unit]; :ivar onset_info: (len(rows),
+        J) their information ``rho_j^T S^-1 rho_j`` [1 / the row's unit^2] (:class:`OnsetBank`).
     """
 
     rows: tuple[int, ...]
@@ -821,6 +1090,8 @@ class MatchedRows:
     a: tuple[float, ...] = ()
     U: np.ndarray | None = None
     A: np.ndarray | None = None
+    onset_W: np.ndarray | None = None
+    onset_info: np.ndarray | None = None
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def response(self, i: int, n: int) -> np.ndarray:
@@ -863,7 +1134,7 @@ class MatchedRows:
         """
         if settings.matched_sigma <= 0.0:
             return None
-        G, shift, sigma, U, A = _signatures(Phi, Q, H, R, P0)
+        G, shift, sigma, U, A, S = _signatures(Phi, Q, H, R, P0)
         seen = component_sees(Phi, Q, H, R, settings, sensor_rows, P0)
         arl0 = siegmund_arl(settings.k, settings.h)
         rows, sensors, names, ks, hs, shifts = [], [], [], [], [], []
@@ -882,10 +1153,34 @@ class MatchedRows:
                 shifts.append(float(shift[r]))
         if not rows:
             return None
+        W, info = _onset_signatures(np.asarray(Phi, dtype=float), np.asarray(H, dtype=float), S, U, A, rows)
         return cls(tuple(rows), tuple(sensors), tuple(names), np.ascontiguousarray(G[:, rows]),
                    np.diag(np.asarray(R, dtype=float)).copy(), tuple(ks), tuple(hs), tuple(shifts),
                    H if fixed_h else None, tuple(float(shift[r] / sigma[r]) for r in rows),
-                   np.ascontiguousarray(U[:, rows]), np.ascontiguousarray(A))
+                   np.ascontiguousarray(U[:, rows]), np.ascontiguousarray(A), W, info)
+
+    def onset_statistics(self, nu: np.ndarray, mask: np.ndarray | None) -> list[np.ndarray] | None:
+        """
+        The onset hypotheses' statistics of one sample (:class:`OnsetBank`): per row, the (J,)
+        products ``(S^-1 rho_j)^T nu`` of its innovation ``nu`` (m,) [the rows' units] with each
+        lag's signature [1 / the row's unit]; None when a row is absent or excluded (``mask`` not
+        None: the signatures are those of the complete set).
+        """
+        if mask is not None or self.onset_W is None:
+            return None
+        return [W.dot(nu) for W in self.onset_W]
+
+    def onset_outputs(self, i: int, T: np.ndarray) -> np.ndarray:
+        """
+        (J, p): row ``j`` the output's response ``T U_j e_r`` to a unit bias on row ``rows[i]`` after
+        ``j`` fused samples (:meth:`response`; ``T`` (p, n) the output's map of the state; cached).
+        """
+        key = ('onset_out', i)
+        got = self._cache.get(key)
+        if got is None or got[0] is not T:
+            J = self.onset_info.shape[1]
+            got = self._cache[key] = (T, np.array([T.dot(self.response(i, j)) for j in range(J)]))
+        return got[1]
 
     def statistics(self, nu: np.ndarray, P: np.ndarray, H: np.ndarray, mask: np.ndarray | None) -> list[float]:
         """

@@ -222,16 +222,20 @@ class FusionEngine:
             self.matched = faults.MatchedRows.build(Phi, Q, self._H0, self.model.R, settings,
                                                     SENSOR_ROWS, P0=self.model.P0,
                                                     fixed_h=self.model.kind == 'kf')
-            if self.matched is not None:
-                m = self.matched
-                for sensor, monitor in self.monitors.items():
-                    idx = [i for i, s in enumerate(m.sensors) if s == sensor]
-                    if idx:
-                        self._matched_of[sensor] = idx
-                        monitor.add_matched(tuple(m.names[i] for i in idx), tuple(m.k[i] for i in idx),
-                                            tuple(m.h[i] for i in idx))
         #: the prior of the bias hypotheses in the published covariance (faults.bias_covariance; 0: none)
         self.fault_prior = cfg.filter.fault_prior if self.matched is not None else 0.0
+        #: the prior of each onset hypothesis (faults.OnsetBank; 0: none) [1 per sample]
+        self.onset_prior = cfg.filter.fault_onset_prior if self.fault_prior else 0.0
+        if self.matched is not None:
+            m = self.matched
+            for sensor, monitor in self.monitors.items():
+                idx = [i for i, s in enumerate(m.sensors) if s == sensor]
+                if idx:
+                    self._matched_of[sensor] = idx
+                    monitor.add_matched(tuple(m.names[i] for i in idx), tuple(m.k[i] for i in idx),
+                                        tuple(m.h[i] for i in idx),
+                                        [faults.OnsetBank(m.onset_info[i], 2.0 * m.k[i] / m.a[i]) for i in idx]
+                                        if self.onset_prior else None)
         #: the hypotheses in the last output's covariance, ``'<sensor>: <name>'`` -> posterior probability
         self.hypotheses: dict[str, float] = {}
         #: the outputs whose covariance carried one
@@ -313,6 +317,11 @@ class FusionEngine:
             results = self.est.update_set(t, camera, laser)
         except _NUMERICAL_FAILURES as err:
             return self._failed(t_ns, f'update failed: {err}')
+        if self.onset_prior:                      # the onset banks learn whether their sample was fused
+            for sensor in self._matched_of:
+                res = results.get(sensor)
+                acc = res is not None and res.accepted
+                self.monitors[sensor].commit_onsets(acc if acc.__class__ is bool else bool(np.all(acc)))
         if record:
             excluded = {s for s, p in (('camera', mset.markers or None), ('laser', mset.laser)) if p is not None}
             excluded -= {s for s, p in (('camera', camera), ('laser', laser)) if p is not None}
@@ -358,7 +367,8 @@ class FusionEngine:
             if monitor.faulted:
                 continue
             term, weights = faults.bias_covariance(self.matched, monitor.matched_evidence(), self.fault_prior,
-                                                   self.model.mast.T, idx)
+                                                   self.model.mast.T, idx, monitor.onsets or None,
+                                                   self.onset_prior)
             if term is not None:
                 extra = term if extra is None else extra + term
                 named.update({f'{sensor}: {name}': w for name, w in weights.items()})
@@ -447,6 +457,7 @@ class FusionEngine:
         :meth:`BaselineEstimator.update_set` takes them.
         """
         e, rows, ms = self._whitened_set(t, camera, laser)
+        ms, ons = (None, None) if ms is None else ms
         gate = self.model.gate
         for sensor, part in (('camera', camera), ('laser', laser)):
             dims = rows.dims[sensor]
@@ -457,7 +468,8 @@ class FusionEngine:
             monitor = self.monitors[sensor]
             mine = None if ms is None else self._matched_of.get(sensor)
             event = monitor.observe(es, rows.present[sensor], gated, t,
-                                    None if mine is None else [ms[i] for i in mine])
+                                    None if mine is None else [ms[i] for i in mine],
+                                    None if mine is None or ons is None else [ons[i] for i in mine])
             if event == 'fault' and not self._isolated(sensor):
                 self.unisolated[sensor] = monitor.hold()       # reported, not excluded
             elif event == 'cleared':
@@ -467,6 +479,7 @@ class FusionEngine:
                 if event == 'fault' and self.rollback_sets:
                     self._roll_back(sensor, monitor.rollback_samples - 1)
                     e, rows, ms = self._whitened_set(t, camera, laser)
+                    ms, ons = (None, None) if ms is None else ms
         monitors = self.monitors
         return (None if monitors['camera'].faulted else camera), (None if monitors['laser'].faulted else laser)
 
@@ -492,7 +505,9 @@ class FusionEngine:
         in one go: ``S = H P H^T + R`` over the nine rows with the cross-sensor blocks and the
         absent components' rows zeroed (1 on the diagonal), one Cholesky factor and one
         triangular solve (``e`` = 0 at the absent components).  ``rows``: :class:`_ScreenRows`.
-        ``matched``: the matched statistics (:attr:`matched`'s rows, a list), or None.
+        ``matched``: ``(statistics, onsets)``, the matched statistics (:attr:`matched`'s rows, a
+        list) and their onset statistics (:meth:`~insar_metrology.core.faults.MatchedRows.onset_statistics`;
+        None without onset hypotheses or on an incomplete set), or None without matched tests.
         """
         kf = self.model.kind == 'kf'
         x, P, J, h = self.est.prior(t, linearise=not kf)
@@ -524,7 +539,8 @@ class FusionEngine:
                 if monitor.faulted:
                     mask = np.ones(9, dtype=bool) if mask is None else mask.copy()
                     mask[SENSOR_ROWS[sensor]] = False
-            matched = self.matched.statistics(nu, P, H, mask)
+            matched = (self.matched.statistics(nu, P, H, mask),
+                       self.matched.onset_statistics(nu, mask) if self.onset_prior else None)
         S = H.dot(P).dot(HT)
         S *= rows.W
         S += rows.D

@@ -28,7 +28,8 @@ from insar_metrology.core.faults import Cusum, FaultSettings
 from insar_metrology.core.fusion import FusionEngine
 from insar_metrology.core.simulation import simulate
 
-__all__ = ['FaultRun', 'feed_raw_step', 'fault_run', 'false_alarm_rate', 'matched_false_alarms', 'AXES']
+__all__ = ['FaultRun', 'feed_raw_step', 'fault_run', 'false_alarm_rate', 'matched_false_alarms', 'AXES',
+           'hypothesis_cost']
 
 AXES = {'laser': {'lateral-x': 0, 'range': 1, 'lateral-z': 2}, 'camera': {'x1': 0, 'y1': 1}}
 _T0_NS = 10**9                                   # stamp of step 0 (a zero stamp is refused)
@@ -225,6 +226,50 @@ def matched_false_alarms(k: float, h: float, samples: int, streams: int = 1000, 
             'siegmund': total * 2 / siegmund_arl(k, h)}
 
 
+def hypothesis_cost(cfg: ScenarioConfig, seeds: range, sensor: str = 'laser', axis: int = 1, size: float = 0.0,
+                    onset_s: float = 10.0, end_s: float = 20.0, duration_s: float = 300.0) -> dict:
+    """
+    What the bias hypotheses in the published covariance (``core/faults.py``) do to its
+    consistency: each seed run twice through :func:`fault_run`, with ``cfg`` and with
+    ``filter.fault_prior`` 0 (the filter's own covariance; the same estimates), with a bias of
+    ``size`` innovation sigma on ``sensor`` ``axis`` over ``[onset_s, end_s)`` [s] of 30 s runs, as
+    :func:`fault_table`'s (``size`` 0: clean data over ``duration_s`` [s]).  Over the published steps after the first 100 (clean), or those of
+    the fault before its detection (a bias): ``steps``, ``term_fraction`` (the steps whose covariance
+    carries a term), ``inside`` / ``inside_own`` (every component of ``[dm; mu]`` inside its
+    3 sigma), the 6-dof NEES's median, mean and fraction inside ``chi2_6(0.997)`` (``nees_*``), and
+    the same on the steps with a term (``term_nees_median``, ``term_nees_inside``,
+    ``term_own_nees_median``).  [1; NEES dimensionless]
+    """
+    from insar_metrology.core.configtools import replace_path
+
+    own_cfg = replace_path(cfg, 'filter.fault_prior', 0.0)
+    bound = float(ChiSquareGate(0.997).threshold(6))          # chi2.ppf(0.997, 6)
+    pub, own, term, ins, ins_own = [], [], [], [], []
+    for seed in seeds:
+        if size:
+            a, b = (fault_run(c, sensor, axis, size, 0.0, onset_s, end_s, 30.0, seed) for c in (cfg, own_cfg))
+        else:
+            a, b = (fault_run(c, sensor, axis, 0.0, 0.0, 1e9, 1e9 + 1.0, duration_s, seed) for c in (cfg, own_cfg))
+        stop = a.end_k if a.detect_k is None else a.detect_k
+        for k, v in a.nees6.items():
+            if (size and a.onset_k <= k < stop) or (not size and k >= 100):
+                pub.append(v)
+                own.append(b.nees6[k])
+                term.append(v != b.nees6[k])
+                ins.append(a.inside[k])
+                ins_own.append(b.inside[k])
+    pub, own, term = np.array(pub), np.array(own), np.array(term, dtype=bool)
+    out = {'steps': int(pub.size), 'term_fraction': float(term.mean()), 'inside': float(np.mean(ins)),
+           'inside_own': float(np.mean(ins_own)), 'nees_median': float(np.median(pub)),
+           'nees_mean': float(pub.mean()), 'nees_inside': float(np.mean(pub <= bound)),
+           'own_nees_median': float(np.median(own)), 'own_nees_inside': float(np.mean(own <= bound))}
+    if term.any():
+        out.update(term_nees_median=float(np.median(pub[term])), term_nees_inside=float(np.mean(pub[term] <= bound)),
+                   term_own_nees_median=float(np.median(own[term])),
+                   term_own_nees_inside=float(np.mean(own[term] <= bound)))
+    return out
+
+
 def fault_table(cfg: ScenarioConfig, cases: list[tuple[str, int, float, float]], seeds: range,
                 onset_s: float = 10.0, end_s: float = 20.0, duration_s: float = 30.0) -> list[dict]:
     """
@@ -252,6 +297,20 @@ def fault_table(cfg: ScenarioConfig, cases: list[tuple[str, int, float, float]],
             'unisolated': sum(r.unisolated for r in runs),
         })
     return rows
+
+
+def _print_cost(cost: dict, size: float, name: str) -> None:
+    """``study faults``' lines of :func:`hypothesis_cost` (``cost``: ``clean`` / ``bias`` -> its dict)."""
+    for what, v in cost.items():
+        where = ('clean, 300 s per run, after the first 100 steps' if what == 'clean' else
+                 f'a {size:g}-sigma {name} during the fault, before its detection')
+        with_term = '' if 'term_nees_median' not in v else (
+            f'; on the steps with a term: NEES6 median {v["term_nees_median"]:.2f} (own {v["term_own_nees_median"]:.2f}), '
+            f'inside {v["term_nees_inside"]:.3f} (own {v["term_own_nees_inside"]:.3f})')
+        print(f'bias hypotheses in the covariance ({where}; {v["steps"]} steps): a term on '
+              f'{100 * v["term_fraction"]:.2f} %; in 3 sigma {v["inside"]:.4f} (own {v["inside_own"]:.4f}); '
+              f'NEES6 median {v["nees_median"]:.3f} (own {v["own_nees_median"]:.3f}), mean {v["nees_mean"]:.3f}, '
+              f'inside chi2_6(0.997) {v["nees_inside"]:.4f} (own {v["own_nees_inside"]:.4f})' + with_term)
 
 
 def _study_faults(args: 'argparse.Namespace') -> int:
@@ -297,9 +356,15 @@ def _study_faults(args: 'argparse.Namespace') -> int:
         fa_matched[f'{sensor} {name}'] = matched_false_alarms(matched.k[i], matched.h[i],
                                                               int(args.fa_hours * 72000), streams=2000,
                                                               seed=args.seed)
+    cost = {}
+    if matched is not None and cfg.filter.fault_prior > 0.0:     # the bias hypotheses' share of the covariance
+        i = 0
+        axis = matched.rows[i] - (6 if matched.sensors[i] == 'laser' else 0)
+        cost = {'clean': hypothesis_cost(cfg, seeds, duration_s=300.0),
+                'bias': hypothesis_cost(cfg, seeds, matched.sensors[i], axis, settings.matched_sigma)}
     if args.json:
         print(json.dumps({'rows': rows, 'false_alarms': fa, 'matched_persistent': persistent,
-                          'matched_false_alarms': fa_matched}, indent=1))
+                          'matched_false_alarms': fa_matched, 'hypothesis_cost': cost}, indent=1))
         return 0
     print(f'{cfg.name}: bias from 10 s to 20 s of 30 s, {args.runs} seeded runs per row; sizes in innovation sigma')
     print(f'{"sensor":7} {"axis":9} {"size":>5} {"ramp/s":>6} {"sigma":>9} {"flag":>5} {"delay":>6} {"max":>4} '
@@ -323,6 +388,7 @@ def _study_faults(args: 'argparse.Namespace') -> int:
     for name, v in fa_matched.items():
         print(f'false alarms, matched {name}: {v["alarms"]} in {v["samples"] / 72000:.0f} h at 20 Hz '
               f'(Siegmund predicts {v["siegmund"]:.2f}): {v["per_10h_20hz"]:.3f} per 10 h')
+    _print_cost(cost, settings.matched_sigma, matched.names[0] if matched else '')
     return 0
 
 
