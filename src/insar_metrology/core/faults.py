@@ -449,6 +449,15 @@ class SensorMonitor:
             for bank, d in zip(self.onsets, pending):
                 bank.step(d, fused)
 
+    def restart_onsets(self) -> None:
+        """
+        The onset hypotheses restart, as on an incomplete set: a set without this sensor's part,
+        or one whose other sensor's part the filter rejected (its innovation is an outlier).
+        """
+        for bank in self.onsets:
+            bank.reset()
+        self._onset_pending = None
+
     def observe(self, e: np.ndarray, present: np.ndarray | None, gated: bool, t: float | None = None,
                 matched: list[float] | None = None, onset: list[np.ndarray] | None = None) -> str:
         """
@@ -788,7 +797,10 @@ class OnsetBank:
         self._c1, self._l1 = self._c[1:], self._l[1:]
 
     def step(self, d: np.ndarray, fused: bool) -> None:
-        """One sample's statistics ``d`` (J,); ``fused``: whether the filter fused it."""
+        """One sample's statistics ``d`` (J,); ``fused``: whether the filter fused it (a non-finite ``d``: restart)."""
+        if not np.isfinite(d).all():
+            self.reset()
+            return
         n = self.n or 1
         J = self.z.size
         if fused and n == J and not self._irregular:   # the common case: add, shift, in one call
@@ -931,7 +943,6 @@ def _mixture_term(rows: MatchedRows, i: int, window: tuple[float, int], prior: f
     lw = -math.inf
     if n > 0:
         lw, mw, vw = bias_evidence(total, n, 2.0 * rows.k[i])
-        lw = min(lw, 700.0)
     top = max(top, lw)
     rest = (1.0 - prior - onset_prior * slots) * math.exp(-top)
     w_win = prior * math.exp(lw - top) if n > 0 else 0.0

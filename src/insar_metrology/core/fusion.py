@@ -318,10 +318,13 @@ class FusionEngine:
         except _NUMERICAL_FAILURES as err:
             return self._failed(t_ns, f'update failed: {err}')
         if self.onset_prior:                      # the onset banks learn whether their sample was fused
+            accepted = {s: bool(np.all(r.accepted)) for s, r in results.items()}
             for sensor in self._matched_of:
-                res = results.get(sensor)
-                acc = res is not None and res.accepted
-                self.monitors[sensor].commit_onsets(acc if acc.__class__ is bool else bool(np.all(acc)))
+                monitor = self.monitors[sensor]
+                if all(a for s, a in accepted.items() if s != sensor):
+                    monitor.commit_onsets(accepted.get(sensor, False))
+                else:                             # another part rejected: its innovation is no evidence
+                    monitor.restart_onsets()
         if record:
             excluded = {s for s, p in (('camera', mset.markers or None), ('laser', mset.laser)) if p is not None}
             excluded -= {s for s, p in (('camera', camera), ('laser', laser)) if p is not None}
@@ -369,7 +372,7 @@ class FusionEngine:
             term, weights = faults.bias_covariance(self.matched, monitor.matched_evidence(), self.fault_prior,
                                                    self.model.mast.T, idx, monitor.onsets or None,
                                                    self.onset_prior)
-            if term is not None:
+            if term is not None and np.isfinite(term).all():
                 extra = term if extra is None else extra + term
                 named.update({f'{sensor}: {name}': w for name, w in weights.items()})
         if published:
@@ -462,6 +465,8 @@ class FusionEngine:
         for sensor, part in (('camera', camera), ('laser', laser)):
             dims = rows.dims[sensor]
             if part is None or not dims:
+                if self.onset_prior and part is None:   # the set is incomplete: the onsets restart
+                    self.monitors[sensor].restart_onsets()
                 continue
             es = e[:6] if sensor == 'camera' else e[6:]      # (lists of floats: cheaper here)
             gated = gate is None or sum([x * x for x in es]) <= gate.threshold(dims)
