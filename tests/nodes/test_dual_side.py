@@ -419,16 +419,20 @@ def test_live_dual_graph_matches_the_contract_per_namespace(ros):
     thread = threading.Thread(target=target)
     thread.start()
     try:
+        # An endpoint can be discovered before its node's name (rmw's graph message): it lists as
+        # _NODE_NAME_UNKNOWN_ meanwhile, so the graph has settled only when every entry matches.
+        last = {}
+
         def seen():
-            live_now = _live_snapshot(probe, expect)
+            last['snap'] = _live_snapshot(probe, expect)
             return 'error' in result or all(
                 {e for e in pubs if e[1] not in ignore} == want[0]
-                and {e for e in subs if e[1] not in ignore} >= want[1]
-                for (pubs, subs), want in ((live_now[t], expect[t]) for t in expect))
+                and {e for e in subs if e[1] not in ignore} == want[1]
+                for (pubs, subs), want in ((last['snap'][t], expect[t]) for t in expect))
 
         ok = ros.spin_until(executor, seen, 30.0)
         assert 'error' not in result, result['error']
-        snap = _live_snapshot(probe, expect)
+        snap = last['snap']
         assert ok, {t: (snap[t], expect[t]) for t in expect if snap[t] != expect[t]}
         for t, (pubs, subs) in snap.items():
             assert {e for e in pubs if e[1] not in ignore} == expect[t][0], t
@@ -779,16 +783,27 @@ def test_ros2_run_with_a_namespace(ros, procs):
             assert p.popen.poll() is None, f'{name} ended early\n{p.report()}'
         assert ros.spin_until(executor, lambda: len(got['baseline']) >= 20 and len(got['attitude']) >= 5, 60.0), \
             (len(got['baseline']), len(got['attitude']), started['estimator'].report())
-        pubs = {(i.node_namespace, i.node_name) for i in probe.get_publishers_info_by_topic('/side1/baseline')}
+
+        def names():                   # an endpoint's node name can lag its discovery: wait for the names
+            ends = lambda info, topic: {(i.node_namespace, i.node_name) for i in info(topic)}   # noqa: E731
+            return (ends(probe.get_publishers_info_by_topic, '/side1/baseline'),
+                    ends(probe.get_subscriptions_info_by_topic, '/side1/camera/led1'),
+                    ends(probe.get_subscriptions_info_by_topic, '/side1/baseline'))
+
+        def settled():
+            pubs, led_subs, baseline_subs = names()
+            return (pubs == {('/side1', 'estimator')} and ('/side1', 'estimator') in led_subs
+                    and ('/', 'baseline_combiner') in baseline_subs)
+
+        ros.spin_until(executor, settled, 10.0)
+        pubs, led_subs, baseline_subs = names()
         assert pubs == {('/side1', 'estimator')}
-        subs = {(i.node_namespace, i.node_name) for i in probe.get_subscriptions_info_by_topic('/side1/camera/led1')}
-        assert ('/side1', 'estimator') in subs
+        assert ('/side1', 'estimator') in led_subs
         assert not probe.get_publishers_info_by_topic('/baseline')          # nothing left in the root namespace
         assert got['attitude'][0].header.frame_id == 'o'
         assert got['baseline'][0].header.frame_id == 'ics'
         # the combiner hears side 1 and the attitude; side 2 is not running: it waits for it, by name
-        subs = {(i.node_namespace, i.node_name) for i in probe.get_subscriptions_info_by_topic('/side1/baseline')}
-        assert ('/', 'baseline_combiner') in subs
+        assert ('/', 'baseline_combiner') in baseline_subs
         def dual_values():
             return {kv.key: kv.value for kv in got['dual'][-1].status[0].values} if got['dual'] else {}
 
