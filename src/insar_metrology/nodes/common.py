@@ -41,6 +41,10 @@ BODY_TOPICS = body_topic_names()
 DUAL_SIDE_TOPICS = dual_side_topic_names()
 
 
+GRID_TOLERANCE_NS = 2_000_000      # GridTimer: a one-shot this far past its grid instant waits for the next [ns]
+GRID_RETRIES = 5                   # GridTimer: at most this many times
+
+
 def on_grid(t_ns: int, period_ns: int) -> int:
     """The instant of the grid of ``period_ns`` (the multiples of the period since the clock's epoch) nearest to ``t_ns``."""
     return (int(t_ns) + period_ns // 2) // period_ns * period_ns
@@ -52,6 +56,11 @@ class GridTimer:
     one-shot timer waits for the next grid instant, then the periodic timer starts there (rcl
     timers keep their schedule) and the callback runs at once.  The calls lag the grid by the
     one-shot's own latency (sub-millisecond; a caller that stamps by the grid rounds it away).
+    A one-shot that fires off the grid (:data:`GRID_TOLERANCE_NS`, a tenth of the period at
+    most: the executor began spinning after the instant, so rcl runs the overdue timer at
+    once) waits for the next instant instead, at most :data:`GRID_RETRIES` times: a periodic
+    timer started there would keep that lag in every call (and the stamps, rounded to the
+    grid, a constant latency of up to the period).
 
     Why: every wall-clock sampler of a real-time graph (each side's ``mast_dynamics``, the
     ``star_sensor``) samples at the same instants, as sensors triggered by the onboard time's
@@ -65,13 +74,22 @@ class GridTimer:
     def __init__(self, node: Node, period_ns: int, callback: Callable[[], None]) -> None:
         self.node, self.period_ns, self.callback = node, int(period_ns), callback
         self.timer = None
-        now = node.get_clock().now().nanoseconds
+        self.retries = 0                  # one-shots that fired off the grid
+        self._align = None
+        self._arm(node.get_clock().now().nanoseconds)
+
+    def _arm(self, now: int) -> None:
         delay_ns = (-now) % self.period_ns or self.period_ns
-        self._align = node.create_timer(delay_ns * 1e-9, self._start)
+        self._align = self.node.create_timer(delay_ns * 1e-9, self._start)
 
     def _start(self) -> None:
         self.node.destroy_timer(self._align)
         self._align = None
+        now = self.node.get_clock().now().nanoseconds
+        if now % self.period_ns > min(GRID_TOLERANCE_NS, self.period_ns // 10) and self.retries < GRID_RETRIES:
+            self.retries += 1
+            self._arm(now)
+            return
         self.timer = self.node.create_timer(self.period_ns * 1e-9, self.callback)
         self.callback()
 
