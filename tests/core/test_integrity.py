@@ -43,6 +43,29 @@ def test_the_contract_publisher_is_preferred_when_an_injector_speaks_first():
     assert lock.locked == CAM.gid
 
 
+def test_a_topic_not_published_yet_is_flagged_only_if_its_first_sample_is_ambiguous():
+    """
+    A marker out of the field of view from the start: its one listed publisher has sent nothing
+    yet and is the one its first sample would lock; two publishers, or an injector beside the
+    contract's, are flagged before any sample (regression: the one publisher was 'other than the
+    one fused (none yet)', and the estimator DEGRADED for as long as the marker was unseen).
+    """
+    lock = _lock()
+    lock.observe([CAM])
+    assert lock.others(0) == [] and lock.reason(0) == ''
+    lock.observe([CAM, INJ])                          # the contract's publisher and an injector
+    assert lock.others(0) == [INJ]
+    assert lock.reason(0) == ('/camera/led1: 1 publisher(s) other than the one fused (none yet): '
+                              f'{INJ.label()} (0 samples not fused)')
+    lock.observe([CAM, CAM2])                         # two with the contract's name: either could lock
+    assert lock.others(0) == [CAM, CAM2]
+    free = InputLock('/camera/led1')                  # no contract name: one is clean, two are not
+    free.observe([INJ])
+    assert free.others(0) == []
+    free.observe([INJ, CAM])
+    assert len(free.others(0)) == 2
+
+
 def test_a_restarted_sensor_is_locked_onto_again():
     lock = _lock()
     lock.observe([CAM])

@@ -197,3 +197,23 @@ def test_the_estimator_diagnostics_keys_are_the_documented_ones(node_context):
     documented = set(re.findall(r'[a-z][a-z0-9_]*', block.split('key/value strings:', 1)[1]))
     published = set(est.diagnostics_values()) | {'fused_sets'}          # (fused_sets: added at publication)
     assert documented == published, (documented - published, published - documented)
+
+
+def test_an_incompatible_qos_is_named_by_its_policy_with_what_the_node_requests(ros):
+    """
+    Regression: a best-effort publisher was told 'policy id RMW_QOS_POLICY_RELIABILITY ... the
+    sensors must offer a deadline of at most 0.125 s', the deadline advice whatever the policy.
+    """
+    from rclpy.qos import QoSPolicyKind
+
+    from insar_metrology.core.configtools import replace_path
+    from insar_metrology.nodes.estimator import incompatible_qos_text
+
+    cfg = replace_path(load_scenario(ros.paper_a), 'graph.clock', 'realtime')
+    assert incompatible_qos_text('/laser/reflector', QoSPolicyKind.RELIABILITY, cfg, 'laser') == (
+        '/laser/reflector: a publisher offers an incompatible QoS (RELIABILITY); no messages will arrive '
+        'from it. this node requests reliable delivery: the sensors must offer RELIABLE (nodes.common.sensor_qos)')
+    deadline = incompatible_qos_text('/laser/reflector', QoSPolicyKind.DEADLINE, cfg, 'laser')
+    assert deadline.endswith('with graph.deadline_periods = 2.5 the sensors must offer a deadline of at most '
+                             '0.125 s (nodes.common.sensor_qos)'), deadline
+    assert '(DURABILITY)' in incompatible_qos_text('/camera/led1', QoSPolicyKind.DURABILITY, cfg, 'camera')

@@ -169,6 +169,42 @@ def _feed_until(r, traj, k: int, camera: bool, done, max_steps: int = _MAX_STEPS
     return k + max_steps, False
 
 
+def test_a_laser_whose_clock_runs_ahead_is_refused_on_the_system_clock(rig):
+    """
+    Wall clock: a laser driver stamping 0.5 s ahead of the estimator's clock (its clock off) is
+    refused part by part (more than ``graph.future_skew_realtime_s`` in the future), its sensor
+    stale, the camera fused; 20 ms ahead (a clock synchronised to milliseconds) is fused.
+    Regression: within the 1 s of ``graph.future_skew_s`` the laser's sets were fused ahead of
+    the camera's, every camera part then late, the state OK with the published sigma 0.79 mm
+    against errors of 3-11 mm.
+    """
+    r = rig(params={'graph.clock': 'realtime'}, sim_time=False)
+    assert r.cfg.graph.future_skew_realtime_s == 0.05
+    traj = trajectory(r.cfg, 200, seed=1013)
+    period = 1.0 / r.cfg.camera.rate_hz
+
+    def feed(steps, lead_ns: int) -> None:
+        next_t = time.monotonic()
+        for k in steps:
+            t = r.est.get_clock().now().nanoseconds
+            r.send_camera(t, traj.zc[k])
+            r.send_laser(t + lead_ns, traj.zl[k])
+            next_t += period
+            while time.monotonic() < next_t:
+                r.executor.spin_once(timeout_sec=0.002)
+
+    feed(range(1, 41), 500_000_000)
+    r.settle()
+    v = r.values()
+    assert v['invalid_laser'] == 40 and v['updates_laser'] == 0, v
+    assert v['updates_camera'] >= 35, v
+    assert r.spin_until(lambda: r.est.state == 'DEGRADED' and 'laser' in r.values()['stale'], 5.0), r.values()
+    feed(range(41, 81), 20_000_000)
+    r.settle()
+    v = r.values()
+    assert v['invalid_laser'] == 40 and v['updates_laser'] >= 35, v
+
+
 def test_a_silent_camera_is_seen_by_its_arrival_age(rig):
     """
     Case 10, wall clock: with ``graph.deadline_periods = 2.5`` (0.125 s at 20 Hz) the estimator
@@ -269,6 +305,33 @@ def test_both_sensors_silent_coasts_honestly(rig):
     assert r.values()['coasted'] == len(coast) and r.values()['callback_errors'] == 0
     print(f'\n[case 11] {len(coast)} coasted estimates over 10 s; attitude variance '
           f'{var[0]:.2e} -> {var[-1]:.2e} rad^2')
+
+
+def test_sets_fused_after_coasted_predictions_stamped_later_are_not_published(rig):
+    """
+    Case 11b: coasting, then a burst of the sets the node coasted over (stamped before the
+    predictions already published): fused, not published (``superseded``), so the output's
+    stamps only increase; the next sets are published again (regression: 20 stamps went back by
+    up to 0.78 s after a burst, which a tf consumer drops or misorders).
+    """
+    r = rig()
+    traj = trajectory(r.cfg, 320, seed=1112)
+    r.run(traj, range(1, 201))
+    r.run(traj, range(201, 241), camera=False, laser=False)      # coasting from ~0.5 s on
+    coast_last = _estimates(r)[-1][0]
+    assert r.est.coasted > 0 and coast_last == int(traj.t_ns[240])
+    for k in range(221, 241):                                    # the burst, the clock at step 240
+        r.send_camera(int(traj.t_ns[k]), traj.zc[k])
+        r.send_laser(int(traj.t_ns[k]), traj.zl[k])
+    r.settle()
+    assert r.spin_until(lambda: r.values()['superseded'] == 20, 5.0), r.values()['superseded']
+    assert r.est.engine.last_fused_ns == int(traj.t_ns[240])     # every set of the burst fused
+    assert _estimates(r)[-1][0] == coast_last                    # none of them published
+    r.run(traj, range(241, 320))
+    stamps = [e[0] for e in _estimates(r)]
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    assert stamps[-1] == int(traj.t_ns[319]) and r.values()['superseded'] == 20
+    assert r.spin_until(lambda: r.last_state() == 'OK', 2.0), r.states_seen()
 
 
 # ------------------------------------------------------------------------------ case 12

@@ -214,6 +214,18 @@ class FilterConfig:
                                 'fused, at most this long before the last fused stamp, is fused '
                                 'exactly (the filter re-filters from before it); older parts are '
                                 'refused and counted (0: every late part is refused)')
+    fault_frozen_camera: int = spec(3, unit='samples', range=(0, 100000),
+                                    doc='frozen-sensor test: a camera whose raw measurement (every marker) is '
+                                        'the same, bit for bit, for this many samples in a row (a driver '
+                                        'resending its last frame; noise never repeats) is excluded, whatever '
+                                        'the laser (no isolation test: the evidence is certain), the sets since '
+                                        'the first of them fused again without it; repeats also restart its '
+                                        'recovery test (0: no test).  Six coordinates: with a quantum of a '
+                                        'tenth of the noise sigma, a repeat of all six has probability ~5e-10')
+    fault_frozen_laser: int = spec(10, unit='samples', range=(0, 100000),
+                                   doc='frozen-sensor test of the laser, as fault_frozen_camera: more samples, '
+                                       'as a point from one quantised range repeats far more often (a '
+                                       'quantum of a tenth of its sigma: ~0.03 per pair of samples)')
     fault_recovery_window: int = spec(100, unit='samples', range=(1, 10000000),
                                       doc='a faulted sensor is re-admitted after this many consecutive '
                                           'samples inside the gate with no CUSUM / windowed-NIS alarm')
@@ -277,7 +289,14 @@ class GraphConfig:
                              doc='estimator: longest wait (ROS clock) for the rest of a measurement '
                                  'set before it is fused as it is')
     future_skew_s: float = spec(1.0, unit='s', range=(0.0, 1e6),
-                                doc='estimator: a stamp further than this ahead of its clock is rejected')
+                                doc='estimator on a sim clock (clock accelerated): a stamp further than this '
+                                    'ahead of its clock is rejected (a bag player may publish /clock more '
+                                    'slowly than the data)')
+    future_skew_realtime_s: float = spec(0.05, unit='s', range=(0.0, 1e6),
+                                         doc='estimator on the system clock (clock realtime): a stamp further '
+                                             'than this ahead of its clock is rejected: no acquisition time of a '
+                                             'sensor synchronised to it (NTP, PTP: milliseconds); a driver whose '
+                                             'clock runs ahead is refused, named, and its sensor goes stale')
     sensor_timeout_s: float = spec(0.25, unit='s', range=(0.0, 1e6), lo_open=True,
                                    doc='estimator: a sensor silent for longer is reported stale (DEGRADED)')
     coast_after_s: float = spec(0.5, unit='s', range=(0.0, 1e6), lo_open=True,

@@ -219,6 +219,8 @@ class FaultSettings:
         probability [1] (:meth:`SensorMonitor.inconsistent_before`).
     :ivar matched_sigma: the design bias of the matched tests [innovation sigma] (0: none).
     :ivar gate_pfa: the per-sample gate's rejection probability of a clean sample [1] (0: no gate).
+    :ivar frozen_camera: identical raw measurements in a row for the camera's frozen-sensor test
+        [samples] (0: no test).  :ivar frozen_laser: the laser's.
     """
 
     k: float = 1.0
@@ -230,6 +232,8 @@ class FaultSettings:
     isolation_pfa: float = 1e-3
     matched_sigma: float = 3.0
     gate_pfa: float = 1e-4
+    frozen_camera: int = 0
+    frozen_laser: int = 0
 
     @classmethod
     def from_config(cls, f: 'FilterConfig') -> 'FaultSettings':
@@ -237,7 +241,8 @@ class FaultSettings:
         return cls(k=f.fault_cusum_k, h=f.fault_cusum_h, window=f.fault_window, window_pfa=f.fault_window_pfa,
                    recovery_window=f.fault_recovery_window, run_length=f.lockout_count,
                    isolation_pfa=f.fault_isolation_pfa, matched_sigma=f.fault_matched_sigma,
-                   gate_pfa=(1.0 - f.gate_probability) if f.gate_enabled else 0.0)
+                   gate_pfa=(1.0 - f.gate_probability) if f.gate_enabled else 0.0,
+                   frozen_camera=f.fault_frozen_camera, frozen_laser=f.fault_frozen_laser)
 
 
 def ramp_onset(x: Sequence[float | None]) -> tuple[int, int]:
@@ -404,6 +409,9 @@ class SensorMonitor:
         self._run = 0                     # consecutive base-gate rejections
         self._signs = [0] * dim           # their summed signs per component
         self._clean = 0                   # recovery: consecutive clean samples
+        self._repeats = 0                 # raw measurements in a row equal to the one before
+        #: the fault declared is certain (the frozen-sensor test): no isolation test
+        self.certain = False
         #: the last samples, ``(t, NIS, dof, gated)``, oldest first (the isolation test)
         self.recent: deque = deque(maxlen=_RECENT + settings.recovery_window)
         #: at a fault: how many samples back (this one included) the test places its onset (the
@@ -459,7 +467,8 @@ class SensorMonitor:
         self._onset_pending = None
 
     def observe(self, e: np.ndarray, present: np.ndarray | None, gated: bool, t: float | None = None,
-                matched: list[float] | None = None, onset: list[np.ndarray] | None = None) -> str:
+                matched: list[float] | None = None, onset: list[np.ndarray] | None = None,
+                repeat: bool = False) -> str:
         """
         One measurement of the sensor.
 
@@ -473,6 +482,9 @@ class SensorMonitor:
         :param onset: the onset statistics of the sample (:meth:`MatchedRows.onset_statistics`),
             one (J,) array per test, held for :meth:`commit_onsets`; None while the sensor is
             admitted and has onset banks: the set is incomplete, and the banks restart.
+        :param repeat: the sample's raw measurement is the same, bit for bit, as the sensor's one
+            before (the frozen-sensor test: ``frozen_<sensor>`` in a row, the first included, are a
+            certain fault, :attr:`certain`; while faulted, a repeat restarts the recovery test).
         :return: ``'fault'`` (the sensor is faulted from this sample on, this one excluded),
             ``'recovered'`` (admitted again, this one fused), ``'cleared'`` (a suspect passed
             the recovery test), or ``''``.
@@ -489,7 +501,11 @@ class SensorMonitor:
         nis = sum([x * x for x in v])
         self.recent.append((self.seen if t is None else t, nis, len(v) if present is None else sum(present),
                             gated))
+        self._repeats = self._repeats + 1 if repeat else 0
         alarm = self._test(v, present, gated, nis)
+        frozen = self._frozen()
+        if frozen and not self.faulted:
+            alarm = frozen
         if not alarm and matched is not None and not self.faulted:
             alarm = self._matched_step(matched, gated)
         if self.onsets and not self.faulted and not alarm:
@@ -500,6 +516,7 @@ class SensorMonitor:
         if not self.faulted:
             if alarm:
                 self.faulted, self.reason = True, f'{self.sensor}: {alarm}'
+                self.certain = bool(frozen)
                 self.alarms += 1
                 self.last_delay = self.samples
                 self._restart()
@@ -511,6 +528,9 @@ class SensorMonitor:
             return ''
         if not gated:                     # a rejected sample neither counts nor restarts the count
             return ''
+        if self._repeats:                 # (a frozen sensor's repeat is no clean sample)
+            self._clean = 0
+            return ''
         self._clean += 1
         if self._clean < self.settings.recovery_window:
             return ''
@@ -521,6 +541,14 @@ class SensorMonitor:
         self.faulted, self.reason = False, ''
         self.recoveries += 1
         return 'recovered'
+
+    def _frozen(self) -> str:
+        """The frozen-sensor test: why it alarms ('' if not), the onset at the first of the identical samples."""
+        n = self.settings.frozen_camera if self.sensor == 'camera' else self.settings.frozen_laser
+        if not n or self._repeats + 1 < n:
+            return ''
+        self.onset_samples = self.rollback_samples = self._repeats + 1
+        return f'frozen: {self._repeats + 1} identical measurements in a row'
 
     def hold(self) -> str:
         """

@@ -37,6 +37,9 @@ same order:
    (sub-gate errors of one sensor corrupt the shared state, and the other's innovations see it).
    The prediction (and the EKF linearisation) the screening uses is the set's own
    (:meth:`~insar_metrology.core.driver.FilterDriver.prior`): computed once.
+   **Frozen sensor** (``filter.fault_frozen_camera``, ``_laser``): a part the same, bit for bit, as its
+   sensor's part before it, that many times in a row, is a certain fault (a driver resending its
+   last frame): the sensor is excluded without the isolation test, even the last admitted one.
    **Roll-back**: at a fault the filter is restored from before the fault's estimated onset
    (the alarming CUSUM's last zero, the rejection run, or further back where a ramp fits the
    alarming statistic better, :func:`~insar_metrology.core.faults.ramp_onset`; at most
@@ -196,8 +199,8 @@ class FusionEngine:
         self.dt_ns = int(round(dt * 1e9))
         every = sensor_decimation(cfg)
         g = cfg.graph
-        self.assembler = MeasurementAssembler(self.dt_ns, every, int(g.max_wait_s * 1e9),
-                                              int(g.future_skew_s * 1e9),
+        skew_s = g.future_skew_realtime_s if g.clock == 'realtime' else g.future_skew_s
+        self.assembler = MeasurementAssembler(self.dt_ns, every, int(g.max_wait_s * 1e9), int(skew_s * 1e9),
                                               min_spacing=g.min_sample_spacing,
                                               max_pending=g.max_pending_stamps,
                                               stale_ns=int(g.sensor_timeout_s * 1e9), part_names=part_names,
@@ -242,6 +245,7 @@ class FusionEngine:
         self.hypothesis_outputs = 0
         #: sensor -> its unisolated alarm (not acted on: item 7), until its recovery test passes
         self.unisolated: dict[str, str] = {}
+        self._last_parts: dict[str, list] = {}     # sensor -> its last screened part (the frozen-sensor test)
         self._screen_rows: dict[tuple, _ScreenRows] = {}       # per pattern of present components
         #: the last fused sets, oldest first (roll-back and re-filtering): those within the lag,
         #: and with fault detection at least the last ``fault_rollback_window``
@@ -474,8 +478,9 @@ class FusionEngine:
             mine = None if ms is None else self._matched_of.get(sensor)
             event = monitor.observe(es, rows.present[sensor], gated, t,
                                     None if mine is None else [ms[i] for i in mine],
-                                    None if mine is None or ons is None else [ons[i] for i in mine])
-            if event == 'fault' and not self._isolated(sensor):
+                                    None if mine is None or ons is None else [ons[i] for i in mine],
+                                    repeat=self._repeated(sensor, part))
+            if event == 'fault' and not monitor.certain and not self._isolated(sensor):
                 self.unisolated[sensor] = monitor.hold()       # reported, not excluded
             elif event == 'cleared':
                 self.unisolated.pop(sensor, None)
@@ -487,6 +492,12 @@ class FusionEngine:
                     ms, ons = (None, None) if ms is None else ms
         monitors = self.monitors
         return (None if monitors['camera'].faulted else camera), (None if monitors['laser'].faulted else laser)
+
+    def _repeated(self, sensor: str, part: tuple | np.ndarray) -> bool:
+        """Whether ``part`` (a camera ``(xy, visible)`` or a laser vector) is, bit for bit, the sensor's screened part before it."""
+        arrays = part if isinstance(part, tuple) else (part,)
+        last, self._last_parts[sensor] = self._last_parts.get(sensor), [np.array(a, copy=True) for a in arrays]
+        return last is not None and all(np.array_equal(a, b, equal_nan=True) for a, b in zip(last, arrays))
 
     def _isolated(self, sensor: str) -> bool:
         """

@@ -193,8 +193,16 @@ class InputLock:
         return self.publishers.get(gid, Endpoint(gid))
 
     def others(self, now_ns: int) -> list[Endpoint]:
-        """The publishers flagged now: listed and not locked (nor retired), or recently foreign."""
+        """
+        The publishers flagged now: listed and not locked (nor retired), or recently foreign.
+        Before the first sample, the one publisher that sample would lock is no other (a topic
+        that has not published yet, such as a marker out of the field of view, is not flagged).
+        """
         gids = {g for g in self.publishers if g != self.locked and g not in self.retired}
+        if self.locked is None:
+            eligible = [g for g in gids if not self._preferred_elsewhere(g)]
+            if len(eligible) == 1:
+                gids.discard(eligible[0])
         if self.last_foreign_ns is not None and now_ns - self.last_foreign_ns <= self.hold_ns:
             gids |= set(self.foreign_by_gid)
         gids.discard(self.locked)

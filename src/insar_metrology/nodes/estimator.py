@@ -14,7 +14,8 @@ in any order.  A stamp is fused, camera first and laser second (the order of the
 simulation), once every sensor expected at that stamp has delivered, or has delivered a later
 stamp, or ``graph.max_wait_s`` (ROS clock) has passed since its first piece arrived.  Stamps are
 fused in increasing order; a message older than the last fused stamp, a duplicate, a zero stamp,
-a stamp more than ``graph.future_skew_s`` ahead of the clock, a wrong ``frame_id`` or a
+a stamp more than ``graph.future_skew_s`` ahead of the clock (``graph.future_skew_realtime_s``
+on the system clock), a wrong ``frame_id`` or a
 non-finite field is rejected and counted, so a negative time step never reaches the filter.
 
 Output integrity.  Before publishing, the estimate must be finite and its covariance positive
@@ -66,7 +67,7 @@ from insar_metrology.nodes.convert import (FRAME_ATT, FRAME_EDM, MeasurementErro
 from insar_metrology.nodes.integrity import NodeIntegrity
 from insar_metrology.nodes.params import add_runtime_validation, declare_scenario
 
-__all__ = ['EstimatorNode', 'FUSED_SETS_MAX', 'format_fused_sets', 'parse_fused_sets', 'main']
+__all__ = ['EstimatorNode', 'FUSED_SETS_MAX', 'format_fused_sets', 'parse_fused_sets', 'incompatible_qos_text', 'main']
 
 _HOUSEKEEPING_S = 0.02            # [s] release of waiting sets, state update
 _LED_KEYS = tuple(f'led{j + 1}' for j in range(len(LED_TOPICS)))   # QoS event keys
@@ -99,6 +100,16 @@ def parse_fused_sets(text: str) -> list[tuple]:
             raise ValueError(f'fused_sets entry {item!r}: expected stamp_ns:nis:dof[:latency_ns:processing_ns]')
         out.append((int(f[0]), float(f[1]), int(f[2]), *(int(v) for v in f[3:])))
     return out
+
+
+def incompatible_qos_text(topic: str, policy: Any, cfg: Any, sensor: str) -> str:
+    """The log line of an incompatible-QoS event on ``topic``: the policy by name, and what this node requests of it."""
+    kind = str(getattr(policy, 'name', policy)).replace('RMW_QOS_POLICY_', '')
+    need = {'RELIABILITY': 'this node requests reliable delivery: the sensors must offer RELIABLE',
+            'DEADLINE': (f'with graph.deadline_periods = {cfg.graph.deadline_periods} the sensors must offer '
+                         f'a deadline of at most {sensor_deadline_s(cfg, sensor)} s')}
+    return (f'{topic}: a publisher offers an incompatible QoS ({kind}); no messages will arrive from it. '
+            f'{need.get(kind, "The sensors must offer what this node requests")} (nodes.common.sensor_qos)')
 
 
 class EstimatorNode(Node):
@@ -153,6 +164,8 @@ class EstimatorNode(Node):
                                     silence_s={s: sensor_deadline_s(cfg, s) for s in ('camera', 'laser')})
         self.published = 0                                      # every baseline message
         self.coasted = 0                                        # of which predictions (COASTING)
+        self.superseded = 0                                     # estimates not published: not newer than the last output
+        self.last_output_ns = -1                                # the stamp of the last baseline message [ns]
         self.invalid = collections.Counter()
         self.overruns = collections.Counter()
         self.received = collections.Counter()
@@ -190,11 +203,7 @@ class EstimatorNode(Node):
         """
         def on_incompatible(info) -> None:
             self.incompatible_qos += 1
-            self.get_logger().error(
-                f'{topic}: a publisher offers an incompatible QoS (policy id {info.last_policy_kind}); '
-                f'no messages will arrive from it. With graph.deadline_periods = '
-                f'{self.cfg.graph.deadline_periods} the sensors must offer a deadline of at most '
-                f'{sensor_deadline_s(self.cfg, sensor)} s (nodes.common.sensor_qos)')
+            self.get_logger().error(incompatible_qos_text(topic, info.last_policy_kind, self.cfg, sensor))
 
         return SubscriptionEventCallbacks(incompatible_qos=lambda info: self._guard(on_incompatible, info))
 
@@ -292,8 +301,11 @@ class EstimatorNode(Node):
         if event.safe_reason:
             self._enter_safe(event)
             return
+        if now <= self.last_output_ns:                       # (a clock that went back: never an older stamp)
+            return
         cov = baseline_covariance(event.output)
         self.pub.publish(baseline_cdr(event.output, now, cov))
+        self.last_output_ns = now
         self.published += 1
         self.coasted += 1
         self._update_state(now)
@@ -323,9 +335,17 @@ class EstimatorNode(Node):
         self._publish_diagnostics(event.t_ns)
 
     def _publish(self, t_ns: int, out, now: int) -> tuple[int, ...]:
-        """Publish an estimate; real time: ``(stamp -> publication, now -> publication)`` [ns], else ()."""
+        """
+        Publish an estimate; real time: ``(stamp -> publication, now -> publication)`` [ns], else ().
+        Not one stamped at or before the last output (sets fused after coasted predictions stamped
+        later: the output's stamps only increase), counted as ``superseded``.
+        """
+        if t_ns <= self.last_output_ns:
+            self.superseded += 1
+            return ()
         cov = baseline_covariance(out)
         self.pub.publish(baseline_cdr(out, t_ns, cov))
+        self.last_output_ns = t_ns
         timing = ()
         if self._realtime:
             published_ns = time.time_ns()
@@ -386,7 +406,7 @@ class EstimatorNode(Node):
             'reinits': e.reinits, 'safe_entries': self.engine.safe_entries,
             'ceiling_hits': e.ceiling_hits,
             'callback_errors': self.callback_errors, 'published': self.published,
-            'coasted': self.coasted,
+            'coasted': self.coasted, 'superseded': self.superseded,
             'pending_stamps': len(self.engine.assembler.pending),
             'pending_overflows': self.engine.assembler.overflows,
             **self.integrity.values({'camera': LED_TOPICS, 'laser': (TOPICS['laser'],)}),

@@ -108,12 +108,14 @@ def feed_raw_step(eng: FusionEngine, camera: tuple, laser: tuple, k: int, t_ns: 
 
 def fault_run(cfg: ScenarioConfig, sensor: str, axis: int, size: float, ramp: float = 0.0,
               onset_s: float = 20.0, end_s: float | None = None, duration_s: float = 60.0,
-              seed: int = 0) -> FaultRun:
+              seed: int = 0, frozen: bool = False) -> FaultRun:
     """
     Simulate one run (:func:`simulate`, one run, ``seed``), feed its raw measurements through a
     :class:`FusionEngine` one stamp at a time, with ``size + ramp (t - onset)`` innovation sigmas
     added to ``sensor``'s component ``axis`` on ``[onset_s, end_s)`` [s] (``end_s`` None: to
-    the end), and record flags, re-admission and the error against the truth.
+    the end), and record flags, re-admission and the error against the truth.  ``frozen``:
+    instead, the sensor's raw measurement there is its last one before ``onset_s``, every
+    component (a driver resending its last frame; ``axis``, ``size`` and ``ramp`` unused).
     """
     res = simulate(cfg, runs=1, seed=seed, duration_s=duration_s, keep_runs=1)
     dt = cfg.simulation.dt_s
@@ -150,8 +152,11 @@ def fault_run(cfg: ScenarioConfig, sensor: str, axis: int, size: float, ramp: fl
         if k == k_on:
             run.sigma = _sigma_at(eng, (t_ns - eng.origin_ns) * 1e-9, sensor, axis)
         if k_on <= k < k_off:
-            bias = (size + ramp * (k - k_on) * dt) * run.sigma
-            (zc if sensor == 'camera' else zl)[k, axis] += bias
+            z = zc if sensor == 'camera' else zl
+            if frozen:
+                z[k] = z[k_on - 1]
+            else:
+                z[k, axis] += (size + ramp * (k - k_on) * dt) * run.sigma
         feed_raw_step(eng, (zc, mc, fc), (zl, fl), k, t_ns)
         record(eng.release(t_ns))
     record(eng.release(_T0_NS + int(round(res.t[-1] * 1e9)) + 10**9, flush=True))
