@@ -41,7 +41,8 @@ from insar_metrology.core.configtools import parse_yaml
 
 __all__ = ['METADATA_VERSION', 'STORAGE_EXTENSIONS', 'OPEN_DIR', 'LOCK_FILE', 'STATE_KEY',
            'DROPPED_KEY', 'CONFIG_KEY', 'SEED_KEY', 'SCENARIO_KEY', 'scenario_custom_data', 'TopicSpec', 'SegmentInfo', 'segment_name', 'segment_index',
-           'metadata_dict', 'metadata_text', 'write_metadata', 'read_metadata', 'is_segment_stem', 'MCAP_MAGIC',
+           'metadata_dict', 'metadata_text', 'write_metadata', 'read_metadata', 'is_segment_stem', 'lock_owner',
+           'MCAP_MAGIC',
            'MCAP_RECORD_HEAD', 'MCAP_OPCODES']
 
 METADATA_VERSION = 9          # rosbag2 metadata version written by Jazzy (QoS as a YAML list)
@@ -175,6 +176,24 @@ def write_metadata(bag_dir: Path, metadata: dict) -> Path:
         os.fsync(out.fileno())
     os.replace(tmp, path)
     return path
+
+
+def lock_owner(bag_dir: Path) -> int | None:
+    """The pid that ``<bag_dir>/_open/LOCK`` names if that process is alive (and not this one), else None."""
+    lock = Path(bag_dir) / OPEN_DIR / LOCK_FILE
+    try:
+        pid = int(lock.read_text(encoding='utf-8').split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    if pid == os.getpid():
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        return pid
+    return pid
 
 
 def read_metadata(bag_dir: Path) -> dict | None:

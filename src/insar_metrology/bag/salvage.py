@@ -56,6 +56,7 @@ from insar_metrology.bag.layout import (
     SegmentInfo,
     TopicSpec,
     is_segment_stem,
+    lock_owner,
     metadata_dict,
     metadata_text,
     read_metadata,
@@ -153,23 +154,6 @@ def _keep(bag_dir: Path, src: Path, name: str, *, move: bool) -> tuple[str, str]
         earlier = [DAMAGED_DIR + '/' + name] + [f'{DAMAGED_DIR}/{stem}.{k}{suffix}' for k in range(1, n)]
         line += f' (earlier copies kept: {", ".join(earlier)})'
     return f'{DAMAGED_DIR}/{target.name}', line
-
-
-def _lock_owner(bag_dir: Path) -> int | None:
-    lock = bag_dir / OPEN_DIR / LOCK_FILE
-    try:
-        pid = int(lock.read_text(encoding='utf-8').split()[0])
-    except (OSError, ValueError, IndexError):
-        return None
-    if pid == os.getpid():
-        return None
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return None
-    except PermissionError:
-        return pid
-    return pid
 
 
 def _copy_records(records: Iterator[object], writer: Writer, src: Path,
@@ -522,7 +506,7 @@ def salvage(bag_dir: str | Path, *, force: bool = False) -> SalvageReport:
     path = Path(bag_dir)
     if not path.is_dir():
         raise BagError(f'{path}: not a directory')
-    owner = _lock_owner(path)
+    owner = lock_owner(path)
     if owner is not None and not force:
         raise BagError(f'{path}: still being recorded by process {owner} '
                        f'(stop it first, or force if that pid is stale)')

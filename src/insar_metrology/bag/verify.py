@@ -1,7 +1,9 @@
 """
 Check a recording without changing it: every MCAP record's framing, every chunk's CRC-32, the
 data-section and summary CRCs, the summary against the data; ``PRAGMA integrity_check`` for an
-sqlite3 segment; and ``metadata.yaml`` against the segment files.
+sqlite3 segment; ``metadata.yaml`` against the segment files; and that the bag was closed (a
+recording whose recorder was killed still says ``insar_metrology.state: recording``: not OK, however
+intact its closed segments; ``bag salvage`` closes it).
 
 The MCAP reader is this module's own record walker (independent of rosbags and of the ``mcap``
 library's readers, which stop at the first damaged record): it walks the data section record by
@@ -25,8 +27,9 @@ from pathlib import Path
 from typing import Iterator
 
 from insar_metrology.bag.errors import BagError
-from insar_metrology.bag.layout import (MCAP_MAGIC, MCAP_OPCODES, MCAP_RECORD_HEAD,
-                                        STORAGE_EXTENSIONS, is_segment_stem, read_metadata)
+from insar_metrology.bag.layout import (LOCK_FILE, MCAP_MAGIC, MCAP_OPCODES, MCAP_RECORD_HEAD, OPEN_DIR,
+                                        STATE_KEY, STORAGE_EXTENSIONS, is_segment_stem, lock_owner,
+                                        read_metadata)
 
 __all__ = ['ChunkCheck', 'FileCheck', 'VerifyReport', 'verify_bag', 'verify_mcap_file',
            'verify_sqlite3_file', 'good_chunk_records']
@@ -81,27 +84,38 @@ class VerifyReport:
     files: list[FileCheck]
     problems: list[str]                    # bag-level: metadata vs files
     notes: list[str] = field(default_factory=list)   # bag-level, not problems (e.g. _damaged/)
+    unclosed: str = ''                     # the problem of a bag never closed ('' closed; _unclosed)
+    unclosed_hint: str = ''                # and what to do about it (`bag salvage`; `bag verify` adds it)
 
     @property
     def ok(self) -> bool:
-        return not self.problems and all(f.ok for f in self.files)
+        return not self.unclosed and not self.problems and all(f.ok for f in self.files)
+
+    @property
+    def closed(self) -> bool:
+        """False: its recorder never closed it (killed, or still recording)."""
+        return not self.unclosed
 
     @property
     def messages(self) -> int:
         return sum(f.messages for f in self.files)
 
     def first_problem(self) -> str:
-        """The first problem, one line (``''`` if none)."""
+        """The first problem, one line (``''`` if none): that the bag was never closed, first."""
+        if self.unclosed:
+            return self.unclosed
         for f in self.files:
             if f.problems:
                 return f.problems[0]
         return self.problems[0] if self.problems else ''
 
     def all_problems(self) -> list[str]:
-        return [p for f in self.files for p in f.problems] + list(self.problems)
+        return [self.unclosed] * bool(self.unclosed) + [p for f in self.files for p in f.problems] \
+            + list(self.problems)
 
     def table(self) -> str:
-        state = 'OK' if self.ok else f'DAMAGED ({len(self.all_problems())} problem(s))'
+        state = 'OK' if self.ok else \
+            f'{"NOT CLOSED" if self.unclosed else "DAMAGED"} ({len(self.all_problems())} problem(s))'
         lines = [f'bag {self.path} ({self.storage}): {len(self.files)} segment(s), '
                  f'{self.messages} readable message(s): {state}']
         for f in self.files:
@@ -111,7 +125,8 @@ class VerifyReport:
                          f'{"" if f.ok else "  DAMAGED"}')
             lines += [f'    {n}' for n in f.notes]
         lines += [f'  note: {n}' for n in self.notes]
-        lines += [f'  problem: {p}' for p in self.all_problems()]
+        hint = f'; {self.unclosed_hint}' if self.unclosed and self.unclosed_hint else ''
+        lines += [f'  problem: {p}{hint if p == self.unclosed else ""}' for p in self.all_problems()]
         return '\n'.join(lines)
 
 
@@ -485,10 +500,35 @@ def _metadata_problems(path: Path, info: dict, listed: list[str], files: list[Fi
     return problems
 
 
+def _unclosed(path: Path, info: dict) -> tuple[str, str]:
+    """
+    ``('', '')`` for a closed bag; else the problem of one whose recorder never closed it (its
+    ``metadata.yaml`` still says ``insar_metrology.state: recording``, as the writer leaves it
+    until ``close()``) and what to do: still being recorded (``_open/LOCK`` names a live process),
+    wait; stopped without closing it (SIGKILL), ``bag salvage`` recovers its open segment and
+    closes it.  A bag of another writer (no state) is closed.
+    """
+    custom = info.get('custom_data')
+    if not isinstance(custom, dict) or custom.get(STATE_KEY) != 'recording':
+        return '', ''
+    owner = lock_owner(path)
+    if owner is not None:
+        return (f'{path}: not closed: still being recorded by process {owner} ({OPEN_DIR}/{LOCK_FILE})',
+                f'verify it once the recording has stopped (a stale pid: `insar-metrology bag salvage '
+                f'--force {path}`)')
+    open_dir = path / OPEN_DIR
+    stagings = [d for d in open_dir.iterdir() if d.is_dir() and any(d.iterdir())] if open_dir.is_dir() else []
+    held = f' and {OPEN_DIR}/ holds {len(stagings)} unclosed segment(s)' if stagings else ''
+    return (f'{path}: not closed: metadata.yaml says {STATE_KEY}: recording{held} (its recorder died '
+            'before closing it, e.g. SIGKILL)',
+            f'`insar-metrology bag salvage {path}` recovers what is readable and closes it')
+
+
 def verify_bag(bag_dir: str | Path) -> VerifyReport:
     """
     Check every segment listed in ``metadata.yaml`` and the metadata against them (its keys, its
-    file list, the per-topic and total message counts); changes nothing.
+    file list, the per-topic and total message counts), and that the bag was closed
+    (:func:`_unclosed`); changes nothing.
 
     :raises BagError: not a directory, or no readable ``metadata.yaml``.
     """
@@ -536,7 +576,7 @@ def verify_bag(bag_dir: str | Path) -> VerifyReport:
     if kept:
         notes.append(f'_damaged/ holds {len(kept)} file(s) an earlier salvage kept (the originals '
                      f'of what it rewrote): {", ".join(kept)}')
-    return VerifyReport(path, storage, files, problems, notes)
+    return VerifyReport(path, storage, files, problems, notes, *_unclosed(path, info))
 
 
 def good_chunk_records(check: FileCheck) -> Iterator[object]:

@@ -150,6 +150,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: exit code of a command that refuses to start ROS 2 nodes unsecured (as every node's own: nodes.common.run_node)
+EXIT_SECURITY = 3
+
+
+def _security_error() -> tuple[type[BaseException], ...]:
+    """
+    The ``except`` clause of :func:`main` for ``nodes.common.SecurityError`` (``run``, ``bench graph``,
+    ``campaign rerun --graph`` with ``ROS_SECURITY_ENABLE=true``), without importing rclpy here: only
+    the nodes' module raises it, so while it is not imported nothing can (the empty tuple matches no
+    exception).
+    """
+    common = sys.modules.get('insar_metrology.nodes.common')
+    return (common.SecurityError,) if common is not None else ()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -158,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f'insar-metrology: error: {err}', file=sys.stderr)
         return 2
+    except _security_error() as err:          # (evaluated only when an exception gets here)
+        print(f'insar-metrology: error: {err}', file=sys.stderr)
+        return EXIT_SECURITY
     except KeyboardInterrupt:
         print('insar-metrology: interrupted', file=sys.stderr)
         return 130

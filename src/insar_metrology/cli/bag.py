@@ -22,7 +22,7 @@ def _verify(args: argparse.Namespace) -> int:
         return 2
     if args.json:
         print(json.dumps({
-            'path': str(report.path), 'storage': report.storage, 'ok': report.ok,
+            'path': str(report.path), 'storage': report.storage, 'ok': report.ok, 'closed': report.closed,
             'message_count': report.messages, 'problems': report.all_problems(),
             'segments': [{'path': f.path.name, 'ok': f.ok, 'message_count': f.messages,
                           'chunks': len(f.chunks), 'notes': f.notes,
@@ -33,7 +33,8 @@ def _verify(args: argparse.Namespace) -> int:
     else:
         print(report.table())
     if not report.ok:
-        print(f'insar-metrology bag verify: error: {report.first_problem()}', file=sys.stderr)
+        hint = f'; {report.unclosed_hint}' if report.unclosed and report.unclosed_hint else ''
+        print(f'insar-metrology bag verify: error: {report.first_problem()}{hint}', file=sys.stderr)
         return 1
     return 0
 
@@ -81,8 +82,9 @@ def add_bag_commands(subparsers: SubParsers) -> None:
     p = sub.add_parser('verify', help='check a bag without changing it (exit 0: intact)',
                        description='Check every segment of a bag (MCAP framing and chunk, '
                                    'data-section and summary CRCs; sqlite3 integrity_check) and '
-                                   'metadata.yaml against them. Changes nothing. Exit 0: intact; '
-                                   '1: damaged (the first problem on stderr); 2: not a bag.')
+                                   'metadata.yaml against them, and that the recorder closed the bag. '
+                                   'Changes nothing. Exit 0: intact; 1: damaged, or not closed (the '
+                                   'first problem on stderr); 2: not a bag.')
     p.add_argument('dir', metavar='DIR', help='the bag directory')
     p.add_argument('--json', action='store_true', help='print the report as JSON')
     p.set_defaults(func=_verify)

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
 import sys
 import time
-from typing import Any
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -61,6 +62,29 @@ def _err(args: argparse.Namespace, msg: str) -> int:
     print(f'insar-metrology {name}: error: {msg}' if name else f'insar-metrology: error: {msg}',
           file=sys.stderr)
     return 2
+
+
+def _signature_defaults(func: Callable[..., Any], **options: str) -> dict[str, Any]:
+    """``{option dest: func's default of its parameter}`` (``options``: dest -> parameter): a mode
+    option's default has its one home in the function the mode calls."""
+    params = inspect.signature(func).parameters
+    return {dest: params[name].default for dest, name in options.items()}
+
+
+def _mode_options(args: argparse.Namespace, mode: str, defaults: Mapping[str, Any]) -> str | None:
+    """
+    The options of ``--mode`` (``defaults``: dest -> default; the parser's default is None, so
+    given is told from not given), as ``bench graph``'s: given without the mode, the one-line
+    error (``--starts, --seed: only with --refit``; refused, not ignored); else None, and with the
+    mode those not given take their defaults.
+    """
+    given = [dest for dest in defaults if getattr(args, dest) is not None]
+    if given and not getattr(args, mode):
+        return f"{', '.join('--' + dest.replace('_', '-') for dest in given)}: only with --{mode}"
+    for dest, default in defaults.items():
+        if getattr(args, dest) is None:
+            setattr(args, dest, default)
+    return None
 
 
 # -- sensitivity -----------------------------------------------------------------------------------
@@ -357,17 +381,26 @@ def _cmd_covariance(args) -> int:
 
 
 # -- allocate --------------------------------------------------------------------------------------
+def _iterate_defaults() -> dict[str, Any]:
+    """The ``--iterate`` options' defaults: :func:`~insar_metrology.budget.allocate.iterate_allocation`'s
+    (``--adjust``: its ``sources``, comma-separated as the option takes them)."""
+    from insar_metrology.budget.allocate import iterate_allocation
+
+    d = _signature_defaults(iterate_allocation, rule='rule', adjust='sources', tol='tol', max_iter='max_iter')
+    return {**d, 'adjust': ','.join(d['adjust'])}
+
+
 def _cmd_allocate(args) -> int:
     from insar_metrology.budget.allocate import InfeasibleError, invert_allocation
-    from insar_metrology.budget.allocation import DEFAULT_RULE, dump_allocation, load_allocation, sigma_total
+    from insar_metrology.budget.allocation import dump_allocation, load_allocation, sigma_total
     from insar_metrology.budget.montecarlo import run_montecarlo
 
     if (msg := _confidence_problem(args)) is not None:
         return _err(args, msg)
+    if (msg := _mode_options(args, 'iterate', _iterate_defaults())) is not None:
+        return _err(args, msg)
     if args.iterate:
         return _cmd_allocate_iterate(args)
-    if args.rule != DEFAULT_RULE:
-        return _err(args, '--rule applies to --iterate only (the inversion is the physical rule)')
 
     try:
         chain = _load_chain(args.config)
@@ -481,6 +514,9 @@ def _cmd_fit(args) -> int:
     from insar_metrology.budget.fit import HAND_DERIVED, fit, format_report, report, score
     from insar_metrology.budget.geometry import dump_dual_side
 
+    if (msg := _mode_options(args, 'refit', _signature_defaults(fit, starts='starts', seed='seed',
+                                                                 anchor_weight='anchor_weight'))) is not None:
+        return _err(args, msg)
     try:
         chain = _load_chain(args.config)
     except ConfigError as e:
@@ -512,16 +548,21 @@ def _cmd_fit(args) -> int:
 
 
 def _add_fit_parser(sub) -> None:
-    from insar_metrology.budget.fit import ANCHOR_WEIGHT
+    from insar_metrology.budget.fit import fit
 
+    d = _signature_defaults(fit, starts='starts', seed='seed', anchor_weight='anchor_weight')
     p = sub.add_parser('fit', help='fit geometry and error-axes conventions to Tables 3-4')
     _common(p)
     p.add_argument('--refit', action='store_true', help='re-run the search (216 conventions x least '
                    'squares, 5-10 min on a shared 2-core machine) instead of scoring --config')
-    p.add_argument('--starts', type=int, default=3, help='--refit: random starts per refined combination')
-    p.add_argument('--seed', type=int, default=0, help='--refit: seed of the random starts')
-    p.add_argument('--anchor-weight', type=float, default=ANCHOR_WEIGHT,
-                   help="--refit: objective weight of the entries the paper's text singles out (fit.ANCHORS) (1 = plain)")
+    # the --refit options: None, so that one given without --refit is refused (_mode_options); their
+    # defaults are fit()'s
+    p.add_argument('--starts', type=int, default=None,
+                   help=f"--refit: random starts per refined combination (default {d['starts']})")
+    p.add_argument('--seed', type=int, default=None, help=f"--refit: seed of the random starts (default {d['seed']})")
+    p.add_argument('--anchor-weight', type=float, default=None,
+                   help="--refit: objective weight of the entries the paper's text singles out (fit.ANCHORS) "
+                        f"(1 = plain; default {d['anchor_weight']:g})")
     p.add_argument('--out', metavar='FILE.yaml', help='write the (fitted) geometry as YAML')
     p.add_argument('--json', action='store_true')
     p.set_defaults(func=_cmd_fit)
@@ -625,7 +666,9 @@ def _add_synthesis_parsers(sub) -> None:
 
 
 def _add_allocate_parser(sub) -> None:
-    from insar_metrology.budget.allocation import DEFAULT_RULE, RULES
+    from insar_metrology.budget.allocation import RULES
+
+    d = _iterate_defaults()
 
     p = sub.add_parser('allocate', help='invert requirements into an allocation (equal contribution)')
     _common(p)
@@ -645,13 +688,17 @@ def _add_allocate_parser(sub) -> None:
     p.add_argument('--iterate', action='store_true',
                    help="the paper's Fig. 4 loop instead of the one-shot inversion: pre-allocation (--base), "
                         'synthesis, check, adjustment, repeated')
-    p.add_argument('--rule', choices=RULES, default=DEFAULT_RULE, help='--iterate: how the allocation '
-                   'becomes MC inputs (see budget montecarlo --rule)')
-    p.add_argument('--adjust', default='measurement',
-                   help='--iterate: comma-separated sources scaled on --links (default measurement)')
-    p.add_argument('--tol', type=float, default=0.02,
-                   help='--iterate: accept when the binding output is within this fraction below its target')
-    p.add_argument('--max-iter', type=int, default=20, help='--iterate: maximum adjustments')
+    # the --iterate options: None, so that one given without --iterate is refused (_mode_options);
+    # their defaults are iterate_allocation()'s
+    p.add_argument('--rule', choices=RULES, default=None, help='--iterate: how the allocation '
+                   f"becomes MC inputs (see budget montecarlo --rule; default {d['rule']})")
+    p.add_argument('--adjust', default=None,
+                   help=f"--iterate: comma-separated sources scaled on --links (default {d['adjust']})")
+    p.add_argument('--tol', type=float, default=None,
+                   help='--iterate: accept when the binding output is within this fraction below its target '
+                        f"(default {d['tol']:g})")
+    p.add_argument('--max-iter', type=int, default=None,
+                   help=f"--iterate: maximum adjustments (default {d['max_iter']})")
     p.set_defaults(func=_cmd_allocate)
 
 

@@ -497,12 +497,29 @@ def format_replay(m: dict) -> str:
     return '\n'.join(lines)
 
 
+#: the ``--view`` options of ``replay`` (dest -> run_replay's parameter, which holds the default)
+_VIEW_OPTIONS = {'view_speed': 'view_speed', 'view_wait': 'view_wait_s'}
+
+
+def _view_options(args: argparse.Namespace) -> dict[str, float]:
+    """
+    The ``--view`` options given (``run_replay``'s keyword arguments; not given: its defaults),
+    as ``bench graph``'s mode options: given without a view (``--view``, ``--view-port``,
+    ``--view-mcap``), refused (:class:`ConfigError`, ``--view-speed: only with --view``).
+    """
+    given = {dest: getattr(args, dest) for dest in _VIEW_OPTIONS if getattr(args, dest) is not None}
+    if given and view_config(args) is None:
+        raise ConfigError(f"{', '.join('--' + d.replace('_', '-') for d in given)}: only with --view")
+    return {_VIEW_OPTIONS[dest]: value for dest, value in given.items()}
+
+
 def _replay_cmd(args: argparse.Namespace) -> int:
     from insar_metrology.bag import BagError
 
     from insar_metrology.offline.dual import DualBagError, format_dual_replay, is_dual_bag, replay_dual
 
     try:
+        view_options = _view_options(args)
         if args.namespace is None and is_dual_bag(args.bag):      # issue #16: both sides and the combiner
             if args.config or args.set or view_config(args) is not None:
                 raise ConfigError('--config, --set, --view: per side on a dual-side bag (--namespace SIDE)')
@@ -510,7 +527,7 @@ def _replay_cmd(args: argparse.Namespace) -> int:
             print(json.dumps(m, indent=2) if args.json else format_dual_replay(m))
             return 0
         m = run_replay(args.bag, args.config, args.set or (), args.now, args.namespace,
-                       view=view_config(args), view_speed=args.view_speed, view_wait_s=args.view_wait)
+                       view=view_config(args), **view_options)
     except (RecordingError, BagError, ConfigError, DualBagError) as err:
         print(f'insar-metrology replay: error: {err}', file=sys.stderr)
         return 2
@@ -535,9 +552,16 @@ def add_replay_command(subparsers: SubParsers) -> None:
                         'receive time')
     p.add_argument('--namespace', help="the mast's namespace (default: the only one in the bag)")
     add_view_arguments(p)
-    p.add_argument('--view-speed', type=float, default=1.0, metavar='X',
-                   help='--view: play at X times real time (default 1; 0: as fast as possible, every estimate)')
-    p.add_argument('--view-wait', type=float, default=30.0, metavar='S',
-                   help='--view: wait up to S seconds for a Foxglove client before playing (default 30)')
+    # the --view options: None, so that one given without a view is refused (_view_options); their
+    # defaults are run_replay's
+    import inspect
+
+    d = {dest: inspect.signature(run_replay).parameters[name].default for dest, name in _VIEW_OPTIONS.items()}
+    p.add_argument('--view-speed', type=float, default=None, metavar='X',
+                   help=f"--view: play at X times real time (default {d['view_speed']:g}; 0: as fast as possible, "
+                        'every estimate)')
+    p.add_argument('--view-wait', type=float, default=None, metavar='S',
+                   help=f"--view: wait up to S seconds for a Foxglove client before playing (default "
+                        f"{d['view_wait']:g})")
     p.add_argument('--json', action='store_true')
     p.set_defaults(func=_replay_cmd)

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass
+from pathlib import Path
 
 from insar_metrology.core.configtools import ConfigError, spec
 
-__all__ = ['ViewConfig', 'ViewError', 'DEFAULT_PORT', 'add_view_arguments', 'view_config']
+__all__ = ['ViewConfig', 'ViewError', 'DEFAULT_PORT', 'add_view_arguments', 'view_config',
+           'check_mcap_path']
 
 DEFAULT_PORT = 8765            # Foxglove's default WebSocket port
 
@@ -53,7 +55,22 @@ def view_config(args: argparse.Namespace) -> ViewConfig | None:
         return None
     from insar_metrology.core.configtools import from_mapping
 
+    if args.view_mcap:
+        check_mcap_path(args.view_mcap)
     values = {'mcap': args.view_mcap or ''}
     if args.view_port is not None:
         values['port'] = args.view_port
     return from_mapping(ViewConfig, values, source='--view-port/--view-mcap')
+
+
+def check_mcap_path(value: str) -> None:
+    """
+    ``--view-mcap FILE`` before anything runs: not an existing directory, its parent an existing
+    directory (an existing file is overwritten, as the view's writer does).  :raises ViewError:
+    naming ``--view-mcap``.
+    """
+    path = Path(value)
+    if path.is_dir():
+        raise ViewError(f'--view-mcap {value}: is a directory (the view is written to a file); nothing was run')
+    if not path.parent.is_dir():
+        raise ViewError(f'--view-mcap {value}: {path.parent} is not an existing directory; nothing was run')
