@@ -66,6 +66,31 @@ def test_a_topic_not_published_yet_is_flagged_only_if_its_first_sample_is_ambigu
     assert len(free.others(0)) == 2
 
 
+def test_a_publisher_of_another_type_is_flagged_by_its_type_and_never_a_candidate():
+    """
+    A driver publishing ``Vector3Stamped`` on the laser's topic: DDS delivers none of it, so it is
+    no candidate for the lock and no 'other publisher' of the fused stream; it is flagged by its
+    type beside the contract's (regression: it read '1 publisher(s) other than the one fused
+    (none yet)', the type never named).
+    """
+    point, vector = 'geometry_msgs/msg/PointStamped', 'geometry_msgs/msg/Vector3Stamped'
+    laser = Endpoint(b'\x04' * 16, 'laser_rangefinder', '/', point)
+    wrong = Endpoint(b'\x05' * 16, 'driver', '/', vector)
+    lock = InputLock('/laser/reflector', 'laser_rangefinder', expected_type=point)
+    lock.observe([wrong])
+    assert lock.others(0) == [] and lock.mistyped == [wrong]
+    assert lock.reason(0) == ('/laser/reflector: 1 publisher(s) of type geometry_msgs/msg/Vector3Stamped, not '
+                              f'geometry_msgs/msg/PointStamped (no sample of it arrives): {wrong.label()}')
+    lock.observe([wrong, laser])
+    assert lock.admit(laser.gid, 0) and lock.others(0) == []
+    assert lock.reason(0).startswith('/laser/reflector: 1 publisher(s) of type geometry_msgs/msg/Vector3Stamped')
+    lock.observe([laser])
+    assert lock.reason(0) == '' and lock.mistyped == []
+    untyped = InputLock('/laser/reflector', 'laser_rangefinder')      # no expected type: any
+    untyped.observe([wrong])
+    assert untyped.mistyped == [] and untyped.reason(0) == ''
+
+
 def test_a_restarted_sensor_is_locked_onto_again():
     lock = _lock()
     lock.observe([CAM])

@@ -369,3 +369,38 @@ def test_error_inside_3_sigma_helper_uses_the_absolute_error():
     assert not within_3_sigma(np.array([-4.0]), np.array([[1.0]]))[0]
     e = pose_error(np.zeros(3), np.eye(3), np.zeros(3), np.eye(3))
     assert np.all(e == 0.0)
+
+
+def test_a_driver_publishing_another_type_is_named_by_its_type(rig):
+    """
+    A driver on ``laser/reflector`` with ``Vector3Stamped`` (the contract: ``PointStamped``): DDS
+    delivers nothing of it; the estimator's integrity finding names the publisher and both types
+    (it read '1 publisher(s) other than the one fused (none yet)', the type never named), and
+    the contract's publisher is still fused.
+    """
+    import rclpy
+    from geometry_msgs.msg import Vector3Stamped
+    from rclpy.node import Node
+
+    from insar_metrology.nodes.common import TOPICS, sensor_qos
+
+    r = rig()
+    ctx = rclpy.Context()                 # (a participant of its own: DDS refuses two types in one)
+    rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    driver = Node('vector_driver', context=ctx)
+    try:
+        driver.create_publisher(Vector3Stamped, TOPICS['laser'], sensor_qos(r.cfg, 'laser'))
+
+        def named() -> bool:
+            return 'of type geometry_msgs/msg/Vector3Stamped, not geometry_msgs/msg/PointStamped' in \
+                r.values()['integrity']
+
+        assert r.spin_until(named, 10.0), r.values()['integrity']
+        assert '/vector_driver' in r.values()['integrity']
+        traj = trajectory(r.cfg, 30, seed=105)
+        r.run(traj, range(1, 21))
+        v = r.values()
+        assert v['updates_laser'] == 20 and v['foreign_laser'] == 0, v
+    finally:
+        driver.destroy_node()
+        rclpy.try_shutdown(context=ctx)

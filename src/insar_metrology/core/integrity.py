@@ -55,11 +55,12 @@ def full_name(node: str, namespace: str = '/') -> str:
 
 @dataclass(frozen=True)
 class Endpoint:
-    """A publisher the graph lists: its GID, node name and namespace."""
+    """A publisher the graph lists: its GID, node name and namespace, and its type ('' unknown)."""
 
     gid: bytes
     node: str = ''
     namespace: str = '/'
+    type: str = ''                    # as the graph lists it: 'geometry_msgs/msg/PointStamped'
 
     @property
     def name(self) -> str:
@@ -108,16 +109,20 @@ class InputLock:
     :param hold_ns: how long a foreign sample keeps the input flagged [ns].
     :param expected_namespace: the namespace the preferred publisher must be in ('': any; a relative
         topic: the subscriber's own, so that ``/side2/camera`` is not preferred on ``/side1/...``).
+    :param expected_type: the type the subscriber takes ('': any): a publisher of another type is
+        never a candidate (DDS delivers none of its samples) and is flagged by its type.
     """
 
     def __init__(self, topic: str, expected_node: str = '', relock_after_ns: int = 1_000_000_000,
-                 hold_ns: int = 2_000_000_000, expected_namespace: str = '') -> None:
+                 hold_ns: int = 2_000_000_000, expected_namespace: str = '', expected_type: str = '') -> None:
         if relock_after_ns <= 0 or hold_ns < 0:
             raise ValueError(f'{topic}: relock_after_ns must be > 0 and hold_ns >= 0, got '
                              f'{relock_after_ns}, {hold_ns}')
         self.topic, self.expected_node = topic, expected_node
         self.expected_namespace = expected_namespace.rstrip('/') or ('/' if expected_namespace else '')
         self.relock_after_ns, self.hold_ns = int(relock_after_ns), int(hold_ns)
+        self.expected_type = expected_type
+        self.mistyped: list[Endpoint] = []                # listed publishers of another type
         self.pinned: bytes | None = None
         self.locked: bytes | None = None
         self.publishers: dict[bytes, Endpoint] = {}      # the graph's last listing
@@ -133,8 +138,11 @@ class InputLock:
         self.pinned = self.locked = bytes(gid)
 
     def observe(self, publishers: Iterable[Endpoint]) -> None:
-        """The publishers the graph lists on the topic now."""
-        self.publishers = {bytes(e.gid): e for e in publishers}
+        """The publishers the graph lists on the topic now (those of another type apart: :attr:`mistyped`)."""
+        publishers = list(publishers)
+        typed = [e for e in publishers if not (self.expected_type and e.type and e.type != self.expected_type)]
+        self.mistyped = [e for e in publishers if e not in typed]
+        self.publishers = {bytes(e.gid): e for e in typed}
         self.retired &= set(self.publishers)             # a retired GID gone from the graph: forgotten
 
     def _expected(self, e: Endpoint) -> bool:
@@ -210,12 +218,18 @@ class InputLock:
 
     def reason(self, now_ns: int) -> str:
         """'' when clean, else why the input is flagged, naming the publishers."""
+        out = []
+        if self.mistyped:
+            types = ', '.join(sorted({e.type for e in self.mistyped}))
+            out.append(f'{self.topic}: {len(self.mistyped)} publisher(s) of type {types}, not '
+                       f'{self.expected_type} (no sample of it arrives): '
+                       f'{", ".join(e.label() for e in self.mistyped)}')
         others = self.others(now_ns)
-        if not others:
-            return ''
-        fused = self._endpoint(self.locked).label() if self.locked is not None else 'none yet'
-        return (f'{self.topic}: {len(others)} publisher(s) other than the one fused ({fused}): '
-                f'{", ".join(e.label() for e in others)} ({self.counts["foreign"]} samples not fused)')
+        if others:
+            fused = self._endpoint(self.locked).label() if self.locked is not None else 'none yet'
+            out.append(f'{self.topic}: {len(others)} publisher(s) other than the one fused ({fused}): '
+                       f'{", ".join(e.label() for e in others)} ({self.counts["foreign"]} samples not fused)')
+        return '; '.join(out)
 
 
 class OutputWatch:

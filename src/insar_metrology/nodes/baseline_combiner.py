@@ -236,7 +236,8 @@ class BaselineCombinerNode(Node):
             name = self.resolve_topic_name(topic)
             old = self.integrity.monitor.inputs[name]
             self.integrity.monitor.inputs[name] = InputLock(name, 'estimator', old.relock_after_ns, old.hold_ns,
-                                                            expected_namespace=f'/{namespace}')
+                                                            expected_namespace=f'/{namespace}',
+                                                            expected_type=old.expected_type)
 
     def destroy_node(self) -> None:
         self.integrity.destroy()

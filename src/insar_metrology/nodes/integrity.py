@@ -23,7 +23,7 @@ from insar_metrology.core.integrity import Endpoint, InputLock, IntegrityMonitor
 from insar_metrology.nodes.attributed import AttributedSubscription, publisher_gid
 from insar_metrology.nodes.topics import load_contract
 
-__all__ = ['NodeIntegrity', 'contract_publisher']
+__all__ = ['NodeIntegrity', 'contract_publisher', 'type_name']
 
 _REFRESH_MIN_S = 0.05            # [s, wall] least interval of the on-demand graph refreshes
 
@@ -35,6 +35,12 @@ def contract_publisher(topic: str) -> str:
         if t['name'] == topic:
             return str(t.get('publisher', ''))
     return ''
+
+
+def type_name(msg_type: Any) -> str:
+    """A message class's type as the graph lists it (``PointStamped`` -> ``'geometry_msgs/msg/PointStamped'``)."""
+    package, kind = msg_type.__module__.split('.')[:2]
+    return f'{package}/{kind}/{msg_type.__name__}'
 
 
 class NodeIntegrity:
@@ -68,7 +74,7 @@ class NodeIntegrity:
         # of one graph share node names, /side1/camera and /side2/camera); an absolute one: anywhere
         namespace = '' if topic.startswith('/') else self.node.get_namespace()
         self.monitor.inputs[name] = InputLock(name, contract_publisher(topic), self._relock_ns, self._hold_ns,
-                                              expected_namespace=namespace)
+                                              expected_namespace=namespace, expected_type=type_name(msg_type))
 
         def on_sample(data: bytes, gid: bytes) -> None:
             lock = self.monitor.inputs[name]
@@ -137,7 +143,7 @@ class NodeIntegrity:
         node = self.node
         listings = {}
         for topic in (*self.monitor.inputs, *self.monitor.outputs):
-            listings[topic] = [Endpoint(bytes(i.endpoint_gid), i.node_name, i.node_namespace)
+            listings[topic] = [Endpoint(bytes(i.endpoint_gid), i.node_name, i.node_namespace, i.topic_type)
                                for i in node.get_publishers_info_by_topic(topic)]
         names = [full_name(n, ns) for n, ns in node.get_node_names_and_namespaces()]
         self.monitor.observe(listings, names)
