@@ -51,13 +51,23 @@ def test_the_frozen_test_is_off_at_zero_and_clean_data_never_repeats():
     assert clean.reasons == [] and clean.false_flags == 0
 
 
-def test_the_monitor_counts_repeats_in_a_row_and_a_repeat_restarts_recovery():
+def test_the_monitor_counts_repeats_in_a_row_and_only_a_frozen_run_restarts_recovery():
     m = SensorMonitor('laser', FaultSettings(frozen_laser=4, frozen_camera=2, recovery_window=3))
     e = [0.1, -0.2, 0.3]
     assert [m.observe(e, None, True, repeat=r) for r in (False, True, True, False, True, True)] == [''] * 6
     assert m.observe(e, None, True, repeat=True) == 'fault'        # the 4th identical in a row
     assert m.certain and m.reason == 'laser: frozen: 4 identical measurements in a row'
-    assert m.rollback_samples == 4
-    assert [m.observe(e, None, True, repeat=r) for r in (False, False, True, False, False)] == [''] * 5
-    assert m.observe(e, None, True) == 'recovered'                 # 3 clean, distinct samples in a row
+    assert m.rollback_samples == 3                                 # the repeats (the first is the last real one)
+    # still frozen: no recovery; then a chance repeat (a quantised sensor) is no clean sample but
+    # does not restart the count (review: one repeat per ~30 samples kept recovery at ~437 samples)
+    assert [m.observe(e, None, True, repeat=r) for r in (True, False, True, False)] == [''] * 4
+    assert m.observe(e, None, True, repeat=False) == 'recovered'   # the 3rd clean, distinct sample
     assert not m.faulted and m.reason == ''
+
+
+@pytest.mark.parametrize('n', [0, 1])
+def test_fewer_than_two_samples_mean_no_test(n):
+    """Review: fault_frozen_laser 1 excluded a clean laser for good ('frozen: 1 identical ...')."""
+    m = SensorMonitor('laser', FaultSettings(frozen_laser=n))
+    assert all(m.observe([0.1, 0.2, 0.3], None, True, repeat=r) == '' for r in (False, True, True, True))
+    assert not m.faulted

@@ -91,6 +91,21 @@ def test_a_publisher_of_another_type_is_flagged_by_its_type_and_never_a_candidat
     assert untyped.mistyped == [] and untyped.reason(0) == ''
 
 
+def test_a_sensor_restarted_while_its_marker_is_out_of_view_is_not_flagged():
+    """
+    Review: after a camera restart (the locked publisher gone from the graph, the new one listed)
+    with the marker out of view, the one new publisher read 'other than the one fused' until the
+    marker came back (the estimator DEGRADED); the next sample would lock it, so it is no other.
+    """
+    lock = _lock()
+    lock.observe([CAM])
+    assert lock.admit(CAM.gid, 0)
+    lock.observe([CAM2])                              # restarted: CAM gone, CAM2 listed, nothing sent
+    assert lock.others(10 * S) == [] and lock.reason(10 * S) == ''
+    lock.observe([CAM2, INJ])                         # and an injector beside it: that one is flagged
+    assert lock.others(10 * S) == [INJ]
+
+
 def test_a_restarted_sensor_is_locked_onto_again():
     lock = _lock()
     lock.observe([CAM])

@@ -220,7 +220,7 @@ class FilterConfig:
                                         'resending its last frame; noise never repeats) is excluded, whatever '
                                         'the laser (no isolation test: the evidence is certain), the sets since '
                                         'the first of them fused again without it; repeats also restart its '
-                                        'recovery test (0: no test).  Six coordinates: with a quantum of a '
+                                        'recovery test (0 or 1: no test).  Six coordinates: with a quantum of a '
                                         'tenth of the noise sigma, a repeat of all six has probability ~5e-10')
     fault_frozen_laser: int = spec(10, unit='samples', range=(0, 100000),
                                    doc='frozen-sensor test of the laser, as fault_frozen_camera: more samples, '

@@ -409,7 +409,9 @@ class SensorMonitor:
         self._run = 0                     # consecutive base-gate rejections
         self._signs = [0] * dim           # their summed signs per component
         self._clean = 0                   # recovery: consecutive clean samples
-        self._repeats = 0                 # raw measurements in a row equal to the one before
+        self._repeats = 0                 # raw measurements in a row equal to the one before (count_repeat)
+        #: the frozen-sensor test's identical measurements in a row (< 2: no test)
+        self.frozen_n = settings.frozen_camera if sensor == 'camera' else settings.frozen_laser
         #: the fault declared is certain (the frozen-sensor test): no isolation test
         self.certain = False
         #: the last samples, ``(t, NIS, dof, gated)``, oldest first (the isolation test)
@@ -468,7 +470,7 @@ class SensorMonitor:
 
     def observe(self, e: np.ndarray, present: np.ndarray | None, gated: bool, t: float | None = None,
                 matched: list[float] | None = None, onset: list[np.ndarray] | None = None,
-                repeat: bool = False) -> str:
+                repeat: bool | None = None) -> str:
         """
         One measurement of the sensor.
 
@@ -484,7 +486,8 @@ class SensorMonitor:
             admitted and has onset banks: the set is incomplete, and the banks restart.
         :param repeat: the sample's raw measurement is the same, bit for bit, as the sensor's one
             before (the frozen-sensor test: ``frozen_<sensor>`` in a row, the first included, are a
-            certain fault, :attr:`certain`; while faulted, a repeat restarts the recovery test).
+            certain fault, :attr:`certain`; while faulted, such a run restarts the recovery test, a
+            shorter one is no clean sample); None: counted already (:meth:`count_repeat`).
         :return: ``'fault'`` (the sensor is faulted from this sample on, this one excluded),
             ``'recovered'`` (admitted again, this one fused), ``'cleared'`` (a suspect passed
             the recovery test), or ``''``.
@@ -501,7 +504,8 @@ class SensorMonitor:
         nis = sum([x * x for x in v])
         self.recent.append((self.seen if t is None else t, nis, len(v) if present is None else sum(present),
                             gated))
-        self._repeats = self._repeats + 1 if repeat else 0
+        if repeat is not None:
+            self.count_repeat(repeat)
         alarm = self._test(v, present, gated, nis)
         frozen = self._frozen()
         if frozen and not self.faulted:
@@ -528,8 +532,10 @@ class SensorMonitor:
             return ''
         if not gated:                     # a rejected sample neither counts nor restarts the count
             return ''
-        if self._repeats:                 # (a frozen sensor's repeat is no clean sample)
+        if self.frozen_now():             # (frozen: the recovery starts again once it moves)
             self._clean = 0
+            return ''
+        if self._repeats:                 # (a chance repeat of a quantised sensor: no clean sample)
             return ''
         self._clean += 1
         if self._clean < self.settings.recovery_window:
@@ -542,12 +548,22 @@ class SensorMonitor:
         self.recoveries += 1
         return 'recovered'
 
+    def count_repeat(self, repeat: bool) -> None:
+        """One raw measurement into the frozen-sensor test's run: whether it repeats the one before."""
+        self._repeats = self._repeats + 1 if repeat else 0
+
+    def frozen_now(self) -> bool:
+        """The last ``frozen_n`` raw measurements were identical (``frozen_n`` >= 2; else no test)."""
+        return self.frozen_n >= 2 and self._repeats + 1 >= self.frozen_n
+
     def _frozen(self) -> str:
-        """The frozen-sensor test: why it alarms ('' if not), the onset at the first of the identical samples."""
-        n = self.settings.frozen_camera if self.sensor == 'camera' else self.settings.frozen_laser
-        if not n or self._repeats + 1 < n:
+        """
+        The frozen-sensor test: why it alarms ('' if not); the onset at the first repeat (the
+        first of the identical samples is the sensor's last real one, at its own stamp).
+        """
+        if not self.frozen_now():
             return ''
-        self.onset_samples = self.rollback_samples = self._repeats + 1
+        self.onset_samples = self.rollback_samples = self._repeats
         return f'frozen: {self._repeats + 1} identical measurements in a row'
 
     def hold(self) -> str:

@@ -245,7 +245,8 @@ class FusionEngine:
         self.hypothesis_outputs = 0
         #: sensor -> its unisolated alarm (not acted on: item 7), until its recovery test passes
         self.unisolated: dict[str, str] = {}
-        self._last_parts: dict[str, list] = {}     # sensor -> its last screened part (the frozen-sensor test)
+        #: sensor -> marker (0 for the laser) -> the bytes of its last value (the frozen-sensor test)
+        self._last_parts: dict[str, dict[int, bytes]] = {}
         self._screen_rows: dict[tuple, _ScreenRows] = {}       # per pattern of present components
         #: the last fused sets, oldest first (roll-back and re-filtering): those within the lag,
         #: and with fault detection at least the last ``fault_rollback_window``
@@ -315,8 +316,13 @@ class FusionEngine:
         camera, laser = mset.camera_arrays() if mset.markers else None, mset.laser
         record = self.max_lag_ns or (self.monitors and self.rollback_sets)
         try:
-            if self.monitors and self.initialised:
-                camera, laser = self._screen(t, camera, laser)
+            if self.monitors:
+                self._repeats(camera, laser)
+                if self.initialised:
+                    camera, laser = self._screen(t, camera, laser)
+                else:                                # (no screening yet: a frozen part never starts a filter)
+                    camera, laser = (None if self.monitors['camera'].frozen_now() else camera,
+                                     None if self.monitors['laser'].frozen_now() else laser)
             snapshot = self._snapshot() if record else None
             results = self.est.update_set(t, camera, laser)
         except _NUMERICAL_FAILURES as err:
@@ -455,13 +461,22 @@ class FusionEngine:
         """sensor -> why it is excluded now, for the faulted sensors only."""
         return {s: m.reason for s, m in self.monitors.items() if m.faulted}
 
+    def _repeats(self, camera: tuple | None, laser: np.ndarray | None) -> None:
+        """
+        Every set's parts into the frozen-sensor test, before and after the filter starts: each
+        monitor's run of repeats (:meth:`_repeated`, :meth:`~insar_metrology.core.faults.SensorMonitor.count_repeat`).
+        """
+        for sensor, part in (('camera', camera), ('laser', laser)):
+            if part is not None:
+                self.monitors[sensor].count_repeat(self._repeated(sensor, part))
+
     def _screen(self, t: float, camera: tuple | None, laser: np.ndarray | None) -> tuple:
         """
         The fault monitors on one set (item 7 of the module docstring): each part's whitened
         innovation against the prediction to ``t`` (the prediction and, EKF, the linearisation
         the set's fusion then uses: :meth:`FilterDriver.prior`); the parts of the sensors
-        faulted after it are dropped.  :return: ``(camera, laser)`` as
-        :meth:`BaselineEstimator.update_set` takes them.
+        faulted after it are dropped (the frozen-sensor test's runs counted before, :meth:`_repeats`).
+        :return: ``(camera, laser)`` as :meth:`BaselineEstimator.update_set` takes them.
         """
         e, rows, ms = self._whitened_set(t, camera, laser)
         ms, ons = (None, None) if ms is None else ms
@@ -478,8 +493,7 @@ class FusionEngine:
             mine = None if ms is None else self._matched_of.get(sensor)
             event = monitor.observe(es, rows.present[sensor], gated, t,
                                     None if mine is None else [ms[i] for i in mine],
-                                    None if mine is None or ons is None else [ons[i] for i in mine],
-                                    repeat=self._repeated(sensor, part))
+                                    None if mine is None or ons is None else [ons[i] for i in mine])
             if event == 'fault' and not monitor.certain and not self._isolated(sensor):
                 self.unisolated[sensor] = monitor.hold()       # reported, not excluded
             elif event == 'cleared':
@@ -494,10 +508,20 @@ class FusionEngine:
         return (None if monitors['camera'].faulted else camera), (None if monitors['laser'].faulted else laser)
 
     def _repeated(self, sensor: str, part: tuple | np.ndarray) -> bool:
-        """Whether ``part`` (a camera ``(xy, visible)`` or a laser vector) is, bit for bit, the sensor's screened part before it."""
-        arrays = part if isinstance(part, tuple) else (part,)
-        last, self._last_parts[sensor] = self._last_parts.get(sensor), [np.array(a, copy=True) for a in arrays]
-        return last is not None and all(np.array_equal(a, b, equal_nan=True) for a, b in zip(last, arrays))
+        """
+        Whether ``part`` (a camera ``(xy, visible)`` or a laser vector) repeats, bit for bit, the
+        sensor's last values: every marker present the same as its own last value (a marker's
+        topic late or out of view in between does not break the run), the laser's vector the same.
+        """
+        last = self._last_parts.setdefault(sensor, {})
+        if isinstance(part, tuple):
+            xy, visible = part
+            now = {j: xy[j].tobytes() for j in np.flatnonzero(visible).tolist()}
+        else:
+            now = {0: np.asarray(part).tobytes()}
+        same = bool(now) and all(last.get(j) == b for j, b in now.items())
+        last.update(now)
+        return same
 
     def _isolated(self, sensor: str) -> bool:
         """
@@ -555,8 +579,9 @@ class FusionEngine:
                 if monitor.faulted:
                     mask = np.ones(9, dtype=bool) if mask is None else mask.copy()
                     mask[SENSOR_ROWS[sensor]] = False
-            matched = (self.matched.statistics(nu, P, H, mask),
-                       self.matched.onset_statistics(nu, mask) if self.onset_prior else None)
+            if mask is None or mask.any():           # (every sensor excluded: no statistic, not 0 / 0)
+                matched = (self.matched.statistics(nu, P, H, mask),
+                           self.matched.onset_statistics(nu, mask) if self.onset_prior else None)
         S = H.dot(P).dot(HT)
         S *= rows.W
         S += rows.D

@@ -203,11 +203,12 @@ class InputLock:
     def others(self, now_ns: int) -> list[Endpoint]:
         """
         The publishers flagged now: listed and not locked (nor retired), or recently foreign.
-        Before the first sample, the one publisher that sample would lock is no other (a topic
-        that has not published yet, such as a marker out of the field of view, is not flagged).
+        Before the first sample, or once the locked publisher has left the graph (a restarted
+        sensor), the one publisher the next sample would lock is no other (a topic that has not
+        published since, such as a marker out of the field of view, is not flagged).
         """
         gids = {g for g in self.publishers if g != self.locked and g not in self.retired}
-        if self.locked is None:
+        if self.pinned is None and (self.locked is None or self.locked not in self.publishers):
             eligible = [g for g in gids if not self._preferred_elsewhere(g)]
             if len(eligible) == 1:
                 gids.discard(eligible[0])
