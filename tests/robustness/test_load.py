@@ -38,7 +38,8 @@ def handles() -> dict:
 
 
 # A lean publisher: every sensor topic at rate_hz (stamped with the wall clock), for duration_s;
-# prints the number of messages it published per topic.
+# prints the number of messages it published per topic.  Its values move by 1 nm a message: the
+# same value over and over is a frozen sensor, excluded (filter.fault_frozen_*), not load.
 _PUBLISHER = r'''
 import sys, time
 import rclpy
@@ -65,7 +66,8 @@ while time.monotonic() < t_end:
     msg.header.stamp.sec, msg.header.stamp.nanosec = now // 10**9, now % 10**9
     for p, frame in pubs:
         msg.header.frame_id = frame
-        msg.point.x, msg.point.y, msg.point.z = (0.0, -f, 0.0) if frame == 'att' else (0.15, 59.5, -0.1)
+        eps = 1e-9 * (count % 1000)      # (never the same value twice in a row: a frozen sensor is a fault)
+        msg.point.x, msg.point.y, msg.point.z = (eps, -f, 0.0) if frame == 'att' else (0.15 + eps, 59.5, -0.1)
         p.publish(msg)
     count += 1
     next_t += 1.0 / rate
